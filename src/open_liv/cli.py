@@ -1,0 +1,130 @@
+"""The `liv` command: thin wrappers that parse flags, call the library and print."""
+
+from __future__ import annotations
+
+import json
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Optional
+
+import tyro
+
+
+@dataclass
+class ModelsArgs:
+    """List the model architectures with their input size, embedding width and size."""
+
+    json: bool = False
+    """Print JSON instead of a table."""
+
+
+def models(args: ModelsArgs) -> int:
+    from .model import ModelConfig, expected_shapes, list_models
+
+    rows = []
+    for arch in list_models():
+        cfg = ModelConfig.from_arch(arch)
+        params = sum(s.numel() for s in expected_shapes(cfg).values())
+        tower = "ResNet" if isinstance(cfg.open_clip["vision_cfg"]["layers"], (list, tuple)) else "ViT"
+        rows.append({"arch": arch, "image_tower": tower, "image_size": cfg.image_size,
+                     "embed_dim": cfg.embed_dim, "parameters_m": round(params / 1e6, 1)})
+    if args.json:
+        print(json.dumps(rows, indent=2))
+    else:
+        print(f"{'arch':<10} {'tower':<7} {'input px':>8} {'embed':>6} {'params (M)':>11}")
+        for r in rows:
+            print(f"{r['arch']:<10} {r['image_tower']:<7} {r['image_size']:>8} {r['embed_dim']:>6} "
+                  f"{r['parameters_m']:>11}")
+    return 0
+
+
+@dataclass
+class ConvertArgs:
+    """Convert foreign weights (released LIV model.pt, OpenAI CLIP .pt, open_clip files) into a model
+    directory (config.json + model.safetensors) that loads safely and fast."""
+
+    pretrained: Annotated[str, tyro.conf.arg(aliases=["-p"])]
+    """A weights file, or a tag: `liv` (released LIV RN50) or `openai`."""
+    out: Annotated[Path, tyro.conf.arg(aliases=["-o"])]
+    """Output model directory."""
+    arch: str = "RN50"
+    """Architecture the weights belong to (see `liv models`)."""
+    allow_torchscript: bool = False
+    """Allow TorchScript archives (OpenAI's CLIP files); unpickling them runs code from the file."""
+
+
+def convert(args: ConvertArgs) -> int:
+    from .model import create_model
+
+    model = create_model(args.arch, pretrained=args.pretrained, allow_torchscript=args.allow_torchscript,
+                         precision="fp32")
+    model.save_pretrained(args.out)
+    n = sum(p.numel() for p in model.parameters())
+    print(f"wrote {args.out} ({args.arch}, {n / 1e6:.1f}M parameters, {model.embed_dim}-d embeddings)")
+    return 0
+
+
+@dataclass
+class SimilarityArgs:
+    """Cosine similarity between image files and text goals (a quick check of a model)."""
+
+    images: tyro.conf.Positional[list[Path]]
+    """Image files (PNG/JPEG)."""
+    text: list[str]
+    """One or more text goals."""
+    model: str = "tiny-rn"
+    """An architecture name (random weights) or a model directory."""
+    pretrained: Optional[str] = None
+    """Weights file for the architecture, if any."""
+    allow_torchscript: bool = False
+    """Allow TorchScript archives (OpenAI's CLIP files); unpickling them runs code from the file."""
+
+
+def similarity(args: SimilarityArgs) -> int:
+    import numpy as np
+    import torch
+    from PIL import Image
+
+    from .model import create_model
+
+    model = create_model(args.model, pretrained=args.pretrained, allow_torchscript=args.allow_torchscript)
+    frames = []
+    for path in args.images:
+        try:
+            frames.append(np.asarray(Image.open(path).convert("RGB")))
+        except (OSError, ValueError) as e:
+            raise SystemExit(f"liv similarity: cannot read image {path}: {e}")
+    with torch.inference_mode():
+        s = model.similarity(model.encode_image(frames)[:, None], model.encode_text(args.text)[None])
+    width = max(len(str(p)) for p in args.images)
+    print(f"{'image':<{width}}  " + "  ".join(f"{t[:24]:>24}" for t in args.text))
+    for path, row in zip(args.images, s.tolist()):
+        print(f"{str(path):<{width}}  " + "  ".join(f"{v:>24.4f}" for v in row))
+    return 0
+
+
+_COMMANDS = {
+    "models": (ModelsArgs, models),
+    "convert": (ConvertArgs, convert),
+    "similarity": (SimilarityArgs, similarity),
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the `liv` console script."""
+    from .checkpoints import CheckpointError
+
+    argv = sys.argv[1:] if argv is None else argv
+    args = tyro.extras.subcommand_cli_from_dict({name: cls for name, (cls, _) in _COMMANDS.items()},
+                                                args=argv, prog="liv")
+    handler = next(fn for cls, fn in _COMMANDS.values() if isinstance(args, cls))
+    try:
+        return handler(args)
+    except (CheckpointError, FileNotFoundError, ValueError) as e:
+        print(f"liv: error: {e}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

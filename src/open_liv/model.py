@@ -1,0 +1,463 @@
+"""The LIV model: an open_clip CLIP with LIV's preprocessing, similarity and value; save and load.
+
+One file to read top to bottom: the architecture registry, preprocessing (the original
+`LIV.forward` on tensors), the `LIVModel` module and `create_model`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import json
+import os
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import open_clip
+import torch
+import torch.nn.functional as F
+from open_clip.model import CLIP
+from open_clip.tokenizer import SimpleTokenizer
+from torch import nn
+
+CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
+CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
+DEFAULT_GAMMA = 0.98
+CONFIG_NAME = "config.json"
+WEIGHTS_NAME = "model.safetensors"
+FORMAT_NAME = "open_liv"
+FORMAT_VERSION = 1
+
+_TINY_TEXT = {"context_length": 77, "vocab_size": 49408, "width": 256, "heads": 4, "layers": 2}
+
+# Architectures by name. RN50 and ViT-B-32 are OpenAI's (QuickGELU) so released LIV and OpenAI CLIP
+# weights load; the tiny ones are for CPU training from scratch. Both tiny models take 112 px frames:
+# the MetaWorld suite renders at 112 px (no resampling blur), and it costs 1.3x less than 128 px.
+_ARCHITECTURES: dict[str, dict[str, Any]] = {
+    "RN50": {"open_clip_name": "RN50-quickgelu"},
+    "ViT-B-32": {"open_clip_name": "ViT-B-32-quickgelu"},
+    "tiny-rn": {
+        "embed_dim": 256,
+        "quick_gelu": True,
+        "vision_cfg": {"image_size": 112, "layers": [1, 1, 1, 1], "width": 32, "patch_size": None},
+        "text_cfg": _TINY_TEXT,
+    },
+    "tiny-vit": {
+        "embed_dim": 256,
+        "quick_gelu": True,
+        "vision_cfg": {"image_size": 112, "layers": 4, "width": 256, "patch_size": 16, "head_width": 64},
+        "text_cfg": _TINY_TEXT,
+    },
+}
+
+
+def list_models() -> list[str]:
+    """Names accepted by `create_model` (any other open_clip CLIP config name works too)."""
+    return list(_ARCHITECTURES)
+
+
+def architecture_config(arch: str) -> dict[str, Any]:
+    """The open_clip CLIP config (embed_dim, quick_gelu, vision_cfg, text_cfg) of an architecture."""
+    if arch in _ARCHITECTURES:
+        entry = _ARCHITECTURES[arch]
+        name = entry.get("open_clip_name")
+        cfg = copy.deepcopy(open_clip.get_model_config(name) if name else entry)
+    elif arch in open_clip.list_models():
+        cfg = copy.deepcopy(open_clip.get_model_config(arch))
+    else:
+        raise ValueError(f"unknown architecture {arch!r}; known: {', '.join(list_models())} "
+                         f"(or any open_clip CLIP config name)")
+    if "custom_text" in cfg or "hf_model_name" in cfg.get("text_cfg", {}) or "timm_model_name" in cfg.get(
+            "vision_cfg", {}):
+        raise ValueError(f"architecture {arch!r} is not an OpenAI-style CLIP (custom/HF/timm towers are "
+                         f"not supported)")
+    cfg.pop("open_clip_name", None)
+    return cfg
+
+
+@dataclass
+class ModelConfig:
+    """Everything needed to rebuild a model: written to config.json by `save_pretrained`."""
+
+    arch: str
+    open_clip: dict[str, Any] = field(default_factory=dict)
+    gamma: float = DEFAULT_GAMMA
+
+    @classmethod
+    def from_arch(cls, arch: str, gamma: float = DEFAULT_GAMMA) -> "ModelConfig":
+        return cls(arch=arch, open_clip=architecture_config(arch), gamma=gamma)
+
+    @property
+    def image_size(self) -> int:
+        size = self.open_clip["vision_cfg"].get("image_size", 224)
+        return int(size if isinstance(size, int) else size[0])
+
+    @property
+    def embed_dim(self) -> int:
+        return int(self.open_clip["embed_dim"])
+
+    @property
+    def context_length(self) -> int:
+        return int(self.open_clip["text_cfg"].get("context_length", 77))
+
+
+# ----------------------------------------------------------------------------------------------------
+# Preprocessing
+
+
+def frames_to_tensor(frames: Any) -> torch.Tensor:
+    """Frames as a float (B,3,H,W) tensor in [0,1].
+
+    Accepts (B,3,H,W) / (3,H,W) tensors, (B,H,W,3) / (H,W,3) uint8 arrays or tensors, and lists of
+    (H,W,3) uint8 arrays or PIL images. The range is decided by dtype: uint8 means [0,255], float
+    means [0,1]; a float input outside [0,1] is an error.
+    """
+    if isinstance(frames, (list, tuple)):
+        if not frames:
+            raise ValueError("no frames given (empty list)")
+        frames = np.stack([np.asarray(f) for f in frames])
+    if isinstance(frames, np.ndarray):
+        if frames.dtype != np.uint8:
+            raise TypeError(f"numpy frames must be uint8 (B,H,W,3); got dtype {frames.dtype} "
+                            f"(pass float images as a (B,3,H,W) torch tensor in [0,1])")
+        t = torch.from_numpy(np.ascontiguousarray(frames))
+        channels_last_input = True
+    elif isinstance(frames, torch.Tensor):
+        t = frames
+        channels_last_input = None
+    else:
+        raise TypeError(f"frames must be a torch tensor, a numpy uint8 array or a list of images; "
+                        f"got {type(frames).__name__}")
+    if t.ndim == 3:
+        t = t.unsqueeze(0)
+    if t.ndim != 4:
+        raise ValueError(f"frames must have shape (B,3,H,W) or (B,H,W,3); got {tuple(t.shape)}")
+    if channels_last_input is None:
+        channels_last_input = t.shape[1] != 3 and t.shape[-1] == 3
+    if channels_last_input:
+        if t.shape[-1] != 3:
+            raise ValueError(f"(B,H,W,3) frames need 3 channels last; got shape {tuple(t.shape)}")
+        t = t.permute(0, 3, 1, 2)
+    elif t.shape[1] != 3:
+        raise ValueError(f"frames must have 3 colour channels; got shape {tuple(t.shape)}")
+    if t.shape[0] == 0:
+        raise ValueError("no frames given (batch of size 0)")
+    if t.dtype == torch.uint8:
+        return t.float().div_(255.0)
+    if not t.is_floating_point():
+        raise TypeError(f"frames must be uint8 (0-255) or float (0-1); got dtype {t.dtype}")
+    t = t.float()
+    lo, hi = torch.aminmax(t)
+    lo, hi = float(lo), float(hi)
+    if not (np.isfinite(lo) and np.isfinite(hi)):
+        raise ValueError("float frames contain NaN or infinite values")
+    if lo < 0.0 or hi > 1.0:
+        raise ValueError(f"float frames must lie in [0,1]; got values in [{lo:.4g}, {hi:.4g}] "
+                         f"(pass uint8 for 0-255 pixels)")
+    return t
+
+
+def resize_shorter_and_crop(images: torch.Tensor, size: int) -> torch.Tensor:
+    """Resize the shorter side to `size` (bilinear, no antialias) and centre-crop to size x size.
+
+    Matches torchvision's Resize(size) + CenterCrop(size) on tensors as the original release ran
+    them (torchvision < 0.17, where tensors were resized without antialiasing).
+    """
+    h, w = images.shape[-2:]
+    short, long = (h, w) if h <= w else (w, h)
+    if short != size:
+        new_long = int(size * long / short)
+        out = (size, new_long) if h <= w else (new_long, size)
+        images = F.interpolate(images, size=out, mode="bilinear", align_corners=False, antialias=False)
+        h, w = out
+    top = int(round((h - size) / 2.0))
+    left = int(round((w - size) / 2.0))
+    return images[..., top:top + size, left:left + size]
+
+
+def preprocess_frames(frames: Any, size: int, device: torch.device | str | None = None) -> torch.Tensor:
+    """LIV preprocessing: to [0,1], shorter side to `size`, centre crop, CLIP normalisation."""
+    if isinstance(frames, np.ndarray) and frames.dtype == np.uint8:
+        frames = torch.from_numpy(np.ascontiguousarray(frames))  # (B,H,W,3) uint8, moved as uint8
+        if frames.shape[-1] == 3:
+            frames = frames.permute(*range(frames.ndim - 3), -1, -3, -2)
+    if isinstance(frames, torch.Tensor) and device is not None:
+        frames = frames.to(device)  # resize on the target device, and move uint8 rather than float
+    t = frames_to_tensor(frames)
+    if device is not None:
+        t = t.to(device)
+    t = resize_shorter_and_crop(t, size)
+    mean = torch.tensor(CLIP_MEAN, device=t.device).view(1, 3, 1, 1)
+    std = torch.tensor(CLIP_STD, device=t.device).view(1, 3, 1, 1)
+    return (t - mean) / std
+
+
+# ----------------------------------------------------------------------------------------------------
+# Numerics
+
+
+def fast_dtype(device: torch.device) -> torch.dtype | None:
+    """The autocast dtype that is fast and safe on `device`, or None for plain fp32."""
+    if device.type == "cuda":
+        return torch.bfloat16 if torch.cuda.is_bf16_supported() else None
+    if device.type == "cpu":
+        cpu = getattr(torch, "cpu", None)
+        has_bf16 = any(getattr(cpu, name, lambda: False)()
+                       for name in ("_is_amx_tile_supported", "_is_avx512_bf16_supported"))
+        return torch.bfloat16 if has_bf16 else None
+    return None
+
+
+PRECISIONS = ("auto", "bf16", "fp32")
+
+
+def fold_batchnorm(module: nn.Module) -> nn.Module:
+    """Fold every eval-mode BatchNorm2d into the Conv2d before it, in place (inference only).
+
+    Covers ModifiedResNet's `convN`/`bnN` siblings and `downsample` Sequentials (conv, then bn).
+    """
+    from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+    for child in module.children():
+        fold_batchnorm(child)
+    children = dict(module.named_children())
+    pairs = [(f"conv{n[2:]}", n) for n in children if n.startswith("bn")]
+    if isinstance(module, nn.Sequential):
+        pairs += list(zip(children, list(children)[1:]))
+    for conv_name, bn_name in pairs:
+        conv, bn = children.get(conv_name), children.get(bn_name)
+        if isinstance(conv, nn.Conv2d) and isinstance(bn, nn.BatchNorm2d):
+            setattr(module, conv_name, fuse_conv_bn_eval(conv, bn))
+            setattr(module, bn_name, nn.Identity())
+    return module
+
+
+# ----------------------------------------------------------------------------------------------------
+# The model
+
+
+class LIVModel(nn.Module):
+    """An open_clip CLIP used as LIV: image/text embeddings whose cosine similarity is a value.
+
+    `precision` selects the tower numerics: "auto" (bf16 autocast + channels_last where the device
+    runs bf16 fast, else fp32), "bf16" or "fp32" (the original's eager path). Outputs are always fp32.
+    """
+
+    def __init__(self, config: ModelConfig, precision: str = "auto"):
+        super().__init__()
+        self.config = config
+        self.clip = CLIP(**config.open_clip)
+        self.tokenizer = SimpleTokenizer(context_length=config.context_length)
+        self._precision = "fp32"
+        self._inference_tower: tuple[tuple, nn.Module] | None = None
+        self.precision = precision
+
+    # --- properties -----------------------------------------------------------------------------
+    @property
+    def image_size(self) -> int:
+        return self.config.image_size
+
+    @property
+    def embed_dim(self) -> int:
+        return self.config.embed_dim
+
+    @property
+    def gamma(self) -> float:
+        return self.config.gamma
+
+    @property
+    def device(self) -> torch.device:
+        return self.clip.logit_scale.device
+
+    @property
+    def precision(self) -> str:
+        return self._precision
+
+    @precision.setter
+    def precision(self, value: str) -> None:
+        if value not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}; got {value!r}")
+        self._precision = value
+        self._apply_memory_format()
+
+    def autocast_dtype(self) -> torch.dtype | None:
+        """The dtype the towers run in under autocast (None: fp32)."""
+        if self._precision == "fp32":
+            return None
+        if self._precision == "bf16":
+            return torch.bfloat16
+        return fast_dtype(self.device)
+
+    def autocast(self) -> contextlib.AbstractContextManager:
+        """Autocast context for the towers (a no-op for fp32)."""
+        dtype = self.autocast_dtype()
+        if dtype is None:
+            return contextlib.nullcontext()
+        return torch.autocast(device_type=self.device.type, dtype=dtype)
+
+    def _uses_channels_last(self) -> bool:
+        return self.autocast_dtype() is not None and hasattr(self.clip.visual, "layer1")
+
+    def _apply_memory_format(self) -> None:
+        fmt = torch.channels_last if self._uses_channels_last() else torch.contiguous_format
+        self.clip.visual.to(memory_format=fmt)
+
+    # --- encoding -------------------------------------------------------------------------------
+    def preprocess(self, frames: Any) -> torch.Tensor:
+        """Frames (any accepted layout) to normalised (B,3,S,S) float tensors on the model's device."""
+        return preprocess_frames(frames, self.image_size, self.device)
+
+    def tokenize(self, texts: str | Sequence[str]) -> torch.Tensor:
+        """CLIP BPE token ids (B, context_length); works offline."""
+        if isinstance(texts, str):
+            texts = [texts]
+        texts = list(texts)
+        if not texts:
+            raise ValueError("no texts given (empty list)")
+        for i, text in enumerate(texts):
+            if not isinstance(text, str):
+                raise TypeError(f"text {i} is {type(text).__name__}, not a string")
+            if not text.strip():
+                raise ValueError(f"text {i} is empty; every goal needs words")
+        return self.tokenizer(texts)
+
+    def encode_image(self, frames: Any, *, preprocess: bool = True) -> torch.Tensor:
+        """(B,D) float32 image embeddings, not normalised.
+
+        With `preprocess=False`, `frames` must already be normalised (B,3,S,S) float tensors.
+        """
+        x = self.preprocess(frames) if preprocess else frames.to(self.device)
+        if self._uses_channels_last():
+            x = x.contiguous(memory_format=torch.channels_last)
+        tower = self._fast_inference_tower()
+        with self.autocast():
+            z = self.clip.encode_image(x) if tower is None else tower(x.to(self.autocast_dtype()))
+        return z.float()
+
+    def _fast_inference_tower(self) -> nn.Module | None:
+        """Outside training and autograd, a conv tower with BatchNorm folded in, in the fast dtype.
+
+        Rebuilt whenever a weight changes (an optimiser step or a load bumps the tensor versions).
+        """
+        if self.training or torch.is_grad_enabled() or not self._uses_channels_last():
+            return None
+        params = list(self.clip.visual.parameters()) + list(self.clip.visual.buffers())
+        key = (self.autocast_dtype(), self.device, tuple((t.data_ptr(), t._version) for t in params))
+        if self._inference_tower is None or self._inference_tower[0] != key:
+            tower = fold_batchnorm(copy.deepcopy(self.clip.visual).eval())
+            tower = tower.to(dtype=self.autocast_dtype(), memory_format=torch.channels_last).requires_grad_(False)
+            self._inference_tower = (key, tower)
+        return self._inference_tower[1]
+
+    def encode_text(self, texts: str | Sequence[str] | torch.Tensor) -> torch.Tensor:
+        """(B,D) float32 text embeddings, not normalised; `texts` are strings or token ids."""
+        tokens = texts if isinstance(texts, torch.Tensor) else self.tokenize(texts)
+        with self.autocast():
+            z = self.clip.encode_text(tokens.to(self.device))
+        return z.float()
+
+    def forward(self, frames: Any = None, texts: Any = None) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        """(image embeddings, text embeddings); either may be None. One call for DDP."""
+        z_image = None if frames is None else self.encode_image(frames)
+        z_text = None if texts is None else self.encode_text(texts)
+        return z_image, z_text
+
+    @staticmethod
+    def similarity(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        """Cosine similarity S over the last dimension, broadcasting over rows (computed in fp32)."""
+        return F.cosine_similarity(a.float(), b.float(), dim=-1)
+
+    def value(self, a: torch.Tensor, b: torch.Tensor, gamma: float | None = None) -> torch.Tensor:
+        """The LIV value V = S / (1 - gamma)."""
+        gamma = self.gamma if gamma is None else gamma
+        return self.similarity(a, b) / (1.0 - gamma)
+
+    # --- persistence ----------------------------------------------------------------------------
+    def save_pretrained(self, directory: str | os.PathLike) -> Path:
+        """Write `config.json` + `model.safetensors` (atomically) to `directory`."""
+        from safetensors.torch import save_file
+
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        state = {k: v.detach().to("cpu").contiguous() for k, v in self.clip.state_dict().items()}
+        config = {"format": FORMAT_NAME, "format_version": FORMAT_VERSION, **asdict(self.config)}
+        weights_tmp = directory / f".{WEIGHTS_NAME}.tmp"
+        config_tmp = directory / f".{CONFIG_NAME}.tmp"
+        save_file(state, str(weights_tmp), metadata={"format": "pt", "open_liv_arch": self.config.arch})
+        config_tmp.write_text(json.dumps(config, indent=2) + "\n")
+        os.replace(weights_tmp, directory / WEIGHTS_NAME)
+        os.replace(config_tmp, directory / CONFIG_NAME)
+        return directory
+
+
+def is_model_directory(path: str | os.PathLike) -> bool:
+    """True when `path` is a directory written by `save_pretrained`."""
+    p = Path(path)
+    return p.is_dir() and (p / CONFIG_NAME).is_file()
+
+
+def _read_model_config(directory: Path) -> ModelConfig:
+    try:
+        raw = json.loads((directory / CONFIG_NAME).read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{directory / CONFIG_NAME}: not valid JSON ({e})") from e
+    if raw.get("format") != FORMAT_NAME:
+        raise ValueError(f"{directory / CONFIG_NAME}: not an open-liv model config (format={raw.get('format')!r})")
+    if raw.get("format_version", 0) > FORMAT_VERSION:
+        raise ValueError(f"{directory / CONFIG_NAME}: written by a newer open-liv (format_version "
+                         f"{raw['format_version']} > {FORMAT_VERSION})")
+    return ModelConfig(arch=raw["arch"], open_clip=raw["open_clip"], gamma=raw.get("gamma", DEFAULT_GAMMA))
+
+
+def expected_shapes(config: ModelConfig) -> dict[str, torch.Size]:
+    """Parameter and buffer shapes of an architecture, computed without allocating memory."""
+    with torch.device("meta"):
+        clip = CLIP(**config.open_clip)
+    return {k: v.shape for k, v in clip.state_dict().items()}
+
+
+def create_model(
+    name_or_path: str | os.PathLike,
+    pretrained: str | os.PathLike | None = None,
+    *,
+    precision: str = "auto",
+    device: str | torch.device | None = None,
+    allow_torchscript: bool = False,
+    gamma: float = DEFAULT_GAMMA,
+) -> LIVModel:
+    """Build a model by architecture name, or load a `save_pretrained` directory.
+
+    `pretrained` loads weights into an architecture: a released LIV `model.pt`, a LIV training
+    snapshot, an OpenAI CLIP file, an open_clip state dict or a safetensors file; or a tag
+    (`"liv"`, `"openai"`) fetched into the cache. TorchScript files need `allow_torchscript=True`.
+    The model is returned in eval mode.
+    """
+    from . import checkpoints
+
+    if is_model_directory(name_or_path):
+        if pretrained is not None:
+            raise ValueError(f"{name_or_path} is a model directory; it cannot take pretrained={pretrained!r}")
+        directory = Path(name_or_path)
+        config = _read_model_config(directory)
+        model = LIVModel(config, precision="fp32")
+        state = checkpoints.read_state_dict(directory / WEIGHTS_NAME)
+    else:
+        if Path(name_or_path).exists():
+            raise ValueError(f"{name_or_path} exists but is not a model directory (no {CONFIG_NAME}); "
+                             f"to load a weights file use create_model(ARCH, pretrained={str(name_or_path)!r})")
+        arch = str(name_or_path)
+        config = ModelConfig.from_arch(arch, gamma=gamma)
+        model = LIVModel(config, precision="fp32")
+        if pretrained is None:
+            state = None
+        else:
+            path = checkpoints.resolve_pretrained(arch, pretrained)
+            state = checkpoints.read_state_dict(path, allow_torchscript=allow_torchscript)
+    if state is not None:
+        checkpoints.load_strict(model.clip, state, target=config.arch, source=str(pretrained or name_or_path))
+    if device is not None:
+        model.to(device)
+    model.precision = precision
+    return model.eval()
