@@ -156,7 +156,7 @@ def main() -> int:
         optimizer.step()
         m = terms.metrics()
         bar.set_postfix(loss=f"{m['loss/total']:.3f}", vip=f"{m['loss/vip_image']:.3f}",
-                        nce=f"{m['loss/infonce']:.3f}")
+                        nce=f"{m['loss/infonce']:.3f}", refresh=False)
     elapsed = time.perf_counter() - start
     print(f"{args.steps} steps in {elapsed:.0f} s ({args.steps * args.batch_size / elapsed:.1f} samples/s)")
 
