@@ -20,12 +20,16 @@ class ModelsArgs:
 
 
 def models(args: ModelsArgs) -> int:
-    from .model import ModelConfig, expected_shapes, list_models
+    import torch
+    from open_clip.model import CLIP
+
+    from .model import ModelConfig, list_models
 
     rows = []
     for arch in list_models():
         cfg = ModelConfig.from_arch(arch)
-        params = sum(s.numel() for s in expected_shapes(cfg).values())
+        with torch.device("meta"):  # shapes only, no memory
+            params = sum(p.numel() for p in CLIP(**cfg.open_clip).parameters())
         tower = "ResNet" if isinstance(cfg.open_clip["vision_cfg"]["layers"], (list, tuple)) else "ViT"
         rows.append({"arch": arch, "image_tower": tower, "image_size": cfg.image_size,
                      "embed_dim": cfg.embed_dim, "parameters_m": round(params / 1e6, 1)})
