@@ -108,24 +108,64 @@ def similarity(args: SimilarityArgs) -> int:
     return 0
 
 
+@dataclass
+class DataCheckArgs:
+    """Validate a dataset (LeRobot v3.0/v2.1, LIV manifest, EPIC-KITCHENS CSV, videos + annotations.jsonl):
+    print a summary and every problem found; exit status 1 when anything is broken."""
+
+    path: tyro.conf.Positional[Path]
+    """Dataset folder or annotation file."""
+    format: Optional[str] = None
+    """Override the detected format (lerobot, liv-manifest, epic-kitchens, videos)."""
+    camera: Optional[str] = None
+    """LeRobot video feature key, e.g. observation.images.corner (default: the first)."""
+    samples: int = 20
+    """Sampler draws used to measure samples/s (0: skip)."""
+    json: bool = False
+    """Print the report as JSON."""
+
+
+def data_check(args: DataCheckArgs) -> int:
+    from .data.check import check_dataset
+
+    report = check_dataset(args.path, format=args.format, camera=args.camera, samples=args.samples)
+    print(json.dumps(report.to_dict(), indent=2) if args.json else "\n".join(report.lines()))
+    return 0 if report.ok else 1
+
+
 _COMMANDS = {
     "models": (ModelsArgs, models),
     "convert": (ConvertArgs, convert),
     "similarity": (SimilarityArgs, similarity),
+    "data": {"check": (DataCheckArgs, data_check)},
 }
+
+
+def _dispatch(commands: dict, argv: list[str], prog: str):
+    if argv and argv[0] in commands and isinstance(commands[argv[0]], dict):
+        return _dispatch(commands[argv[0]], argv[1:], f"{prog} {argv[0]}")
+    flat = {name: entry[0] for name, entry in commands.items() if not isinstance(entry, dict)}
+    groups = {name: sub for name, sub in commands.items() if isinstance(sub, dict)}
+    description = ("more subcommands: " + ", ".join(f"`{prog} {g} {n}`" for g, sub in groups.items() for n in sub)
+                   if groups else None)
+    if flat:
+        args = tyro.extras.subcommand_cli_from_dict(flat, args=argv, prog=prog, description=description)
+    else:  # a group with no plain commands
+        args = tyro.extras.subcommand_cli_from_dict({n: e[0] for n, e in commands.items()}, args=argv, prog=prog)
+    entries = [e for e in commands.values() if not isinstance(e, dict)]
+    return args, next(fn for cls, fn in entries if isinstance(args, cls))
 
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the `liv` console script."""
     from .checkpoints import CheckpointError
+    from .data import DatasetError
 
     argv = sys.argv[1:] if argv is None else argv
-    args = tyro.extras.subcommand_cli_from_dict({name: cls for name, (cls, _) in _COMMANDS.items()},
-                                                args=argv, prog="liv")
-    handler = next(fn for cls, fn in _COMMANDS.values() if isinstance(args, cls))
+    args, handler = _dispatch(_COMMANDS, argv, "liv")
     try:
         return handler(args)
-    except (CheckpointError, FileNotFoundError, ValueError) as e:
+    except (CheckpointError, DatasetError, FileNotFoundError, ValueError) as e:
         print(f"liv: error: {e}", file=sys.stderr)
         return 1
 

@@ -1,0 +1,67 @@
+"""Video datasets: LeRobot (v3.0, v2.1), LIV manifest, EPIC-KITCHENS-100, plain videos; the LIV sampler."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from .base import DatasetError, Episode, Problem, VideoDataset
+from .folders import EpicKitchensDataset, ManifestDataset, PlainVideoDataset, is_epic_csv
+from .lerobot import LeRobotDataset
+from .sampler import LIVSampler, SamplerConfig, draw_indices, draw_tcn_indices
+
+FORMATS = ("lerobot", "liv-manifest", "epic-kitchens", "videos")
+
+__all__ = ["DatasetError", "Episode", "Problem", "VideoDataset", "LeRobotDataset", "ManifestDataset",
+           "EpicKitchensDataset", "PlainVideoDataset", "LIVSampler", "SamplerConfig", "draw_indices",
+           "draw_tcn_indices", "open_dataset", "detect_format", "FORMATS"]
+
+
+def detect_format(path: str | Path) -> str:
+    """The format of a dataset path, from the files it holds."""
+    p = Path(path)
+    if not p.exists():
+        raise DatasetError(f"{p}: no such file or folder")
+    if p.is_file():
+        if p.name == "manifest.csv":
+            return "liv-manifest"
+        if p.suffix == ".jsonl":
+            return "videos"
+        if p.suffix == ".csv" and is_epic_csv(p):
+            return "epic-kitchens"
+        raise DatasetError(f"{p}: not a dataset file (expected manifest.csv, annotations.jsonl or an EPIC "
+                           f"annotation CSV)")
+    if (p / "meta" / "info.json").is_file():
+        return "lerobot"
+    if (p / "manifest.csv").is_file():
+        return "liv-manifest"
+    if (p / "annotations.jsonl").is_file():
+        return "videos"
+    epic = [c for c in sorted(p.glob("*.csv")) if is_epic_csv(c)]
+    if len(epic) == 1:
+        return "epic-kitchens"
+    raise DatasetError(f"{p}: cannot tell the dataset format (no meta/info.json, manifest.csv, "
+                       f"annotations.jsonl or single EPIC annotation CSV); pass format= one of {', '.join(FORMATS)}")
+
+
+def open_dataset(path: str | Path, *, format: str | None = None, camera: str | None = None,
+                 root: str | Path | None = None) -> VideoDataset:
+    """Open a dataset of any supported format (detected from its files unless `format` is given).
+
+    `camera` picks a LeRobot video feature; `root` is EPIC's frame/video root when it is not the
+    annotation CSV's folder.
+    """
+    p = Path(path)
+    fmt = format or detect_format(p)
+    if fmt == "lerobot":
+        return LeRobotDataset(p, camera=camera)
+    if camera is not None:
+        raise DatasetError(f"{p}: camera= applies to LeRobot datasets only (this is {fmt})")
+    if fmt == "liv-manifest":
+        return ManifestDataset(p)
+    if fmt == "videos":
+        return PlainVideoDataset(p)
+    if fmt == "epic-kitchens":
+        if p.is_dir():
+            p = next(c for c in sorted(p.glob("*.csv")) if is_epic_csv(c))
+        return EpicKitchensDataset(p, root=root)
+    raise DatasetError(f"unknown format {fmt!r}; one of {', '.join(FORMATS)}")

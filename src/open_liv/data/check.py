@@ -1,0 +1,178 @@
+"""`liv data check`: validate a dataset up front, summarise it and list every problem found."""
+
+from __future__ import annotations
+
+import time
+from collections import Counter
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from . import open_dataset
+from .base import DatasetError, Problem, VideoDataset
+from .folders import EpicKitchensDataset, ManifestDataset
+from .lerobot import LeRobotDataset
+from .video import probe
+
+MIN_FRAMES = 3  # what sub-clip sampling (and TCN) needs
+
+
+@dataclass
+class CheckReport:
+    """The summary and the problems of one dataset."""
+
+    path: str
+    format: str = "?"
+    episodes: int = 0
+    frames: int = 0
+    unique_texts: int = 0
+    lengths: list[int] = field(default_factory=list)
+    camera: str | None = None
+    fps: float | None = None
+    decoded_frames_per_s: float | None = None
+    samples_per_s: float | None = None
+    problems: list[Problem] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return not self.problems
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["problems"] = [str(p) for p in self.problems]
+        d["ok"] = self.ok
+        return d
+
+    def histogram(self, bins: int = 8, width: int = 30) -> list[str]:
+        """Episode-length histogram as text bars."""
+        if not self.lengths:
+            return []
+        counts, edges = np.histogram(self.lengths, bins=min(bins, max(len(set(self.lengths)), 1)))
+        top = max(counts.max(), 1)
+        return [f"  {int(lo):>6}-{int(hi):<6} {'#' * max(int(round(width * c / top)), 1 if c else 0)} {c}"
+                for c, lo, hi in zip(counts, edges[:-1], edges[1:])]
+
+    def lines(self) -> list[str]:
+        out = [f"dataset   {self.path}", f"format    {self.format}"]
+        if self.camera:
+            out.append(f"camera    {self.camera}")
+        if self.fps:
+            out.append(f"fps       {self.fps:g}")
+        out += [f"episodes  {self.episodes}", f"frames    {self.frames}", f"texts     {self.unique_texts} unique"]
+        if self.lengths:
+            out.append(f"lengths   min {min(self.lengths)}, median {int(np.median(self.lengths))}, "
+                       f"max {max(self.lengths)}")
+            out += self.histogram()
+        if self.decoded_frames_per_s:
+            out.append(f"decode    {self.decoded_frames_per_s:.0f} frames/s (first, middle, last frame of each episode)")
+        if self.samples_per_s:
+            out.append(f"sampler   {self.samples_per_s:.0f} samples/s (5 frames each, 224 px, one process)")
+        if self.problems:
+            out.append(f"PROBLEMS  {len(self.problems)}")
+            out += [f"  - {p}" for p in self.problems]
+        else:
+            out.append("OK        no problems found")
+        return out
+
+
+def _frame_files_readable(dataset: VideoDataset, report: CheckReport) -> None:
+    """Every frame file of a folder format exists and has an image header (cheap: no decode)."""
+    from PIL import Image, UnidentifiedImageError
+
+    if isinstance(dataset, EpicKitchensDataset):
+        paths = [[] if kind != "frames" else [folder / f"frame_{n:010d}.jpg" for n in range(first, first + ep.length)]
+                 for ep, (kind, folder, first) in zip(dataset.episodes, dataset._sources)]
+    elif isinstance(dataset, ManifestDataset):
+        paths = [[dataset.frame_path(ep.index, i) for i in range(ep.length)] for ep in dataset.episodes]
+    else:
+        return
+    flagged = {p.episode for p in report.problems}
+    for ep, files in zip(dataset.episodes, paths):
+        if ep.index in flagged:
+            continue
+        missing = [p for p in files if not p.is_file()]
+        if missing:
+            report.problems.append(Problem(f"{len(missing)} frame file(s) missing, first {missing[0].name}",
+                                           str(missing[0].parent), ep.index))
+            continue
+        for path in files:
+            try:
+                with Image.open(path):
+                    pass
+            except (UnidentifiedImageError, OSError) as e:
+                report.problems.append(Problem(f"corrupt image ({e.__class__.__name__})", str(path), ep.index))
+                break
+
+
+def _video_rates(dataset: LeRobotDataset, report: CheckReport) -> None:
+    """Each mp4's frame rate equals info.json's fps."""
+    seen: dict[Path, int] = {}
+    for ep in dataset.episodes:
+        path = dataset.video_path(ep.index)
+        if path in seen or not path.is_file():
+            continue
+        seen[path] = ep.index
+        try:
+            info = probe(path)
+        except DatasetError as e:
+            report.problems.append(Problem(str(e).split(": ", 1)[-1], str(path), ep.index))
+            continue
+        if info.fps and abs(info.fps - dataset.fps) > 0.01:
+            report.problems.append(Problem(f"video runs at {info.fps:g} fps, meta/info.json says {dataset.fps:g}",
+                                           str(path), ep.index))
+
+
+def check_dataset(path: str | Path, *, format: str | None = None, camera: str | None = None,
+                  samples: int = 20, seed: int = 0) -> CheckReport:
+    """Open and validate a dataset; decode the first, middle and last frame of every episode."""
+    report = CheckReport(path=str(path))
+    try:
+        dataset = open_dataset(path, format=format, camera=camera)
+    except DatasetError as e:
+        report.problems.append(Problem(str(e)))
+        return report
+    report.format = dataset.format
+    report.camera = getattr(dataset, "camera", None)
+    report.fps = dataset.fps
+    report.episodes = len(dataset)
+    report.lengths = [ep.length for ep in dataset.episodes]
+    report.frames = int(sum(report.lengths))
+    report.unique_texts = len(Counter(ep.text for ep in dataset.episodes if ep.text))
+    report.problems = list(dataset.problems)
+    flagged = {p.episode for p in report.problems}
+    for ep in dataset.episodes:
+        if ep.length < MIN_FRAMES:
+            report.problems.append(Problem(f"{ep.length} frame(s); the sampler needs at least {MIN_FRAMES}",
+                                           ep.source, ep.index))
+        elif not ep.text.strip() and ep.index not in flagged:
+            report.problems.append(Problem("empty or missing text", ep.source, ep.index))
+    _frame_files_readable(dataset, report)
+    if isinstance(dataset, LeRobotDataset):
+        _video_rates(dataset, report)
+
+    flagged = {p.episode for p in report.problems}
+    decoded, start = 0, time.perf_counter()
+    for ep in dataset.episodes:
+        if ep.index in flagged or ep.length == 0:
+            continue
+        try:
+            decoded += len(dataset.read_frames(ep.index, sorted({0, ep.length // 2, ep.length - 1})))
+        except DatasetError as e:
+            report.problems.append(Problem(str(e).replace(f"episode {ep.index}: ", "", 1), "", ep.index))
+    if decoded:
+        report.decoded_frames_per_s = decoded / (time.perf_counter() - start)
+
+    usable = [ep for ep in dataset.episodes if ep.length >= MIN_FRAMES and ep.index not in
+              {p.episode for p in report.problems}]
+    if usable and samples and report.ok:
+        from .sampler import LIVSampler, SamplerConfig
+
+        sampler = LIVSampler(dataset, SamplerConfig(image_size=224, seed=seed))
+        stream = iter(sampler)
+        start = time.perf_counter()
+        for _ in range(samples):
+            next(stream)
+        report.samples_per_s = samples / (time.perf_counter() - start)
+    return report
+

@@ -1,0 +1,217 @@
+"""The LIV sampler (Algorithm 1 and the original `LIVBuffer`) as a sharded torch IterableDataset.
+
+A sample is five frames of one episode in the order [o0, og, ot, ot1, otext] (plus three sorted,
+distinct frames t0 < t1 < t2 for TCN when asked), brought to the model's input size as its
+preprocessing does, the episode's text and the reward −1.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+from typing import Iterator, Literal
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch.utils.data import IterableDataset, get_worker_info
+
+from ..model import resize_shorter_and_crop
+from .base import DatasetError, VideoDataset
+
+log = logging.getLogger(__name__)
+
+STACK_ORDER = ("o0", "og", "ot", "ot1", "otext")
+TCN_ORDER = ("tcn0", "tcn1", "tcn2")
+Sampling = Literal["auto", "episode", "subclip"]
+Augment = Literal["none", "rctraj", "metaworld"]
+# Formats whose episodes are clips around one narrated action: the original drew sub-clips there.
+CLIP_FORMATS = ("epic-kitchens", "liv-manifest")
+
+
+def draw_indices(n: int, rule: str, rng: np.random.Generator, text_alpha: float = 0.95) -> np.ndarray:
+    """Frame indices [o0, og, ot, ot1, otext] of one sample from an episode of `n` frames.
+
+    `subclip` (EPIC-style clips): start ∈ [0, n−3], goal ∈ [start+1, n−1], t ∈ [start, goal−1],
+    t1 = t+1, text frame ∈ [⌊text_alpha·n⌋−1, n−1]. `episode`: start = 0, goal = text frame = n−1,
+    t ∈ [0, n−2], t1 = t+1.
+    """
+    if rule == "subclip":
+        if n < 3:
+            raise ValueError(f"sub-clip sampling needs at least 3 frames; got {n}")
+        start = int(rng.integers(0, n - 2))
+        goal = int(rng.integers(start + 1, n))
+        t = int(rng.integers(start, goal))
+        text = int(rng.integers(max(math.floor(text_alpha * n) - 1, 0), n))
+        return np.array([start, goal, t, t + 1, text])
+    if rule == "episode":
+        if n < 2:
+            raise ValueError(f"whole-episode sampling needs at least 2 frames; got {n}")
+        t = int(rng.integers(0, n - 1))
+        return np.array([0, n - 1, t, t + 1, n - 1])
+    raise ValueError(f"unknown sampling rule {rule!r} (episode, subclip)")
+
+
+def draw_tcn_indices(n: int, rng: np.random.Generator) -> np.ndarray:
+    """Three sorted, distinct frames t0 < t1 < t2 of an episode (R3M's time-contrastive triplet)."""
+    if n < 3:
+        raise ValueError(f"TCN needs at least 3 frames; got {n}")
+    return np.sort(rng.choice(n, size=3, replace=False))
+
+
+def _random_resized_crop_box(h: int, w: int, rng: np.random.Generator, scale=(0.2, 1.0),
+                             ratio=(3 / 4, 4 / 3)) -> tuple[int, int, int, int]:
+    """torchvision's RandomResizedCrop box (top, left, height, width), drawn from `rng`."""
+    area = h * w
+    log_ratio = (math.log(ratio[0]), math.log(ratio[1]))
+    for _ in range(10):
+        target = area * rng.uniform(*scale)
+        aspect = math.exp(rng.uniform(*log_ratio))
+        cw, ch = int(round(math.sqrt(target * aspect))), int(round(math.sqrt(target / aspect)))
+        if 0 < cw <= w and 0 < ch <= h:
+            return int(rng.integers(0, h - ch + 1)), int(rng.integers(0, w - cw + 1)), ch, cw
+    in_ratio = w / h
+    if in_ratio < ratio[0]:
+        cw, ch = w, int(round(w / ratio[0]))
+    elif in_ratio > ratio[1]:
+        ch, cw = h, int(round(h * ratio[1]))
+    else:
+        cw, ch = w, h
+    return (h - ch) // 2, (w - cw) // 2, ch, cw
+
+
+def _metaworld_augment(frame: torch.Tensor, rng: np.random.Generator) -> torch.Tensor:
+    """The original's ColorJitter(0.02 each) + RandomAffine(20°, translate 0.1, scale 0.9–1.1)."""
+    import torchvision.transforms.v2.functional as TF
+
+    ops = [lambda x, f=rng.uniform(0.98, 1.02): TF.adjust_brightness(x, f),
+           lambda x, f=rng.uniform(0.98, 1.02): TF.adjust_contrast(x, f),
+           lambda x, f=rng.uniform(0.98, 1.02): TF.adjust_saturation(x, f),
+           lambda x, f=rng.uniform(-0.02, 0.02): TF.adjust_hue(x, f)]
+    for k in rng.permutation(4):
+        frame = ops[k](frame)
+    h, w = frame.shape[-2:]
+    translate = [int(round(rng.uniform(-0.1, 0.1) * w)), int(round(rng.uniform(-0.1, 0.1) * h))]
+    return TF.affine(frame, angle=float(rng.uniform(-20, 20)), translate=translate,
+                     scale=float(rng.uniform(0.9, 1.1)), shear=[0.0, 0.0])
+
+
+def prepare_frames(frames: np.ndarray, size: int, augment: str, rng: np.random.Generator) -> torch.Tensor:
+    """uint8 (K,H,W,3) frames to uint8 (K,3,size,size): augmentation, then the model's resize + crop."""
+    x = torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2)
+    if augment == "rctraj":  # one crop box shared by all frames of the sample
+        top, left, h, w = _random_resized_crop_box(x.shape[-2], x.shape[-1], rng)
+        crop = x[..., top:top + h, left:left + w].float()
+        x = F.interpolate(crop, size=(size, size), mode="bilinear", align_corners=False, antialias=False)
+        return x.round_().clamp_(0, 255).to(torch.uint8)
+    if augment == "metaworld":
+        x = torch.stack([_metaworld_augment(f, rng) for f in x])
+    elif augment != "none":
+        raise ValueError(f"unknown augmentation {augment!r} (none, rctraj, metaworld)")
+    if x.shape[-2:] == (size, size):
+        return x.contiguous()
+    resized = resize_shorter_and_crop(x.float(), size)
+    return resized.round_().clamp_(0, 255).to(torch.uint8).contiguous()
+
+
+@dataclass
+class SamplerConfig:
+    """How samples are drawn."""
+
+    image_size: int = 224
+    """Output frame size (the model's input size)."""
+    sampling: Sampling = "auto"
+    """`episode` (start = 0, goal = last frame), `subclip` (the EPIC rule) or `auto` (subclip for EPIC
+    and LIV-manifest data, episode otherwise: the original's behaviour)."""
+    text_alpha: float = 0.95
+    """Sub-clips draw the text frame from the last (1 − text_alpha) of the episode."""
+    tcn: bool = False
+    """Also draw three sorted, distinct frames t0 < t1 < t2 (for TCN objectives)."""
+    augment: Augment = "none"
+    """`rctraj` (one RandomResizedCrop for all frames), `metaworld` (jitter + affine per frame), `none`."""
+    seed: int = 0
+    skip_bad: bool = False
+    """Skip (count and report) broken episodes instead of raising."""
+
+
+class LIVSampler(IterableDataset):
+    """An endless stream of LIV samples, sharded by DataLoader worker and DDP rank.
+
+    Stream s of S (S = world_size × num_workers) owns episodes s, s+S, s+2S, ... and visits them in
+    a fresh random order each epoch, so no two streams repeat each other; with fewer episodes than
+    streams every stream draws from all episodes with its own seed.
+    """
+
+    def __init__(self, dataset: VideoDataset, config: SamplerConfig | None = None, *,
+                 rank: int | None = None, world_size: int | None = None):
+        self.dataset = dataset
+        self.config = config or SamplerConfig()
+        self.rule = self.config.sampling
+        if self.rule == "auto":
+            self.rule = "subclip" if dataset.format in CLIP_FORMATS else "episode"
+        self.rank, self.world_size = rank, world_size
+        self.skipped: dict[int, str] = {}
+        need = 3 if (self.rule == "subclip" or self.config.tcn) else 2
+        bad = {p.episode: str(p) for p in dataset.problems if p.episode is not None}
+        for ep in dataset.episodes:
+            if ep.length < need and ep.index not in bad:
+                bad[ep.index] = f"episode {ep.index}: {ep.source}: {ep.length} frames, the sampler needs {need}"
+        if bad and not self.config.skip_bad:
+            shown = "\n  ".join(list(bad.values())[:5])
+            raise DatasetError(f"{dataset.root}: {len(bad)} broken episode(s) (pass skip_bad=True to skip them; "
+                               f"`liv data check` lists all):\n  {shown}")
+        for ep, why in bad.items():
+            self._skip(ep, why)
+        self.good = [ep.index for ep in dataset.episodes if ep.index not in self.skipped]
+        if not self.good:
+            raise DatasetError(f"{dataset.root}: no usable episodes")
+
+    def _skip(self, episode: int, why: str) -> None:
+        if episode not in self.skipped:
+            self.skipped[episode] = why
+            log.warning("skipping %s (%d skipped so far)", why, len(self.skipped))
+
+    def stream(self) -> tuple[int, int]:
+        """(this stream's id, number of streams) from the DataLoader worker and the DDP rank."""
+        worker = get_worker_info()
+        worker_id, workers = (worker.id, worker.num_workers) if worker else (0, 1)
+        rank, world = self.rank, self.world_size
+        if rank is None or world is None:
+            dist = torch.distributed
+            rank, world = (dist.get_rank(), dist.get_world_size()) if dist.is_available() and dist.is_initialized() else (0, 1)
+        return rank * workers + worker_id, world * workers
+
+    def shard(self, stream: int, streams: int) -> list[int]:
+        """Episodes owned by one stream."""
+        return self.good[stream::streams] if len(self.good) >= streams else list(self.good)
+
+    def sample(self, episode: int, rng: np.random.Generator) -> dict:
+        """One sample of `episode` (raises DatasetError if its frames cannot be read)."""
+        n = self.dataset.episodes[episode].length
+        idx = draw_indices(n, self.rule, rng, self.config.text_alpha)
+        if self.config.tcn:
+            idx = np.concatenate([idx, draw_tcn_indices(n, rng)])
+        frames = self.dataset.read_frames(episode, idx)  # each distinct frame decoded once
+        return {
+            "frames": prepare_frames(frames, self.config.image_size, self.config.augment, rng),
+            "text": self.dataset.text_at(episode, int(idx[4])),
+            "episode": episode,
+            "indices": torch.from_numpy(idx.astype(np.int64)),
+            "reward": torch.tensor(-1.0),
+        }
+
+    def __iter__(self) -> Iterator[dict]:
+        stream, streams = self.stream()
+        episodes = self.shard(stream, streams)
+        rng = np.random.default_rng([self.config.seed, stream, streams])
+        while episodes:
+            for episode in rng.permutation(episodes):
+                try:
+                    yield self.sample(int(episode), rng)
+                except DatasetError as e:
+                    if not self.config.skip_bad:
+                        raise
+                    self._skip(int(episode), str(e))
+                    episodes = [ep for ep in episodes if ep != episode]
+        raise DatasetError(f"{self.dataset.root}: every episode of stream {stream} failed to decode")

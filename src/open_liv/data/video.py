@@ -1,0 +1,190 @@
+"""Video decoding with PyAV: frames at given timestamps, seeking only where it pays off."""
+
+from __future__ import annotations
+
+import os
+from collections import OrderedDict
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from .base import DatasetError
+
+# Decode forward instead of seeking when the next wanted frame is this close (seconds): a seek
+# restarts at a keyframe, so it only pays for gaps longer than a GOP or two.
+SEEK_GAP_S = 0.5
+_OPEN_LIMIT = 16
+
+
+@dataclass(frozen=True)
+class VideoInfo:
+    """What `probe` reads from a file's header (no decoding)."""
+
+    path: str
+    fps: float
+    frames: int
+    duration_s: float
+    width: int
+    height: int
+    codec: str
+
+
+class _Containers:
+    """A small per-process LRU of open files (PyAV containers do not survive fork)."""
+
+    def __init__(self) -> None:
+        self._pid = os.getpid()
+        self._open: OrderedDict[str, object] = OrderedDict()
+
+    def get(self, path: str):
+        import av
+
+        if os.getpid() != self._pid:
+            self._open = OrderedDict()
+            self._pid = os.getpid()
+        container = self._open.pop(path, None)
+        if container is None:
+            try:
+                container = av.open(path)
+            except FileNotFoundError as e:
+                raise DatasetError(f"{path}: video file missing") from e
+            except av.error.FFmpegError as e:
+                raise DatasetError(f"{path}: corrupt or unreadable video ({e})") from e
+            if not container.streams.video:
+                container.close()
+                raise DatasetError(f"{path}: no video stream")
+        self._open[path] = container
+        while len(self._open) > _OPEN_LIMIT:
+            _, old = self._open.popitem(last=False)
+            old.close()
+        return container
+
+    def drop(self, path: str) -> None:
+        container = self._open.pop(path, None)
+        if container is not None:
+            container.close()
+
+
+_CONTAINERS = _Containers()
+
+
+def probe(path: str | Path) -> VideoInfo:
+    """Header facts of a video; counts packets when the container does not store a frame count."""
+    import av
+
+    path = str(path)
+    try:
+        with av.open(path) as container:
+            if not container.streams.video:
+                raise DatasetError(f"{path}: no video stream")
+            stream = container.streams.video[0]
+            fps = float(stream.average_rate or stream.guessed_rate or 0)
+            frames = stream.frames
+            if not frames:
+                frames = sum(1 for p in container.demux(stream) if p.size > 0)
+            if stream.duration is not None:
+                duration = float(stream.duration * stream.time_base)
+            elif container.duration is not None:
+                duration = container.duration / av.time_base
+            else:
+                duration = frames / fps if fps else 0.0
+            return VideoInfo(path, fps, int(frames), duration, stream.width, stream.height, stream.codec_context.name)
+    except FileNotFoundError as e:
+        raise DatasetError(f"{path}: video file missing") from e
+    except av.error.FFmpegError as e:
+        raise DatasetError(f"{path}: corrupt or unreadable video ({e})") from e
+
+
+def decode_at_times(path: str | Path, times: Sequence[float], tolerance_s: float) -> list[np.ndarray]:
+    """RGB uint8 frames whose presentation time is within `tolerance_s` of each of `times` (sorted).
+
+    Raises DatasetError naming the file when a time has no frame (past the end, or a gap).
+    """
+    import av
+
+    path = str(path)
+    wanted = list(times)
+    if any(b < a for a, b in zip(wanted, wanted[1:])):
+        raise ValueError("times must be sorted")
+    container = _CONTAINERS.get(path)
+    stream = container.streams.video[0]
+    time_base = float(stream.time_base)
+    out: list[np.ndarray] = []
+    i = 0
+    try:
+        while i < len(wanted):
+            target = wanted[i]
+            container.seek(max(int((target - tolerance_s) / time_base), 0), stream=stream, backward=True,
+                           any_frame=False)
+            last = None
+            for frame in container.decode(stream):
+                if frame.pts is None:
+                    continue
+                t = frame.pts * time_base
+                last = t
+                if i < len(wanted) and wanted[i] < t - tolerance_s:
+                    raise DatasetError(f"{path}: no frame at {wanted[i]:.4f} s (nearest decoded {t:.4f} s, "
+                                       f"tolerance {tolerance_s:g} s)")
+                if i < len(wanted) and abs(t - wanted[i]) <= tolerance_s:
+                    image = frame.to_ndarray(format="rgb24")
+                    while i < len(wanted) and abs(t - wanted[i]) <= tolerance_s:
+                        out.append(image)
+                        i += 1
+                if i >= len(wanted) or wanted[i] - t > SEEK_GAP_S:
+                    break
+            else:
+                if i < len(wanted):
+                    end = "no frames decoded" if last is None else f"last frame at {last:.4f} s"
+                    raise DatasetError(f"{path}: no frame at {wanted[i]:.4f} s ({end}); the video is shorter "
+                                       f"than its metadata says, or truncated")
+    except av.error.FFmpegError as e:
+        _CONTAINERS.drop(path)
+        raise DatasetError(f"{path}: corrupt video, decoding failed near {wanted[min(i, len(wanted) - 1)]:.3f} s "
+                           f"({e})") from e
+    except DatasetError:
+        _CONTAINERS.drop(path)
+        raise
+    return out
+
+
+def decode_indices(path: str | Path, indices: Sequence[int], info: VideoInfo | None = None) -> list[np.ndarray]:
+    """Frames by index (0-based) of a constant-frame-rate video, located by time index / fps."""
+    info = info or probe(path)
+    if not info.fps:
+        raise DatasetError(f"{path}: frame rate unknown; cannot locate frames by index")
+    bad = [i for i in indices if not 0 <= i < info.frames]
+    if bad:
+        raise DatasetError(f"{path}: has {info.frames} frames; asked for frame {bad[0]}")
+    start = _start_time(path)
+    return decode_at_times(path, [start + i / info.fps for i in indices], tolerance_s=0.5 / info.fps)
+
+
+def _start_time(path: str | Path) -> float:
+    container = _CONTAINERS.get(str(path))
+    stream = container.streams.video[0]
+    return float(stream.start_time * stream.time_base) if stream.start_time is not None else 0.0
+
+
+def write_video(path: str | Path, frames: np.ndarray, fps: int, *, codec: str = "libx264", gop: int = 2,
+                crf: int = 23, pix_fmt: str = "yuv420p") -> float:
+    """Encode uint8 (N,H,W,3) frames as a short-GOP mp4; returns its duration in seconds."""
+    import av
+
+    frames = np.asarray(frames)
+    if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
+        raise ValueError(f"frames must be uint8 (N,H,W,3); got {frames.dtype} {frames.shape}")
+    options = {"g": str(gop), "crf": str(crf)}
+    if codec == "libsvtav1":
+        options["preset"] = "12"
+    with av.open(str(path), mode="w") as container:
+        stream = container.add_stream(codec, rate=fps, options=options)
+        stream.width, stream.height = frames.shape[2], frames.shape[1]
+        stream.pix_fmt = pix_fmt
+        for image in frames:
+            for packet in stream.encode(av.VideoFrame.from_ndarray(image, format="rgb24")):
+                container.mux(packet)
+        for packet in stream.encode():
+            container.mux(packet)
+    return probe(path).duration_s
