@@ -100,6 +100,8 @@ def test_epic_layout_frames_are_exact_and_one_based(tmp_path):
         expected = np.asarray(Image.open(tmp_path / f"epic/P01/rgb_frames/P01_11/frame_{number:010d}.jpg"))
         assert np.array_equal(frame, expected)
     assert open_dataset(csv_path).format == "epic-kitchens"
+    original = EpicKitchensDataset(csv_path, frame_offset=1)  # the original release's indexing
+    assert np.array_equal(original.read_frames(0, [0])[0], ds.read_frames(0, [1])[0])
 
 
 def test_epic_over_one_mp4_per_video(tmp_path):

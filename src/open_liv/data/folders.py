@@ -75,14 +75,18 @@ def is_epic_csv(path: Path) -> bool:
 class EpicKitchensDataset(VideoDataset):
     """EPIC-KITCHENS-100 narrations over `<root>/<participant>/rgb_frames/<video>/frame_%010d.jpg`
     (1-based, inclusive) or over one mp4 per video id (`<root>/<participant>/videos/<video>.MP4` or
-    `<root>/<video>.mp4`), where EPIC frame n is video frame n − 1."""
+    `<root>/<video>.mp4`), where EPIC frame n is video frame n − 1.
+
+    `frame_offset=1` reproduces the original release, which read every frame one index late.
+    """
 
     format = "epic-kitchens"
 
-    def __init__(self, annotations: str | Path, root: str | Path | None = None):
+    def __init__(self, annotations: str | Path, root: str | Path | None = None, *, frame_offset: int = 0):
         annotations = Path(annotations)
         super().__init__(Path(root) if root is not None else annotations.parent)
         self.annotations = annotations
+        self.frame_offset = frame_offset
         self._sources: list[tuple[str, Path, int]] = []  # (kind, path, first frame number)
         self._video_info: dict[Path, VideoInfo] = {}
         try:
@@ -125,6 +129,7 @@ class EpicKitchensDataset(VideoDataset):
 
     def _read_unique(self, episode: int, indices: list[int]) -> list[np.ndarray]:
         kind, path, first = self._sources[episode]
+        first += self.frame_offset
         if kind == "frames":
             return [read_image(path / f"frame_{first + i:010d}.jpg", episode) for i in indices]
         if path not in self._video_info:

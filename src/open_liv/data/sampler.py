@@ -99,7 +99,7 @@ def _metaworld_augment(frame: torch.Tensor, rng: np.random.Generator) -> torch.T
 
 def prepare_frames(frames: np.ndarray, size: int, augment: str, rng: np.random.Generator) -> torch.Tensor:
     """uint8 (K,H,W,3) frames to uint8 (K,3,size,size): augmentation, then the model's resize + crop."""
-    x = torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2)
+    x = torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2).contiguous()  # planar: 2x faster resize
     if augment == "rctraj":  # one crop box shared by all frames of the sample
         top, left, h, w = _random_resized_crop_box(x.shape[-2], x.shape[-1], rng)
         crop = x[..., top:top + h, left:left + w].float()

@@ -12,9 +12,11 @@ import numpy as np
 
 from .base import DatasetError
 
-# Decode forward instead of seeking when the next wanted frame is this close (seconds): a seek
-# restarts at a keyframe, so it only pays for gaps longer than a GOP or two.
-SEEK_GAP_S = 0.5
+# A seek restarts at the keyframe before the target, so it only pays for gaps longer than that
+# pre-roll: decode forward when the next wanted frame is closer than twice the pre-roll measured on
+# this file (at least two frames; 0.5 s until measured, which suits long-GOP video).
+INITIAL_PREROLL_S = 0.25
+_PREROLL: dict[str, float] = {}
 _OPEN_LIMIT = 16
 
 
@@ -111,6 +113,7 @@ def decode_at_times(path: str | Path, times: Sequence[float], tolerance_s: float
     container = _CONTAINERS.get(path)
     stream = container.streams.video[0]
     time_base = float(stream.time_base)
+    frame_s = 1.0 / float(stream.average_rate or 30)
     out: list[np.ndarray] = []
     i = 0
     try:
@@ -118,21 +121,30 @@ def decode_at_times(path: str | Path, times: Sequence[float], tolerance_s: float
             target = wanted[i]
             container.seek(max(int((target - tolerance_s) / time_base), 0), stream=stream, backward=True,
                            any_frame=False)
-            last = None
+            first = last = None
+            served = False  # after a seek, always decode up to the target before seeking again
             for frame in container.decode(stream):
                 if frame.pts is None:
                     continue
                 t = frame.pts * time_base
+                if first is None:
+                    first = t
+                    preroll = max(target - t, 0.0)
+                    _PREROLL[path] = 0.8 * _PREROLL.get(path, preroll) + 0.2 * preroll
                 last = t
-                if i < len(wanted) and wanted[i] < t - tolerance_s:
+                if wanted[i] < t - tolerance_s:
                     raise DatasetError(f"{path}: no frame at {wanted[i]:.4f} s (nearest decoded {t:.4f} s, "
                                        f"tolerance {tolerance_s:g} s)")
-                if i < len(wanted) and abs(t - wanted[i]) <= tolerance_s:
+                if abs(t - wanted[i]) <= tolerance_s:
                     image = frame.to_ndarray(format="rgb24")
                     while i < len(wanted) and abs(t - wanted[i]) <= tolerance_s:
                         out.append(image)
                         i += 1
-                if i >= len(wanted) or wanted[i] - t > SEEK_GAP_S:
+                    served = True
+                if i >= len(wanted):
+                    break
+                gap = max(2 * _PREROLL.get(path, INITIAL_PREROLL_S), 2 * frame_s)
+                if served and wanted[i] - t > gap:
                     break
             else:
                 if i < len(wanted):
