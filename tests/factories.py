@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -116,6 +117,18 @@ def write_epic(root: Path, clips, *, first_frame: int = 100, seed: int = 0) -> P
         w.writerow(["narration_id", "participant_id", "video_id", "narration", "start_frame", "stop_frame"])
         w.writerows(rows)
     return path
+
+
+def link_shared_epic_clip(root: Path, frames: list[Path]) -> Path:
+    """The shared flat EPIC frames linked into EPIC's layout, with a one-line annotation CSV."""
+    folder = root / "P01" / "rgb_frames" / "P01_11"
+    folder.mkdir(parents=True)
+    for path in frames:
+        os.symlink(path, folder / path.name)
+    csv_path = root / "EPIC_100_validation.csv"
+    csv_path.write_text("narration_id,participant_id,video_id,narration,start_frame,stop_frame\n"
+                        "P01_11_0,P01,P01_11,open microwave,33545,33601\n")
+    return csv_path
 
 
 def write_plain_videos(root: Path, clips, *, fps: int = 10, suffix: str = ".mp4", codec: str = "libx264",

@@ -1,18 +1,32 @@
 """Dataset readers: every format returns the frames that were written; formats are detected."""
 
-import os
-
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
 from PIL import Image
 
-from open_liv.data import (DatasetError, EpicKitchensDataset, LeRobotDataset, ManifestDataset, PlainVideoDataset,
-                           detect_format, open_dataset)
+from open_liv.data import (
+    DatasetError,
+    EpicKitchensDataset,
+    LeRobotDataset,
+    ManifestDataset,
+    PlainVideoDataset,
+    detect_format,
+    open_dataset,
+)
 from open_liv.data.video import probe
 
-from .factories import (CAMERA, nearest_frame, video_frames, write_epic, write_lerobot_v3, write_lerobot_v21,
-                        write_manifest, write_plain_videos)
+from .factories import (
+    CAMERA,
+    link_shared_epic_clip,
+    nearest_frame,
+    video_frames,
+    write_epic,
+    write_lerobot_v3,
+    write_lerobot_v21,
+    write_manifest,
+    write_plain_videos,
+)
 
 LOSSY_TOLERANCE = 8.0  # mean absolute error (0-255) allowed for decoded h264/AV1 frames
 
@@ -118,13 +132,7 @@ def test_epic_over_one_mp4_per_video(tmp_path):
 
 
 def test_real_epic_frames_in_epic_layout(tmp_path, epic_frames):
-    folder = tmp_path / "P01" / "rgb_frames" / "P01_11"
-    folder.mkdir(parents=True)
-    for path in epic_frames:
-        os.symlink(path, folder / path.name)
-    (tmp_path / "EPIC_100_validation.csv").write_text(
-        "narration_id,participant_id,video_id,narration,start_frame,stop_frame\n"
-        "P01_11_0,P01,P01_11,open microwave,33545,33601\n")
+    link_shared_epic_clip(tmp_path, epic_frames)
     ds = open_dataset(tmp_path)
     assert ds.episodes[0].length == 57 and ds.episodes[0].text == "open microwave"
     frames = ds.read_frames(0, [0, 56])

@@ -1,17 +1,22 @@
 """`liv data check`: a summary for good datasets, and each kind of problem reported with exit status 1."""
 
 import json
-import os
 
-import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
-import pytest
 
 from open_liv.cli import main
 from open_liv.data.check import check_dataset
 
-from .factories import CAMERA, write_epic, write_lerobot_v3, write_lerobot_v21, write_manifest, write_plain_videos
+from .factories import (
+    CAMERA,
+    link_shared_epic_clip,
+    write_epic,
+    write_lerobot_v3,
+    write_lerobot_v21,
+    write_manifest,
+    write_plain_videos,
+)
 
 
 def run_check(capsys, *args):
@@ -45,13 +50,7 @@ def test_summary_has_a_length_histogram(tmp_path):
 
 
 def test_real_epic_clip_with_a_one_line_csv(tmp_path, capsys, epic_frames):
-    folder = tmp_path / "P01" / "rgb_frames" / "P01_11"
-    folder.mkdir(parents=True)
-    for path in epic_frames:
-        os.symlink(path, folder / path.name)
-    (tmp_path / "EPIC_100_validation.csv").write_text(
-        "narration_id,participant_id,video_id,narration,start_frame,stop_frame\n"
-        "P01_11_0,P01,P01_11,open microwave,33545,33601\n")
+    link_shared_epic_clip(tmp_path, epic_frames)
     code, out = run_check(capsys, tmp_path / "EPIC_100_validation.csv")
     assert code == 0, out
     assert "frames    57" in out
