@@ -184,3 +184,23 @@ def test_lerobot_uses_whole_episodes_by_default(tmp_path):
         assert s["indices"].tolist()[0] == 0 and s["indices"].tolist()[1] == n - 1
     sub = LIVSampler(open_dataset(tmp_path / "ds"), SamplerConfig(image_size=16, sampling="subclip"))
     assert sub.rule == "subclip"
+
+
+def test_resume_continues_the_stream_exactly(manifest):
+    resumed_sampler = LIVSampler(manifest, SamplerConfig(image_size=16, seed=4))
+    resumed_sampler.resume(step=3, batch_size=4)
+    rest = take(resumed_sampler, 4)
+    assert [(s["episode"], s["indices"].tolist()) for s in rest] == \
+        [(s["episode"], s["indices"].tolist()) for s in take(LIVSampler(manifest, SamplerConfig(
+            image_size=16, seed=4)), 16)[12:]]
+
+
+def test_resume_with_dataloader_workers(manifest):
+    def batches(sampler, n):
+        loader = iter(DataLoader(sampler, batch_size=2, num_workers=2))
+        return [next(loader)["indices"].tolist() for _ in range(n)]
+
+    full = batches(LIVSampler(manifest, SamplerConfig(image_size=16, seed=5)), 7)
+    sampler = LIVSampler(manifest, SamplerConfig(image_size=16, seed=5))
+    sampler.resume(step=3, batch_size=2)
+    assert batches(sampler, 4) == full[3:]

@@ -140,7 +140,8 @@ class LIVSampler(IterableDataset):
 
     Stream s of S (S = world_size × num_workers) owns episodes s, s+S, s+2S, ... and visits them in
     a fresh random order each epoch, so no two streams repeat each other; with fewer episodes than
-    streams every stream draws from all episodes with its own seed.
+    streams every stream draws from all episodes with its own seed. `resume(step, batch_size)`
+    continues a stream exactly where a run stopped.
     """
 
     def __init__(self, dataset: VideoDataset, config: SamplerConfig | None = None, *,
@@ -174,8 +175,7 @@ class LIVSampler(IterableDataset):
 
     def stream(self) -> tuple[int, int]:
         """(this stream's id, number of streams) from the DataLoader worker and the DDP rank."""
-        worker = get_worker_info()
-        worker_id, workers = (worker.id, worker.num_workers) if worker else (0, 1)
+        worker_id, workers = self._worker()
         rank, world = self.rank, self.world_size
         if rank is None or world is None:
             dist = torch.distributed
@@ -201,17 +201,40 @@ class LIVSampler(IterableDataset):
             "reward": torch.tensor(-1.0),
         }
 
+    def resume(self, step: int, batch_size: int) -> None:
+        """Continue as if `step` batches of `batch_size` had been drawn (DataLoader workers deal batches
+        round-robin, so worker w of W has produced the batches w, w+W, ... before `step`)."""
+        self._resume = (int(step), int(batch_size))
+
+    def _worker(self) -> tuple[int, int]:
+        """(worker role, workers). A resumed loader's first batch comes from worker 0 again, so worker
+        w takes the role of the worker that would have dealt batch `step + w`."""
+        worker = get_worker_info()
+        worker_id, workers = (worker.id, worker.num_workers) if worker else (0, 1)
+        step = getattr(self, "_resume", (0, 0))[0]
+        return (worker_id + step) % workers, workers
+
+    def _consumed(self) -> int:
+        step, batch_size = getattr(self, "_resume", (0, 0))
+        role, workers = self._worker()
+        return len(range(role, step, workers)) * batch_size
+
     def __iter__(self) -> Iterator[dict]:
+        # Sample k of a stream is a pure function of (seed, stream, k): resuming needs only k.
         stream, streams = self.stream()
         episodes = self.shard(stream, streams)
-        rng = np.random.default_rng([self.config.seed, stream, streams])
+        k = self._consumed()
         while episodes:
-            for episode in rng.permutation(episodes):
-                try:
-                    yield self.sample(int(episode), rng)
-                except DatasetError as e:
-                    if not self.config.skip_bad:
-                        raise
-                    self._skip(int(episode), str(e))
-                    episodes = [ep for ep in episodes if ep != episode]
+            epoch, position = divmod(k, len(episodes))
+            order = np.random.default_rng([self.config.seed, stream, streams, epoch, len(episodes)]).permutation(episodes)
+            episode = int(order[position])
+            rng = np.random.default_rng([self.config.seed, stream, streams, k, 1 << 20])
+            k += 1
+            try:
+                yield self.sample(episode, rng)
+            except DatasetError as e:
+                if not self.config.skip_bad:
+                    raise
+                self._skip(episode, str(e))
+                episodes = [ep for ep in episodes if ep != episode]
         raise DatasetError(f"{self.dataset.root}: every episode of stream {stream} failed to decode")
