@@ -133,6 +133,33 @@ def data_check(args: DataCheckArgs) -> int:
     return 0 if report.ok else 1
 
 
+def train_command(argv: list[str]) -> int:
+    """`liv train [--preset finetune|pretrain|cpu-small] --data D ...`, or `liv train --resume RUN [--steps N]`."""
+    import copy
+
+    from .train import PRESETS, TrainConfig, resume_config, train
+
+    preset = None
+    if "--preset" in argv:
+        i = argv.index("--preset")
+        if i + 1 >= len(argv) or argv[i + 1] not in PRESETS:
+            raise SystemExit(f"liv train: --preset takes one of {', '.join(PRESETS)}")
+        preset = argv[i + 1]
+        argv = argv[:i] + argv[i + 2:]
+    default = copy.deepcopy(PRESETS[preset]) if preset else TrainConfig()
+    description = (TrainConfig.__doc__ or "") + (
+        f" Presets (--preset NAME, before or after other flags): {', '.join(PRESETS)}."
+        " --resume RUN continues a run; with --steps N it extends it to N total steps.")
+    config = tyro.cli(TrainConfig, default=default, args=argv, prog="liv train", description=description)
+    if config.resume is not None:
+        steps = config.steps if any(a == "--steps" or a.startswith("--steps=") for a in argv) else None
+        config = resume_config(config.resume, steps, workers=config.workers, progress=config.progress)
+    result = train(config)
+    print(f"trained {result.step} steps -> {result.final} (metrics: {result.run / 'metrics.jsonl'}"
+          + (f"; {result.skipped_nonfinite} non-finite steps skipped" if result.skipped_nonfinite else "") + ")")
+    return 0
+
+
 _COMMANDS = {
     "models": (ModelsArgs, models),
     "convert": (ConvertArgs, convert),
@@ -146,8 +173,8 @@ def _dispatch(commands: dict, argv: list[str], prog: str):
         return _dispatch(commands[argv[0]], argv[1:], f"{prog} {argv[0]}")
     flat = {name: entry[0] for name, entry in commands.items() if not isinstance(entry, dict)}
     groups = {name: sub for name, sub in commands.items() if isinstance(sub, dict)}
-    description = ("more subcommands: " + ", ".join(f"`{prog} {g} {n}`" for g, sub in groups.items() for n in sub)
-                   if groups else None)
+    more = [f"`{prog} {g} {n}`" for g, sub in groups.items() for n in sub] + (["`liv train`"] if prog == "liv" else [])
+    description = "more subcommands: " + ", ".join(more) if more else None
     if flat:
         args = tyro.extras.subcommand_cli_from_dict(flat, args=argv, prog=prog, description=description)
     else:  # a group with no plain commands
@@ -162,10 +189,12 @@ def main(argv: list[str] | None = None) -> int:
     from .data import DatasetError
 
     argv = sys.argv[1:] if argv is None else argv
-    args, handler = _dispatch(_COMMANDS, argv, "liv")
     try:
+        if argv and argv[0] == "train":  # presets need the raw flags
+            return train_command(argv[1:])
+        args, handler = _dispatch(_COMMANDS, argv, "liv")
         return handler(args)
-    except (CheckpointError, DatasetError, FileNotFoundError, ValueError) as e:
+    except (CheckpointError, DatasetError, FileNotFoundError, ValueError, RuntimeError) as e:
         print(f"liv: error: {e}", file=sys.stderr)
         return 1
 

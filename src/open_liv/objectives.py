@@ -105,7 +105,7 @@ def _text_ids(texts: Sequence[str] | Tensor, batch: int, device: torch.device) -
 @_full_precision
 def infonce_loss(
     image_emb: Tensor,
-    text_emb: Tensor,
+    text_emb: Tensor | None,
     *,
     temperature: float | Tensor | None = None,
     texts: Sequence[str] | Tensor | None = None,
@@ -157,7 +157,7 @@ def liv_loss(
     et: Tensor,
     et1: Tensor,
     etext: Tensor,
-    text_emb: Tensor,
+    text_emb: Tensor | None,
     *,
     clip_weight: float = 1.0,
     vision_weight: float = 1.0,
@@ -223,7 +223,7 @@ def tcn_clip_loss(
     e1: Tensor,
     e2: Tensor,
     etext: Tensor,
-    text_emb: Tensor,
+    text_emb: Tensor | None,
     *,
     tcn_alpha: float = 0.5,
     num_negatives: int = 3,
