@@ -155,6 +155,8 @@ def train_command(argv: list[str]) -> int:
         steps = config.steps if any(a == "--steps" or a.startswith("--steps=") for a in argv) else None
         config = resume_config(config.resume, steps, workers=config.workers, progress=config.progress)
     result = train(config)
+    if result.final is None:  # not rank 0 of a torchrun job
+        return 0
     print(f"trained {result.step} steps -> {result.final} (metrics: {result.run / 'metrics.jsonl'}"
           + (f"; {result.skipped_nonfinite} non-finite steps skipped" if result.skipped_nonfinite else "") + ")")
     return 0

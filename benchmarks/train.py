@@ -1,0 +1,105 @@
+"""Training throughput: LIV samples per second (five frames each), fp32 eager vs the default path.
+
+One training step = encode B x 5 frames and B texts, the LIV loss (InfoNCE + VIP image goal + VIP
+text goal, 3 negatives), backward, Adam step: what `liv train` does per step, minus data loading
+(measured separately by benchmarks/data.py). Both paths run in this process on the same weights,
+alternating; the peak resident memory of each path is sampled while it runs.
+
+    python benchmarks/train.py                       # RN50 @224 (batch 4) and tiny-rn @112 (batch 16)
+    python benchmarks/train.py --arch tiny-rn --batch 32 --steps 10
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import statistics
+import threading
+import time
+
+import torch
+
+import open_liv
+from open_liv import objectives
+
+TEXTS = ["open the drawer", "close the drawer", "push the button", "open the window"]
+
+
+class PeakRSS:
+    """Peak resident set size (MiB) of this process while the block runs."""
+
+    def __enter__(self):
+        self.peak, self._stop = 0.0, threading.Event()
+        self._thread = threading.Thread(target=self._watch, daemon=True)
+        self._thread.start()
+        return self
+
+    def _watch(self):
+        page = os.sysconf("SC_PAGE_SIZE")
+        while not self._stop.is_set():
+            with open("/proc/self/statm") as f:
+                self.peak = max(self.peak, int(f.read().split()[1]) * page / 2**20)
+            time.sleep(0.02)
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join()
+
+
+def step(model, optimizer, frames, texts, generator):
+    b = frames.shape[0]
+    z = model.encode_image(frames.flatten(0, 1)).view(b, 5, -1)
+    terms = objectives.liv_loss(*z.unbind(1), model.encode_text(texts), lang_weight=1.0, num_negatives=3,
+                                generator=generator)
+    optimizer.zero_grad(set_to_none=True)
+    terms.total.backward()
+    optimizer.step()
+
+
+def bench(arch: str, batch: int, steps: int, rounds: int) -> dict:
+    torch.manual_seed(0)
+    model = open_liv.create_model(arch, precision="fp32").train()
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-5, betas=(0.9, 0.98), eps=1e-6, weight_decay=1e-3)
+    size = model.image_size
+    frames = torch.randint(0, 256, (batch, 5, 3, size, size), dtype=torch.uint8)
+    texts = [TEXTS[i % len(TEXTS)] for i in range(batch)]
+    generator = torch.Generator().manual_seed(0)
+    speeds = {"fp32": [], "auto": []}
+    peaks = {"fp32": 0.0, "auto": 0.0}
+    for precision in speeds:  # warm-up
+        model.precision = precision
+        step(model, optimizer, frames, texts, generator)
+    for _ in range(rounds):
+        for precision in speeds:
+            model.precision = precision
+            with PeakRSS() as rss:
+                start = time.perf_counter()
+                for _ in range(steps):
+                    step(model, optimizer, frames, texts, generator)
+                speeds[precision].append(steps * batch / (time.perf_counter() - start))
+            peaks[precision] = max(peaks[precision], rss.peak)
+    fp32, fast = statistics.median(speeds["fp32"]), statistics.median(speeds["auto"])
+    return {"arch": arch, "px": size, "batch": batch, "fp32": fp32, "fast": fast, "ratio": fast / fp32,
+            "rss_fp32": peaks["fp32"], "rss_fast": peaks["auto"], "path": str(model.autocast_dtype())}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--arch", nargs="+", default=["RN50", "tiny-rn"])
+    parser.add_argument("--batch", type=int, nargs="+", default=None, help="per arch (default RN50 4, else 16)")
+    parser.add_argument("--steps", type=int, default=3, help="timed steps per path and round")
+    parser.add_argument("--rounds", type=int, default=2)
+    args = parser.parse_args()
+    batches = args.batch or [4 if a == "RN50" else 16 for a in args.arch]
+    print(f"# train benchmark on {platform.machine()}, {torch.get_num_threads()} threads, torch {torch.__version__}")
+    print(f"{'arch':<8} {'px':>4} {'batch':>5} {'fp32 samples/s':>15} {'default samples/s':>18} {'ratio':>6} "
+          f"{'peak RSS fp32':>14} {'peak RSS default':>17}")
+    for arch, batch in zip(args.arch, batches):
+        r = bench(arch, batch, args.steps, args.rounds)
+        print(f"{r['arch']:<8} {r['px']:>4} {r['batch']:>5} {r['fp32']:>15.2f} {r['fast']:>18.2f} {r['ratio']:>5.2f}x "
+              f"{r['rss_fp32']:>11.0f} MiB {r['rss_fast']:>14.0f} MiB")
+
+
+if __name__ == "__main__":
+    main()

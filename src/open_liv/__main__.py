@@ -1,0 +1,7 @@
+"""`python -m open_liv` runs the `liv` command (also under torchrun: `torchrun ... -m open_liv train ...`)."""
+
+import sys
+
+from .cli import main
+
+sys.exit(main())
