@@ -184,6 +184,9 @@ def test_clear_errors(dataset, tmp_path):
         train(config_for(dataset, tmp_path / "run", init=str(vit)))
     with pytest.raises(FileNotFoundError, match="no checkpoints to resume from"):
         resume_config(tmp_path)
+    done = train(config_for(dataset, tmp_path / "done", steps=1))
+    with pytest.raises(FileExistsError, match="already holds a run; continue it with --resume"):
+        train(config_for(dataset, done.run, steps=1))
 
 
 def test_cli_train_help_and_preset(dataset, tmp_path, capsys):

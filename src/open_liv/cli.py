@@ -196,7 +196,7 @@ def main(argv: list[str] | None = None) -> int:
             return train_command(argv[1:])
         args, handler = _dispatch(_COMMANDS, argv, "liv")
         return handler(args)
-    except (CheckpointError, DatasetError, FileNotFoundError, ValueError, RuntimeError) as e:
+    except (CheckpointError, DatasetError, FileNotFoundError, FileExistsError, ValueError, RuntimeError) as e:
         print(f"liv: error: {e}", file=sys.stderr)
         return 1
 

@@ -436,8 +436,10 @@ def train(config: TrainConfig) -> TrainResult:
         state = load_checkpoint(config.resume)
         start_step = int(state["step"])
     config.validate()
-    device = torch.device(f"cuda:{d.local_rank}" if torch.cuda.is_available() else "cpu")
     run = config.out
+    if state is None and (checkpoint_paths(run) or (run / "final").exists()):
+        raise FileExistsError(f"{run} already holds a run; continue it with --resume {run}, or pick another --out")
+    device = torch.device(f"cuda:{d.local_rank}" if torch.cuda.is_available() else "cpu")
     model = build_model(config, device)
     if state is not None:
         model.clip.load_state_dict(state["model"])

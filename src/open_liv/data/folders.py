@@ -137,9 +137,6 @@ class EpicKitchensDataset(VideoDataset):
         return decode_indices(path, [first - 1 + i for i in indices], self._video_info[path])
 
 
-VIDEO_SUFFIXES = (".mp4", ".webm", ".mkv", ".mov", ".avi")
-
-
 class PlainVideoDataset(VideoDataset):
     """A folder of videos with `annotations.jsonl`: one line per episode,
     `{"video": "a.mp4", "text": "...", "start": 0, "end": 120}` (0-based frames, `end` exclusive,
