@@ -162,15 +162,40 @@ def train_command(argv: list[str]) -> int:
     return 0
 
 
+def _demo_config():
+    try:
+        from .envs.demos import DemoConfig
+    except ImportError as e:  # the sim extra is optional
+        raise SystemExit(f"liv demos needs the simulation extra: pip install 'open-liv[sim]' ({e})")
+    return DemoConfig
+
+
+def demos_metaworld(args) -> int:
+    import time
+
+    from .envs.demos import generate
+
+    start = time.perf_counter()
+    summary = generate(args)
+    elapsed = time.perf_counter() - start
+    print("\n".join(summary.lines()))
+    print(f"wrote {args.out} in {elapsed:.0f} s ({summary.frames / elapsed:.0f} frames/s with physics, rendering "
+          f"and encoding)")
+    return 0
+
+
 _COMMANDS = {
     "models": (ModelsArgs, models),
     "convert": (ConvertArgs, convert),
     "similarity": (SimilarityArgs, similarity),
     "data": {"check": (DataCheckArgs, data_check)},
+    "demos": {"metaworld": (None, demos_metaworld)},
 }
 
 
 def _dispatch(commands: dict, argv: list[str], prog: str):
+    if prog == "liv demos":  # resolved late: the MetaWorld extra is optional
+        commands = {"metaworld": (_demo_config(), demos_metaworld)}
     if argv and argv[0] in commands and isinstance(commands[argv[0]], dict):
         return _dispatch(commands[argv[0]], argv[1:], f"{prog} {argv[0]}")
     flat = {name: entry[0] for name, entry in commands.items() if not isinstance(entry, dict)}

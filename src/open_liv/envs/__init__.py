@@ -1,0 +1,1 @@
+"""Simulation: the MetaWorld suite (an optional extra: pip install open-liv[sim])."""

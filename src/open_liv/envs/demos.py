@@ -1,0 +1,140 @@
+"""Scripted-expert and failure demonstrations of the MetaWorld suite, written as LeRobot v3.0 data."""
+
+from __future__ import annotations
+
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from ..data.writer import LeRobotWriter
+from .metaworld import MetaWorldEnv, expert_policy
+from .tasks import TASKS, get_task
+
+FPS = 80  # MetaWorld's control rate: 5 physics steps of 2.5 ms per action
+SPLIT_SEEDS = {"train": 0, "heldout": 1_000_003}
+
+
+@dataclass
+class DemoConfig:
+    """`liv demos metaworld`: scripted-expert and failure episodes as a LeRobot v3.0 dataset."""
+
+    out: Path
+    """Output dataset folder (must not hold a dataset yet)."""
+    tasks: list[str] = field(default_factory=lambda: list(TASKS))
+    """Task names (see the task table), default all ten."""
+    episodes: int = 10
+    """Expert episodes per task."""
+    failures: int = 0
+    """Failure episodes per task (labelled unsuccessful)."""
+    failure_kind: Literal["mixed", "random", "other-expert"] = "mixed"
+    """random actions, another task's expert under this task's instruction, or alternating."""
+    size: int = 112
+    """Frame size in pixels (square)."""
+    camera: str = "corner"
+    """MetaWorld camera."""
+    noise: float = 0.1
+    """Std of Gaussian noise added to the expert's actions."""
+    split: Literal["train", "heldout"] = "train"
+    """Which placements: the two splits use disjoint seeds."""
+    seed: int = 0
+    """Added to the split's seed."""
+    max_steps: int = 300
+    """Step limit of an expert episode."""
+    steps_after_success: int = 5
+    """Expert episodes stop this many steps after the first success."""
+    failure_steps: int = 150
+    """Length of a failure episode."""
+
+
+@dataclass
+class DemoSummary:
+    episodes: int = 0
+    frames: int = 0
+    expert: dict[str, list[bool]] = field(default_factory=dict)
+    failures: dict[str, int] = field(default_factory=dict)
+
+    def lines(self) -> list[str]:
+        out = [f"{'task':<14} {'expert episodes':>15} {'expert success':>15} {'failure episodes':>17}"]
+        for task, flags in self.expert.items():
+            rate = f"{np.mean(flags):.0%}" if flags else "-"
+            out.append(f"{task:<14} {len(flags):>15} {rate:>15} {self.failures.get(task, 0):>17}")
+        out.append(f"{self.episodes} episodes, {self.frames} frames")
+        return out
+
+
+def rollout(env: MetaWorldEnv, act, rng: np.random.Generator, *, noise: float, max_steps: int,
+            stop_after_success: int | None):
+    """Run one episode from a reset: per frame the image, state, action taken there and next.success."""
+    obs, _ = env.reset()
+    frames, states, actions, success = [], [], [], []
+    first_success = None
+    for t in range(max_steps):
+        frames.append(env.render())
+        states.append(obs[:18].astype(np.float32))  # the current half of MetaWorld's stacked observation
+        action = np.clip(act(obs) + noise * rng.standard_normal(4), -1.0, 1.0).astype(np.float32)
+        obs, _, _, truncated, info = env.step(action)
+        actions.append(action)
+        success.append(bool(info["success"]))
+        if success[-1] and first_success is None:
+            first_success = t
+        if stop_after_success is not None and first_success is not None and t - first_success >= stop_after_success:
+            break
+        if truncated:
+            break
+    return np.stack(frames), np.stack(states), np.stack(actions), success
+
+
+def _seed(config: DemoConfig, task: str) -> int:
+    return SPLIT_SEEDS[config.split] + config.seed + zlib.crc32(task.encode()) % 100_000
+
+
+def generate(config: DemoConfig, progress: bool = True) -> DemoSummary:
+    """Write the dataset; returns per-task counts and expert success rates."""
+    import warnings
+
+    from tqdm.auto import tqdm
+
+    warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high")  # MetaWorld's experts, every step
+    tasks = [get_task(t) for t in config.tasks]
+    writer = LeRobotWriter(config.out, fps=FPS, camera=f"observation.images.{config.camera}", state_dim=18,
+                           action_dim=4, success=True, robot_type="sawyer")
+    summary = DemoSummary()
+    total = len(tasks) * (config.episodes + config.failures)
+    bar = tqdm(total=total, desc="demos", unit="episode", disable=not progress)
+    for task in tasks:
+        seed = _seed(config, task.name)
+        rng = np.random.default_rng(seed)
+        env = MetaWorldEnv(task, size=config.size, camera=config.camera, seed=seed)
+        expert = expert_policy(task)
+        others = [t for t in TASKS.values() if t.name != task.name]
+        try:
+            summary.expert[task.name] = []
+            for _ in range(config.episodes):
+                frames, states, actions, success = rollout(env, expert.get_action, rng, noise=config.noise,
+                                                           max_steps=config.max_steps,
+                                                           stop_after_success=config.steps_after_success)
+                writer.add_episode(frames, task.instruction, state=states, action=actions, success=success)
+                summary.expert[task.name].append(any(success))
+                summary.frames += len(frames)
+                bar.update(1)
+            for k in range(config.failures):
+                kind = config.failure_kind if config.failure_kind != "mixed" else ("random", "other-expert")[k % 2]
+                if kind == "random":
+                    act = lambda obs: rng.uniform(-1.0, 1.0, size=4)  # noqa: E731
+                else:
+                    act = expert_policy(others[int(rng.integers(len(others)))]).get_action
+                frames, states, actions, success = rollout(env, act, rng, noise=0.0, max_steps=config.failure_steps,
+                                                           stop_after_success=None)
+                writer.add_episode(frames, task.instruction, state=states, action=actions, success=success)
+                summary.failures[task.name] = summary.failures.get(task.name, 0) + 1
+                summary.frames += len(frames)
+                bar.update(1)
+        finally:
+            env.close()
+    bar.close()
+    writer.close()
+    summary.episodes = total
+    return summary

@@ -1,0 +1,160 @@
+"""MetaWorld v3 tasks with fast headless rendering, seeded placements and state save/restore.
+
+Rendering uses one `mujoco.Renderer` per env with multisampling, shadows and reflections off (far
+cheaper on a CPU, near-identical pictures). It never touches gymnasium's own viewer:
+changing scene flags there makes later envs render black.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from dataclasses import dataclass
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from .tasks import Task, get_task
+
+BACKENDS = ("egl", "osmesa")
+# Cameras whose image MuJoCo produces rotated by 180 degrees (their up axis points down).
+ROTATED_CAMERAS = ("corner",)
+_CHECK = "import mujoco; c = mujoco.GLContext(8, 8); c.make_current(); c.free()"
+
+
+def select_gl_backend() -> str:
+    """Pick a headless OpenGL backend (EGL, then OSMesa) before MuJoCo is imported.
+
+    A backend named in $MUJOCO_GL is used as it is. Raises RuntimeError saying what to install when
+    neither works.
+    """
+    if os.environ.get("MUJOCO_GL"):
+        return os.environ["MUJOCO_GL"]
+    if "mujoco" in sys.modules:
+        raise RuntimeError("mujoco was imported before a headless OpenGL backend was chosen; set MUJOCO_GL=egl "
+                           "(or osmesa) before importing mujoco or metaworld, or import open_liv.envs first")
+    errors = []
+    for backend in BACKENDS:
+        env = {**os.environ, "MUJOCO_GL": backend, "PYOPENGL_PLATFORM": backend}
+        result = subprocess.run([sys.executable, "-c", _CHECK], env=env, capture_output=True, text=True, timeout=120)
+        if result.returncode == 0:
+            os.environ["MUJOCO_GL"] = backend
+            os.environ.setdefault("PYOPENGL_PLATFORM", backend)
+            return backend
+        last = (result.stderr.strip().splitlines() or ["no output"])[-1]
+        errors.append(f"{backend}: {last[:200]}")
+    raise RuntimeError("no headless OpenGL backend works for MuJoCo (" + "; ".join(errors) + "). On Debian/Ubuntu run "
+                       "`sudo bash scripts/setup_system.sh` (installs libegl1 libgl1-mesa-dri libosmesa6), or set "
+                       "MUJOCO_GL to a backend that works here")
+
+
+@dataclass
+class EnvState:
+    """Everything `step` depends on: MuJoCo's integration state and MetaWorld's episode state."""
+
+    physics: np.ndarray
+    path_length: int
+    prev_obs: np.ndarray
+    rand_vec: np.ndarray
+
+
+class MetaWorldEnv(gym.Env):
+    """One MetaWorld v3 task as a gymnasium env whose `render()` is the upright camera frame.
+
+    Object placements are drawn per `reset` from the env's seeded generator (so one seed gives one
+    sequence of placements: use different seeds for train and held-out splits).
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 80}
+
+    def __init__(self, task: str | Task, *, size: int = 112, camera: str = "corner", seed: int = 0):
+        select_gl_backend()
+        import metaworld
+        import mujoco
+
+        self.task = task if isinstance(task, Task) else get_task(task)
+        self.size, self.camera, self.render_mode = size, camera, "rgb_array"
+        benchmark = metaworld.MT1(self.task.env_name, seed=seed)
+        env = benchmark.train_classes[self.task.env_name]()
+        env.set_task(benchmark.train_tasks[0])
+        env._freeze_rand_vec = False  # a fresh placement at every reset, drawn from env.np_random
+        env.seeded_rand_vec = True
+        env.seed(seed)
+        self.env = env
+        model = env.model
+        if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera) < 0:
+            names = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_CAMERA, i) for i in range(model.ncam)]
+            raise ValueError(f"unknown camera {camera!r}; MetaWorld cameras: {', '.join(names)}")
+        model.vis.quality.offsamples = 0  # read when the GL context is made
+        model.vis.global_.offwidth = max(model.vis.global_.offwidth, size)
+        model.vis.global_.offheight = max(model.vis.global_.offheight, size)
+        self.renderer = mujoco.Renderer(model, height=size, width=size)
+        for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION):
+            self.renderer.scene.flags[flag] = 0  # the skybox stays: it is the scene's background
+        self._rotated = camera in ROTATED_CAMERAS
+        self.action_space = env.action_space
+        self.observation_space = env.observation_space
+        self._mujoco = mujoco
+
+    @property
+    def max_path_length(self) -> int:
+        return int(self.env.max_path_length)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
+        if seed is not None:
+            self.env.seed(seed)
+        obs, info = self.env.reset()
+        return obs, info
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        action = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+        return self.env.step(action)
+
+    def render(self) -> np.ndarray:
+        """The camera frame, (size, size, 3) uint8, upright."""
+        self.renderer.update_scene(self.env.data, camera=self.camera)
+        image = self.renderer.render()
+        return np.ascontiguousarray(image[::-1, ::-1]) if self._rotated else image
+
+    def get_state(self) -> EnvState:
+        """A snapshot to plan from: restoring it makes `step` repeat exactly."""
+        m, d = self.env.model, self.env.data
+        spec = self._mujoco.mjtState.mjSTATE_INTEGRATION
+        physics = np.empty(self._mujoco.mj_stateSize(m, spec))
+        self._mujoco.mj_getState(m, d, physics, spec)
+        return EnvState(physics, int(self.env.curr_path_length), np.array(self.env._prev_obs, copy=True),
+                        np.array(self.env._last_rand_vec, copy=True))
+
+    def set_state(self, state: EnvState) -> None:
+        """Restore a snapshot taken in the current episode (same placement)."""
+        if not np.array_equal(state.rand_vec, self.env._last_rand_vec):
+            raise ValueError("the snapshot belongs to another episode (object placement differs); reset to it "
+                             "first or take the snapshot in this episode")
+        m, d = self.env.model, self.env.data
+        self._mujoco.mj_setState(m, d, state.physics, self._mujoco.mjtState.mjSTATE_INTEGRATION)
+        self._mujoco.mj_forward(m, d)
+        self.env.curr_path_length = state.path_length
+        self.env._prev_obs = np.array(state.prev_obs, copy=True)
+
+    def close(self) -> None:
+        self.renderer.close()
+        self.env.close()
+
+
+def make_env(task: str, *, size: int = 112, camera: str = "corner", seed: int = 0) -> MetaWorldEnv:
+    """A MetaWorld v3 task (short name `drawer-open` or `drawer-open-v3`) with fast rendering."""
+    return MetaWorldEnv(task, size=size, camera=camera, seed=seed)
+
+
+def expert_policy(task: str | Task):
+    """The scripted expert shipped with MetaWorld for a task."""
+    import warnings
+
+    from metaworld.policies import ENV_POLICY_MAP
+
+    task = task if isinstance(task, Task) else get_task(task)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return ENV_POLICY_MAP[task.env_name]()

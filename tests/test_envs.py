@@ -1,0 +1,154 @@
+"""The MetaWorld suite: real MuJoCo, headless rendering, experts, failures, LeRobot output."""
+
+import numpy as np
+import pytest
+
+from open_liv.envs import metaworld as mw
+
+mw.select_gl_backend()  # before anything imports mujoco
+pytest.importorskip("metaworld")
+
+from open_liv.cli import main  # noqa: E402
+from open_liv.data import open_dataset  # noqa: E402
+from open_liv.envs.demos import DemoConfig, generate  # noqa: E402
+from open_liv.envs.tasks import TASKS, get_task  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = mw.make_env("drawer-open", size=64, seed=3)
+    yield e
+    e.close()
+
+
+def test_task_table():
+    from metaworld.policies import ENV_POLICY_MAP
+
+    required = {"drawer-open", "drawer-close", "faucet-open", "faucet-close", "button-press", "door-open",
+                "window-open", "window-close", "push", "pick-place"}
+    assert required <= set(TASKS)
+    instructions = [t.instruction for t in TASKS.values()]
+    assert len(set(instructions)) == len(instructions)
+    for task in TASKS.values():
+        assert task.env_name in ENV_POLICY_MAP
+        assert len(set(task.paraphrases)) >= 3 and task.instruction not in task.paraphrases
+        assert not set(task.paraphrases) & set(instructions)
+    assert get_task("push-v3").name == "push"
+    with pytest.raises(ValueError, match="unknown MetaWorld task 'fly'"):
+        get_task("fly")
+
+
+def test_render_size_and_corner_camera_rotated_by_180_degrees(env):
+    env.reset()
+    image = env.render()
+    assert image.shape == (64, 64, 3) and image.dtype == np.uint8 and image.std() > 10
+    env.renderer.update_scene(env.env.data, camera="corner")
+    raw = env.renderer.render()
+    assert np.array_equal(image, raw[::-1, ::-1])  # both axes, not one
+    top = mw.make_env("drawer-open", size=32, camera="topview")
+    top.reset()
+    top.renderer.update_scene(top.env.data, camera="topview")
+    assert np.array_equal(top.render(), top.renderer.render())  # other cameras are not flipped
+    top.close()
+
+
+def test_fast_renderer_looks_like_the_default_one():
+    import metaworld
+
+    fast = mw.make_env("drawer-open", size=96, seed=0)
+    bench = metaworld.MT1("drawer-open-v3", seed=0)
+    default = bench.train_classes["drawer-open-v3"](render_mode="rgb_array", camera_name="corner", width=96,
+                                                   height=96)
+    default.set_task(bench.train_tasks[0])
+    default.reset()
+    fast.env.set_task(bench.train_tasks[0])  # the same placement in both
+    fast.env.reset()
+    reference = default.render()[::-1, ::-1]
+    difference = np.abs(fast.render().astype(int) - reference.astype(int)).mean()
+    assert difference < 12, difference  # shadows, reflections and multisampling off: close, not equal
+    default.close()
+    fast.close()
+
+
+def test_unknown_camera(env):
+    with pytest.raises(ValueError, match="unknown camera 'ceiling'; MetaWorld cameras: .*corner"):
+        mw.make_env("drawer-open", camera="ceiling")
+
+
+def test_placements_are_seeded_and_differ_per_episode():
+    def placements(seed):
+        e = mw.make_env("button-press", size=16, seed=seed)
+        out = []
+        for _ in range(3):
+            e.reset()
+            out.append(np.array(e.env._last_rand_vec))
+        e.close()
+        return out
+
+    a, b, c = placements(1), placements(1), placements(2)
+    assert all(np.array_equal(x, y) for x, y in zip(a, b))
+    assert not np.array_equal(a[0], a[1])
+    assert not np.array_equal(a[0], c[0])
+
+
+def test_state_restore_repeats_steps_exactly(env):
+    obs, _ = env.reset()
+    policy = mw.expert_policy("drawer-open")
+    for _ in range(10):
+        obs, *_ = env.step(policy.get_action(obs))
+    snapshot = env.get_state()
+    actions = [np.random.default_rng(i).uniform(-1, 1, 4) for i in range(5)]
+    first = [env.step(a) for a in actions]
+    image = env.render()
+    env.set_state(snapshot)
+    second = [env.step(a) for a in actions]
+    for (o1, r1, *_rest1, i1), (o2, r2, *_rest2, i2) in zip(first, second):
+        assert np.array_equal(o1, o2) and r1 == r2 and i1["success"] == i2["success"]
+    assert np.array_equal(env.render(), image)
+    env.reset()
+    with pytest.raises(ValueError, match="another episode"):
+        env.set_state(snapshot)
+
+
+def test_backend_failure_says_what_to_install(monkeypatch):
+    import sys
+
+    monkeypatch.delenv("MUJOCO_GL", raising=False)
+    with pytest.raises(RuntimeError, match="mujoco was imported before"):
+        mw.select_gl_backend()
+    monkeypatch.delitem(sys.modules, "mujoco")  # as in a fresh process
+    monkeypatch.setattr(mw, "BACKENDS", ("no-such-backend",))
+    with pytest.raises(RuntimeError, match="no headless OpenGL backend.*setup_system.sh"):
+        mw.select_gl_backend()
+
+
+def test_demos_write_a_lerobot_dataset_with_success_labels(tmp_path):
+    config = DemoConfig(out=tmp_path / "demos", tasks=["button-press"], episodes=1, failures=2, size=48,
+                        noise=0.1, max_steps=200, failure_steps=30)
+    summary = generate(config, progress=False)
+    assert summary.expert["button-press"] == [True] and summary.failures["button-press"] == 2
+    ds = open_dataset(tmp_path / "demos")
+    assert ds.format == "lerobot-v3.0" and ds.camera == "observation.images.corner" and ds.problems == []
+    assert [e.text for e in ds.episodes] == ["press the button"] * 3
+    assert [e.success for e in ds.episodes] == [True, False, False]
+    assert [e.length for e in ds.episodes][1:] == [30, 30]
+    expert = ds.episodes[0]
+    flags = expert.fields["success"]
+    first = int(np.argmax(flags))
+    assert expert.length == first + 1 + config.steps_after_success  # stops a few steps after success
+    assert expert.fields["state"].shape == (expert.length, 18) and expert.fields["action"].shape == (expert.length, 4)
+    assert np.abs(expert.fields["action"]).max() <= 1.0
+    frames = ds.read_frames(0, [0, expert.length - 1])
+    assert frames.shape == (2, 48, 48, 3) and not np.array_equal(frames[0], frames[1])
+    held = DemoConfig(out=tmp_path / "h", tasks=["button-press"], split="heldout")
+    from open_liv.envs.demos import _seed
+
+    assert _seed(held, "button-press") != _seed(config, "button-press")
+
+
+def test_cli_demos(tmp_path, capsys):
+    code = main(["demos", "metaworld", "--tasks", "drawer-close", "--episodes", "1", "--size", "32",
+                 "--max-steps", "150", "--out", str(tmp_path / "d")])
+    assert code == 0
+    out = capsys.readouterr().out
+    assert "drawer-close" in out and "1 episodes" in out and "frames/s" in out
