@@ -1,0 +1,77 @@
+"""MetaWorld rendering: open-liv's renderer vs MetaWorld's default (gymnasium's), same process.
+
+Both render the `corner` camera of the same task and placement. open-liv's is one
+`mujoco.Renderer` per env with multisampling, shadows and reflections off; the default is
+gymnasium's MujocoRenderer as `render_mode="rgb_array"` sets it up (4x multisampling, shadows,
+reflections). Also reported: physics + expert policy + rendering per step (what `liv demos` does
+before encoding), and how far the two images are apart (mean absolute difference, 0-255).
+
+    python benchmarks/render.py [--sizes 224 112] [--frames 60]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import numpy as np
+
+from open_liv.envs import metaworld as mw
+
+
+def per_second(fn, n: int) -> float:
+    fn()
+    start = time.perf_counter()
+    for _ in range(n):
+        fn()
+    return n / (time.perf_counter() - start)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--sizes", type=int, nargs="+", default=[224, 112])
+    parser.add_argument("--frames", type=int, default=60)
+    parser.add_argument("--task", default="drawer-open")
+    args = parser.parse_args()
+    backend = mw.select_gl_backend()
+    import metaworld
+
+    print(f"# render benchmark, MUJOCO_GL={backend}, {os.cpu_count()} cores")
+    print(f"{'px':>4} {'default frames/s':>17} {'open-liv frames/s':>18} {'ratio':>6} {'steps/s (physics+policy+render)':>32} "
+          f"{'mean |diff|':>11}")
+    task = mw.get_task(args.task)
+    keep = []  # closing gymnasium's viewer breaks GL contexts made after it: close all at the end
+    for size in args.sizes:
+        ours = mw.make_env(task.name, size=size, seed=0)
+        bench = metaworld.MT1(task.env_name, seed=0)
+        default = bench.train_classes[task.env_name](render_mode="rgb_array", camera_name="corner", width=size,
+                                                     height=size)
+        default.set_task(bench.train_tasks[0])
+        default.reset()
+        ours.env.set_task(bench.train_tasks[0])  # the same placement in both
+        ours.env.reset()
+        diff = np.abs(ours.render().astype(int) - default.render()[::-1, ::-1].astype(int)).mean()
+        default_fps = per_second(default.render, max(args.frames // 4, 5))
+        fast_fps = per_second(ours.render, args.frames)
+        policy = mw.expert_policy(task)
+        state = {"obs": ours.reset()[0]}
+
+        def step():
+            state["obs"], *_ = ours.step(policy.get_action(state["obs"]))
+            ours.render()
+
+        steps = per_second(step, args.frames)
+        print(f"{size:>4} {default_fps:>17.1f} {fast_fps:>18.1f} {fast_fps / default_fps:>5.1f}x {steps:>32.1f} "
+              f"{diff:>11.1f}")
+        ours.close()
+        keep.append(default)
+    for default in keep:
+        default.close()
+
+
+if __name__ == "__main__":
+    import warnings
+
+    warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high")
+    main()
