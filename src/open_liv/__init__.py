@@ -3,6 +3,8 @@
 from . import objectives
 from .checkpoints import CheckpointError
 from .model import LIVModel, ModelConfig, create_model, list_models
+from .reward import RewardModel, relabel
 
 __version__ = "0.1.0"
-__all__ = ["CheckpointError", "LIVModel", "ModelConfig", "create_model", "list_models", "objectives"]
+__all__ = ["CheckpointError", "LIVModel", "ModelConfig", "RewardModel", "create_model", "list_models", "objectives",
+           "relabel"]

@@ -162,6 +162,202 @@ def train_command(argv: list[str]) -> int:
     return 0
 
 
+def _load_model(name: str, pretrained: Optional[str], allow_torchscript: bool):
+    from .model import create_model
+
+    return create_model(name, pretrained=pretrained, allow_torchscript=allow_torchscript)
+
+
+@dataclass
+class RewardArgs:
+    """Values and rewards of a video against a text and/or image goal: values.csv, values.json,
+    reward_curve.png (embedding distance -S over frames, as the paper's figures), optionally a GIF."""
+
+    video: Path
+    """An mp4/webm file or a folder of frames (sorted by name)."""
+    out: Path
+    """Output folder."""
+    model: str = "tiny-rn"
+    """An architecture name (random weights unless --pretrained) or a model directory."""
+    pretrained: Optional[str] = None
+    """Weights file for the architecture (released LIV model.pt, OpenAI CLIP, ...)."""
+    allow_torchscript: bool = False
+    """Allow TorchScript --pretrained files; unpickling runs code."""
+    text: Optional[str] = None
+    """The text goal."""
+    goal_image: Optional[Path] = None
+    """The image goal (a PNG/JPEG)."""
+    units: str = "similarity"
+    """similarity (S, the default) or value (S / (1 - gamma))."""
+    animate: bool = False
+    """Also write reward_curve.gif: the video beside the growing curves."""
+    fps: float = 30.0
+    """Frame rate for the time column of frame folders (videos use their own)."""
+
+
+def reward(args: RewardArgs) -> int:
+    import csv
+
+    import numpy as np
+
+    from .data.base import read_image
+    from .plots import reward_animation, reward_curve
+    from .reward import RewardModel, read_video
+
+    goal = None if args.goal_image is None else read_image(args.goal_image)
+    model = _load_model(args.model, args.pretrained, args.allow_torchscript)
+    frames = np.stack(list(read_video(str(args.video))))
+    rm = RewardModel(model, text=args.text, image=goal, units=args.units)
+    values = rm.values_all(frames)
+    fps = args.fps
+    if args.video.is_file():
+        from .data.video import probe
+
+        fps = probe(args.video).fps or fps
+    args.out.mkdir(parents=True, exist_ok=True)
+    names = list(values)
+    rewards = {n: np.concatenate([[0.0], np.diff(v)]) for n, v in values.items()}
+    with open(args.out / "values.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["frame", "time_s"] + [f"value_{n}" for n in names] + [f"reward_{n}" for n in names])
+        for t in range(len(frames)):
+            w.writerow([t, round(t / fps, 4)] + [f"{values[n][t]:.6f}" for n in names]
+                       + [f"{rewards[n][t]:.6f}" for n in names])
+    (args.out / "values.json").write_text(json.dumps({
+        "video": str(args.video), "model": args.model, "units": args.units, "fps": fps, "text": args.text,
+        "goal_image": None if args.goal_image is None else str(args.goal_image),
+        "values": {n: v.tolist() for n, v in values.items()},
+        "rewards": {n: np.diff(v).tolist() for n, v in values.items()}}, indent=1) + "\n")
+    thumbs = [frames[i] for i in np.linspace(0, len(frames) - 1, min(6, len(frames))).astype(int)]
+    labels = {"text": f'text goal: "{args.text}"', "image": "image goal"}
+    reward_curve(values, thumbs, args.out / "reward_curve.png", labels=labels, title=args.video.name)
+    if args.animate:
+        reward_animation(values, frames, args.out / "reward_curve.gif", fps=int(min(fps, 15)))
+    for n in names:
+        print(f"{n:>5} goal: value {values[n][0]:+.4f} -> {values[n][-1]:+.4f} over {len(frames)} frames, "
+              f"summed reward {values[n][-1] - values[n][0]:+.4f}")
+    print(f"wrote {args.out}/values.csv, values.json, reward_curve.png" + (", reward_curve.gif" if args.animate else ""))
+    return 0
+
+
+@dataclass
+class EvalRewardArgs:
+    """Reward-quality metrics of a model on a dataset: VOC, goal confusion, success-vs-failure AUC."""
+
+    data: Path
+    """A dataset (any format; a held-out split)."""
+    out: Path
+    """Output folder: metrics.json, confusion.png, curves.png."""
+    model: str = "tiny-rn"
+    """An architecture name (random weights unless --pretrained) or a model directory."""
+    pretrained: Optional[str] = None
+    """Weights file for the architecture."""
+    allow_torchscript: bool = False
+    """Allow TorchScript --pretrained files."""
+    camera: Optional[str] = None
+    """LeRobot camera key."""
+    paraphrases: bool = True
+    """Also score the MetaWorld task table's held-out paraphrases of each instruction found in the data."""
+
+
+def eval_reward(args: EvalRewardArgs) -> int:
+    import numpy as np
+
+    from .data import open_dataset
+    from .metrics import evaluate_dataset
+    from .plots import confusion_heatmap, reward_curve
+
+    model = _load_model(args.model, args.pretrained, args.allow_torchscript)
+    dataset = open_dataset(args.data, camera=args.camera)
+    paraphrases = None
+    if args.paraphrases:
+        from .envs.tasks import TASKS
+
+        paraphrases = {t.instruction: t.paraphrases for t in TASKS.values()}
+    result = evaluate_dataset(model, dataset, paraphrases=paraphrases)
+    args.out.mkdir(parents=True, exist_ok=True)
+    curves = result.pop("curves")
+    (args.out / "metrics.json").write_text(json.dumps(result, indent=2) + "\n")
+    (args.out / "curves.json").write_text(json.dumps(curves) + "\n")
+    if "confusion" in result:
+        confusion_heatmap(np.array(result["confusion"]), result["goals"], args.out / "confusion.png",
+                          title="final value S(last frame, goal text)")
+    for k, goal in enumerate(result["goals"]):
+        mine = [c for c in curves if c["text"] == goal and c["success"]]
+        if mine:
+            reward_curve({"text": np.array(mine[0]["value_text"]), "image": np.array(mine[0]["value_image"])},
+                         dataset.read_frames(mine[0]["episode"], np.linspace(0, len(mine[0]["value_text"]) - 1,
+                                                                            5).astype(int)),
+                         args.out / f"curve_{k:02d}.png", title=goal)
+    print(f"{'metric':<28} value")
+    for key in ("episodes", "successful_episodes", "voc_text", "voc_image", "goal_accuracy", "correct_minus_random",
+                "success_auc", "success_auc_summed_reward", "paraphrase_goal_accuracy", "paraphrase_voc_text"):
+        if key in result:
+            v = result[key]
+            print(f"{key:<28} {v:.3f}" if isinstance(v, float) else f"{key:<28} {v}")
+    for task, v in result["voc_per_task"].items():
+        print(f"  voc_text  {task[:40]:<40} {v:+.3f}")
+    print(f"wrote {args.out}/metrics.json, confusion.png, curve_*.png")
+    return 0
+
+
+@dataclass
+class EmbedArgs:
+    """Per-frame image embeddings and per-episode text embeddings of a dataset, as parquet (a frozen
+    representation for policies)."""
+
+    data: Path
+    """A dataset (any format)."""
+    out: Path
+    """Output folder: frames.parquet (episode, frame, embedding) and episodes.parquet (episode, text, embedding)."""
+    model: str = "tiny-rn"
+    """An architecture name (random weights unless --pretrained) or a model directory."""
+    pretrained: Optional[str] = None
+    """Weights file for the architecture."""
+    allow_torchscript: bool = False
+    """Allow TorchScript --pretrained files."""
+    camera: Optional[str] = None
+    """LeRobot camera key."""
+    batch_size: int = 64
+    """Frames per forward pass."""
+
+
+def embed(args: EmbedArgs) -> int:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    import torch
+    from tqdm.auto import tqdm
+
+    from .data import open_dataset
+
+    model = _load_model(args.model, args.pretrained, args.allow_torchscript)
+    dataset = open_dataset(args.data, camera=args.camera)
+    args.out.mkdir(parents=True, exist_ok=True)
+    writer = None
+    frames_total = 0
+    with torch.inference_mode():
+        for ep in tqdm(dataset.episodes, desc="embed", unit="episode"):
+            frames = dataset.read_frames(ep.index, range(ep.length))
+            z = torch.cat([model.encode_image(frames[i:i + args.batch_size])
+                           for i in range(0, len(frames), args.batch_size)]).cpu().numpy()
+            table = pa.table({"episode": pa.array([ep.index] * len(z), pa.int64()),
+                              "frame": pa.array(range(len(z)), pa.int64()),
+                              "embedding": pa.FixedSizeListArray.from_arrays(pa.array(z.ravel()), z.shape[1])})
+            if writer is None:
+                writer = pq.ParquetWriter(args.out / "frames.parquet", table.schema)
+            writer.write_table(table)
+            frames_total += len(z)
+        texts = model.encode_text([ep.text for ep in dataset.episodes]).cpu().numpy()
+    if writer is not None:
+        writer.close()
+    pq.write_table(pa.table({"episode": [ep.index for ep in dataset.episodes], "text": [ep.text for ep in dataset.episodes],
+                             "embedding": pa.FixedSizeListArray.from_arrays(pa.array(texts.ravel()), texts.shape[1])}),
+                   args.out / "episodes.parquet")
+    print(f"wrote {args.out}/frames.parquet ({frames_total} x {model.embed_dim}) and episodes.parquet "
+          f"({len(dataset)} x {model.embed_dim})")
+    return 0
+
+
 def _demo_config():
     try:
         from .envs.demos import DemoConfig
@@ -188,6 +384,9 @@ _COMMANDS = {
     "models": (ModelsArgs, models),
     "convert": (ConvertArgs, convert),
     "similarity": (SimilarityArgs, similarity),
+    "reward": (RewardArgs, reward),
+    "eval-reward": (EvalRewardArgs, eval_reward),
+    "embed": (EmbedArgs, embed),
     "data": {"check": (DataCheckArgs, data_check)},
     "demos": {"metaworld": (None, demos_metaworld)},
 }

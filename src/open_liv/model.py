@@ -122,7 +122,8 @@ def frames_to_tensor(frames: Any) -> torch.Tensor:
         if frames.dtype != np.uint8:
             raise TypeError(f"numpy frames must be uint8 (B,H,W,3); got dtype {frames.dtype} "
                             f"(pass float images as a (B,3,H,W) torch tensor in [0,1])")
-        t = torch.from_numpy(np.ascontiguousarray(frames))
+        frames = np.ascontiguousarray(frames)
+        t = torch.from_numpy(frames if frames.flags.writeable else frames.copy())
         channels_last_input = True
     elif isinstance(frames, torch.Tensor):
         t = frames
@@ -180,7 +181,8 @@ def resize_shorter_and_crop(images: torch.Tensor, size: int) -> torch.Tensor:
 def preprocess_frames(frames: Any, size: int, device: torch.device | str | None = None) -> torch.Tensor:
     """LIV preprocessing: to [0,1], shorter side to `size`, centre crop, CLIP normalisation."""
     if isinstance(frames, np.ndarray) and frames.dtype == np.uint8:
-        frames = torch.from_numpy(np.ascontiguousarray(frames))  # (B,H,W,3) uint8, moved as uint8
+        frames = np.ascontiguousarray(frames)
+        frames = torch.from_numpy(frames if frames.flags.writeable else frames.copy())  # moved as uint8
         if frames.shape[-1] == 3:
             frames = frames.permute(*range(frames.ndim - 3), -1, -3, -2)
     if isinstance(frames, torch.Tensor) and device is not None:

@@ -1,1 +1,5 @@
-"""Simulation: the MetaWorld suite (an optional extra: pip install open-liv[sim])."""
+"""Simulation: the MetaWorld suite and a LIV reward wrapper (an optional extra: pip install open-liv[sim])."""
+
+from .wrappers import LIVRewardWrapper
+
+__all__ = ["LIVRewardWrapper"]

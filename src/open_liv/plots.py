@@ -1,0 +1,101 @@
+"""Figures: reward curves in the paper's style (PNG, animated GIF) and goal-confusion heat-maps."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+COLOURS = {"text": "tab:blue", "image": "tab:orange"}
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def reward_curve(values: dict[str, np.ndarray], thumbnails: Sequence[np.ndarray], path: str | Path, *,
+                 title: str = "", labels: dict[str, str] | None = None) -> Path:
+    """Embedding distance −S over frames for each goal, with a strip of frames above (as Fig. 3/4)."""
+    plt = _pyplot()
+    labels = labels or {}
+    n = max(len(thumbnails), 1)
+    h, w = np.asarray(thumbnails[0]).shape[:2] if len(thumbnails) else (1, 1)
+    width = max(6.0, 1.3 * n)
+    fig = plt.figure(figsize=(width, 3.2 + width / n * h / w))
+    grid = fig.add_gridspec(2, n, height_ratios=[width / n * h / w, 3.0], hspace=0.15)
+    for i, thumb in enumerate(thumbnails):
+        ax = fig.add_subplot(grid[0, i])
+        ax.imshow(thumb)
+        ax.axis("off")
+    ax = fig.add_subplot(grid[1, :])
+    for name, v in values.items():
+        ax.plot(-np.asarray(v), color=COLOURS.get(name), label=labels.get(name, f"{name} goal"), lw=2)
+    ax.set_xlabel("frame")
+    ax.set_ylabel("embedding distance  −S")
+    ax.legend(loc="best", fontsize=8)
+    if title:
+        fig.suptitle(title)
+    fig.savefig(path, dpi=100, bbox_inches="tight")
+    plt.close(fig)
+    return Path(path)
+
+
+def reward_animation(values: dict[str, np.ndarray], frames: np.ndarray, path: str | Path, *,
+                     fps: int = 10, max_frames: int = 60) -> Path:
+    """A GIF that plays the video beside the growing curves."""
+    from matplotlib.animation import FuncAnimation, PillowWriter
+
+    plt = _pyplot()
+    t_total = len(frames)
+    shown = np.unique(np.linspace(0, t_total - 1, min(max_frames, t_total)).astype(int))
+    fig, (left, right) = plt.subplots(1, 2, figsize=(6.4, 2.6), dpi=72, gridspec_kw={"width_ratios": [1, 1.6]})
+    image = left.imshow(frames[0])
+    left.axis("off")
+    lines = {name: right.plot([], [], color=COLOURS.get(name), label=f"{name} goal", lw=2)[0] for name in values}
+    lo = min(float(np.min(-v)) for v in values.values())
+    hi = max(float(np.max(-v)) for v in values.values())
+    right.set_xlim(0, t_total - 1)
+    right.set_ylim(lo - 0.05 * (hi - lo + 1e-6), hi + 0.05 * (hi - lo + 1e-6))
+    right.set_xlabel("frame")
+    right.set_ylabel("embedding distance  −S")
+    right.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+
+    def draw(k):
+        t = shown[k]
+        image.set_data(frames[t])
+        for name, line in lines.items():
+            line.set_data(np.arange(t + 1), -np.asarray(values[name][:t + 1]))
+        return [image, *lines.values()]
+
+    FuncAnimation(fig, draw, frames=len(shown), blit=False).save(str(path), writer=PillowWriter(fps=fps))
+    plt.close(fig)
+    return Path(path)
+
+
+def confusion_heatmap(matrix: np.ndarray, goals: Sequence[str], path: str | Path, *, title: str = "") -> Path:
+    """Mean final value of videos of each true goal (rows) against each goal text (columns)."""
+    plt = _pyplot()
+    k = len(goals)
+    fig, ax = plt.subplots(figsize=(1.0 + 0.8 * k, 0.8 + 0.7 * k))
+    im = ax.imshow(matrix, cmap="viridis")
+    ax.set_xticks(range(k), goals, rotation=45, ha="right", fontsize=8)
+    ax.set_yticks(range(k), goals, fontsize=8)
+    ax.set_xlabel("goal text")
+    ax.set_ylabel("video's task")
+    for i in range(k):
+        for j in range(k):
+            if np.isfinite(matrix[i, j]):
+                ax.text(j, i, f"{matrix[i, j]:.2f}", ha="center", va="center", color="w", fontsize=7)
+    fig.colorbar(im, ax=ax, fraction=0.046)
+    if title:
+        ax.set_title(title)
+    fig.savefig(path, dpi=100, bbox_inches="tight")
+    plt.close(fig)
+    return Path(path)
