@@ -8,7 +8,6 @@ import torch
 
 import open_liv
 from open_liv.cli import main
-from open_liv.data import DatasetError
 from open_liv.data.video import write_video
 from open_liv.metrics import goal_confusion, roc_auc, voc
 from open_liv.reward import RewardModel, relabel

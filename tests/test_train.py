@@ -14,8 +14,16 @@ from open_liv import objectives
 from open_liv.checkpoints import CheckpointError
 from open_liv.cli import main
 from open_liv.data import DatasetError
-from open_liv.train import (TrainConfig, batch_loss, build_model, build_sampler, checkpoint_paths, resume_config,
-                            setup_distributed, train)
+from open_liv.train import (
+    TrainConfig,
+    batch_loss,
+    build_model,
+    build_sampler,
+    checkpoint_paths,
+    resume_config,
+    setup_distributed,
+    train,
+)
 
 from .factories import write_lerobot_v3
 
@@ -65,6 +73,21 @@ def test_tiny_run_lowers_the_loss_on_a_fixed_batch(tmp_path):
 
 def params(run: Path) -> dict:
     return torch.load(checkpoint_paths(run)[-1], weights_only=True)["model"]
+
+
+def test_eval_data_logs_reward_metrics_and_keeps_the_best(dataset, tmp_path):
+    config = config_for(dataset, tmp_path / "run", steps=4, eval_data=dataset, eval_every=2, eval_batches=1,
+                        curve_episodes=2, best_metric="voc_image")
+    result = train(config)
+    lines = [json.loads(x) for x in (result.run / "metrics.jsonl").read_text().splitlines()]
+    scored = [x for x in lines if "eval/voc_image" in x]
+    assert [x["step"] for x in scored] == [2, 4]
+    assert {"eval/voc_text", "eval/goal_accuracy", "eval/correct_minus_random"} <= set(scored[0])
+    best = json.loads((result.run / "best" / "eval.json").read_text())
+    assert best["voc_image"] == max(x["eval/voc_image"] for x in scored)
+    assert (result.run / "best" / "model.safetensors").is_file()
+    curves = json.loads((result.run / "curves" / "step_00000004.json").read_text())
+    assert len(curves) == 2 and len(curves[0]["value_text"]) == 12
 
 
 def test_resume_equals_uninterrupted(dataset, tmp_path):

@@ -10,6 +10,18 @@ import torch
 from .model import LIVModel, frames_to_tensor
 
 DEFAULT_BATCH = 64
+_TRIM_EVERY = 32  # batches
+
+
+def _release_freed_memory() -> None:
+    """Hand freed heap pages back to the OS. glibc keeps one arena per thread, and the decoder's and
+    torch's threads fragment them, so a long stream's resident memory creeps up without this."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
 
 
 def iter_batches(frames: Any, batch_size: int) -> Iterator[Any]:
@@ -71,7 +83,9 @@ class RewardModel:
         """Per-frame values against every goal: {"text": (T,), "image": (T,)}."""
         out: dict[str, list[np.ndarray]] = {name: [] for name in self.goals}
         with torch.inference_mode():
-            for batch in iter_batches(frames, self.batch_size):
+            for k, batch in enumerate(iter_batches(frames, self.batch_size)):
+                if k and k % _TRIM_EVERY == 0:
+                    _release_freed_memory()
                 z = self.model.encode_image(batch)
                 for name, goal in self.goals.items():
                     out[name].append((self.model.similarity(z, goal) * self.scale).cpu().numpy())

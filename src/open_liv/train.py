@@ -103,6 +103,10 @@ class TrainConfig:
     """Batches per evaluation (fixed: the same samples every time)."""
     curve_episodes: int = 3
     """Held-out episodes whose per-frame values are written to curves/ at each evaluation."""
+    eval_metrics: bool = True
+    """Also compute the reward-quality metrics (VOC, goal accuracy, success AUC) on --eval-data."""
+    best_metric: str = "voc_text"
+    """Keep RUN/best: the model with the highest eval/<best_metric> so far (e.g. voc_text, goal_accuracy)."""
     checkpoint_every: int = 500
     """Steps between checkpoints (and one at the end)."""
     keep_checkpoints: int = 3
@@ -415,6 +419,17 @@ def reward_values(model: LIVModel, sampler: LIVSampler, episodes: int) -> list[d
     return out
 
 
+def reward_metrics(model: LIVModel, sampler: LIVSampler) -> dict[str, float]:
+    """The scalar reward-quality metrics of `liv eval-reward` on the held-out dataset."""
+    from .metrics import evaluate_dataset
+
+    was_training = model.training
+    result = evaluate_dataset(model, sampler.dataset, progress=False)
+    model.train(was_training)
+    keys = ("voc_text", "voc_image", "goal_accuracy", "correct_minus_random", "success_auc")
+    return {k: float(result[k]) for k in keys if k in result}
+
+
 # ----------------------------------------------------------------------------------------------------
 # The loop
 
@@ -518,6 +533,14 @@ def train(config: TrainConfig) -> TrainResult:
                 curves = reward_values(model, curve_sampler, config.curve_episodes)
                 (run / "curves").mkdir(exist_ok=True)
                 (run / "curves" / f"step_{step:08d}.json").write_text(json.dumps(curves) + "\n")
+                if config.eval_metrics:
+                    scores = reward_metrics(model, curve_sampler)
+                    logger.log(step, {f"eval/{k}": v for k, v in scores.items()})
+                    score = scores.get(config.best_metric)
+                    if score is not None and math.isfinite(score) and score > counters.get("best", -math.inf):
+                        counters["best"], counters["best_step"] = score, step
+                        model.save_pretrained(run / "best")
+                        (run / "best" / "eval.json").write_text(json.dumps({"step": step, **scores}) + "\n")
             if d.main and (step % config.checkpoint_every == 0 or step == config.steps):
                 save_checkpoint(run, model, optimizer, config, step, counters)
     finally:
