@@ -52,6 +52,45 @@ def test_render_size_and_corner_camera_rotated_by_180_degrees(env):
     top.close()
 
 
+def test_corner_view_is_upright(env):
+    """The red Sawyer arm stands on the right, the wooden table lies below: a one-axis flip fails."""
+    env.reset()
+    img = env.render().astype(int)
+    r, g, b = img[..., 0], img[..., 1], img[..., 2]
+    red = (r > 120) & (g < 60) & (b < 60)
+    wood = (r > 90) & (g > 50) & (g < 120) & (b < 80) & (r - b > 40) & ~red
+    assert red.sum() > 50 and wood.sum() > 100
+    red_y, red_x = np.nonzero(red)
+    wood_y, _ = np.nonzero(wood)
+    assert red_x.mean() > 0.6 * 64  # right (a left-right flip puts the arm on the left)
+    assert red_y.mean() < wood_y.mean() and wood_y.mean() > 0.55 * 64  # table below (an up-down flip: above)
+
+
+def test_frames_change_as_the_arm_moves(env):
+    obs, _ = env.reset()
+    first = env.render()
+    policy = mw.expert_policy("drawer-open")
+    for _ in range(20):
+        obs, *_ = env.step(policy.get_action(obs))
+    assert np.abs(env.render().astype(int) - first.astype(int)).mean() > 1.0
+
+
+@pytest.mark.parametrize("task", sorted(TASKS))
+def test_expert_succeeds_over_seeds(task):
+    policy = mw.expert_policy(task)
+    successes = 0
+    for seed in (0, 1):
+        e = mw.make_env(task, size=16, seed=seed)
+        obs, _ = e.reset()
+        for _ in range(e.max_path_length):
+            obs, _, _, truncated, info = e.step(policy.get_action(obs))
+            if info["success"] or truncated:
+                break
+        successes += bool(info["success"])
+        e.close()
+    assert successes == 2, f"{task}: the scripted expert succeeded in {successes} of 2 seeds"
+
+
 def test_fast_renderer_looks_like_the_default_one():
     import metaworld
 
@@ -110,10 +149,24 @@ def test_state_restore_repeats_steps_exactly(env):
         env.set_state(snapshot)
 
 
+def test_bad_mujoco_gl_is_a_clear_error():
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "MUJOCO_GL": "no-such-backend"}
+    result = subprocess.run([sys.executable, "-c", "from open_liv.envs.metaworld import make_env; "
+                             "make_env('drawer-open')"], env=env, capture_output=True, text=True, timeout=120)
+    assert result.returncode != 0
+    assert "MUJOCO_GL=no-such-backend does not work here" in result.stderr
+    assert "setup_system.sh" in result.stderr
+
+
 def test_backend_failure_says_what_to_install(monkeypatch):
     import sys
 
     monkeypatch.delenv("MUJOCO_GL", raising=False)
+    monkeypatch.setattr(mw, "_CHOSEN", None)
     with pytest.raises(RuntimeError, match="mujoco was imported before"):
         mw.select_gl_backend()
     monkeypatch.delitem(sys.modules, "mujoco")  # as in a fresh process
@@ -140,6 +193,20 @@ def test_demos_write_a_lerobot_dataset_with_success_labels(tmp_path):
     assert np.abs(expert.fields["action"]).max() <= 1.0
     frames = ds.read_frames(0, [0, expert.length - 1])
     assert frames.shape == (2, 48, 48, 3) and not np.array_equal(frames[0], frames[1])
+    # read back without open-liv's reader: pyarrow rows and timestamps, PyAV frame count
+    import pyarrow.parquet as pq
+
+    from open_liv.data.video import probe
+
+    table = pq.read_table(tmp_path / "demos/data/chunk-000/file-000.parquet")
+    lengths = [e.length for e in ds.episodes]
+    assert table.num_rows == sum(lengths)
+    ts = table.column("timestamp").to_numpy()
+    fi = table.column("frame_index").to_numpy()
+    np.testing.assert_allclose(ts, fi / 80, atol=1e-6)
+    video = probe(tmp_path / "demos/videos/observation.images.corner/chunk-000/file-000.mp4")
+    assert video.frames == sum(lengths) and video.fps == 80
+    assert video.duration_s == pytest.approx(sum(lengths) / 80, abs=1e-6)
     held = DemoConfig(out=tmp_path / "h", tasks=["button-press"], split="heldout")
     from open_liv.envs.demos import _seed
 
@@ -147,8 +214,8 @@ def test_demos_write_a_lerobot_dataset_with_success_labels(tmp_path):
 
 
 def test_cli_demos(tmp_path, capsys):
-    code = main(["demos", "metaworld", "--tasks", "drawer-close", "--episodes", "1", "--size", "32",
+    code = main(["demos", "metaworld", "--tasks", "drawer-close,button-press", "--episodes", "1", "--size", "32",
                  "--max-steps", "150", "--out", str(tmp_path / "d")])
     assert code == 0
     out = capsys.readouterr().out
-    assert "drawer-close" in out and "1 episodes" in out and "frames/s" in out
+    assert "drawer-close" in out and "button-press" in out and "2 episodes" in out and "frames/s" in out

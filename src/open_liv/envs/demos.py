@@ -24,7 +24,7 @@ class DemoConfig:
     out: Path
     """Output dataset folder (must not hold a dataset yet)."""
     tasks: list[str] = field(default_factory=lambda: list(TASKS))
-    """Task names (see the task table), default all ten."""
+    """Task names (see the task table), space- or comma-separated; default all ten."""
     episodes: int = 10
     """Expert episodes per task."""
     failures: int = 0
@@ -98,7 +98,7 @@ def generate(config: DemoConfig, progress: bool = True) -> DemoSummary:
     from tqdm.auto import tqdm
 
     warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high")  # MetaWorld's experts, every step
-    tasks = [get_task(t) for t in config.tasks]
+    tasks = [get_task(t) for item in config.tasks for t in item.split(",") if t.strip()]  # "a,b" or "a b"
     writer = LeRobotWriter(config.out, fps=FPS, camera=f"observation.images.{config.camera}", state_dim=18,
                            action_dim=4, success=True, robot_type="sawyer")
     summary = DemoSummary()
