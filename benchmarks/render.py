@@ -4,16 +4,19 @@ Both render the `corner` camera of the same task and placement. open-liv's is on
 `mujoco.Renderer` per env with multisampling, shadows and reflections off; the default is
 gymnasium's MujocoRenderer as `render_mode="rgb_array"` sets it up (4x multisampling, shadows,
 reflections). Also reported: physics + expert policy + rendering per step (what `liv demos` does
-before encoding), and how far the two images are apart (mean absolute difference, 0-255).
+before encoding), how far the two images are apart (mean absolute difference, 0-255), and `liv demos`
+end to end (physics, experts, rendering, h264 and parquet) with 1 process vs one per core.
 
-    python benchmarks/render.py [--sizes 224 112] [--frames 60]
+    python benchmarks/render.py [--sizes 224 112] [--frames 60] [--demo-episodes 4]
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -33,6 +36,8 @@ def main() -> None:
     parser.add_argument("--sizes", type=int, nargs="+", default=[224, 112])
     parser.add_argument("--frames", type=int, default=60)
     parser.add_argument("--task", default="drawer-open")
+    parser.add_argument("--demo-tasks", default="drawer-open,button-press")
+    parser.add_argument("--demo-episodes", type=int, default=4, help="per task; 0 skips the liv demos table")
     args = parser.parse_args()
     backend = mw.select_gl_backend()
     import metaworld
@@ -68,6 +73,27 @@ def main() -> None:
         keep.append(default)
     for default in keep:
         default.close()
+    if args.demo_episodes:
+        demos_table(args)
+
+
+def demos_table(args) -> None:
+    """`liv demos` end to end: frames written per second with 1 simulator process vs one per core."""
+    from open_liv.envs.demos import DemoConfig, generate
+
+    workers = min(os.cpu_count() or 1, len(args.demo_tasks.split(",")))
+    print(f"\n# liv demos end to end ({args.demo_tasks}, {args.demo_episodes} expert episodes per task)")
+    print(f"{'px':>4} {'1 process frames/s':>19} {f'{workers} processes frames/s':>21} {'ratio':>6}")
+    with tempfile.TemporaryDirectory() as tmp:
+        for size in args.sizes:
+            rates = []
+            for n in (1, workers):
+                config = DemoConfig(out=Path(tmp) / f"{size}-{n}", tasks=[args.demo_tasks], episodes=args.demo_episodes,
+                                    size=size, workers=n)
+                start = time.perf_counter()
+                summary = generate(config, progress=False)
+                rates.append(summary.frames / (time.perf_counter() - start))
+            print(f"{size:>4} {rates[0]:>19.1f} {rates[1]:>21.1f} {rates[1] / rates[0]:>5.2f}x")
 
 
 if __name__ == "__main__":

@@ -3,7 +3,9 @@
 One training step = encode B x 5 frames and B texts, the LIV loss (InfoNCE + VIP image goal + VIP
 text goal, 3 negatives), backward, Adam step: what `liv train` does per step, minus data loading
 (measured separately by benchmarks/data.py). Both paths run in this process on the same weights,
-alternating; the peak resident memory of each path is sampled while it runs.
+alternating; the peak resident memory of each path is sampled while it runs. A third path, "flash",
+is the default path with PyTorch's own choice of attention kernel (flash attention on CPU), which
+`LIVModel` replaces by the math kernel under autograd on CPU.
 
     python benchmarks/train.py                       # RN50 @224 (batch 4) and tiny-rn @112 (batch 16)
     python benchmarks/train.py --arch tiny-rn --batch 32 --steps 10
@@ -65,14 +67,20 @@ def bench(arch: str, batch: int, steps: int, rounds: int) -> dict:
     frames = torch.randint(0, 256, (batch, 5, 3, size, size), dtype=torch.uint8)
     texts = [TEXTS[i % len(TEXTS)] for i in range(batch)]
     generator = torch.Generator().manual_seed(0)
-    speeds = {"fp32": [], "auto": []}
-    peaks = {"fp32": 0.0, "auto": 0.0}
-    for precision in speeds:  # warm-up
-        model.precision = precision
+    speeds = {"fp32": [], "auto": [], "flash": []}
+    peaks = {"fp32": 0.0, "auto": 0.0, "flash": 0.0}
+    ours = model._tower_context
+
+    def use(path: str) -> None:
+        model.precision = "fp32" if path == "fp32" else "auto"
+        model._tower_context = model.autocast if path == "flash" else ours  # flash: autocast only
+
+    for path in speeds:  # warm-up
+        use(path)
         step(model, optimizer, frames, texts, generator)
     for _ in range(rounds):
         for precision in speeds:
-            model.precision = precision
+            use(precision)
             with PeakRSS() as rss:
                 start = time.perf_counter()
                 for _ in range(steps):
@@ -81,6 +89,7 @@ def bench(arch: str, batch: int, steps: int, rounds: int) -> dict:
             peaks[precision] = max(peaks[precision], rss.peak)
     fp32, fast = statistics.median(speeds["fp32"]), statistics.median(speeds["auto"])
     return {"arch": arch, "px": size, "batch": batch, "fp32": fp32, "fast": fast, "ratio": fast / fp32,
+            "flash": statistics.median(speeds["flash"]),
             "rss_fp32": peaks["fp32"], "rss_fast": peaks["auto"], "path": str(model.autocast_dtype())}
 
 
@@ -94,11 +103,11 @@ def main() -> None:
     batches = args.batch or [4 if a == "RN50" else 16 for a in args.arch]
     print(f"# train benchmark on {platform.machine()}, {torch.get_num_threads()} threads, torch {torch.__version__}")
     print(f"{'arch':<8} {'px':>4} {'batch':>5} {'fp32 samples/s':>15} {'default samples/s':>18} {'ratio':>6} "
-          f"{'peak RSS fp32':>14} {'peak RSS default':>17}")
+          f"{'peak RSS fp32':>14} {'peak RSS default':>17} {'default, flash attn':>20}")
     for arch, batch in zip(args.arch, batches):
         r = bench(arch, batch, args.steps, args.rounds)
         print(f"{r['arch']:<8} {r['px']:>4} {r['batch']:>5} {r['fp32']:>15.2f} {r['fast']:>18.2f} {r['ratio']:>5.2f}x "
-              f"{r['rss_fp32']:>11.0f} MiB {r['rss_fast']:>14.0f} MiB")
+              f"{r['rss_fp32']:>11.0f} MiB {r['rss_fast']:>14.0f} MiB {r['flash']:>20.2f}")
 
 
 if __name__ == "__main__":

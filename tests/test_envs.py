@@ -219,3 +219,21 @@ def test_cli_demos(tmp_path, capsys):
     assert code == 0
     out = capsys.readouterr().out
     assert "drawer-close" in out and "button-press" in out and "2 episodes" in out and "frames/s" in out
+
+
+def test_parallel_workers_write_the_same_dataset(tmp_path):
+    def files(root):
+        return {p.relative_to(root): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()
+                and p.suffix in (".parquet", ".mp4")}
+
+    kw = dict(tasks=["drawer-close,button-press"], episodes=1, failures=1, size=32, max_steps=60, failure_steps=10)
+    serial = generate(DemoConfig(out=tmp_path / "one", workers=1, **kw), progress=False)
+    parallel = generate(DemoConfig(out=tmp_path / "two", workers=2, **kw), progress=False)
+    assert serial == parallel and serial.frames > 0
+    one, two = files(tmp_path / "one"), files(tmp_path / "two")
+    assert one.keys() == two.keys() and len(one) >= 3
+    assert [k for k in one if one[k] != two[k] and k.suffix == ".parquet"] == []  # tasks written in order
+    a, b = open_dataset(tmp_path / "one"), open_dataset(tmp_path / "two")
+    assert len(a) == len(b) == 4
+    for i in range(len(a)):  # the same pixels (mp4 headers may differ)
+        assert np.array_equal(*(d.read_frames(i, range(d.episodes[i].length)) for d in (a, b)))

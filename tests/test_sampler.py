@@ -204,3 +204,21 @@ def test_resume_with_dataloader_workers(manifest):
     sampler = LIVSampler(manifest, SamplerConfig(image_size=16, seed=5))
     sampler.resume(step=3, batch_size=2)
     assert batches(sampler, 4) == full[3:]
+
+
+def test_frame_cache_gives_the_same_samples(tmp_path):
+    write_lerobot_v3(tmp_path / "ds", [8, 9, 7], ["a", "b", "a"])
+    ds = open_dataset(tmp_path / "ds")
+    plain = take(LIVSampler(ds, SamplerConfig(image_size=16, sampling="subclip", seed=3)), 12)
+    cached_sampler = LIVSampler(ds, SamplerConfig(image_size=16, sampling="subclip", seed=3, cache_mb=64))
+    cached = take(cached_sampler, 12)
+    assert cached_sampler._cache is not None and len(cached_sampler._cache) == 3
+    for a, b in zip(plain, cached):
+        assert a["indices"].tolist() == b["indices"].tolist() and a["text"] == b["text"]
+        assert torch.equal(a["frames"], b["frames"])
+    too_small = LIVSampler(ds, SamplerConfig(image_size=16, cache_mb=0))
+    take(too_small, 2)
+    assert too_small._cache is None
+    tiny_budget = LIVSampler(ds, SamplerConfig(image_size=256, cache_mb=1))  # 24 frames x 192 KiB > 1 MiB
+    take(tiny_budget, 2)
+    assert tiny_budget._cache is None

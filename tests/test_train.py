@@ -233,3 +233,16 @@ def test_cli_train_help_and_preset(dataset, tmp_path, capsys):
 
 if __name__ == "__main__":
     sys.exit(pytest.main([__file__]))
+
+
+def test_time_budget_stops_checkpointed_and_counts_across_resumes(dataset, tmp_path):
+    out = tmp_path / "budget"
+    result = train(config_for(dataset, out, steps=50, minutes=1e-4))  # 6 ms: one step
+    assert result.out_of_time and result.step == 1 and result.final.exists() and result.seconds > 0
+    assert [p.name for p in checkpoint_paths(out)] == ["step_00000001.pt"]
+    again = train(resume_config(out))  # the budget is spent, resumes included: no further step
+    assert again.step == 1 and again.out_of_time
+    more = train(resume_config(out, steps=3, minutes=10.0))
+    assert more.step == 3 and not more.out_of_time and more.seconds > result.seconds
+    with pytest.raises(ValueError, match="--minutes must be > 0"):
+        train(config_for(dataset, tmp_path / "bad", minutes=0))

@@ -299,6 +299,17 @@ class LIVModel(nn.Module):
             return contextlib.nullcontext()
         return torch.autocast(device_type=self.device.type, dtype=dtype)
 
+    def _tower_context(self) -> contextlib.ExitStack:
+        """Autocast, and on CPU under autograd the math attention kernel: the CPU flash-attention
+        backward costs ~70 ms per call on the tiny towers (a training step is 1.2x faster without it)."""
+        stack = contextlib.ExitStack()
+        stack.enter_context(self.autocast())
+        if self.device.type == "cpu" and torch.is_grad_enabled():
+            from torch.nn.attention import SDPBackend, sdpa_kernel
+
+            stack.enter_context(sdpa_kernel([SDPBackend.MATH]))
+        return stack
+
     def _uses_channels_last(self) -> bool:
         return self.autocast_dtype() is not None and hasattr(self.clip.visual, "layer1")
 
@@ -334,7 +345,7 @@ class LIVModel(nn.Module):
         if self._uses_channels_last():
             x = x.contiguous(memory_format=torch.channels_last)
         tower = self._fast_inference_tower()
-        with self.autocast():
+        with self._tower_context():
             z = self.clip.encode_image(x) if tower is None else tower(x.to(self.autocast_dtype()))
         return z.float()
 
@@ -356,7 +367,7 @@ class LIVModel(nn.Module):
     def encode_text(self, texts: str | Sequence[str] | torch.Tensor) -> torch.Tensor:
         """(B,D) float32 text embeddings, not normalised; `texts` are strings or token ids."""
         tokens = texts if isinstance(texts, torch.Tensor) else self.tokenize(texts)
-        with self.autocast():
+        with self._tower_context():
             z = self.clip.encode_text(tokens.to(self.device))
         return z.float()
 

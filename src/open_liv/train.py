@@ -79,6 +79,9 @@ class TrainConfig:
     """Samples per step, per process (the global batch is batch_size x processes)."""
     steps: int = 1000
     """Total optimiser steps."""
+    minutes: Optional[float] = None
+    """Also stop (checkpointed, with final/) once training has run this many minutes in all, resumes
+    included, so a slower machine still finishes on time."""
     lr: float = 1e-5
     """Adam learning rate."""
     weight_decay: float = 1e-3
@@ -93,6 +96,9 @@ class TrainConfig:
     """Tower numerics: auto (bf16 autocast + channels_last where fast), bf16, fp32."""
     workers: int = 0
     """DataLoader worker processes per training process."""
+    cache_mb: int = 2048
+    """Keep decoded frames in memory when the (per-process share of the) dataset fits in this many MiB
+    (not with augmentation); 0 turns it off."""
     skip_bad: bool = False
     """Skip broken episodes (counted and reported) instead of stopping."""
     eval_data: Optional[Path] = None
@@ -137,6 +143,8 @@ class TrainConfig:
         for name in ("batch_size", "steps", "eval_every", "checkpoint_every", "log_every", "keep_checkpoints"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1")
+        if self.minutes is not None and not self.minutes > 0:
+            raise ValueError(f"--minutes must be > 0; got {self.minutes}")
 
     def to_dict(self) -> dict:
         return {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(self).items()}
@@ -311,7 +319,7 @@ def build_sampler(path: Path, config: TrainConfig, image_size: int, d: Dist, see
     dataset = open_dataset(path, camera=config.camera)
     sampler_config = SamplerConfig(image_size=image_size, sampling=config.sampling, text_alpha=config.text_alpha,
                                    tcn=config.objective == "tcn+clip", augment=config.augment, seed=seed,
-                                   skip_bad=config.skip_bad)
+                                   skip_bad=config.skip_bad, cache_mb=config.cache_mb)
     return LIVSampler(dataset, sampler_config, rank=d.rank, world_size=d.world)
 
 
@@ -449,6 +457,19 @@ class TrainResult:
     final: Path | None
     skipped_nonfinite: int = 0
     metrics: dict = field(default_factory=dict)
+    out_of_time: bool = False
+    """Stopped by --minutes before --steps."""
+    seconds: float = 0.0
+    """Training wall time in all (resumes included)."""
+
+
+def _any_rank(flag: bool, d: Dist) -> bool:
+    """True on every rank when it is true on one (ranks must stop at the same step)."""
+    if d.world == 1:
+        return flag
+    t = torch.tensor([float(flag)])
+    dist.all_reduce(t, op=dist.ReduceOp.MAX)
+    return bool(t.item())
 
 
 def train(config: TrainConfig) -> TrainResult:
@@ -494,6 +515,10 @@ def train(config: TrainConfig) -> TrainResult:
         (run / "config.json").write_text(json.dumps(config.to_dict(), indent=2) + "\n")
     logger = Logger(run, d.main)
     counters = dict(state["counters"]) if state is not None else {"nonfinite": 0}
+    counters.setdefault("train_seconds", 0.0)
+    budget = None if config.minutes is None else 60.0 * config.minutes
+    seconds_before, loop_start = counters["train_seconds"], time.perf_counter()
+    out_of_time = budget is not None and seconds_before >= budget  # a resumed run that had used its budget
     in_a_row = 0
     from tqdm.auto import tqdm
 
@@ -503,7 +528,7 @@ def train(config: TrainConfig) -> TrainResult:
     window_start, window_samples = time.perf_counter(), 0
     batches = iter(loader)
     try:
-        while step < config.steps:
+        while step < config.steps and not out_of_time:
             batch = next(batches)
             terms = batch_loss(wrapped, batch, config, step)
             if not torch.isfinite(terms.total):
@@ -524,19 +549,22 @@ def train(config: TrainConfig) -> TrainResult:
             optimizer.step()
             step += 1
             window_samples += len(batch["text"]) * d.world
-            if step % config.log_every == 0 or step == config.steps:
+            counters["train_seconds"] = seconds_before + time.perf_counter() - loop_start
+            out_of_time = budget is not None and _any_rank(counters["train_seconds"] >= budget, d)
+            last = step == config.steps or out_of_time
+            if step % config.log_every == 0 or last:
                 elapsed = time.perf_counter() - window_start
                 last_metrics = {**terms.metrics(), "perf/samples_per_s": window_samples / max(elapsed, 1e-9),
                                 "lr": optimizer.param_groups[0]["lr"], "nonfinite": counters["nonfinite"]}
                 if config.temperature == "learnable":
-                    last_metrics["temperature"] = float(1.0 / model.clip.logit_scale.exp())
+                    last_metrics["temperature"] = float(1.0 / model.clip.logit_scale.detach().exp())
                 logger.log(step, last_metrics)
                 window_start, window_samples = time.perf_counter(), 0
             if d.main:
                 bar.update(1)
                 bar.set_postfix(loss=f"{terms.total.item():.3f}",
                                 sps=f"{last_metrics.get('perf/samples_per_s', 0):.1f}", refresh=False)
-            if eval_batches and (step % config.eval_every == 0 or step == config.steps):
+            if eval_batches and (step % config.eval_every == 0 or last):
                 logger.log(step, evaluate(model, eval_batches, config, step))
                 curves = reward_values(model, curve_sampler, config.curve_episodes)
                 (run / "curves").mkdir(exist_ok=True)
@@ -549,8 +577,12 @@ def train(config: TrainConfig) -> TrainResult:
                         counters["best"], counters["best_step"] = score, step
                         model.save_pretrained(run / "best")
                         (run / "best" / "eval.json").write_text(json.dumps({"step": step, **scores}) + "\n")
-            if d.main and (step % config.checkpoint_every == 0 or step == config.steps):
+            if d.main and (step % config.checkpoint_every == 0 or last):
                 save_checkpoint(run, model, optimizer, config, step, counters)
+            if out_of_time:
+                if d.main:
+                    bar.write(f"time budget of {config.minutes:g} min reached at step {step} of {config.steps}")
+                break
     finally:
         bar.close()
         logger.close()
@@ -559,4 +591,5 @@ def train(config: TrainConfig) -> TrainResult:
         final = model.save_pretrained(run / "final")
     if d.world > 1:
         dist.barrier()
-    return TrainResult(run, step, final, counters["nonfinite"], last_metrics)
+    return TrainResult(run, step, final, counters["nonfinite"], last_metrics, out_of_time,
+                       counters["train_seconds"])

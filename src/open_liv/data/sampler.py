@@ -133,6 +133,9 @@ class SamplerConfig:
     seed: int = 0
     skip_bad: bool = False
     """Skip (count and report) broken episodes instead of raising."""
+    cache_mb: int = 0
+    """Keep each episode's decoded frames in memory when all of this stream's episodes fit in this
+    many MiB (0: off). Frames are then decoded once per run instead of once per sample."""
 
 
 class LIVSampler(IterableDataset):
@@ -167,6 +170,7 @@ class LIVSampler(IterableDataset):
         self.good = [ep.index for ep in dataset.episodes if ep.index not in self.skipped]
         if not self.good:
             raise DatasetError(f"{dataset.root}: no usable episodes")
+        self._cache: dict[int, torch.Tensor] | None = None  # decided on the first sample of a stream
 
     def _skip(self, episode: int, why: str) -> None:
         if episode not in self.skipped:
@@ -186,15 +190,41 @@ class LIVSampler(IterableDataset):
         """Episodes owned by one stream."""
         return self.good[stream::streams] if len(self.good) >= streams else list(self.good)
 
+    def _cached_episode(self, episode: int) -> torch.Tensor:
+        """All frames of `episode`, decoded once and brought to the model's size (no augmentation)."""
+        frames = self._cache.get(episode)
+        if frames is None:
+            n = self.dataset.episodes[episode].length
+            frames = torch.cat([prepare_frames(self.dataset.read_frames(episode, range(i, min(i + 256, n))),
+                                               self.config.image_size, "none", None) for i in range(0, n, 256)])
+            self._cache[episode] = frames
+        return frames
+
+    def _plan_cache(self, episodes: list[int]) -> None:
+        """Turn the cache on when every episode of the stream fits in `cache_mb` (estimated from one frame)."""
+        self._cache = None
+        if self.config.cache_mb <= 0 or self.config.augment != "none" or not episodes:
+            return
+        frame = prepare_frames(self.dataset.read_frames(episodes[0], [0]), self.config.image_size, "none", None)
+        need = frame.numel() * sum(self.dataset.episodes[e].length for e in episodes)
+        if need <= self.config.cache_mb * 2**20:
+            self._cache = {}
+        else:
+            log.info("frame cache off: %d MiB of frames > cache_mb %d", need >> 20, self.config.cache_mb)
+
     def sample(self, episode: int, rng: np.random.Generator) -> dict:
         """One sample of `episode` (raises DatasetError if its frames cannot be read)."""
         n = self.dataset.episodes[episode].length
         idx = draw_indices(n, self.rule, rng, self.config.text_alpha)
         if self.config.tcn:
             idx = np.concatenate([idx, draw_tcn_indices(n, rng)])
-        frames = self.dataset.read_frames(episode, idx)  # each distinct frame decoded once
+        if self._cache is not None:
+            frames = self._cached_episode(episode)[torch.from_numpy(idx)]
+        else:
+            frames = prepare_frames(self.dataset.read_frames(episode, idx),  # each distinct frame decoded once
+                                    self.config.image_size, self.config.augment, rng)
         return {
-            "frames": prepare_frames(frames, self.config.image_size, self.config.augment, rng),
+            "frames": frames,
             "text": self.dataset.text_at(episode, int(idx[4])),
             "episode": episode,
             "indices": torch.from_numpy(idx.astype(np.int64)),
@@ -223,6 +253,7 @@ class LIVSampler(IterableDataset):
         # Sample k of a stream is a pure function of (seed, stream, k): resuming needs only k.
         stream, streams = self.stream()
         episodes = self.shard(stream, streams)
+        self._plan_cache(episodes)
         k = self._consumed()
         while episodes:
             epoch, position = divmod(k, len(episodes))

@@ -5,7 +5,7 @@ from __future__ import annotations
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Iterator, Literal
 
 import numpy as np
 
@@ -47,6 +47,9 @@ class DemoConfig:
     """Expert episodes stop this many steps after the first success."""
     failure_steps: int = 150
     """Length of a failure episode."""
+    workers: int = 0
+    """Simulator processes (0: one per CPU core, at most one per task); tasks run in parallel and are
+    written in order, so the dataset is the same for any number of workers."""
 
 
 @dataclass
@@ -91,50 +94,101 @@ def _seed(config: DemoConfig, task: str) -> int:
     return SPLIT_SEEDS[config.split] + config.seed + zlib.crc32(task.encode()) % 100_000
 
 
+def task_episodes(config: DemoConfig, task_name: str) -> Iterator[tuple[str, tuple]]:
+    """The episodes of one task in order: ("expert" | "failure", (frames, states, actions, success))."""
+    import warnings
+
+    warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high")  # MetaWorld's experts, every step
+    task = get_task(task_name)
+    seed = _seed(config, task.name)
+    rng = np.random.default_rng(seed)
+    env = MetaWorldEnv(task, size=config.size, camera=config.camera, seed=seed)
+    expert = expert_policy(task)
+    others = [t for t in TASKS.values() if t.name != task.name]
+    try:
+        for _ in range(config.episodes):
+            yield "expert", rollout(env, expert.get_action, rng, noise=config.noise, max_steps=config.max_steps,
+                                    stop_after_success=config.steps_after_success)
+        for k in range(config.failures):
+            kind = config.failure_kind if config.failure_kind != "mixed" else ("random", "other-expert")[k % 2]
+            if kind == "random":
+                act = lambda obs: rng.uniform(-1.0, 1.0, size=4)  # noqa: E731
+            else:
+                act = expert_policy(others[int(rng.integers(len(others)))]).get_action
+            yield "failure", rollout(env, act, rng, noise=0.0, max_steps=config.failure_steps,
+                                     stop_after_success=None)
+    finally:
+        env.close()
+
+
+_progress = None  # a worker's queue for "one episode done"
+
+
+def _init_worker(queue) -> None:
+    global _progress
+    _progress = queue
+
+
+def _task_job(config: DemoConfig, task_name: str) -> list:
+    out = []
+    for item in task_episodes(config, task_name):
+        out.append(item)
+        _progress.put(1)
+    return out
+
+
+def _parallel_episodes(config: DemoConfig, names: list[str], workers: int, bar) -> Iterator[tuple[str, str, tuple]]:
+    """Tasks simulated in `workers` processes, yielded in task order as each task completes."""
+    import multiprocessing as mp
+    import queue as queue_module
+
+    ctx = mp.get_context("spawn")  # a clean process per worker: no GL state inherited from the parent
+    progress = ctx.Queue()
+    with ctx.Pool(workers, initializer=_init_worker, initargs=(progress,)) as pool:
+        jobs = [pool.apply_async(_task_job, (config, name)) for name in names]
+        for name, job in zip(names, jobs):
+            while not job.ready():
+                try:
+                    progress.get(timeout=0.2)
+                    bar.update(1)
+                except queue_module.Empty:
+                    pass
+            for kind, episode in job.get():  # re-raises a worker's error here
+                yield name, kind, episode
+        while not progress.empty():
+            bar.update(progress.get())
+
+
 def generate(config: DemoConfig, progress: bool = True) -> DemoSummary:
     """Write the dataset; returns per-task counts and expert success rates."""
-    import warnings
+    import os
 
     from tqdm.auto import tqdm
 
-    warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high")  # MetaWorld's experts, every step
-    tasks = [get_task(t) for item in config.tasks for t in item.split(",") if t.strip()]  # "a,b" or "a b"
+    names = [get_task(t).name for item in config.tasks for t in item.split(",") if t.strip()]  # "a,b" or "a b"
+    workers = min(config.workers or os.cpu_count() or 1, len(names))
     writer = LeRobotWriter(config.out, fps=FPS, camera=f"observation.images.{config.camera}", state_dim=18,
                            action_dim=4, success=True, robot_type="sawyer")
-    summary = DemoSummary()
-    total = len(tasks) * (config.episodes + config.failures)
-    bar = tqdm(total=total, desc="demos", unit="episode", disable=not progress)
-    for task in tasks:
-        seed = _seed(config, task.name)
-        rng = np.random.default_rng(seed)
-        env = MetaWorldEnv(task, size=config.size, camera=config.camera, seed=seed)
-        expert = expert_policy(task)
-        others = [t for t in TASKS.values() if t.name != task.name]
-        try:
-            summary.expert[task.name] = []
-            for _ in range(config.episodes):
-                frames, states, actions, success = rollout(env, expert.get_action, rng, noise=config.noise,
-                                                           max_steps=config.max_steps,
-                                                           stop_after_success=config.steps_after_success)
-                writer.add_episode(frames, task.instruction, state=states, action=actions, success=success)
-                summary.expert[task.name].append(any(success))
-                summary.frames += len(frames)
+    summary = DemoSummary(expert={name: [] for name in names})
+    total = len(names) * (config.episodes + config.failures)
+    bar = tqdm(total=total, desc=f"demos ({workers} process{'es' if workers > 1 else ''})", unit="episode",
+               disable=not progress)
+    if workers > 1:
+        episodes = _parallel_episodes(config, names, workers, bar)
+    else:
+        episodes = ((name, kind, episode) for name in names for kind, episode in task_episodes(config, name))
+    try:
+        for name, kind, (frames, states, actions, success) in episodes:
+            writer.add_episode(frames, get_task(name).instruction, state=states, action=actions, success=success)
+            if kind == "expert":
+                summary.expert[name].append(any(success))
+            else:
+                summary.failures[name] = summary.failures.get(name, 0) + 1
+            summary.frames += len(frames)
+            if workers == 1:
                 bar.update(1)
-            for k in range(config.failures):
-                kind = config.failure_kind if config.failure_kind != "mixed" else ("random", "other-expert")[k % 2]
-                if kind == "random":
-                    act = lambda obs: rng.uniform(-1.0, 1.0, size=4)  # noqa: E731
-                else:
-                    act = expert_policy(others[int(rng.integers(len(others)))]).get_action
-                frames, states, actions, success = rollout(env, act, rng, noise=0.0, max_steps=config.failure_steps,
-                                                           stop_after_success=None)
-                writer.add_episode(frames, task.instruction, state=states, action=actions, success=success)
-                summary.failures[task.name] = summary.failures.get(task.name, 0) + 1
-                summary.frames += len(frames)
-                bar.update(1)
-        finally:
-            env.close()
-    bar.close()
+    finally:
+        bar.close()
     writer.close()
     summary.episodes = total
     return summary
