@@ -9,6 +9,7 @@ STAMP := $(VENV)/.open-liv-installed
 venv: $(STAMP)
 
 $(STAMP): pyproject.toml
+	bash scripts/setup_system.sh
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[dev,sim]'
@@ -17,16 +18,11 @@ $(STAMP): pyproject.toml
 test: $(STAMP)
 	$(PY) -m pytest --durations=15 tests
 
-# The most complete real thing so far: a generated LeRobot dataset, checked, trained on with the
-# cpu-small recipe (held-out loss and values logged), then a tiny model fitted to a real EPIC video.
+# The main job on a CPU: MetaWorld demos -> tiny LIV trained from scratch -> rewards vs untrained
+# (about 14 min on 2 cores). Run again to continue an interrupted quickstart; `rm -rf runs/quickstart`
+# to start over.
 demo: $(STAMP)
-	rm -rf runs/demo
-	$(PY) examples/make_toy_dataset.py --out runs/demo/data --episodes 24
-	$(PY) examples/make_toy_dataset.py --out runs/demo/heldout --episodes 8 --seed 1
-	$(VENV)/bin/liv data check runs/demo/data
-	$(VENV)/bin/liv train --preset cpu-small --data runs/demo/data --eval-data runs/demo/heldout \
-		--steps 60 --batch-size 16 --eval-every 30 --log-every 20 --out runs/demo/train
-	$(PY) examples/fit_one_video.py --out runs/demo/epic
+	$(VENV)/bin/liv quickstart --out runs/quickstart
 
 bench: $(STAMP)
 	$(PY) benchmarks/encode.py

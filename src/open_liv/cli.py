@@ -152,12 +152,16 @@ def train_command(argv: list[str]) -> int:
         " --resume RUN continues a run; with --steps N it extends it to N total steps.")
     config = tyro.cli(TrainConfig, default=default, args=argv, prog="liv train", description=description)
     if config.resume is not None:
-        steps = config.steps if any(a == "--steps" or a.startswith("--steps=") for a in argv) else None
-        config = resume_config(config.resume, steps, workers=config.workers, progress=config.progress)
+        given = lambda flag: any(a == flag or a.startswith(flag + "=") for a in argv)  # noqa: E731
+        steps = config.steps if given("--steps") else None
+        extra = {"minutes": config.minutes} if given("--minutes") else {}
+        config = resume_config(config.resume, steps, workers=config.workers, progress=config.progress, **extra)
     result = train(config)
     if result.final is None:  # not rank 0 of a torchrun job
         return 0
-    print(f"trained {result.step} steps -> {result.final} (metrics: {result.run / 'metrics.jsonl'}"
+    print(f"trained {result.step} steps in {result.seconds / 60:.1f} min -> {result.final} (metrics: "
+          f"{result.run / 'metrics.jsonl'}"
+          + (f"; stopped by --minutes {config.minutes:g}" if result.out_of_time else "")
           + (f"; {result.skipped_nonfinite} non-finite steps skipped" if result.skipped_nonfinite else "") + ")")
     return 0
 
@@ -264,8 +268,7 @@ def eval_reward(args: EvalRewardArgs) -> int:
     import numpy as np
 
     from .data import open_dataset
-    from .metrics import evaluate_dataset
-    from .plots import confusion_heatmap, reward_curve
+    from .metrics import evaluate_dataset, save_evaluation
 
     model = _load_model(args.model, args.pretrained, args.allow_torchscript)
     dataset = open_dataset(args.data, camera=args.camera)
@@ -275,20 +278,7 @@ def eval_reward(args: EvalRewardArgs) -> int:
 
         paraphrases = {t.instruction: t.paraphrases for t in TASKS.values()}
     result = evaluate_dataset(model, dataset, paraphrases=paraphrases)
-    args.out.mkdir(parents=True, exist_ok=True)
-    curves = result.pop("curves")
-    (args.out / "metrics.json").write_text(json.dumps(result, indent=2) + "\n")
-    (args.out / "curves.json").write_text(json.dumps(curves) + "\n")
-    if "confusion" in result:
-        confusion_heatmap(np.array(result["confusion"]), result["goals"], args.out / "confusion.png",
-                          title="final value S(last frame, goal text)")
-    for k, goal in enumerate(result["goals"]):
-        mine = [c for c in curves if c["text"] == goal and c["success"]]
-        if mine:
-            reward_curve({"text": np.array(mine[0]["value_text"]), "image": np.array(mine[0]["value_image"])},
-                         dataset.read_frames(mine[0]["episode"], np.linspace(0, len(mine[0]["value_text"]) - 1,
-                                                                            5).astype(int)),
-                         args.out / f"curve_{k:02d}.png", title=goal)
+    save_evaluation(result, dataset, args.out)
     print(f"{'metric':<28} value")
     for key in ("episodes", "successful_episodes", "voc_text", "voc_image", "goal_accuracy", "correct_minus_random",
                 "success_auc", "success_auc_summed_reward", "paraphrase_goal_accuracy", "paraphrase_voc_text"):
@@ -380,6 +370,23 @@ def demos_metaworld(args) -> int:
     return 0
 
 
+def quickstart(args) -> int:
+    import time
+
+    from .quickstart import format_table, run_quickstart
+
+    start = time.perf_counter()
+    result = run_quickstart(args)
+    m = result.metrics
+    print(f"\nheld-out split: {m['trained']['episodes']} episodes ({m['trained']['successful_episodes']} successful) of "
+          f"{len(m['config']['tasks'])} tasks; trained {m['train_steps']} steps in {m['train_seconds'] / 60:.1f} min\n")
+    print(format_table(m))
+    print(f"\n{'continued' if result.resumed else 'finished'} in {(time.perf_counter() - start) / 60:.1f} min "
+          f"(stages: " + ", ".join(f"{k} {v:.0f} s" for k, v in result.seconds.items()) + ")")
+    print("files: " + ", ".join(str(p) for p in result.files[:4]) + f", {result.out / 'eval'}/<model>/curve_*.png")
+    return 0
+
+
 _COMMANDS = {
     "models": (ModelsArgs, models),
     "convert": (ConvertArgs, convert),
@@ -389,12 +396,17 @@ _COMMANDS = {
     "embed": (EmbedArgs, embed),
     "data": {"check": (DataCheckArgs, data_check)},
     "demos": {"metaworld": (None, demos_metaworld)},
+    "quickstart": (None, quickstart),
 }
 
 
 def _dispatch(commands: dict, argv: list[str], prog: str):
     if prog == "liv demos":  # resolved late: the MetaWorld extra is optional
         commands = {"metaworld": (_demo_config(), demos_metaworld)}
+    if prog == "liv":
+        from .quickstart import QuickstartConfig
+
+        commands = {**commands, "quickstart": (QuickstartConfig, quickstart)}
     if argv and argv[0] in commands and isinstance(commands[argv[0]], dict):
         return _dispatch(commands[argv[0]], argv[1:], f"{prog} {argv[0]}")
     flat = {name: entry[0] for name, entry in commands.items() if not isinstance(entry, dict)}

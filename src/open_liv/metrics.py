@@ -143,3 +143,49 @@ def evaluate_dataset(model, dataset, *, paraphrases: dict[str, Sequence[str]] | 
                          "value_text": r["values"][:, r["goal"]].tolist(), "value_image": r["image"].tolist()}
                         for r in rows]
     return result
+
+
+def save_evaluation(result: dict, dataset, out) -> list:
+    """Write an `evaluate_dataset` result: metrics.json, curves.json, confusion.png and one reward-curve
+    PNG per goal (its first successful episode, with five frames above). Returns the paths written."""
+    import json
+    from pathlib import Path
+
+    from .plots import confusion_heatmap, reward_curve
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    curves = result.get("curves", [])
+    scalars = {k: v for k, v in result.items() if k != "curves"}
+    paths = [out / "metrics.json", out / "curves.json"]
+    paths[0].write_text(json.dumps(scalars, indent=2) + "\n")
+    paths[1].write_text(json.dumps(curves) + "\n")
+    if "confusion" in result:
+        paths.append(confusion_heatmap(np.array(result["confusion"]), result["goals"], out / "confusion.png",
+                                       title="final value S(last frame, goal text)"))
+    for k, goal in enumerate(result["goals"]):
+        mine = [c for c in curves if c["text"] == goal and c["success"]]
+        if mine:
+            n = len(mine[0]["value_text"])
+            thumbs = dataset.read_frames(mine[0]["episode"], np.linspace(0, n - 1, 5).astype(int))
+            paths.append(reward_curve({"text": np.array(mine[0]["value_text"]),
+                                       "image": np.array(mine[0]["value_image"])}, thumbs,
+                                      out / f"curve_{k:02d}.png", title=goal))
+    return paths
+
+
+def mean_progress_curve(curves: Sequence[dict], key: str, points: int = 50) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and std over successful episodes of one value curve (`value_text` or `value_image`), each
+    resampled to `points` steps of normalised time and min-max scaled to [0, 1] (0: its lowest value)."""
+    rows = []
+    for c in curves:
+        if not c["success"]:
+            continue
+        v = np.asarray(c[key], dtype=np.float64)
+        v = np.interp(np.linspace(0, len(v) - 1, points), np.arange(len(v)), v)
+        span = np.ptp(v)
+        rows.append((v - v.min()) / span if span > 0 else np.zeros(points))
+    if not rows:
+        raise ValueError("no successful episodes to average")
+    rows = np.stack(rows)
+    return rows.mean(axis=0), rows.std(axis=0)

@@ -99,3 +99,28 @@ def confusion_heatmap(matrix: np.ndarray, goals: Sequence[str], path: str | Path
     fig.savefig(path, dpi=100, bbox_inches="tight")
     plt.close(fig)
     return Path(path)
+
+
+def progress_curves(curves: dict[str, Sequence[dict]], path: str | Path, *, title: str = "") -> Path:
+    """Average value curves of several models over held-out successful episodes: one panel for the
+    text goal and one for the image goal (normalised time, each episode min-max scaled; mean ± std)."""
+    from .metrics import mean_progress_curve
+
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(8.0, 3.0), sharey=True)
+    for ax, (key, goal) in zip(axes, (("value_text", "text goal"), ("value_image", "image goal (last frame)"))):
+        for name, model_curves in curves.items():
+            mean, std = mean_progress_curve(model_curves, key)
+            t = np.linspace(0, 1, len(mean))
+            (line,) = ax.plot(t, mean, lw=2, label=name)
+            ax.fill_between(t, mean - std, mean + std, color=line.get_color(), alpha=0.15, lw=0)
+        ax.set_title(goal, fontsize=10)
+        ax.set_xlabel("episode progress")
+    axes[0].set_ylabel("value S (scaled per episode)")
+    axes[0].legend(loc="upper left", fontsize=8)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90, bbox_inches="tight")
+    plt.close(fig)
+    return Path(path)

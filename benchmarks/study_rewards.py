@@ -1,0 +1,230 @@
+"""The reward-side study: the paper's fine-tuning comparison of objectives on the MetaWorld suite.
+
+Every row trains the same architecture from the same random initialisation (per seed) on the same
+expert demos for the same number of steps, and is scored on the same held-out split (expert episodes
+on unseen placements plus random-action failures) with `open_liv.metrics.evaluate_dataset`: VOC with
+the text goal and the image goal, goal accuracy, correct-minus-random, success AUC, and goal accuracy
+and VOC with the task table's held-out paraphrases. Each run's result is saved as soon as it
+finishes (RESULTS/<row>__seed<k>.json, small, meant to be committed) and a rerun skips finished
+runs, so the study can be run in parts; seed 0 of every row runs before the extra seeds. At the end it
+writes RESULTS/study.md (the table, mean ± std over seeds) and RESULTS/study_curves.png (average value
+curves, text and image goal: LIV vs CLIP vs VIP-I). Data and training runs go to OUT.
+
+    python benchmarks/study_rewards.py                      # the full study (about 2.5 h on 2 cores)
+    python benchmarks/study_rewards.py --rows liv clip      # some rows only
+    python benchmarks/study_rewards.py --smoke --out /tmp/s --results /tmp/s/results   # tests
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from open_liv.quickstart import DEFAULT_TASKS
+
+METRICS = ("voc_text", "voc_image", "goal_accuracy", "correct_minus_random", "success_auc",
+           "paraphrase_goal_accuracy", "paraphrase_voc_text")
+
+
+@dataclass
+class Row:
+    name: str
+    label: str
+    overrides: dict = field(default_factory=dict)  # TrainConfig fields over the base below
+    seeds: int = 1
+    trained: bool = True
+
+
+# The base of every row: the cpu-small recipe's data path and optimiser (sub-clips, Adam lr 1e-4,
+# batch 32), with the objective-specific settings set per row.
+BASE = dict(objective="liv", num_negatives=0, temperature="none", sampling="subclip", lang_weight=None)
+
+
+def rows(seeds: int) -> list[Row]:
+    """The paper's comparison (Fig. 5/6 and the ablations), as rows of the study."""
+    return [
+        Row("untrained", "untrained", trained=False, seeds=1),
+        Row("liv", "LIV (InfoNCE + VIP-I), sub-clips", {}, seeds),
+        Row("clip", "CLIP (InfoNCE only)", {"objective": "clip"}, seeds),
+        Row("vip", "VIP-I only", {"objective": "vip"}),
+        Row("tcn-0.1", "TCN+CLIP, tcn_alpha 0.1", {"objective": "tcn+clip", "tcn_alpha": 0.1, "num_negatives": 3}),
+        Row("tcn-0.5", "TCN+CLIP, tcn_alpha 0.5", {"objective": "tcn+clip", "tcn_alpha": 0.5, "num_negatives": 3}),
+        Row("liv-mask", "LIV + mask duplicate texts", {"mask_duplicate_texts": True}),
+        Row("liv-episode", "LIV, whole-episode sampling", {"sampling": "episode"}),
+        Row("vipl-0.1", "LIV + VIP-L 0.1", {"objective": "liv+vipl", "lang_weight": 0.1}),
+        Row("vipl-1", "LIV + VIP-L 1, 3 negatives (temperature none)",
+            {"objective": "liv+vipl", "num_negatives": 3}),
+        Row("best", "LIV + VIP-L 1, 3 negatives, temperature 0.1 fixed (cpu-small)",
+            {"objective": "liv+vipl", "num_negatives": 3, "temperature": "fixed", "temperature_value": 0.1}, seeds),
+        Row("vipl-1-learnable", "LIV + VIP-L 1, 3 negatives, learnable temperature (from 0.1)",
+            {"objective": "liv+vipl", "num_negatives": 3, "temperature": "learnable", "temperature_value": 0.1}),
+    ]
+
+
+def make_data(out: Path, args) -> tuple[Path, Path]:
+    """The quickstart's splits (the same seeds and sizes), generated once."""
+    from open_liv.envs.demos import DemoConfig, generate
+
+    paths = []
+    for split, episodes, failures in (("train", args.episodes, 0), ("heldout", args.heldout_episodes,
+                                                                     args.heldout_failures)):
+        target = out / "data" / split
+        done = target / ".complete"
+        if not done.exists():
+            if target.exists():
+                shutil.rmtree(target)
+            generate(DemoConfig(out=target, tasks=args.tasks, episodes=episodes, failures=failures,
+                                failure_kind="random", size=args.size, split=split, workers=args.workers),
+                     progress=not args.smoke)
+            done.write_text("")
+        paths.append(target)
+    return paths[0], paths[1]
+
+
+def run_one(row: Row, seed: int, train_data: Path, heldout: Path, out: Path, args) -> dict:
+    import torch
+
+    from open_liv.data import open_dataset
+    from open_liv.envs.tasks import TASKS
+    from open_liv.metrics import evaluate_dataset
+    from open_liv.model import create_model
+    from open_liv.train import PRESETS, checkpoint_paths, resume_config, train
+
+    start = time.perf_counter()
+    steps = 0
+    if row.trained:
+        run = out / "runs" / f"{row.name}__seed{seed}"
+        if checkpoint_paths(run):
+            config = resume_config(run, progress=not args.smoke)
+        else:
+            if run.exists():
+                shutil.rmtree(run)
+            config = dataclasses.replace(PRESETS["cpu-small"], **{**BASE, **row.overrides}, data=train_data, out=run,
+                                         arch=args.arch, steps=args.steps, batch_size=args.batch_size, seed=seed,
+                                         checkpoint_every=max(args.steps // 3, 1), eval_data=None,
+                                         progress=not args.smoke, log_every=max(args.steps // 20, 1))
+        result = train(config)
+        steps = result.step
+        model = create_model(result.final)
+    else:
+        torch.manual_seed(seed)  # the trained rows' initialisation
+        model = create_model(args.arch)
+    paraphrases = {t.instruction: t.paraphrases for t in TASKS.values()}
+    metrics = evaluate_dataset(model, open_dataset(heldout), paraphrases=paraphrases, progress=False)
+    return {"row": row.name, "label": row.label, "seed": seed, "steps": steps,
+            "seconds": round(time.perf_counter() - start, 1), "overrides": row.overrides,
+            **{k: metrics.get(k) for k in (*METRICS, "voc_per_task", "episodes", "successful_episodes")},
+            "curves": [{"success": True, **{k: np.round(c[k], 4).tolist() for k in ("value_text", "value_image")}}
+                       for c in metrics["curves"] if c["success"]]}
+
+
+def mean_std(values: list[float]) -> str:
+    values = [v for v in values if v is not None and np.isfinite(v)]
+    if not values:
+        return "-"
+    if len(values) == 1:
+        return f"{values[0]:.2f}"
+    return f"{np.mean(values):.2f} ± {np.std(values):.2f}"
+
+
+def table(results: dict[str, list[dict]], study_rows: list[Row]) -> str:
+    head = ["row", "seeds", "VOC text", "VOC image", "goal acc.", "correct − random", "success AUC",
+            "paraphrase goal acc.", "paraphrase VOC"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for row in study_rows:
+        runs = results.get(row.name, [])
+        if runs:
+            cells = [mean_std([r[m] for r in runs]) for m in METRICS]
+            lines.append(f"| {row.label} | {len(runs)} | " + " | ".join(cells) + " |")
+    tasks = sorted({t for runs in results.values() for r in runs for t in (r.get("voc_per_task") or {})})
+    if tasks:
+        lines += ["", "Per task, VOC with the text goal (mean over seeds):", "",
+                  "| row | " + " | ".join(tasks) + " |", "|" + "---|" * (len(tasks) + 1)]
+        for row in study_rows:
+            runs = results.get(row.name, [])
+            if runs:
+                cells = [f"{np.mean([r['voc_per_task'].get(t, np.nan) for r in runs]):.2f}" for t in tasks]
+                lines.append(f"| {row.label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", type=Path, default=Path("runs/study"), help="data and training runs")
+    parser.add_argument("--results", type=Path, default=Path(__file__).parent / "study_rewards",
+                        help="per-run results, the table and the figure")
+    parser.add_argument("--tasks", nargs="+", default=DEFAULT_TASKS)
+    parser.add_argument("--episodes", type=int, default=15, help="expert training episodes per task")
+    parser.add_argument("--heldout-episodes", type=int, default=5)
+    parser.add_argument("--heldout-failures", type=int, default=5)
+    parser.add_argument("--size", type=int, default=112)
+    parser.add_argument("--arch", default="tiny-rn")
+    parser.add_argument("--steps", type=int, default=600)
+    parser.add_argument("--batch-size", type=int, default=32)
+    parser.add_argument("--seeds", type=int, default=3, help="seeds of the LIV, CLIP and best-recipe rows")
+    parser.add_argument("--rows", nargs="*", default=None, help="run only these rows (names)")
+    parser.add_argument("--workers", type=int, default=0, help="simulator processes for the demos (0: one per core)")
+    parser.add_argument("--smoke", action="store_true", help="2 tasks, 1 episode, 2 steps, batch 4, 32 px, 1 seed")
+    args = parser.parse_args(argv)
+    if args.smoke:
+        args.tasks, args.episodes, args.heldout_episodes, args.heldout_failures = ["button-press", "drawer-close"], 1, 1, 1
+        args.size, args.steps, args.batch_size, args.seeds, args.workers = 32, 2, 4, 1, 1
+    study_rows = rows(args.seeds)
+    unknown = set(args.rows or []) - {r.name for r in study_rows}
+    if unknown:
+        parser.error(f"unknown rows {sorted(unknown)}; rows: {', '.join(r.name for r in study_rows)}")
+    out = args.out
+    settings = {k: v for k, v in vars(args).items() if k not in ("out", "results", "rows", "smoke", "seeds",
+                                                                 "workers")}
+    results_dir = args.results
+    settings_file = results_dir / "settings.json"  # what the saved results depend on (seeds may be added later)
+    if settings_file.exists() and json.loads(settings_file.read_text()) != settings:
+        parser.error(f"{out} holds a study with other settings ({settings_file}); pick another --out")
+    results_dir.mkdir(parents=True, exist_ok=True)
+    settings_file.write_text(json.dumps(settings, indent=2) + "\n")
+    start = time.perf_counter()
+    train_data, heldout = make_data(out, args)
+    for seed in range(max(r.seeds for r in study_rows)):  # seed 0 of every row first
+        for row in study_rows:
+            if (args.rows and row.name not in args.rows) or seed >= row.seeds:
+                continue
+            path = results_dir / f"{row.name}__seed{seed}.json"
+            if path.exists():
+                continue
+            print(f"== {row.label}, seed {seed}", flush=True)
+            result = run_one(row, seed, train_data, heldout, out, args)
+            tmp = path.with_suffix(".tmp")
+            tmp.write_text(json.dumps(result) + "\n")
+            tmp.replace(path)
+            print(f"   {row.name} seed {seed}: " + ", ".join(f"{k} {result[k]:.2f}" for k in METRICS
+                                                            if result[k] is not None) + f" ({result['seconds']:.0f} s)",
+                  flush=True)
+    results: dict[str, list[dict]] = {}
+    for path in sorted(results_dir.glob("*__seed*.json")):
+        r = json.loads(path.read_text())
+        results.setdefault(r["row"], []).append(r)
+    text = table(results, study_rows)
+    (results_dir / "study.md").write_text(text + "\n")
+    print(text)
+    compared = {label: results[name] for name, label in (("liv", "LIV"), ("clip", "CLIP"), ("vip", "VIP-I"))
+                if name in results}
+    if compared:
+        from open_liv.plots import progress_curves
+
+        progress_curves({name: [c for run in runs for c in run["curves"]] for name, runs in compared.items()},
+                        results_dir / "study_curves.png", title=f"held-out expert episodes, {len(args.tasks)} tasks, "
+                        f"{args.steps} steps from random init (all seeds pooled)")
+    print(f"wrote {results_dir}/study.md" + (f", {results_dir}/study_curves.png" if compared else "")
+          + f" ({(time.perf_counter() - start) / 60:.1f} min this run)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,253 @@
+"""`liv quickstart`: the whole job on a CPU in one command.
+
+MetaWorld expert demos (train split) and expert + failure episodes (held-out split) -> a tiny LIV
+model trained from random initialisation with the `cpu-small` recipe, to a step count and a time
+budget -> reward metrics of the trained model next to the same architecture untrained -> figures.
+Every stage is recorded in `OUT/quickstart.json` when it finishes, so a second run with the same
+settings continues where the first stopped, and one with other settings is refused.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Literal
+
+# The six tasks of ../shared/FINDINGS.md, so the quickstart's numbers compare with its best recipe.
+DEFAULT_TASKS = ["drawer-open", "drawer-close", "faucet-open", "faucet-close", "button-press", "door-open"]
+TABLE_METRICS = (("voc_text", "VOC (text goal)"), ("voc_image", "VOC (image goal)"),
+                 ("goal_accuracy", "goal accuracy"), ("correct_minus_random", "correct - random goal"),
+                 ("success_auc", "success AUC"), ("paraphrase_goal_accuracy", "goal accuracy, paraphrases"),
+                 ("paraphrase_voc_text", "VOC, paraphrases"))
+
+
+@dataclass
+class QuickstartConfig:
+    """The main job on a CPU in one command: generate MetaWorld demos, train a tiny LIV model from
+    scratch, and compare its rewards on held-out episodes with the untrained model's."""
+
+    out: Path = Path("runs/quickstart")
+    """Everything goes here: data/, train/ (with final/), eval/, metrics.json, figures."""
+    tasks: list[str] = field(default_factory=lambda: list(DEFAULT_TASKS))
+    """MetaWorld tasks (space- or comma-separated; see the task table)."""
+    episodes: int = 15
+    """Expert training episodes per task."""
+    heldout_episodes: int = 5
+    """Held-out expert episodes per task (unseen placements)."""
+    heldout_failures: int = 5
+    """Held-out failure episodes per task."""
+    failure_kind: Literal["mixed", "random", "other-expert"] = "random"
+    """Failures: random actions (the setting the reference numbers were measured in), another
+    task's expert under this task's instruction, or alternating."""
+    size: int = 112
+    """Frame size in pixels."""
+    arch: str = "tiny-rn"
+    """Architecture (see `liv models`), random initialisation."""
+    steps: int = 600
+    """Training steps (at most)."""
+    minutes: float = 10.0
+    """Training time budget: training stops at --steps or after this long, whichever comes first."""
+    batch_size: int = 32
+    """Samples per training step."""
+    seed: int = 0
+    """Seeds the demos' placements offset, the model init and the sampler."""
+    workers: int = 0
+    """Simulator processes for the demos (0: one per core)."""
+    progress: bool = True
+    """Progress bars."""
+
+    def identity(self) -> dict:
+        """The settings that define the results (not how fast or how verbosely they are made)."""
+        d = {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(self).items()}
+        d["tasks"] = self.task_names()
+        for k in ("out", "workers", "progress"):
+            d.pop(k)
+        return d
+
+    def task_names(self) -> list[str]:
+        return [t.strip() for item in self.tasks for t in item.split(",") if t.strip()]
+
+    def validate(self) -> None:
+        from .envs.tasks import get_task
+
+        for name in self.task_names():
+            get_task(name)  # unknown names list the table
+        if not self.task_names():
+            raise ValueError("--tasks is empty")
+        for name in ("episodes", "heldout_episodes", "steps", "batch_size", "size"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 1")
+        if not self.minutes > 0:
+            raise ValueError(f"--minutes must be > 0; got {self.minutes}")
+
+
+@dataclass
+class QuickstartResult:
+    out: Path
+    metrics: dict  # {"trained": {...}, "untrained": {...}}
+    seconds: dict[str, float]  # per stage, this run or a previous one
+    files: list[Path]
+    train_steps: int = 0
+    resumed: bool = False
+
+
+class _State:
+    """OUT/quickstart.json: the settings and the finished stages (with their times)."""
+
+    def __init__(self, config: QuickstartConfig):
+        self.path = config.out / "quickstart.json"
+        self.identity = config.identity()
+        self.done: dict[str, float] = {}
+        self.resumed = False
+        if self.path.exists():
+            saved = json.loads(self.path.read_text())
+            if saved.get("config") != self.identity:
+                diff = {k: (saved.get("config", {}).get(k), v) for k, v in self.identity.items()
+                        if saved.get("config", {}).get(k) != v}
+                shown = ", ".join(f"{k} {a!r} there vs {b!r} now" for k, (a, b) in diff.items())
+                raise FileExistsError(f"{config.out} holds a quickstart with other settings ({shown}); "
+                                      f"rerun with those settings to continue it, or pick another --out")
+            self.done = dict(saved.get("done", {}))
+            self.resumed = True
+        elif config.out.exists() and any(config.out.iterdir()):
+            raise FileExistsError(f"{config.out} exists and is not a quickstart folder (no quickstart.json); "
+                                  f"pick another --out")
+
+    def finish(self, stage: str, seconds: float) -> None:
+        self.done[stage] = seconds
+        self.save()
+
+    def save(self) -> None:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = self.path.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps({"config": self.identity, "done": self.done}, indent=2) + "\n")
+        tmp.replace(self.path)
+
+
+def run_quickstart(config: QuickstartConfig, say: Callable[[str], None] = print) -> QuickstartResult:
+    """Run (or continue) the quickstart in `config.out`; `say` prints each stage's progress."""
+    config.validate()
+    state = _State(config)
+    state.save()
+    out = config.out
+    tasks = config.task_names()
+    stages = ["demos-train", "demos-heldout", "train", "evaluate"]
+    if state.resumed:
+        finished = [s for s in stages if s in state.done]
+        say(f"continuing the quickstart in {out} (finished: {', '.join(finished) or 'nothing yet'})")
+
+    def stage(number: int, name: str, what: str, fn: Callable[[], None]) -> None:
+        if name in state.done:
+            say(f"[{number}/4] {what}: done before ({state.done[name]:.0f} s)")
+            return
+        say(f"[{number}/4] {what} ...")
+        start = time.perf_counter()
+        fn()
+        state.finish(name, time.perf_counter() - start)
+        say(f"[{number}/4] {what}: {state.done[name]:.0f} s")
+
+    def demos(split: str, episodes: int, failures: int) -> Callable[[], None]:
+        def make() -> None:
+            from .envs.demos import DemoConfig, generate
+
+            target = out / "data" / split
+            if target.exists():  # an interrupted write of ours: start the split again
+                shutil.rmtree(target)
+            summary = generate(DemoConfig(out=target, tasks=tasks, episodes=episodes, failures=failures,
+                                          failure_kind=config.failure_kind, size=config.size, split=split,
+                                          seed=config.seed, workers=config.workers), progress=config.progress)
+            rates = ", ".join(f"{t} {sum(f)}/{len(f)}" for t, f in summary.expert.items())
+            say(f"      {summary.episodes} episodes, {summary.frames} frames; expert success: {rates}")
+        return make
+
+    stage(1, "demos-train", f"training demos: {len(tasks)} tasks x {config.episodes} expert episodes, "
+          f"{config.size} px", demos("train", config.episodes, 0))
+    stage(2, "demos-heldout", f"held-out demos: {len(tasks)} tasks x ({config.heldout_episodes} expert + "
+          f"{config.heldout_failures} {config.failure_kind} failure) episodes, unseen placements",
+          demos("heldout", config.heldout_episodes, config.heldout_failures))
+    train_info: dict = {}
+    stage(3, "train", f"training {config.arch} from scratch (cpu-small recipe: LIV + VIP-L, sub-clips, "
+          f"temperature 0.1): {config.steps} steps or {config.minutes:g} min", lambda: train_info.update(
+              _train(config)))
+    metrics: dict = {}
+    stage(4, "evaluate", "reward metrics on the held-out split: trained vs untrained",
+          lambda: metrics.update(_evaluate(config)))
+    if not metrics:
+        metrics = json.loads((out / "metrics.json").read_text())
+    files = sorted(p for p in [out / "metrics.json", out / "progress_curves.png", out / "confusion.png",
+                               out / "train" / "final"] if p.exists())
+    files += sorted((out / "eval" / "trained").glob("curve_*.png"))
+    return QuickstartResult(out, metrics, dict(state.done), files, metrics.get("train_steps", 0), state.resumed)
+
+
+def _train(config: QuickstartConfig) -> dict:
+    from .train import PRESETS, checkpoint_paths, resume_config, train
+
+    run = config.out / "train"
+    if checkpoint_paths(run):  # interrupted: continue the same run
+        train_config = resume_config(run, progress=config.progress)
+    else:
+        if run.exists():
+            shutil.rmtree(run)  # started but no checkpoint yet: nothing to keep
+        train_config = dataclasses.replace(
+            PRESETS["cpu-small"], data=config.out / "data" / "train", eval_data=config.out / "data" / "heldout",
+            out=run, arch=config.arch, steps=config.steps, minutes=config.minutes, batch_size=config.batch_size,
+            seed=config.seed, eval_metrics=False, eval_every=max(config.steps // 6, 1),
+            checkpoint_every=max(config.steps // 6, 1), progress=config.progress)
+    result = train(train_config)
+    return {"steps": result.step, "seconds": result.seconds, "out_of_time": result.out_of_time}
+
+
+def _evaluate(config: QuickstartConfig) -> dict:
+    import torch
+
+    from .data import open_dataset
+    from .envs.tasks import TASKS
+    from .metrics import evaluate_dataset, save_evaluation
+    from .model import create_model
+    from .train import load_checkpoint
+
+    out = config.out
+    dataset = open_dataset(out / "data" / "heldout")
+    paraphrases = {t.instruction: t.paraphrases for t in TASKS.values()}
+    torch.manual_seed(config.seed)  # the untrained model is the training run's initialisation
+    models = {"untrained": create_model(config.arch), "trained": create_model(out / "train" / "final")}
+    results = {}
+    for name, model in models.items():
+        result = evaluate_dataset(model, dataset, paraphrases=paraphrases, progress=config.progress)
+        save_evaluation(result, dataset, out / "eval" / name)
+        results[name] = {k: v for k, v in result.items() if k not in ("curves", "confusion")}
+    last = load_checkpoint(out / "train")
+    summary = {"trained": results["trained"], "untrained": results["untrained"], "train_steps": int(last["step"]),
+               "train_seconds": float(last["counters"].get("train_seconds", 0.0)), "config": config.identity()}
+    (out / "metrics.json").write_text(json.dumps(summary, indent=2) + "\n")
+    make_figures(out)
+    return summary
+
+
+def make_figures(out: Path) -> list[Path]:
+    """OUT/progress_curves.png and OUT/confusion.png from the saved evaluation (no model needed)."""
+    from .plots import progress_curves
+
+    out = Path(out)
+    summary = json.loads((out / "metrics.json").read_text())
+    curves = {name: json.loads((out / "eval" / name / "curves.json").read_text()) for name in ("trained", "untrained")}
+    paths = [progress_curves({f"trained ({summary['train_steps']} steps)": curves["trained"],
+                              "untrained": curves["untrained"]}, out / "progress_curves.png",
+                             title=f"successful held-out episodes, {len(summary['config']['tasks'])} MetaWorld tasks")]
+    shutil.copyfile(out / "eval" / "trained" / "confusion.png", out / "confusion.png")
+    return paths + [out / "confusion.png"]
+
+
+def format_table(metrics: dict) -> str:
+    """The quickstart's table: trained vs untrained, one metric per row."""
+    lines = [f"{'metric':<28} {'trained':>8} {'untrained':>10}"]
+    for key, label in TABLE_METRICS:
+        a, b = metrics["trained"].get(key), metrics["untrained"].get(key)
+        if a is not None and b is not None:
+            lines.append(f"{label:<28} {a:>8.2f} {b:>10.2f}")
+    return "\n".join(lines)

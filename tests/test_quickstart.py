@@ -1,0 +1,84 @@
+"""`liv quickstart` end to end with the smallest flags; resume and refusal on the same --out."""
+
+import json
+
+import pytest
+
+from open_liv.cli import main
+from open_liv.quickstart import QuickstartConfig, format_table, run_quickstart
+
+SMALL = ["--tasks", "button-press,drawer-close", "--episodes", "1", "--heldout-episodes", "1",
+         "--heldout-failures", "1", "--size", "32", "--steps", "3", "--batch-size", "4", "--minutes", "2",
+         "--workers", "1", "--no-progress"]
+
+
+@pytest.fixture(scope="module")
+def first_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("qs") / "quickstart"
+    import contextlib
+    import io
+
+    buffer = io.StringIO()
+    with contextlib.redirect_stdout(buffer):
+        code = main(["quickstart", "--out", str(out), *SMALL])
+    return out, code, buffer.getvalue()
+
+
+def test_quickstart_writes_every_file_and_prints_the_table(first_run):
+    out, code, printed = first_run
+    assert code == 0
+    for stage in ("[1/4] training demos", "[2/4] held-out demos", "[3/4] training tiny-rn", "[4/4] reward metrics"):
+        assert stage in printed
+    assert "VOC (text goal)" in printed and "goal accuracy" in printed and "success AUC" in printed
+    for path in ("data/train/meta/info.json", "data/heldout/meta/info.json", "train/final/config.json",
+                 "train/metrics.jsonl", "metrics.json", "progress_curves.png", "confusion.png",
+                 "eval/trained/metrics.json", "eval/untrained/metrics.json", "eval/trained/curve_00.png",
+                 "eval/trained/curve_01.png", "quickstart.json"):
+        assert (out / path).is_file(), path
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["train_steps"] == 3 and metrics["config"]["tasks"] == ["button-press", "drawer-close"]
+    for model in ("trained", "untrained"):
+        m = metrics[model]
+        assert m["episodes"] == 4 and m["successful_episodes"] == 2  # 2 tasks x (1 expert + 1 failure)
+        for key in ("voc_text", "voc_image", "goal_accuracy", "correct_minus_random", "success_auc"):
+            assert -1.0 <= m[key] <= 1.0
+    assert format_table(metrics).splitlines()[0].split() == ["metric", "trained", "untrained"]
+    state = json.loads((out / "quickstart.json").read_text())
+    assert set(state["done"]) == {"demos-train", "demos-heldout", "train", "evaluate"}
+
+
+def test_same_out_resumes_and_other_settings_are_refused(first_run, capsys):
+    out, _, _ = first_run
+    before = (out / "train" / "final" / "model.safetensors").stat().st_mtime_ns \
+        if (out / "train" / "final" / "model.safetensors").exists() else None
+    assert main(["quickstart", "--out", str(out), *SMALL]) == 0  # everything done: nothing redone
+    printed = capsys.readouterr().out
+    assert "continuing the quickstart" in printed and printed.count("done before") == 4
+    if before is not None:
+        assert (out / "train" / "final" / "model.safetensors").stat().st_mtime_ns == before
+
+    state = json.loads((out / "quickstart.json").read_text())  # as if stopped during training
+    del state["done"]["train"], state["done"]["evaluate"]
+    (out / "quickstart.json").write_text(json.dumps(state))
+    result = run_quickstart(QuickstartConfig(**_config_kwargs(out)), say=lambda s: None)
+    assert result.resumed and result.metrics["train_steps"] == 3  # continued the same run, not a new one
+    assert len(list((out / "train").glob("config.json"))) == 1
+
+    bigger = [a if a != "1" else "2" for a in SMALL]  # --episodes 2 ...
+    assert main(["quickstart", "--out", str(out), *bigger]) == 1
+    err = capsys.readouterr().err
+    assert "other settings" in err and "episodes 1 there vs 2 now" in err
+
+
+def test_refuses_a_folder_that_is_not_a_quickstart(tmp_path, capsys):
+    (tmp_path / "x").mkdir()
+    (tmp_path / "x" / "notes.txt").write_text("mine")
+    assert main(["quickstart", "--out", str(tmp_path / "x"), *SMALL]) == 1
+    assert "not a quickstart folder" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="unknown MetaWorld task"):
+        QuickstartConfig(out=tmp_path / "y", tasks=["fly-to-the-moon"]).validate()
+
+
+def _config_kwargs(out):
+    return dict(out=out, tasks=["button-press,drawer-close"], episodes=1, heldout_episodes=1, heldout_failures=1,
+                size=32, steps=3, batch_size=4, minutes=2, workers=1, progress=False)

@@ -1,0 +1,52 @@
+"""benchmarks/study_rewards.py end to end at its --smoke size: every row runs, results are saved per
+run, a rerun skips them, and the table and figure are written."""
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "study_rewards.py"
+
+
+@pytest.fixture(scope="module")
+def study():
+    spec = importlib.util.spec_from_file_location("study_rewards", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["study_rewards"] = module  # dataclasses look their module up
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_smoke_study_runs_every_row_and_resumes(study, tmp_path, capsys):
+    out = tmp_path / "study"
+    flags = ["--smoke", "--out", str(tmp_path / "work"), "--results", str(out)]
+    assert study.main(flags) == 0
+    names = [r.name for r in study.rows(1)]
+    saved = sorted(p.stem for p in out.glob("*__seed*.json"))
+    assert saved == sorted(f"{n}__seed0" for n in names)
+    liv = json.loads((out / "liv__seed0.json").read_text())
+    assert liv["steps"] == 2 and -1 <= liv["voc_text"] <= 1 and liv["curves"]
+    assert json.loads((out / "untrained__seed0.json").read_text())["steps"] == 0
+    table = (out / "study.md").read_text()
+    assert "CLIP (InfoNCE only)" in table and "VIP-I only" in table and "TCN+CLIP, tcn_alpha 0.1" in table
+    assert (out / "study_curves.png").stat().st_size > 1000
+    capsys.readouterr()
+    before = {p: p.stat().st_mtime_ns for p in out.glob("*__seed*.json")}
+    assert study.main(flags) == 0  # everything finished: nothing rerun
+    assert "== " not in capsys.readouterr().out
+    assert {p: p.stat().st_mtime_ns for p in out.glob("*__seed*.json")} == before
+    with pytest.raises(SystemExit):  # other settings in the same folder are refused
+        study.main([*flags, "--arch", "tiny-vit"])
+
+
+def test_rows_cover_the_papers_comparison(study):
+    rows = {r.name: r for r in study.rows(3)}
+    assert rows["liv"].seeds == rows["clip"].seeds == rows["best"].seeds == 3
+    assert rows["clip"].overrides["objective"] == "clip" and rows["vip"].overrides["objective"] == "vip"
+    assert {rows["tcn-0.1"].overrides["tcn_alpha"], rows["tcn-0.5"].overrides["tcn_alpha"]} == {0.1, 0.5}
+    assert rows["liv-episode"].overrides["sampling"] == "episode" and rows["liv-mask"].overrides["mask_duplicate_texts"]
+    temps = {rows[n].overrides.get("temperature", "none") for n in ("vipl-1", "best", "vipl-1-learnable")}
+    assert temps == {"none", "fixed", "learnable"}
