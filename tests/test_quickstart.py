@@ -82,3 +82,19 @@ def test_refuses_a_folder_that_is_not_a_quickstart(tmp_path, capsys):
 def _config_kwargs(out):
     return dict(out=out, tasks=["button-press,drawer-close"], episodes=1, heldout_episodes=1, heldout_failures=1,
                 size=32, steps=3, batch_size=4, minutes=2, workers=1, progress=False)
+
+
+def test_untrained_model_is_the_training_runs_initialisation():
+    import dataclasses
+    from pathlib import Path
+
+    import torch
+
+    from open_liv.model import create_model
+    from open_liv.train import PRESETS, build_model
+
+    trained_init = build_model(dataclasses.replace(PRESETS["cpu-small"], data=Path("x"), seed=3), torch.device("cpu"))
+    torch.manual_seed(3)  # what the quickstart's evaluation does
+    untrained = create_model("tiny-rn")
+    a, b = trained_init.clip.state_dict(), untrained.clip.state_dict()
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)

@@ -375,6 +375,7 @@ def quickstart(args) -> int:
 
     from .quickstart import format_table, run_quickstart
 
+    _demo_config()  # the MetaWorld extra, or a clear message
     start = time.perf_counter()
     result = run_quickstart(args)
     m = result.metrics
