@@ -108,7 +108,7 @@ def run_one(row: Row, seed: int, train_data: Path, heldout: Path, out: Path, arg
                 shutil.rmtree(run)
             config = dataclasses.replace(PRESETS["cpu-small"], **{**BASE, **row.overrides}, data=train_data, out=run,
                                          arch=args.arch, steps=args.steps, batch_size=args.batch_size, seed=seed,
-                                         checkpoint_every=max(args.steps // 3, 1), eval_data=None,
+                                         checkpoint_every=max(args.steps // 3, 1), keep_checkpoints=1, eval_data=None,
                                          progress=not args.smoke, log_every=max(args.steps // 20, 1))
         result = train(config)
         steps = result.step
@@ -203,6 +203,8 @@ def main(argv: list[str] | None = None) -> int:
             tmp = path.with_suffix(".tmp")
             tmp.write_text(json.dumps(result) + "\n")
             tmp.replace(path)
+            # final/ is all a finished run needs; each checkpoint holds the Adam state too (~240 MB)
+            shutil.rmtree(out / "runs" / f"{row.name}__seed{seed}" / "checkpoints", ignore_errors=True)
             print(f"   {row.name} seed {seed}: " + ", ".join(f"{k} {result[k]:.2f}" for k in METRICS
                                                             if result[k] is not None) + f" ({result['seconds']:.0f} s)",
                   flush=True)

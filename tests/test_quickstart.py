@@ -35,6 +35,7 @@ def test_quickstart_writes_every_file_and_prints_the_table(first_run):
                  "eval/trained/metrics.json", "eval/untrained/metrics.json", "eval/trained/curve_00.png",
                  "eval/trained/curve_01.png", "quickstart.json"):
         assert (out / path).is_file(), path
+    assert len(list((out / "train" / "checkpoints").glob("*.pt"))) == 1  # the latest, to resume or extend
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["train_steps"] == 3 and metrics["config"]["tasks"] == ["button-press", "drawer-close"]
     for model in ("trained", "untrained"):

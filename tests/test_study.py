@@ -30,6 +30,9 @@ def test_smoke_study_runs_every_row_and_resumes(study, tmp_path, capsys):
     liv = json.loads((out / "liv__seed0.json").read_text())
     assert liv["steps"] == 2 and -1 <= liv["voc_text"] <= 1 and liv["curves"]
     assert json.loads((out / "untrained__seed0.json").read_text())["steps"] == 0
+    runs = tmp_path / "work" / "runs"  # finished runs keep final/ only, not their ~240 MB checkpoints
+    assert (runs / "liv__seed0" / "final" / "model.safetensors").is_file()
+    assert not list(runs.glob("*/checkpoints/*.pt"))
     table = (out / "study.md").read_text()
     assert "CLIP (InfoNCE only)" in table and "VIP-I only" in table and "TCN+CLIP, tcn_alpha 0.1" in table
     assert (out / "study_curves.png").stat().st_size > 1000

@@ -39,7 +39,7 @@ def dataset(tmp_path_factory):
 
 def config_for(dataset, out, **kw):
     base = dict(data=dataset, out=out, arch="tiny-rn", batch_size=4, steps=4, lr=1e-4, precision="fp32",
-                sampling="subclip", log_every=1, checkpoint_every=2, keep_checkpoints=10, progress=False)
+                sampling="subclip", log_every=1, checkpoint_every=2, keep_checkpoints=2, progress=False)
     base.update(kw)
     return TrainConfig(**base)
 

@@ -197,7 +197,7 @@ def _train(config: QuickstartConfig) -> dict:
             PRESETS["cpu-small"], data=config.out / "data" / "train", eval_data=config.out / "data" / "heldout",
             out=run, arch=config.arch, steps=config.steps, minutes=config.minutes, batch_size=config.batch_size,
             seed=config.seed, eval_metrics=False, eval_every=max(config.steps // 6, 1),
-            checkpoint_every=max(config.steps // 6, 1), progress=config.progress)
+            checkpoint_every=max(config.steps // 6, 1), keep_checkpoints=1, progress=config.progress)
     result = train(train_config)
     return {"steps": result.step, "seconds": result.seconds, "out_of_time": result.out_of_time}
 
