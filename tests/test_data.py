@@ -151,6 +151,15 @@ def test_plain_videos_with_start_and_end(tmp_path, suffix, codec):
     assert_decoded(ds.read_frames(1, range(8)), videos[1], range(8))
 
 
+def test_a_video_rewritten_at_the_same_path_is_read_anew(tmp_path):
+    # open files are kept between reads; a dataset regenerated in place (same names) must not be
+    # served from the old, unlinked file
+    old = write_plain_videos(tmp_path / "v", [(8, "push", None, None)], seed=0)
+    assert_decoded(open_dataset(tmp_path / "v").read_frames(0, range(8)), old[0], range(8))
+    new = write_plain_videos(tmp_path / "v", [(8, "push", None, None)], seed=5)
+    assert_decoded(open_dataset(tmp_path / "v").read_frames(0, range(8)), new[0], range(8))
+
+
 def test_read_frames_keeps_order_and_decodes_repeats_once(tmp_path):
     write_manifest(tmp_path / "m", [6], ["a"])
     ds = open_dataset(tmp_path / "m")

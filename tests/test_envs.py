@@ -222,18 +222,33 @@ def test_cli_demos(tmp_path, capsys):
 
 
 def test_parallel_workers_write_the_same_dataset(tmp_path):
-    def files(root):
-        return {p.relative_to(root): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()
-                and p.suffix in (".parquet", ".mp4")}
+    from open_liv.envs.demos import _parallel_episodes, task_episodes
 
-    kw = dict(tasks=["drawer-close,button-press"], episodes=1, failures=1, size=32, max_steps=60, failure_steps=10)
-    serial = generate(DemoConfig(out=tmp_path / "one", workers=1, **kw), progress=False)
-    parallel = generate(DemoConfig(out=tmp_path / "two", workers=2, **kw), progress=False)
-    assert serial == parallel and serial.frames > 0
-    one, two = files(tmp_path / "one"), files(tmp_path / "two")
-    assert one.keys() == two.keys() and len(one) >= 3
-    assert [k for k in one if one[k] != two[k] and k.suffix == ".parquet"] == []  # tasks written in order
+    kw = dict(tasks=["drawer-close,button-press"], episodes=1, failures=1, size=32, max_steps=30, failure_steps=10)
+    config = DemoConfig(out=tmp_path / "unused", **kw)
+    names = ["drawer-close", "button-press"]
+
+    class Bar:
+        def update(self, n):
+            pass
+
+    # worker processes simulate and render exactly what the parent would, yielded in task order
+    serial = [(name, kind, episode) for name in names for kind, episode in task_episodes(config, name)]
+    parallel = list(_parallel_episodes(config, names, 2, Bar()))
+    assert [(n, k) for n, k, _ in serial] == [(n, k) for n, k, _ in parallel] and len(serial) == 4
+    for (_, _, a), (_, _, b) in zip(serial, parallel):
+        assert all(np.array_equal(x, y) for x, y in zip(a, b))  # frames, states, actions, success
+
+    one = generate(DemoConfig(out=tmp_path / "one", workers=1, **kw), progress=False)
+    two = generate(DemoConfig(out=tmp_path / "two", workers=2, **kw), progress=False)
+    assert one == two and one.frames > 0
+    parquet = {root: {p.relative_to(root): p.read_bytes() for p in sorted(root.rglob("*.parquet"))}
+               for root in (tmp_path / "one", tmp_path / "two")}
+    assert parquet[tmp_path / "one"] == parquet[tmp_path / "two"] and len(parquet[tmp_path / "one"]) >= 3
+    # the mp4s hold the same frames up to x264, which is not always bit-reproducible in a process
+    # that has rendered with Mesa (about 1 run in 10 here, also with one encoder thread)
     a, b = open_dataset(tmp_path / "one"), open_dataset(tmp_path / "two")
     assert len(a) == len(b) == 4
-    for i in range(len(a)):  # the same pixels (mp4 headers may differ)
-        assert np.array_equal(*(d.read_frames(i, range(d.episodes[i].length)) for d in (a, b)))
+    for i in range(len(a)):
+        fa, fb = (d.read_frames(i, range(d.episodes[i].length)).astype(float) for d in (a, b))
+        assert np.abs(fa - fb).mean() < 2.0, i  # measured up to 0.9 when they differ

@@ -34,11 +34,23 @@ class VideoInfo:
 
 
 class _Containers:
-    """A small per-process LRU of open files (PyAV containers do not survive fork)."""
+    """A small per-process LRU of open files (PyAV containers do not survive fork).
+
+    An entry is reused only while the file on disk is the one it opened (same inode, size and
+    mtime): a dataset rewritten at the same path must not be read from the old, unlinked file.
+    """
 
     def __init__(self) -> None:
         self._pid = os.getpid()
-        self._open: OrderedDict[str, object] = OrderedDict()
+        self._open: OrderedDict[str, tuple[tuple, object]] = OrderedDict()
+
+    @staticmethod
+    def _identity(path: str) -> tuple:
+        try:
+            st = os.stat(path)
+        except FileNotFoundError as e:
+            raise DatasetError(f"{path}: video file missing") from e
+        return st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns
 
     def get(self, path: str):
         import av
@@ -46,7 +58,12 @@ class _Containers:
         if os.getpid() != self._pid:
             self._open = OrderedDict()
             self._pid = os.getpid()
-        container = self._open.pop(path, None)
+        identity = self._identity(path)
+        identity_open, container = self._open.pop(path, (None, None))
+        if container is not None and identity_open != identity:
+            container.close()
+            container = None
+            _PREROLL.pop(path, None)
         if container is None:
             try:
                 container = av.open(path)
@@ -57,14 +74,14 @@ class _Containers:
             if not container.streams.video:
                 container.close()
                 raise DatasetError(f"{path}: no video stream")
-        self._open[path] = container
+        self._open[path] = (identity, container)
         while len(self._open) > _OPEN_LIMIT:
-            _, old = self._open.popitem(last=False)
+            _, (_, old) = self._open.popitem(last=False)
             old.close()
         return container
 
     def drop(self, path: str) -> None:
-        container = self._open.pop(path, None)
+        _, container = self._open.pop(path, (None, None))
         if container is not None:
             container.close()
 
