@@ -54,7 +54,8 @@ def rows(seeds: int) -> list[Row]:
         Row("liv", "LIV (InfoNCE + VIP-I), sub-clips", {}, seeds),
         Row("clip", "CLIP (InfoNCE only)", {"objective": "clip"}, seeds),
         Row("vip", "VIP-I only", {"objective": "vip"}),
-        Row("tcn-0.1", "TCN+CLIP, tcn_alpha 0.1", {"objective": "tcn+clip", "tcn_alpha": 0.1, "num_negatives": 3}),
+        Row("tcn-0.1", "TCN+CLIP, tcn_alpha 0.1", {"objective": "tcn+clip", "tcn_alpha": 0.1, "num_negatives": 3},
+            seeds),
         Row("tcn-0.5", "TCN+CLIP, tcn_alpha 0.5", {"objective": "tcn+clip", "tcn_alpha": 0.5, "num_negatives": 3}),
         Row("liv-mask", "LIV + mask duplicate texts", {"mask_duplicate_texts": True}),
         Row("liv-episode", "LIV, whole-episode sampling", {"sampling": "episode"}),
@@ -168,7 +169,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--arch", default="tiny-rn")
     parser.add_argument("--steps", type=int, default=600)
     parser.add_argument("--batch-size", type=int, default=32)
-    parser.add_argument("--seeds", type=int, default=3, help="seeds of the LIV, CLIP and best-recipe rows")
+    parser.add_argument("--seeds", type=int, default=3, help="seeds of the LIV, CLIP, TCN+CLIP 0.1 and best-recipe rows")
     parser.add_argument("--rows", nargs="*", default=None, help="run only these rows (names)")
     parser.add_argument("--workers", type=int, default=0, help="simulator processes for the demos (0: one per core)")
     parser.add_argument("--smoke", action="store_true", help="2 tasks, 1 episode, 2 steps, batch 4, 32 px, 1 seed")

@@ -47,7 +47,7 @@ def test_smoke_study_runs_every_row_and_resumes(study, tmp_path, capsys):
 
 def test_rows_cover_the_papers_comparison(study):
     rows = {r.name: r for r in study.rows(3)}
-    assert rows["liv"].seeds == rows["clip"].seeds == rows["best"].seeds == 3
+    assert rows["liv"].seeds == rows["clip"].seeds == rows["best"].seeds == rows["tcn-0.1"].seeds == 3
     assert rows["clip"].overrides["objective"] == "clip" and rows["vip"].overrides["objective"] == "vip"
     assert {rows["tcn-0.1"].overrides["tcn_alpha"], rows["tcn-0.5"].overrides["tcn_alpha"]} == {0.1, 0.5}
     assert rows["liv-episode"].overrides["sampling"] == "episode" and rows["liv-mask"].overrides["mask_duplicate_texts"]
