@@ -28,7 +28,7 @@ from open_liv.data.lerobot import TOLERANCE_S
 from open_liv.data.sampler import draw_indices
 from open_liv.data.video import decode_at_times
 from open_liv.data.writer import LeRobotWriter
-from open_liv.model import resize_shorter_and_crop
+from open_liv.transforms import resize_shorter_and_crop
 
 
 def synthetic_episode(n: int, h: int, w: int, seed: int) -> np.ndarray:

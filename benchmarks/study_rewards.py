@@ -2,7 +2,7 @@
 
 Every row trains the same architecture from the same random initialisation (per seed) on the same
 expert demos for the same number of steps, and is scored on the same held-out split (expert episodes
-on unseen placements plus random-action failures) with `open_liv.metrics.evaluate_dataset`: VOC with
+on unseen placements plus random-action failures) with `open_liv.evaluation.evaluate_dataset`: VOC with
 the text goal and the image goal, goal accuracy, correct-minus-random, success AUC, and goal accuracy
 and VOC with the task table's held-out paraphrases. Each run's result is saved as soon as it
 finishes (RESULTS/<row>__seed<k>.json, small, meant to be committed) and a rerun skips finished
@@ -93,10 +93,10 @@ def run_one(row: Row, seed: int, train_data: Path, heldout: Path, out: Path, arg
     import torch
 
     from open_liv.data import open_dataset
-    from open_liv.envs.tasks import TASKS
-    from open_liv.metrics import evaluate_dataset
+    from open_liv.evaluation import evaluate_dataset
     from open_liv.model import create_model
-    from open_liv.train import PRESETS, checkpoint_paths, resume_config, train
+    from open_liv.tasks import TASKS
+    from open_liv.training import PRESETS, checkpoint_paths, resume_config, train
 
     start = time.perf_counter()
     steps = 0

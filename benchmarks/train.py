@@ -52,7 +52,8 @@ class PeakRSS:
 def step(model, optimizer, frames, texts, generator):
     b = frames.shape[0]
     z = model.encode_image(frames.flatten(0, 1)).view(b, 5, -1)
-    terms = objectives.liv_loss(*z.unbind(1), model.encode_text(texts), lang_weight=1.0, num_negatives=3,
+    terms = objectives.liv_loss(**dict(zip(("e0", "eg", "et", "et1", "etext"), z.unbind(1))),
+                                text_emb=model.encode_text(texts), lang_weight=1.0, num_negatives=3,
                                 generator=generator)
     optimizer.zero_grad(set_to_none=True)
     terms.total.backward()

@@ -149,7 +149,8 @@ def main() -> int:
         stack = torch.stack([pixels[tasks[k]][torch.from_numpy(i)] for k, i in zip(task_of, idx)])
         texts = [tasks[k] for k in task_of]
         z = model.encode_image(stack.flatten(0, 1), preprocess=False).view(args.batch_size, 5, -1)
-        terms = objectives.liv_loss(*z.unbind(1), model.encode_text(texts), lang_weight=1.0, num_negatives=3,
+        terms = objectives.liv_loss(**dict(zip(("e0", "eg", "et", "et1", "etext"), z.unbind(1))),
+                                    text_emb=model.encode_text(texts), lang_weight=1.0, num_negatives=3,
                                     temperature=0.1, generator=generator)
         optimizer.zero_grad(set_to_none=True)
         terms.total.backward()

@@ -149,3 +149,20 @@ def write_plain_videos(root: Path, clips, *, fps: int = 10, suffix: str = ".mp4"
             f.write(json.dumps(row) + "\n")
             videos.append(frames)
     return videos
+
+
+def truncate_keeping_header(path: Path, keep: float = 0.6) -> None:
+    """Cut an image file short: PIL still opens it (the header is intact), decoding it fails."""
+    data = path.read_bytes()
+    path.write_bytes(data[: int(len(data) * keep)])
+    with Image.open(path) as image:  # the header still reads...
+        try:
+            image.load()
+        except OSError:  # ...the pixels do not
+            return
+    raise AssertionError(f"{path}: still decodes after truncation to {keep:.0%}")
+
+
+def write_empty_lerobot(root: Path, *, fps: int = 10) -> Path:
+    """A LeRobot v3.0 dataset closed without any episode (what `--episodes 0` writes)."""
+    return LeRobotWriter(root, fps=fps, camera=CAMERA).close()

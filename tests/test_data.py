@@ -193,3 +193,18 @@ def test_probe_counts_frames(tmp_path):
     duration = write_video(tmp_path / "a.mp4", video_frames(13), fps=10)
     info = probe(tmp_path / "a.mp4")
     assert info.frames == 13 and info.fps == 10 and duration == pytest.approx(1.3)
+
+
+def test_open_dataset_passes_frame_offset_to_epic(tmp_path):
+    write_epic(tmp_path / "epic", [("P01", "P01_11", 6, "open microwave")], first_frame=100)
+    ds, late = open_dataset(tmp_path / "epic"), open_dataset(tmp_path / "epic", frame_offset=1)
+    assert isinstance(late, EpicKitchensDataset) and late.frame_offset == 1
+    for k in range(5):  # frame k read one late is frame k + 1
+        assert np.array_equal(late.read_frames(0, [k])[0], ds.read_frames(0, [k + 1])[0])
+    # one late, the clip's last frame is the file after stop_frame, which this clip does not have
+    assert ds.problems == [] and "frame_0000000106.jpg missing" in str(late.problems[0])
+    write_manifest(tmp_path / "m", [4], ["a"])
+    with pytest.raises(DatasetError, match=r"frame_offset= applies to EPIC-KITCHENS datasets only \(this is "
+                                           r"liv-manifest\)"):
+        open_dataset(tmp_path / "m", frame_offset=1)
+    assert open_dataset(tmp_path / "m", frame_offset=0).format == "liv-manifest"

@@ -11,6 +11,8 @@ from open_liv.data.check import check_dataset
 from .factories import (
     CAMERA,
     link_shared_epic_clip,
+    truncate_keeping_header,
+    write_empty_lerobot,
     write_epic,
     write_lerobot_v3,
     write_lerobot_v21,
@@ -40,6 +42,7 @@ def test_good_datasets_of_every_format(tmp_path, capsys):
     report = json.loads(out)
     assert report["ok"] and report["episodes"] == 3 and report["frames"] == 21 and report["unique_texts"] == 2
     assert report["camera"] == CAMERA and report["lengths"] == [6, 8, 7]
+    assert report["decoded"] == "every frame of 3 episodes" and report["decoded_frames"] == 21
 
 
 def test_summary_has_a_length_histogram(tmp_path):
@@ -137,3 +140,69 @@ def test_plain_video_end_past_the_video(tmp_path):
 def test_not_a_dataset(tmp_path, capsys):
     code, out = run_check(capsys, tmp_path)
     assert code == 1 and "cannot tell the dataset format" in out
+
+
+def test_every_frame_is_decoded_by_default(tmp_path):
+    # a PNG cut short keeps its header: PIL opens it, only decoding the pixels fails; frame 33 of a
+    # 40-frame episode is neither its first, middle nor last frame, and lies past the first decode chunk
+    write_manifest(tmp_path / "m", [8, 40, 8], ["a", "b", "c"])
+    bad = tmp_path / "m/video_1/33.png"
+    truncate_keeping_header(bad)
+    report = check_dataset(tmp_path / "m", samples=0)
+    assert not report.ok
+    assert [str(p) for p in report.problems] == [f"episode 1: {bad}: corrupt image (image file is truncated)"]
+    assert report.decoded == "every frame of 3 episodes"
+    assert any(line.startswith("decode    ") and "frames/s (every frame of 3 episodes)" in line
+               for line in report.lines())
+    assert report.to_dict()["decoded"] == "every frame of 3 episodes"
+
+    bad.write_bytes((tmp_path / "m/video_1/32.png").read_bytes())  # repaired: every frame decodes
+    report = check_dataset(tmp_path / "m", samples=0)
+    assert report.ok and report.decoded_frames == 56 and report.decoded_frames_per_s > 0
+
+
+def test_sample_decodes_every_frame_of_some_episodes_and_says_so(tmp_path):
+    write_manifest(tmp_path / "m", [8, 40, 8], ["a", "b", "c"])
+    truncate_keeping_header(tmp_path / "m/video_1/33.png")
+    # two of three episodes, evenly spread: the first and the last; episode 1 gets first/middle/last only
+    report = check_dataset(tmp_path / "m", samples=0, sample=2)
+    rest = "every frame of 2 of 3 episodes (--sample 2), first/middle/last frame of the rest"
+    assert report.ok and report.decoded == rest and report.decoded_frames == 8 + 3 + 8
+    assert any(line.startswith("decode    ") and line.endswith(f"frames/s ({rest})") for line in report.lines())
+    report = check_dataset(tmp_path / "m", samples=0, sample=3)
+    assert not report.ok and "video_1/33.png: corrupt image" in str(report.problems[0])
+    assert report.decoded == "every frame of 3 episodes"
+    report = check_dataset(tmp_path / "m", samples=0, sample=0)
+    assert report.decoded == "first/middle/last frame of each of 3 episodes (--sample 0)"
+    # a header that does not read is still found in an episode that is not fully decoded
+    (tmp_path / "m/video_1/30.png").write_bytes(b"garbage")
+    assert "video_1/30.png: corrupt image" in problems(tmp_path / "m", sample=1)
+
+
+def test_decode_progress_bar(tmp_path, capsys):
+    write_manifest(tmp_path / "m", [5, 7], ["a", "b"])
+    assert check_dataset(tmp_path / "m", samples=0, progress=True).ok
+    assert "12/12" in capsys.readouterr().err
+
+
+def test_a_dataset_without_episodes_is_a_problem(tmp_path, capsys):
+    # annotations.jsonl without a line: the cheapest empty dataset
+    (tmp_path / "v").mkdir()
+    (tmp_path / "v/annotations.jsonl").write_text("")
+    assert f"{tmp_path / 'v'}: no episodes" in problems(tmp_path / "v")
+    # what `--episodes 0` writes: a LeRobot dataset closed with no episode
+    write_empty_lerobot(tmp_path / "lr")
+    code, out = run_check(capsys, tmp_path / "lr")
+    assert code == 1 and f"{tmp_path / 'lr'}: no episodes" in out
+    # a manifest with its header and no row is refused when opened
+    (tmp_path / "m").mkdir()
+    (tmp_path / "m/manifest.csv").write_text("directory,text,num_frames\n")
+    assert "manifest.csv: needs columns directory, text, num_frames (no rows)" in problems(tmp_path / "m")
+
+
+def test_epic_frame_offset_reads_one_frame_late(tmp_path):
+    write_epic(tmp_path / "epic", [("P01", "P01_01", 6, "open microwave")], first_frame=100)
+    assert check_dataset(tmp_path / "epic", samples=0).ok
+    # the original release's indexing reads frames 101..106 for a clip of 100..105: 106 is not there
+    found = problems(tmp_path / "epic", frame_offset=1)
+    assert "frame_0000000106.jpg" in found

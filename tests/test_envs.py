@@ -11,7 +11,7 @@ pytest.importorskip("metaworld")
 from open_liv.cli import main  # noqa: E402
 from open_liv.data import open_dataset  # noqa: E402
 from open_liv.envs.demos import DemoConfig, generate  # noqa: E402
-from open_liv.envs.tasks import TASKS, get_task  # noqa: E402
+from open_liv.tasks import TASKS, get_task  # noqa: E402
 
 
 @pytest.fixture(scope="module")

@@ -9,7 +9,7 @@ import torchvision.transforms as T
 
 import open_liv
 from open_liv import objectives
-from open_liv.model import CLIP_MEAN, CLIP_STD, frames_to_tensor, preprocess_frames
+from open_liv.transforms import CLIP_MEAN, CLIP_STD, frames_to_tensor, preprocess_frames
 
 
 def original_liv_transform(size):
@@ -111,7 +111,8 @@ def test_gradients_reach_both_towers():
     frames = torch.randint(0, 256, (4 * 5, 3, 112, 112), dtype=torch.uint8)
     z = model.encode_image(frames).view(4, 5, -1)
     text = model.encode_text(["open drawer", "close drawer", "push", "open drawer"])
-    loss = objectives.liv_loss(*z.unbind(1), text, lang_weight=1.0).total
+    loss = objectives.liv_loss(**dict(zip(("e0", "eg", "et", "et1", "etext"), z.unbind(1))), text_emb=text,
+                                lang_weight=1.0).total
     loss.backward()
     image_grad = model.clip.visual.conv1.weight.grad
     text_grad = model.clip.transformer.resblocks[0].attn.in_proj_weight.grad

@@ -39,9 +39,29 @@ def hand_vip(e0, et, et1, eg, gamma=GAMMA, perms=(), reward=-1.0):
     return loss
 
 
+def vip_inputs(e):
+    """The keywords of vip_loss from (e0, et, et1, eg), the order of `embeddings(4)` here."""
+    return dict(zip(("e0", "et", "et1", "eg"), e))
+
+
+def liv_inputs(e):
+    """The keywords of liv_loss from embeddings in the sampler's stack order, then the text."""
+    return dict(zip(("e0", "eg", "et", "et1", "etext", "text_emb"), e))
+
+
+def test_losses_take_the_frame_stack_by_name_only():
+    e0, eg, et, et1, etext, text = embeddings(6, seed=13)
+    with pytest.raises(TypeError):
+        objectives.vip_loss(e0, et, et1, eg)  # positional order differed between vip_loss and liv_loss
+    with pytest.raises(TypeError):
+        objectives.liv_loss(e0, eg, et, et1, etext, text)
+    swapped = objectives.vip_loss(e0=e0, eg=et, et=eg, et1=et1)
+    assert swapped.item() != pytest.approx(objectives.vip_loss(e0=e0, eg=eg, et=et, et1=et1).item(), abs=1e-4)
+
+
 def test_vip_loss_matches_hand_computation():
     e0, et, et1, eg = embeddings()
-    got = objectives.vip_loss(e0, et, et1, eg, gamma=GAMMA)
+    got = objectives.vip_loss(e0=e0, eg=eg, et=et, et1=et1, gamma=GAMMA)
     assert got.dtype == torch.float32
     assert got.item() == pytest.approx(hand_vip(e0, et, et1, eg), abs=1e-5)
 
@@ -49,7 +69,7 @@ def test_vip_loss_matches_hand_computation():
 @pytest.mark.parametrize("k", [1, 3])
 def test_vip_loss_negatives_are_one_extra_term_over_all_permuted_pairs(k):
     e0, et, et1, eg = embeddings(seed=1)
-    got = objectives.vip_loss(e0, et, et1, eg, gamma=GAMMA, num_negatives=k,
+    got = objectives.vip_loss(e0=e0, eg=eg, et=et, et1=et1, gamma=GAMMA, num_negatives=k,
                               generator=torch.Generator().manual_seed(7))
     g = torch.Generator().manual_seed(7)
     perms = [torch.randperm(B, generator=g).tolist() for _ in range(k)]
@@ -63,21 +83,21 @@ def test_vip_loss_negatives_are_one_extra_term_over_all_permuted_pairs(k):
 
 def test_vip_loss_generator_makes_negatives_reproducible():
     e = embeddings(seed=2)
-    a = objectives.vip_loss(*e, num_negatives=3, generator=torch.Generator().manual_seed(3))
-    b = objectives.vip_loss(*e, num_negatives=3, generator=torch.Generator().manual_seed(3))
-    c = objectives.vip_loss(*e, num_negatives=3, generator=torch.Generator().manual_seed(4))
+    a = objectives.vip_loss(**vip_inputs(e), num_negatives=3, generator=torch.Generator().manual_seed(3))
+    b = objectives.vip_loss(**vip_inputs(e), num_negatives=3, generator=torch.Generator().manual_seed(3))
+    c = objectives.vip_loss(**vip_inputs(e), num_negatives=3, generator=torch.Generator().manual_seed(4))
     assert a.item() == b.item()
     assert a.item() != c.item()
 
 
 def test_vip_loss_collapsed_embeddings_give_one():
     z = torch.ones(B, D)
-    assert objectives.vip_loss(z, z, z, z).item() == pytest.approx(1.0, abs=1e-5)
+    assert objectives.vip_loss(e0=z, eg=z, et=z, et1=z).item() == pytest.approx(1.0, abs=1e-5)
 
 
 def test_vip_loss_is_stable_where_plain_exp_overflows():
     e0, et, et1, eg = embeddings(seed=3)
-    loss = objectives.vip_loss(e0, et, et1, eg, gamma=0.9999)  # V up to 1e4: exp(V) is inf in fp32
+    loss = objectives.vip_loss(e0=e0, eg=eg, et=et, et1=et1, gamma=0.9999)  # V up to 1e4: exp(V) is inf in fp32
     assert torch.isfinite(loss)
 
 
@@ -151,8 +171,8 @@ def test_infonce_rejects_bad_input():
 
 def test_liv_loss_is_the_weighted_sum_of_its_terms():
     e0, eg, et, et1, etext, text = embeddings(6, seed=8)
-    terms = objectives.liv_loss(e0, eg, et, et1, etext, text, clip_weight=0.5, vision_weight=2.0,
-                                lang_weight=0.1, num_negatives=3, generator=torch.Generator().manual_seed(1))
+    terms = objectives.liv_loss(e0=e0, eg=eg, et=et, et1=et1, etext=etext, text_emb=text, clip_weight=0.5,
+                                vision_weight=2.0, lang_weight=0.1, num_negatives=3, generator=torch.Generator().manual_seed(1))
     g = torch.Generator().manual_seed(1)
     perms_image = [torch.randperm(B, generator=g).tolist() for _ in range(3)]
     perms_text = [torch.randperm(B, generator=g).tolist() for _ in range(3)]
@@ -168,7 +188,7 @@ def test_liv_loss_is_the_weighted_sum_of_its_terms():
 
 def test_liv_loss_finetune_weights_skip_vip_text():
     e = embeddings(6, seed=9)
-    terms = objectives.liv_loss(*e)  # fine-tuning: 1, 1, 0
+    terms = objectives.liv_loss(**liv_inputs(e))  # fine-tuning: 1, 1, 0
     assert terms.vip_text is None
     assert terms.total.item() == pytest.approx(terms.infonce.item() + terms.vip_image.item(), abs=1e-6)
 
@@ -190,7 +210,7 @@ def hand_tcn(e0, e1, e2, perms):
 
 def test_tcn_loss_matches_r3m_hand_computation():
     e0, e1, e2 = [0.3 * x for x in embeddings(3, seed=10)]
-    got = objectives.tcn_loss(e0, e1, e2, num_negatives=3, generator=torch.Generator().manual_seed(5))
+    got = objectives.tcn_loss(tcn0=e0, tcn1=e1, tcn2=e2, num_negatives=3, generator=torch.Generator().manual_seed(5))
     g = torch.Generator().manual_seed(5)
     perms = [(torch.randperm(B, generator=g).tolist(), torch.randperm(B, generator=g).tolist()) for _ in range(3)]
     assert got.item() == pytest.approx(hand_tcn(e0, e1, e2, perms), abs=1e-5)
@@ -198,25 +218,25 @@ def test_tcn_loss_matches_r3m_hand_computation():
 
 def test_tcn_clip_loss_mixes_by_alpha():
     e0, e1, e2, etext, text = [0.3 * x for x in embeddings(5, seed=11)]
-    terms = objectives.tcn_clip_loss(e0, e1, e2, etext, text, tcn_alpha=0.1,
+    terms = objectives.tcn_clip_loss(tcn0=e0, tcn1=e1, tcn2=e2, etext=etext, text_emb=text, tcn_alpha=0.1,
                                      generator=torch.Generator().manual_seed(2))
     g = torch.Generator().manual_seed(2)
     perms = [(torch.randperm(B, generator=g).tolist(), torch.randperm(B, generator=g).tolist()) for _ in range(3)]
     expected = 0.1 * hand_tcn(e0, e1, e2, perms) + 0.9 * hand_infonce(etext, text)
     assert terms.total.item() == pytest.approx(expected, abs=1e-5)
     with pytest.raises(ValueError, match="tcn_alpha"):
-        objectives.tcn_clip_loss(e0, e1, e2, etext, text, tcn_alpha=1.5)
+        objectives.tcn_clip_loss(tcn0=e0, tcn1=e1, tcn2=e2, etext=etext, text_emb=text, tcn_alpha=1.5)
 
 
 def test_losses_run_in_fp32_for_bf16_inputs_and_inside_autocast():
     e = embeddings(6, seed=12)
     bf = [x.bfloat16() for x in e]
-    reference = objectives.liv_loss(*[x.float() for x in bf], lang_weight=1.0).total
-    got = objectives.liv_loss(*bf, lang_weight=1.0).total
+    reference = objectives.liv_loss(**liv_inputs([x.float() for x in bf]), lang_weight=1.0).total
+    got = objectives.liv_loss(**liv_inputs(bf), lang_weight=1.0).total
     assert got.dtype == torch.float32
     assert got.item() == pytest.approx(reference.item(), abs=1e-6)
     with torch.autocast("cpu", dtype=torch.bfloat16):
-        inside = objectives.liv_loss(*e, lang_weight=1.0).total
-    outside = objectives.liv_loss(*e, lang_weight=1.0).total
+        inside = objectives.liv_loss(**liv_inputs(e), lang_weight=1.0).total
+    outside = objectives.liv_loss(**liv_inputs(e), lang_weight=1.0).total
     assert inside.dtype == torch.float32
     assert inside.item() == pytest.approx(outside.item(), abs=1e-6)

@@ -92,7 +92,7 @@ def test_untrained_model_is_the_training_runs_initialisation():
     import torch
 
     from open_liv.model import create_model
-    from open_liv.train import PRESETS, build_model
+    from open_liv.training import PRESETS, build_model
 
     trained_init = build_model(dataclasses.replace(PRESETS["cpu-small"], data=Path("x"), seed=3), torch.device("cpu"))
     torch.manual_seed(3)  # what the quickstart's evaluation does

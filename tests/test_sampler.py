@@ -11,9 +11,9 @@ from torch.utils.data import DataLoader
 
 from open_liv.data import DatasetError, LIVSampler, SamplerConfig, draw_indices, draw_tcn_indices, open_dataset
 from open_liv.data.sampler import prepare_frames
-from open_liv.model import resize_shorter_and_crop
+from open_liv.transforms import resize_shorter_and_crop
 
-from .factories import write_lerobot_v3, write_manifest
+from .factories import write_epic, write_lerobot_v3, write_manifest
 
 
 @settings(max_examples=300, deadline=None)
@@ -58,8 +58,8 @@ def manifest(tmp_path):
 
 
 def test_sample_layout_and_stack_order(manifest):
-    sampler = LIVSampler(manifest, SamplerConfig(image_size=32, seed=1))
-    assert sampler.rule == "subclip"  # LIV-manifest data: the original's clip rule
+    sampler = LIVSampler(manifest, SamplerConfig(image_size=32, seed=1, sampling="subclip"))
+    assert sampler.roles == ("o0", "og", "ot", "ot1", "otext")
     sample = next(iter(sampler))
     assert sample["frames"].shape == (5, 3, 32, 32) and sample["frames"].dtype == torch.uint8
     assert sample["reward"].item() == -1.0
@@ -148,7 +148,7 @@ def test_skip_bad_skips_counts_and_never_yields_it(tmp_path, caplog):
     for i in range(6):  # corrupt: found only when decoded
         (tmp_path / f"m/video_1/{i}.png").write_bytes(b"not a png")
     ds = open_dataset(tmp_path / "m")
-    sampler = LIVSampler(ds, SamplerConfig(image_size=16, skip_bad=True))
+    sampler = LIVSampler(ds, SamplerConfig(image_size=16, skip_bad=True, sampling="subclip"))
     assert list(sampler.skipped) == [2]  # too short for sub-clips, known up front
     samples = take(sampler, 30)
     assert {s["episode"] for s in samples} == {0, 3}
@@ -173,6 +173,17 @@ def test_truncated_video_raises_naming_the_file(tmp_path):
     sampler = LIVSampler(ds, SamplerConfig(image_size=16))
     with pytest.raises(DatasetError, match=r"file-000\.mp4"):
         take(sampler, 5)
+
+
+def test_auto_sampling_is_the_originals_rule(manifest, tmp_path):
+    """The original draws sub-clips for EPIC-KITCHENS only; its LIV-manifest (realrobot) data gets whole
+    episodes."""
+    assert LIVSampler(manifest, SamplerConfig(image_size=16)).rule == "episode"
+    write_epic(tmp_path / "epic", [("P01", "P01_01", 6, "open microwave")])
+    assert LIVSampler(open_dataset(tmp_path / "epic"), SamplerConfig(image_size=16)).rule == "subclip"
+    for s in take(LIVSampler(manifest, SamplerConfig(image_size=16, seed=2)), 8):
+        n = manifest.episodes[s["episode"]].length
+        assert s["indices"].tolist()[:2] == [0, n - 1] and s["indices"].tolist()[4] == n - 1
 
 
 def test_lerobot_uses_whole_episodes_by_default(tmp_path):

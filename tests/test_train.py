@@ -11,10 +11,9 @@ import torch
 import torch.multiprocessing as mp
 
 from open_liv import objectives
-from open_liv.checkpoints import CheckpointError
 from open_liv.cli import main
 from open_liv.data import DatasetError
-from open_liv.train import (
+from open_liv.training import (
     TrainConfig,
     batch_loss,
     build_model,
@@ -24,6 +23,7 @@ from open_liv.train import (
     setup_distributed,
     train,
 )
+from open_liv.weights import CheckpointError
 
 from .factories import write_lerobot_v3
 
@@ -119,7 +119,8 @@ def test_logged_losses_equal_the_objectives_by_hand(dataset, tmp_path):
         z = model.encode_image(batch["frames"].flatten(0, 1)).view(config.batch_size, 5, -1)
         text = model.encode_text(list(batch["text"]))
         g = torch.Generator().manual_seed(config.seed * 1_000_003 + 0)
-        terms = objectives.liv_loss(*z.unbind(1), text, lang_weight=1.0, num_negatives=2, temperature=0.1,
+        terms = objectives.liv_loss(**dict(zip(("e0", "eg", "et", "et1", "etext"), z.unbind(1))), text_emb=text,
+                                    lang_weight=1.0, num_negatives=2, temperature=0.1,
                                     texts=list(batch["text"]), mask_duplicate_texts=True, generator=g)
     for name, value in terms.metrics().items():
         assert logged[name] == pytest.approx(value, abs=1e-5), name
@@ -173,7 +174,7 @@ def test_ddp_two_processes_equal_one_process_with_the_global_batch(dataset, tmp_
 
 
 def test_nonfinite_losses_are_skipped_then_stop_the_run(dataset, tmp_path, monkeypatch):
-    import open_liv.train as train_module
+    import open_liv.training.loop as train_module
 
     real = train_module.batch_loss
     calls = {"n": 0}

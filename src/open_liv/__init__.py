@@ -1,10 +1,27 @@
-"""open-liv: LIV (Language-Image Value learning) as a library and the `liv` command."""
+"""open-liv: LIV (Language-Image Value learning) as a library and the `liv` command.
 
-from . import objectives
-from .checkpoints import CheckpointError
-from .model import LIVModel, ModelConfig, create_model, list_models
-from .reward import RewardModel, relabel
+The public names are loaded on first use, so `import open_liv.data` (or the CLI's `--help`) does not
+pay for torch models and open_clip.
+"""
+
+from __future__ import annotations
+
+import importlib
 
 __version__ = "0.1.0"
-__all__ = ["CheckpointError", "LIVModel", "ModelConfig", "RewardModel", "create_model", "list_models", "objectives",
-           "relabel"]
+
+_EXPORTS = {"CheckpointError": "weights", "LIVModel": "model", "ModelConfig": "model", "create_model": "model",
+            "list_models": "model", "RewardModel": "reward", "relabel": "reward", "encode_frames": "reward"}
+__all__ = sorted([*_EXPORTS, "objectives"])
+
+
+def __getattr__(name: str):
+    if name == "objectives":
+        return importlib.import_module(".objectives", __name__)
+    if name in _EXPORTS:
+        return getattr(importlib.import_module(f".{_EXPORTS[name]}", __name__), name)
+    raise AttributeError(f"module 'open_liv' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return __all__

@@ -2,13 +2,42 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated, Literal, Optional
 
 import tyro
+
+
+@dataclass
+class ModelArgs:
+    """The model: an architecture at random init, the same with a weights file, or a model directory."""
+
+    model: str = "tiny-rn"
+    """An architecture name (see `liv models`; random weights unless --pretrained) or a model directory."""
+    pretrained: Optional[str] = None
+    """Weights for the architecture: a released LIV model.pt, an OpenAI CLIP / open_clip file, a
+    `liv train` checkpoint (RUN/checkpoints/step_*.pt), or the tags liv / openai."""
+    allow_torchscript: bool = False
+    """Allow TorchScript --pretrained files (OpenAI's CLIP downloads); unpickling them runs code."""
+    precision: Literal["auto", "bf16", "fp32"] = "auto"
+    """Tower numerics: auto (bf16 + channels_last where this machine runs it fast), bf16, fp32."""
+    strict_text: bool = False
+    """Refuse texts longer than the 77-token context instead of warning and cutting them."""
+
+    def load(self):
+        from .model import create_model
+
+        model = create_model(self.model, pretrained=self.pretrained, allow_torchscript=self.allow_torchscript,
+                             precision=self.precision)
+        model.strict_text = self.strict_text
+        return model
+
+
+Model = tyro.conf.OmitArgPrefixes[ModelArgs]  # flags --model, --pretrained, ... in every command that encodes
 
 
 @dataclass
@@ -77,12 +106,7 @@ class SimilarityArgs:
     """Image files (PNG/JPEG)."""
     text: list[str]
     """One or more text goals."""
-    model: str = "tiny-rn"
-    """An architecture name (random weights) or a model directory."""
-    pretrained: Optional[str] = None
-    """Weights file for the architecture, if any."""
-    allow_torchscript: bool = False
-    """Allow TorchScript archives (OpenAI's CLIP files); unpickling them runs code from the file."""
+    weights: Model = field(default_factory=ModelArgs)
 
 
 def similarity(args: SimilarityArgs) -> int:
@@ -90,9 +114,7 @@ def similarity(args: SimilarityArgs) -> int:
     import torch
     from PIL import Image
 
-    from .model import create_model
-
-    model = create_model(args.model, pretrained=args.pretrained, allow_torchscript=args.allow_torchscript)
+    model = args.weights.load()
     frames = []
     for path in args.images:
         try:
@@ -119,6 +141,11 @@ class DataCheckArgs:
     """Override the detected format (lerobot, liv-manifest, epic-kitchens, videos)."""
     camera: Optional[str] = None
     """LeRobot video feature key, e.g. observation.images.corner (default: the first)."""
+    frame_offset: int = 0
+    """EPIC-KITCHENS only: 1 reads every frame one index late, as the original release did."""
+    sample: Optional[int] = None
+    """Fully decode only N episodes (evenly spread) and the first, middle and last frame of the rest
+    (default: decode every frame of every episode)."""
     samples: int = 20
     """Sampler draws used to measure samples/s (0: skip)."""
     json: bool = False
@@ -128,48 +155,75 @@ class DataCheckArgs:
 def data_check(args: DataCheckArgs) -> int:
     from .data.check import check_dataset
 
-    report = check_dataset(args.path, format=args.format, camera=args.camera, samples=args.samples)
+    if args.sample is not None and args.sample < 0:
+        raise ValueError(f"--sample must be >= 0; got {args.sample}")
+    report = check_dataset(args.path, format=args.format, camera=args.camera, frame_offset=args.frame_offset,
+                           samples=args.samples, sample=args.sample, progress=not args.json)
     print(json.dumps(report.to_dict(), indent=2) if args.json else "\n".join(report.lines()))
     return 0 if report.ok else 1
+
+
+# Flags that a resumed run may change; every other setting is the run's own.
+RESUME_FLAGS = ("steps", "minutes", "workers", "progress", "eval_every", "log_every", "checkpoint_every",
+                "keep_checkpoints", "resume")
+
+
+def flags_given(argv: list[str], config_type) -> set[str]:
+    """The config fields named by the flags in `argv` (`--lr 1`, `--lr=1`, `--no-progress`)."""
+    import dataclasses
+
+    names = {f.name for f in dataclasses.fields(config_type)}
+    given = set()
+    for token in argv:
+        if not token.startswith("--"):
+            continue
+        name = token[2:].split("=", 1)[0].replace("-", "_")
+        if name not in names and name.startswith("no_") and name[3:] in names:
+            name = name[3:]
+        if name in names:
+            given.add(name)
+    return given
 
 
 def train_command(argv: list[str]) -> int:
     """`liv train [--preset finetune|pretrain|cpu-small] --data D ...`, or `liv train --resume RUN [--steps N]`."""
     import copy
 
-    from .train import PRESETS, TrainConfig, resume_config, train
+    from .training import PRESETS, TrainConfig, resume_config, train
 
-    preset = None
-    if "--preset" in argv:
-        i = argv.index("--preset")
-        if i + 1 >= len(argv) or argv[i + 1] not in PRESETS:
-            raise SystemExit(f"liv train: --preset takes one of {', '.join(PRESETS)}")
-        preset = argv[i + 1]
-        argv = argv[:i] + argv[i + 2:]
-    default = copy.deepcopy(PRESETS[preset]) if preset else TrainConfig()
+    presets = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
+    presets.add_argument("--preset", choices=list(PRESETS))
+    try:
+        known, argv = presets.parse_known_args(argv)
+    except SystemExit:
+        raise SystemExit(f"liv train: --preset takes one of {', '.join(PRESETS)}")
+    default = copy.deepcopy(PRESETS[known.preset]) if known.preset else TrainConfig()
     description = (TrainConfig.__doc__ or "") + (
         f" Presets (--preset NAME, before or after other flags): {', '.join(PRESETS)}."
-        " --resume RUN continues a run; with --steps N it extends it to N total steps.")
+        f" --resume RUN continues a run; it may change only --{', --'.join(f.replace('_', '-') for f in RESUME_FLAGS[:-1])}"
+        " (--steps N extends it to N total steps).")
     config = tyro.cli(TrainConfig, default=default, args=argv, prog="liv train", description=description)
     if config.resume is not None:
-        given = lambda flag: any(a == flag or a.startswith(flag + "=") for a in argv)  # noqa: E731
-        steps = config.steps if given("--steps") else None
-        extra = {"minutes": config.minutes} if given("--minutes") else {}
-        config = resume_config(config.resume, steps, workers=config.workers, progress=config.progress, **extra)
+        given = flags_given(argv, TrainConfig)
+        refused = sorted(given - set(RESUME_FLAGS)) + (["preset"] if known.preset else [])
+        if refused:
+            raise ValueError(f"--resume {config.resume} continues that run with its own settings; these flags "
+                             f"cannot change on resume: {', '.join('--' + f.replace('_', '-') for f in refused)} "
+                             f"(allowed: {', '.join('--' + f.replace('_', '-') for f in RESUME_FLAGS[:-1])}). "
+                             f"Start a new run with --out to change them")
+        config = resume_config(config.resume, **{k: getattr(config, k) for k in given if k != "resume"})
     result = train(config)
     if result.final is None:  # not rank 0 of a torchrun job
-        return 0
+        return 130 if result.interrupted else 0
+    if result.interrupted:
+        print(f"interrupted at step {result.step}: checkpoint written; continue with: liv train --resume {result.run}",
+              file=sys.stderr)
+        return 130
     print(f"trained {result.step} steps in {result.seconds / 60:.1f} min -> {result.final} (metrics: "
           f"{result.run / 'metrics.jsonl'}"
           + (f"; stopped by --minutes {config.minutes:g}" if result.out_of_time else "")
           + (f"; {result.skipped_nonfinite} non-finite steps skipped" if result.skipped_nonfinite else "") + ")")
     return 0
-
-
-def _load_model(name: str, pretrained: Optional[str], allow_torchscript: bool):
-    from .model import create_model
-
-    return create_model(name, pretrained=pretrained, allow_torchscript=allow_torchscript)
 
 
 @dataclass
@@ -178,20 +232,15 @@ class RewardArgs:
     reward_curve.png (embedding distance -S over frames, as the paper's figures), optionally a GIF."""
 
     video: Path
-    """An mp4/webm file or a folder of frames (sorted by name)."""
+    """An mp4/webm file or a folder of frames (in natural order: 2.png before 10.png)."""
     out: Path
     """Output folder."""
-    model: str = "tiny-rn"
-    """An architecture name (random weights unless --pretrained) or a model directory."""
-    pretrained: Optional[str] = None
-    """Weights file for the architecture (released LIV model.pt, OpenAI CLIP, ...)."""
-    allow_torchscript: bool = False
-    """Allow TorchScript --pretrained files; unpickling runs code."""
+    weights: Model = field(default_factory=ModelArgs)
     text: Optional[str] = None
     """The text goal."""
     goal_image: Optional[Path] = None
     """The image goal (a PNG/JPEG)."""
-    units: str = "similarity"
+    units: Literal["similarity", "value"] = "similarity"
     """similarity (S, the default) or value (S / (1 - gamma))."""
     animate: bool = False
     """Also write reward_curve.gif: the video beside the growing curves."""
@@ -200,46 +249,21 @@ class RewardArgs:
 
 
 def reward(args: RewardArgs) -> int:
-    import csv
-
-    import numpy as np
-
     from .data.base import read_image
-    from .plots import reward_animation, reward_curve
-    from .reward import RewardModel, read_video
+    from .evaluation import score_video
+    from .outputs import writable_dir
 
+    if args.text is None and args.goal_image is None:
+        raise ValueError("give a goal: --text \"...\", --goal-image IMG, or both")
+    writable_dir(args.out)
     goal = None if args.goal_image is None else read_image(args.goal_image)
-    model = _load_model(args.model, args.pretrained, args.allow_torchscript)
-    frames = np.stack(list(read_video(str(args.video))))
-    rm = RewardModel(model, text=args.text, image=goal, units=args.units)
-    values = rm.values_all(frames)
-    fps = args.fps
-    if args.video.is_file():
-        from .data.video import probe
-
-        fps = probe(args.video).fps or fps
-    args.out.mkdir(parents=True, exist_ok=True)
-    names = list(values)
-    rewards = {n: np.concatenate([[0.0], np.diff(v)]) for n, v in values.items()}
-    with open(args.out / "values.csv", "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["frame", "time_s"] + [f"value_{n}" for n in names] + [f"reward_{n}" for n in names])
-        for t in range(len(frames)):
-            w.writerow([t, round(t / fps, 4)] + [f"{values[n][t]:.6f}" for n in names]
-                       + [f"{rewards[n][t]:.6f}" for n in names])
-    (args.out / "values.json").write_text(json.dumps({
-        "video": str(args.video), "model": args.model, "units": args.units, "fps": fps, "text": args.text,
-        "goal_image": None if args.goal_image is None else str(args.goal_image),
-        "values": {n: v.tolist() for n, v in values.items()},
-        "rewards": {n: np.diff(v).tolist() for n, v in values.items()}}, indent=1) + "\n")
-    thumbs = [frames[i] for i in np.linspace(0, len(frames) - 1, min(6, len(frames))).astype(int)]
-    labels = {"text": f'text goal: "{args.text}"', "image": "image goal"}
-    reward_curve(values, thumbs, args.out / "reward_curve.png", labels=labels, title=args.video.name)
-    if args.animate:
-        reward_animation(values, frames, args.out / "reward_curve.gif", fps=int(min(fps, 15)))
-    for n in names:
-        print(f"{n:>5} goal: value {values[n][0]:+.4f} -> {values[n][-1]:+.4f} over {len(frames)} frames, "
-              f"summed reward {values[n][-1] - values[n][0]:+.4f}")
+    model = args.weights.load()
+    summary = score_video(model, args.video, args.out, text=args.text, goal_image=goal,
+                          goal_image_path=args.goal_image, units=args.units, fps=args.fps, animate=args.animate,
+                          model_name=args.weights.model)
+    for n, v in summary["values"].items():
+        print(f"{n:>5} goal: value {v[0]:+.4f} -> {v[-1]:+.4f} over {len(v)} frames, "
+              f"summed reward {sum(summary['rewards'][n]):+.4f}")
     print(f"wrote {args.out}/values.csv, values.json, reward_curve.png" + (", reward_curve.gif" if args.animate else ""))
     return 0
 
@@ -251,43 +275,34 @@ class EvalRewardArgs:
     data: Path
     """A dataset (any format; a held-out split)."""
     out: Path
-    """Output folder: metrics.json, confusion.png, curves.png."""
-    model: str = "tiny-rn"
-    """An architecture name (random weights unless --pretrained) or a model directory."""
-    pretrained: Optional[str] = None
-    """Weights file for the architecture."""
-    allow_torchscript: bool = False
-    """Allow TorchScript --pretrained files."""
+    """Output folder: metrics.json, curves.json, confusion.png, curve_*.png."""
+    weights: Model = field(default_factory=ModelArgs)
     camera: Optional[str] = None
     """LeRobot camera key."""
+    frame_offset: int = 0
+    """EPIC-KITCHENS only: 1 reads every frame one index late, as the original release did."""
     paraphrases: bool = True
     """Also score the MetaWorld task table's held-out paraphrases of each instruction found in the data."""
 
 
 def eval_reward(args: EvalRewardArgs) -> int:
-    import numpy as np
-
     from .data import open_dataset
-    from .metrics import evaluate_dataset, save_evaluation
+    from .evaluation import evaluate_dataset, format_evaluation, save_evaluation
+    from .outputs import writable_dir
 
-    model = _load_model(args.model, args.pretrained, args.allow_torchscript)
-    dataset = open_dataset(args.data, camera=args.camera)
+    writable_dir(args.out)
+    dataset = open_dataset(args.data, camera=args.camera, frame_offset=args.frame_offset)
+    model = args.weights.load()
     paraphrases = None
     if args.paraphrases:
-        from .envs.tasks import TASKS
+        from .tasks import TASKS  # plain data: works without the [sim] extra
 
         paraphrases = {t.instruction: t.paraphrases for t in TASKS.values()}
     result = evaluate_dataset(model, dataset, paraphrases=paraphrases)
     save_evaluation(result, dataset, args.out)
-    print(f"{'metric':<28} value")
-    for key in ("episodes", "successful_episodes", "voc_text", "voc_image", "goal_accuracy", "correct_minus_random",
-                "success_auc", "success_auc_summed_reward", "paraphrase_goal_accuracy", "paraphrase_voc_text"):
-        if key in result:
-            v = result[key]
-            print(f"{key:<28} {v:.3f}" if isinstance(v, float) else f"{key:<28} {v}")
-    for task, v in result["voc_per_task"].items():
-        print(f"  voc_text  {task[:40]:<40} {v:+.3f}")
-    print(f"wrote {args.out}/metrics.json, confusion.png, curve_*.png")
+    print("\n".join(format_evaluation(result)))
+    print(f"wrote {args.out}/metrics.json, curves.json" + (", confusion.png" if "confusion" in result else "")
+          + ", curve_*.png")
     return 0
 
 
@@ -300,51 +315,26 @@ class EmbedArgs:
     """A dataset (any format)."""
     out: Path
     """Output folder: frames.parquet (episode, frame, embedding) and episodes.parquet (episode, text, embedding)."""
-    model: str = "tiny-rn"
-    """An architecture name (random weights unless --pretrained) or a model directory."""
-    pretrained: Optional[str] = None
-    """Weights file for the architecture."""
-    allow_torchscript: bool = False
-    """Allow TorchScript --pretrained files."""
+    weights: Model = field(default_factory=ModelArgs)
     camera: Optional[str] = None
     """LeRobot camera key."""
+    frame_offset: int = 0
+    """EPIC-KITCHENS only: 1 reads every frame one index late, as the original release did."""
     batch_size: int = 64
     """Frames per forward pass."""
 
 
 def embed(args: EmbedArgs) -> int:
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-    import torch
-    from tqdm.auto import tqdm
-
     from .data import open_dataset
+    from .evaluation import embed_dataset
+    from .outputs import writable_dir
 
-    model = _load_model(args.model, args.pretrained, args.allow_torchscript)
-    dataset = open_dataset(args.data, camera=args.camera)
-    args.out.mkdir(parents=True, exist_ok=True)
-    writer = None
-    frames_total = 0
-    with torch.inference_mode():
-        for ep in tqdm(dataset.episodes, desc="embed", unit="episode"):
-            frames = dataset.read_frames(ep.index, range(ep.length))
-            z = torch.cat([model.encode_image(frames[i:i + args.batch_size])
-                           for i in range(0, len(frames), args.batch_size)]).cpu().numpy()
-            table = pa.table({"episode": pa.array([ep.index] * len(z), pa.int64()),
-                              "frame": pa.array(range(len(z)), pa.int64()),
-                              "embedding": pa.FixedSizeListArray.from_arrays(pa.array(z.ravel()), z.shape[1])})
-            if writer is None:
-                writer = pq.ParquetWriter(args.out / "frames.parquet", table.schema)
-            writer.write_table(table)
-            frames_total += len(z)
-        texts = model.encode_text([ep.text for ep in dataset.episodes]).cpu().numpy()
-    if writer is not None:
-        writer.close()
-    pq.write_table(pa.table({"episode": [ep.index for ep in dataset.episodes], "text": [ep.text for ep in dataset.episodes],
-                             "embedding": pa.FixedSizeListArray.from_arrays(pa.array(texts.ravel()), texts.shape[1])}),
-                   args.out / "episodes.parquet")
-    print(f"wrote {args.out}/frames.parquet ({frames_total} x {model.embed_dim}) and episodes.parquet "
-          f"({len(dataset)} x {model.embed_dim})")
+    writable_dir(args.out)
+    dataset = open_dataset(args.data, camera=args.camera, frame_offset=args.frame_offset)
+    model = args.weights.load()
+    written = embed_dataset(model, dataset, args.out, batch_size=args.batch_size)
+    print(f"wrote {args.out}/frames.parquet ({written['frames']} x {written['embed_dim']}) and episodes.parquet "
+          f"({written['episodes']} x {written['embed_dim']})")
     return 0
 
 
@@ -360,7 +350,10 @@ def demos_metaworld(args) -> int:
     import time
 
     from .envs.demos import generate
+    from .outputs import writable_dir
 
+    args.validate()
+    writable_dir(args.out.parent)
     start = time.perf_counter()
     summary = generate(args)
     elapsed = time.perf_counter() - start
@@ -401,13 +394,26 @@ _COMMANDS = {
 }
 
 
+def _unknown(commands: dict, argv: list[str], prog: str) -> str | None:
+    """An error message when argv names no command of this level (tyro would print the help and exit 0)."""
+    names = [*commands, *(["train"] if prog == "liv" else [])]
+    if argv and not argv[0].startswith("-") and argv[0] not in names:
+        return f"{prog}: unknown command {argv[0]!r}; commands: {', '.join(names)} (see `{prog} --help`)"
+    return None
+
+
 def _dispatch(commands: dict, argv: list[str], prog: str):
     if prog == "liv demos":  # resolved late: the MetaWorld extra is optional
-        commands = {"metaworld": (_demo_config(), demos_metaworld)}
+        if not _unknown(commands, argv, prog):
+            commands = {"metaworld": (_demo_config(), demos_metaworld)}
     if prog == "liv":
         from .quickstart import QuickstartConfig
 
         commands = {**commands, "quickstart": (QuickstartConfig, quickstart)}
+    unknown = _unknown(commands, argv, prog)
+    if unknown:
+        print(unknown, file=sys.stderr)
+        raise SystemExit(2)
     if argv and argv[0] in commands and isinstance(commands[argv[0]], dict):
         return _dispatch(commands[argv[0]], argv[1:], f"{prog} {argv[0]}")
     flat = {name: entry[0] for name, entry in commands.items() if not isinstance(entry, dict)}
@@ -422,20 +428,37 @@ def _dispatch(commands: dict, argv: list[str], prog: str):
     return args, next(fn for cls, fn in entries if isinstance(args, cls))
 
 
+def _show_library_messages() -> None:
+    """The library reports through `logging` (skipped episodes, long texts, fallbacks); show them as `liv: ...`."""
+    import logging
+
+    logger = logging.getLogger("open_liv")
+    if not logger.handlers:
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(logging.Formatter("liv: %(message)s"))
+        logger.addHandler(handler)
+        logger.setLevel(logging.INFO)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the `liv` console script."""
-    from .checkpoints import CheckpointError
     from .data import DatasetError
+    from .weights import CheckpointError
 
     argv = sys.argv[1:] if argv is None else argv
+    _show_library_messages()
     try:
         if argv and argv[0] == "train":  # presets need the raw flags
             return train_command(argv[1:])
         args, handler = _dispatch(_COMMANDS, argv, "liv")
         return handler(args)
-    except (CheckpointError, DatasetError, FileNotFoundError, FileExistsError, ValueError, RuntimeError) as e:
+    except (CheckpointError, DatasetError, FileNotFoundError, FileExistsError, ValueError, RuntimeError,
+            PermissionError) as e:
         print(f"liv: error: {e}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:
+        print("liv: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

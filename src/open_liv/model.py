@@ -9,12 +9,12 @@ from __future__ import annotations
 import contextlib
 import copy
 import json
+import logging
 import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
-import numpy as np
 import open_clip
 import torch
 import torch.nn.functional as F
@@ -22,13 +22,16 @@ from open_clip.model import CLIP
 from open_clip.tokenizer import SimpleTokenizer
 from torch import nn
 
-CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
-CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
+from . import weights
+from .transforms import preprocess_frames
+
 DEFAULT_GAMMA = 0.98
 CONFIG_NAME = "config.json"
 WEIGHTS_NAME = "model.safetensors"
 FORMAT_NAME = "open_liv"
 FORMAT_VERSION = 1
+
+log = logging.getLogger(__name__)
 
 _TINY_TEXT = {"context_length": 77, "vocab_size": 49408, "width": 256, "heads": 4, "layers": 2}
 
@@ -104,99 +107,6 @@ class ModelConfig:
 
 
 # ----------------------------------------------------------------------------------------------------
-# Preprocessing
-
-
-def frames_to_tensor(frames: Any) -> torch.Tensor:
-    """Frames as a float (B,3,H,W) tensor in [0,1].
-
-    Accepts (B,3,H,W) / (3,H,W) tensors, (B,H,W,3) / (H,W,3) uint8 arrays or tensors, and lists of
-    (H,W,3) uint8 arrays or PIL images. The range is decided by dtype: uint8 means [0,255], float
-    means [0,1]; a float input outside [0,1] is an error.
-    """
-    if isinstance(frames, (list, tuple)):
-        if not frames:
-            raise ValueError("no frames given (empty list)")
-        frames = np.stack([np.asarray(f) for f in frames])
-    if isinstance(frames, np.ndarray):
-        if frames.dtype != np.uint8:
-            raise TypeError(f"numpy frames must be uint8 (B,H,W,3); got dtype {frames.dtype} "
-                            f"(pass float images as a (B,3,H,W) torch tensor in [0,1])")
-        frames = np.ascontiguousarray(frames)
-        t = torch.from_numpy(frames if frames.flags.writeable else frames.copy())
-        channels_last_input = True
-    elif isinstance(frames, torch.Tensor):
-        t = frames
-        channels_last_input = None
-    else:
-        raise TypeError(f"frames must be a torch tensor, a numpy uint8 array or a list of images; "
-                        f"got {type(frames).__name__}")
-    if t.ndim == 3:
-        t = t.unsqueeze(0)
-    if t.ndim != 4:
-        raise ValueError(f"frames must have shape (B,3,H,W) or (B,H,W,3); got {tuple(t.shape)}")
-    if channels_last_input is None:
-        channels_last_input = t.shape[1] != 3 and t.shape[-1] == 3
-    if channels_last_input:
-        if t.shape[-1] != 3:
-            raise ValueError(f"(B,H,W,3) frames need 3 channels last; got shape {tuple(t.shape)}")
-        t = t.permute(0, 3, 1, 2)
-    elif t.shape[1] != 3:
-        raise ValueError(f"frames must have 3 colour channels; got shape {tuple(t.shape)}")
-    if t.shape[0] == 0:
-        raise ValueError("no frames given (batch of size 0)")
-    if t.dtype == torch.uint8:
-        return t.float().div_(255.0)
-    if not t.is_floating_point():
-        raise TypeError(f"frames must be uint8 (0-255) or float (0-1); got dtype {t.dtype}")
-    t = t.float()
-    lo, hi = torch.aminmax(t)
-    lo, hi = float(lo), float(hi)
-    if not (np.isfinite(lo) and np.isfinite(hi)):
-        raise ValueError("float frames contain NaN or infinite values")
-    if lo < 0.0 or hi > 1.0:
-        raise ValueError(f"float frames must lie in [0,1]; got values in [{lo:.4g}, {hi:.4g}] "
-                         f"(pass uint8 for 0-255 pixels)")
-    return t
-
-
-def resize_shorter_and_crop(images: torch.Tensor, size: int) -> torch.Tensor:
-    """Resize the shorter side to `size` (bilinear, no antialias) and centre-crop to size x size.
-
-    Matches torchvision's Resize(size) + CenterCrop(size) on tensors as the original release ran
-    them (torchvision < 0.17, where tensors were resized without antialiasing).
-    """
-    h, w = images.shape[-2:]
-    short, long = (h, w) if h <= w else (w, h)
-    if short != size:
-        new_long = int(size * long / short)
-        out = (size, new_long) if h <= w else (new_long, size)
-        images = F.interpolate(images, size=out, mode="bilinear", align_corners=False, antialias=False)
-        h, w = out
-    top = int(round((h - size) / 2.0))
-    left = int(round((w - size) / 2.0))
-    return images[..., top:top + size, left:left + size]
-
-
-def preprocess_frames(frames: Any, size: int, device: torch.device | str | None = None) -> torch.Tensor:
-    """LIV preprocessing: to [0,1], shorter side to `size`, centre crop, CLIP normalisation."""
-    if isinstance(frames, np.ndarray) and frames.dtype == np.uint8:
-        frames = np.ascontiguousarray(frames)
-        frames = torch.from_numpy(frames if frames.flags.writeable else frames.copy())  # moved as uint8
-        if frames.shape[-1] == 3:
-            frames = frames.permute(*range(frames.ndim - 3), -1, -3, -2)
-    if isinstance(frames, torch.Tensor) and device is not None:
-        frames = frames.to(device)  # resize on the target device, and move uint8 rather than float
-    t = frames_to_tensor(frames)
-    if device is not None:
-        t = t.to(device)
-    t = resize_shorter_and_crop(t, size)
-    mean = torch.tensor(CLIP_MEAN, device=t.device).view(1, 3, 1, 1)
-    std = torch.tensor(CLIP_STD, device=t.device).view(1, 3, 1, 1)
-    return (t - mean) / std
-
-
-# ----------------------------------------------------------------------------------------------------
 # Numerics
 
 
@@ -255,6 +165,9 @@ class LIVModel(nn.Module):
         self._precision = "fp32"
         self._inference_tower: tuple[tuple, nn.Module] | None = None
         self.precision = precision
+        self.strict_text = False
+        """Raise on a text longer than the context instead of warning once and cutting it."""
+        self._warned_texts: set[str] = set()
 
     # --- properties -----------------------------------------------------------------------------
     @property
@@ -334,7 +247,24 @@ class LIVModel(nn.Module):
                 raise TypeError(f"text {i} is {type(text).__name__}, not a string")
             if not text.strip():
                 raise ValueError(f"text {i} is empty; every goal needs words")
+            self._check_length(text)
         return self.tokenizer(texts)
+
+    def _check_length(self, text: str) -> None:
+        """CLIP reads at most `context_length` tokens (start and end included); the rest is cut."""
+        if text in self._warned_texts:
+            return
+        count = len(self.tokenizer.encode(text)) + 2
+        limit = self.config.context_length
+        if count <= limit:
+            return
+        shown = text if len(text) <= 80 else text[:77] + "..."
+        message = (f"text {shown!r} has {count} tokens; the model reads only the first {limit} (start and end "
+                   f"tokens included), so the rest is cut")
+        if self.strict_text:
+            raise ValueError(message + " (shorten it, or drop --strict-text / strict_text to allow cutting)")
+        self._warned_texts.add(text)
+        log.warning("%s", message)
 
     def encode_image(self, frames: Any, *, preprocess: bool = True) -> torch.Tensor:
         """(B,D) float32 image embeddings, not normalised.
@@ -400,9 +330,16 @@ class LIVModel(nn.Module):
         config_tmp = directory / f".{CONFIG_NAME}.tmp"
         save_file(state, str(weights_tmp), metadata={"format": "pt", "open_liv_arch": self.config.arch})
         config_tmp.write_text(json.dumps(config, indent=2) + "\n")
+        os.chmod(weights_tmp, 0o666 & ~_umask())  # safetensors writes 0600; files follow the umask
         os.replace(weights_tmp, directory / WEIGHTS_NAME)
         os.replace(config_tmp, directory / CONFIG_NAME)
         return directory
+
+
+def _umask() -> int:
+    mask = os.umask(0o022)  # reading the umask means setting it: put it straight back
+    os.umask(mask)
+    return mask
 
 
 def is_model_directory(path: str | os.PathLike) -> bool:
@@ -421,7 +358,14 @@ def _read_model_config(directory: Path) -> ModelConfig:
     if raw.get("format_version", 0) > FORMAT_VERSION:
         raise ValueError(f"{directory / CONFIG_NAME}: written by a newer open-liv (format_version "
                          f"{raw['format_version']} > {FORMAT_VERSION})")
-    return ModelConfig(arch=raw["arch"], open_clip=raw["open_clip"], gamma=raw.get("gamma", DEFAULT_GAMMA))
+    path = directory / CONFIG_NAME
+    arch, block, gamma = raw.get("arch"), raw.get("open_clip"), raw.get("gamma", DEFAULT_GAMMA)
+    if not isinstance(arch, str) or not isinstance(block, dict) or not {"embed_dim", "vision_cfg", "text_cfg"} <= set(block):
+        raise ValueError(f"{path}: needs `arch` and an `open_clip` block with embed_dim, vision_cfg and text_cfg "
+                         f"(written by save_pretrained / `liv convert`); this one has {sorted(raw)}")
+    if isinstance(gamma, bool) or not isinstance(gamma, (int, float)) or not 0.0 <= gamma < 1.0:
+        raise ValueError(f"{path}: gamma must be a number in [0, 1) (the value is S / (1 - gamma)); got {gamma!r}")
+    return ModelConfig(arch=arch, open_clip=block, gamma=float(gamma))
 
 
 def expected_shapes(config: ModelConfig) -> dict[str, torch.Size]:
@@ -429,6 +373,15 @@ def expected_shapes(config: ModelConfig) -> dict[str, torch.Size]:
     with torch.device("meta"):
         clip = CLIP(**config.open_clip)
     return {k: v.shape for k, v in clip.state_dict().items()}
+
+
+def guess_architecture(state) -> str | None:
+    """The registered architecture whose keys and shapes match `state` exactly, if any."""
+    for arch in list_models():
+        shapes = expected_shapes(ModelConfig.from_arch(arch))
+        if set(shapes) == set(state) and all(tuple(state[k].shape) == tuple(s) for k, s in shapes.items()):
+            return arch
+    return None
 
 
 def create_model(
@@ -447,29 +400,29 @@ def create_model(
     (`"liv"`, `"openai"`) fetched into the cache. TorchScript files need `allow_torchscript=True`.
     The model is returned in eval mode.
     """
-    from . import checkpoints
-
     if is_model_directory(name_or_path):
         if pretrained is not None:
             raise ValueError(f"{name_or_path} is a model directory; it cannot take pretrained={pretrained!r}")
         directory = Path(name_or_path)
         config = _read_model_config(directory)
         model = LIVModel(config, precision="fp32")
-        state = checkpoints.read_state_dict(directory / WEIGHTS_NAME)
+        state = weights.read_state_dict(directory / WEIGHTS_NAME)
     else:
         if Path(name_or_path).exists():
             raise ValueError(f"{name_or_path} exists but is not a model directory (no {CONFIG_NAME}); "
-                             f"to load a weights file use create_model(ARCH, pretrained={str(name_or_path)!r})")
+                             f"to load a weights file pass it as --pretrained {name_or_path} with --model ARCH (Python: "
+                             f"create_model(ARCH, pretrained={str(name_or_path)!r}))")
         arch = str(name_or_path)
         config = ModelConfig.from_arch(arch, gamma=gamma)
         model = LIVModel(config, precision="fp32")
         if pretrained is None:
             state = None
         else:
-            path = checkpoints.resolve_pretrained(arch, pretrained)
-            state = checkpoints.read_state_dict(path, allow_torchscript=allow_torchscript)
+            path = weights.resolve_pretrained(arch, pretrained)
+            state = weights.read_state_dict(path, allow_torchscript=allow_torchscript)
     if state is not None:
-        checkpoints.load_strict(model.clip, state, target=config.arch, source=str(pretrained or name_or_path))
+        weights.load_strict(model.clip, state, target=config.arch, source=str(pretrained or name_or_path),
+                            guess_architecture=guess_architecture)
     if device is not None:
         model.to(device)
     model.precision = precision

@@ -60,17 +60,20 @@ def _permutations(n: int, k: int, generator: torch.Generator | None, device: tor
 
 @_full_precision
 def vip_loss(
+    *,
     e0: Tensor,
+    eg: Tensor,
     et: Tensor,
     et1: Tensor,
-    eg: Tensor,
-    *,
     gamma: float = 0.98,
     num_negatives: int = 0,
     reward: float | Tensor = -1.0,
     generator: torch.Generator | None = None,
 ) -> Tensor:
     """The VIP loss (original `Trainer.compute_vip_loss`), r = −1 per transition by default.
+
+    Embeddings of the start frame `e0`, the goal `eg`, a frame `et` and its successor `et1` (keywords,
+    named as the sampler's frame stack o0, og, ot, ot1).
 
     L = (1−γ)·mean(−V(e0,eg)) + log mean exp(V(et,eg) − γ·V(et1,eg) − r). With `num_negatives`
     = k, one more log-mean-exp term over the k·B pairs given by k random permutations of (et, et1)
@@ -152,13 +155,13 @@ class LossTerms:
 
 @_full_precision
 def liv_loss(
+    *,
     e0: Tensor,
     eg: Tensor,
     et: Tensor,
     et1: Tensor,
     etext: Tensor,
     text_emb: Tensor | None,
-    *,
     clip_weight: float = 1.0,
     vision_weight: float = 1.0,
     lang_weight: float = 0.0,
@@ -171,7 +174,8 @@ def liv_loss(
 ) -> LossTerms:
     """LIV = clip_weight·InfoNCE(etext, text) + vision_weight·VIP(goal eg) + lang_weight·VIP(goal text).
 
-    Arguments follow the sampler's stack order [o0, og, ot, ot1, otext]. Fine-tuning uses weights
+    Keywords name the embeddings of the sampler's frame stack (o0, og, ot, ot1, otext) and of the
+    sample's text. Fine-tuning uses weights
     (1, 1, 0); pre-training (1, 1, 1) with 3 negatives. Terms with weight 0 are not computed.
     """
     total = torch.zeros((), device=e0.device)
@@ -181,10 +185,11 @@ def liv_loss(
                                      mask_duplicate_texts=mask_duplicate_texts)
         total = total + clip_weight * terms.infonce
     if vision_weight:
-        terms.vip_image = vip_loss(e0, et, et1, eg, gamma=gamma, num_negatives=num_negatives, generator=generator)
+        terms.vip_image = vip_loss(e0=e0, eg=eg, et=et, et1=et1, gamma=gamma, num_negatives=num_negatives,
+                                   generator=generator)
         total = total + vision_weight * terms.vip_image
     if lang_weight:
-        terms.vip_text = vip_loss(e0, et, et1, text_emb, gamma=gamma, num_negatives=num_negatives,
+        terms.vip_text = vip_loss(e0=e0, eg=text_emb, et=et, et1=et1, gamma=gamma, num_negatives=num_negatives,
                                   generator=generator)
         total = total + lang_weight * terms.vip_text
     terms.total = total
@@ -192,16 +197,17 @@ def liv_loss(
 
 
 @_full_precision
-def tcn_loss(e0: Tensor, e1: Tensor, e2: Tensor, *, num_negatives: int = 3,
+def tcn_loss(*, tcn0: Tensor, tcn1: Tensor, tcn2: Tensor, num_negatives: int = 3,
              generator: torch.Generator | None = None) -> Tensor:
-    """R3M's time-contrastive loss on frames t0 < t1 < t2 of each clip; similarity −‖a − b‖₂.
+    """R3M's time-contrastive loss on frames t0 < t1 < t2 of each clip (the sampler's tcn0, tcn1,
+    tcn2); similarity −‖a − b‖₂.
 
     Anchored at t2: positive (t2,t1) against (t2,t0) and (t2, another video's t2); anchored at t0:
     positive (t0,t1) against (t0,t2) and (t0, another video's t0); `num_negatives` random
     permutations of the batch give the other videos (as R3M draws them); the two terms are averaged.
     """
-    batch = _check_batch({"e0": e0, "e1": e1, "e2": e2})
-    e0, e1, e2 = e0.float(), e1.float(), e2.float()
+    batch = _check_batch({"tcn0": tcn0, "tcn1": tcn1, "tcn2": tcn2})
+    e0, e1, e2 = tcn0.float(), tcn1.float(), tcn2.float()
 
     def sim(a: Tensor, b: Tensor) -> Tensor:
         return -torch.linalg.vector_norm(a - b, dim=-1)
@@ -219,12 +225,12 @@ def tcn_loss(e0: Tensor, e1: Tensor, e2: Tensor, *, num_negatives: int = 3,
 
 @_full_precision
 def tcn_clip_loss(
-    e0: Tensor,
-    e1: Tensor,
-    e2: Tensor,
+    *,
+    tcn0: Tensor,
+    tcn1: Tensor,
+    tcn2: Tensor,
     etext: Tensor,
     text_emb: Tensor | None,
-    *,
     tcn_alpha: float = 0.5,
     num_negatives: int = 3,
     temperature: float | Tensor | None = None,
@@ -235,7 +241,7 @@ def tcn_clip_loss(
     """The TCN+CLIP baseline: tcn_alpha·TCN(t0 < t1 < t2) + (1 − tcn_alpha)·InfoNCE(etext, text)."""
     if not 0.0 <= tcn_alpha <= 1.0:
         raise ValueError(f"tcn_alpha must lie in [0, 1]; got {tcn_alpha}")
-    tcn = tcn_loss(e0, e1, e2, num_negatives=num_negatives, generator=generator)
+    tcn = tcn_loss(tcn0=tcn0, tcn1=tcn1, tcn2=tcn2, num_negatives=num_negatives, generator=generator)
     nce = infonce_loss(etext, text_emb, temperature=temperature, texts=texts,
                        mask_duplicate_texts=mask_duplicate_texts)
     return LossTerms(total=tcn_alpha * tcn + (1.0 - tcn_alpha) * nce, infonce=nce, tcn=tcn)

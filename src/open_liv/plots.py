@@ -7,6 +7,8 @@ from typing import Sequence
 
 import numpy as np
 
+from .metrics import mean_progress_curve
+
 COLOURS = {"text": "tab:blue", "image": "tab:orange"}
 
 
@@ -104,8 +106,6 @@ def confusion_heatmap(matrix: np.ndarray, goals: Sequence[str], path: str | Path
 def progress_curves(curves: dict[str, Sequence[dict]], path: str | Path, *, title: str = "") -> Path:
     """Average value curves of several models over held-out successful episodes: one panel for the
     text goal and one for the image goal (normalised time, each episode min-max scaled; mean ± std)."""
-    from .metrics import mean_progress_curve
-
     plt = _pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(8.0, 3.0), sharey=True)
     for ax, (key, goal) in zip(axes, (("value_text", "text goal"), ("value_image", "image goal (last frame)"))):

@@ -72,7 +72,7 @@ class QuickstartConfig:
         return [t.strip() for item in self.tasks for t in item.split(",") if t.strip()]
 
     def validate(self) -> None:
-        from .envs.tasks import get_task
+        from .tasks import get_task
 
         for name in self.task_names():
             get_task(name)  # unknown names list the table
@@ -185,7 +185,7 @@ def run_quickstart(config: QuickstartConfig, say: Callable[[str], None] = print)
 
 
 def _train(config: QuickstartConfig) -> dict:
-    from .train import PRESETS, checkpoint_paths, resume_config, train
+    from .training import PRESETS, checkpoint_paths, resume_config, train
 
     run = config.out / "train"
     if checkpoint_paths(run):  # interrupted: continue the same run
@@ -206,10 +206,10 @@ def _evaluate(config: QuickstartConfig) -> dict:
     import torch
 
     from .data import open_dataset
-    from .envs.tasks import TASKS
-    from .metrics import evaluate_dataset, save_evaluation
+    from .evaluation import evaluate_dataset, save_evaluation
     from .model import create_model
-    from .train import load_checkpoint
+    from .tasks import TASKS
+    from .training import load_checkpoint
 
     out = config.out
     dataset = open_dataset(out / "data" / "heldout")

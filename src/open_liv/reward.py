@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
-from typing import Any, Iterable, Iterator, Sequence
+import contextlib
+from typing import Any, Iterator, Sequence
 
 import numpy as np
 import torch
 
-from .model import LIVModel, frames_to_tensor
+from .model import LIVModel
+from .transforms import frames_to_tensor
 
 DEFAULT_BATCH = 64
 _TRIM_EVERY = 32  # batches
@@ -49,6 +51,37 @@ def iter_batches(frames: Any, batch_size: int) -> Iterator[Any]:
         yield np.concatenate(pending)
 
 
+@contextlib.contextmanager
+def inference(model: LIVModel) -> Iterator[LIVModel]:
+    """Eval mode (BatchNorm running statistics) and no autograd; the caller's train/eval mode is restored."""
+    was_training = model.training
+    model.eval()
+    try:
+        with torch.inference_mode():
+            yield model
+    finally:
+        model.train(was_training)
+
+
+def iter_embeddings(model: LIVModel, frames: Any, batch_size: int = DEFAULT_BATCH) -> Iterator[torch.Tensor]:
+    """(b,D) image embeddings batch by batch (eval mode, no autograd), streaming any iterable of frames
+    with bounded memory."""
+    with inference(model):
+        for k, batch in enumerate(iter_batches(frames, batch_size)):
+            if k and k % _TRIM_EVERY == 0:
+                _release_freed_memory()
+            yield model.encode_image(batch)
+
+
+def encode_frames(model: LIVModel, frames: Any, batch_size: int = DEFAULT_BATCH) -> torch.Tensor:
+    """(T,D) float32 image embeddings of frames (any layout `encode_image` takes, or an iterable of
+    frames), encoded in batches in eval mode; the model's train/eval mode is restored."""
+    parts = list(iter_embeddings(model, frames, batch_size))
+    if not parts:
+        raise ValueError("no frames given")
+    return torch.cat(parts)
+
+
 class RewardModel:
     """Values S(frame, goal) and rewards S(t+1) − S(t) of a LIV model for one text and/or image goal.
 
@@ -62,10 +95,10 @@ class RewardModel:
             raise ValueError("a RewardModel needs a goal: text=..., image=... or both")
         if units not in ("similarity", "value"):
             raise ValueError(f"units must be 'similarity' or 'value'; got {units!r}")
-        self.model = model.eval()
+        self.model = model
         self.units, self.batch_size = units, batch_size
         self.goals: dict[str, torch.Tensor] = {}
-        with torch.inference_mode():
+        with inference(model):
             if text is not None:
                 self.goals["text"] = model.encode_text([text])
             if image is not None:
@@ -82,13 +115,9 @@ class RewardModel:
     def values_all(self, frames: Any) -> dict[str, np.ndarray]:
         """Per-frame values against every goal: {"text": (T,), "image": (T,)}."""
         out: dict[str, list[np.ndarray]] = {name: [] for name in self.goals}
-        with torch.inference_mode():
-            for k, batch in enumerate(iter_batches(frames, self.batch_size)):
-                if k and k % _TRIM_EVERY == 0:
-                    _release_freed_memory()
-                z = self.model.encode_image(batch)
-                for name, goal in self.goals.items():
-                    out[name].append((self.model.similarity(z, goal) * self.scale).cpu().numpy())
+        for z in iter_embeddings(self.model, frames, self.batch_size):
+            for name, goal in self.goals.items():
+                out[name].append((self.model.similarity(z, goal) * self.scale).cpu().numpy())
         if not out[self.primary]:
             raise ValueError("no frames given")
         return {name: np.concatenate(parts) for name, parts in out.items()}
@@ -102,52 +131,23 @@ class RewardModel:
         return np.diff(self.values(frames))
 
 
-@torch.inference_mode()
 def relabel(model: LIVModel, frames: Any, next_frames: Any, texts: Sequence[str], *,
             units: str = "similarity", batch_size: int = DEFAULT_BATCH) -> np.ndarray:
     """Rewards S(next, text) − S(frame, text) for a batch of transitions (a dataset or replay buffer),
     each with its own instruction; each distinct text is encoded once."""
-    model.eval()
     if len(texts) != len(frames) or len(next_frames) != len(frames):
         raise ValueError(f"frames, next_frames and texts must have one entry per transition; got "
                          f"{len(frames)}, {len(next_frames)}, {len(texts)}")
     unique = sorted(set(texts))
-    goal = model.encode_text(unique)
-    index = torch.tensor([unique.index(t) for t in texts], device=goal.device)
     scale = 1.0 / (1.0 - model.gamma) if units == "value" else 1.0
     out = []
-    for start in range(0, len(texts), batch_size):
-        sl = slice(start, start + batch_size)
-        g = goal[index[sl]]
-        now = model.similarity(model.encode_image(frames[sl]), g)
-        nxt = model.similarity(model.encode_image(next_frames[sl]), g)
-        out.append(((nxt - now) * scale).cpu().numpy())
+    with inference(model):
+        goal = model.encode_text(unique)
+        index = torch.tensor([unique.index(t) for t in texts], device=goal.device)
+        for start in range(0, len(texts), batch_size):
+            sl = slice(start, start + batch_size)
+            g = goal[index[sl]]
+            now = model.similarity(model.encode_image(frames[sl]), g)
+            nxt = model.similarity(model.encode_image(next_frames[sl]), g)
+            out.append(((nxt - now) * scale).cpu().numpy())
     return np.concatenate(out)
-
-
-def read_video(path: str) -> Iterable[np.ndarray]:
-    """Frames of an mp4/webm file or of a folder of images (sorted by name), one at a time."""
-    from pathlib import Path
-
-    from .data.base import DatasetError, read_image
-
-    p = Path(path)
-    if p.is_dir():
-        files = sorted(f for f in p.iterdir() if f.suffix.lower() in (".png", ".jpg", ".jpeg"))
-        if not files:
-            raise DatasetError(f"{p}: no .png/.jpg frames in this folder")
-        return (read_image(f) for f in files)
-    if not p.exists():
-        raise DatasetError(f"{p}: no such video file or frame folder")
-
-    def frames() -> Iterator[np.ndarray]:
-        import av
-
-        try:
-            with av.open(str(p)) as container:
-                for frame in container.decode(video=0):
-                    yield frame.to_ndarray(format="rgb24")
-        except av.error.FFmpegError as e:
-            raise DatasetError(f"{p}: unreadable video ({e})") from e
-
-    return frames()

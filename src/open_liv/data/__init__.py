@@ -5,15 +5,15 @@ from __future__ import annotations
 from pathlib import Path
 
 from .base import DatasetError, Episode, Problem, VideoDataset
-from .folders import EpicKitchensDataset, ManifestDataset, PlainVideoDataset, is_epic_csv
+from .folders import EpicKitchensDataset, ManifestDataset, PlainVideoDataset, frame_files, is_epic_csv, read_video
 from .lerobot import LeRobotDataset
-from .sampler import LIVSampler, SamplerConfig, draw_indices, draw_tcn_indices
+from .sampler import LIVSampler, SamplerConfig, draw_indices, draw_tcn_indices, frame_roles
 
 FORMATS = ("lerobot", "liv-manifest", "epic-kitchens", "videos")
 
 __all__ = ["DatasetError", "Episode", "Problem", "VideoDataset", "LeRobotDataset", "ManifestDataset",
            "EpicKitchensDataset", "PlainVideoDataset", "LIVSampler", "SamplerConfig", "draw_indices",
-           "draw_tcn_indices", "open_dataset", "detect_format", "FORMATS"]
+           "draw_tcn_indices", "frame_roles", "open_dataset", "detect_format", "FORMATS", "frame_files", "read_video"]
 
 
 def detect_format(path: str | Path) -> str:
@@ -44,14 +44,18 @@ def detect_format(path: str | Path) -> str:
 
 
 def open_dataset(path: str | Path, *, format: str | None = None, camera: str | None = None,
-                 root: str | Path | None = None) -> VideoDataset:
+                 root: str | Path | None = None, frame_offset: int = 0) -> VideoDataset:
     """Open a dataset of any supported format (detected from its files unless `format` is given).
 
     `camera` picks a LeRobot video feature; `root` is EPIC's frame/video root when it is not the
-    annotation CSV's folder.
+    annotation CSV's folder; `frame_offset=1` reads EPIC frames one late, as the original release did.
     """
     p = Path(path)
     fmt = format or detect_format(p)
+    if fmt not in FORMATS:
+        raise DatasetError(f"unknown format {fmt!r}; one of {', '.join(FORMATS)}")
+    if frame_offset and fmt != "epic-kitchens":
+        raise DatasetError(f"{p}: frame_offset= applies to EPIC-KITCHENS datasets only (this is {fmt})")
     if fmt == "lerobot":
         return LeRobotDataset(p, camera=camera)
     if camera is not None:
@@ -60,8 +64,6 @@ def open_dataset(path: str | Path, *, format: str | None = None, camera: str | N
         return ManifestDataset(p)
     if fmt == "videos":
         return PlainVideoDataset(p)
-    if fmt == "epic-kitchens":
-        if p.is_dir():
-            p = next(c for c in sorted(p.glob("*.csv")) if is_epic_csv(c))
-        return EpicKitchensDataset(p, root=root)
-    raise DatasetError(f"unknown format {fmt!r}; one of {', '.join(FORMATS)}")
+    if p.is_dir():
+        p = next(c for c in sorted(p.glob("*.csv")) if is_epic_csv(c))
+    return EpicKitchensDataset(p, root=root, frame_offset=frame_offset)

@@ -1,4 +1,9 @@
-"""`liv data check`: validate a dataset up front, summarise it and list every problem found."""
+"""`liv data check`: validate a dataset up front, summarise it and list every problem found.
+
+By default every frame of every episode is decoded: a frame file cut short keeps a valid header,
+so only decoding finds it. `sample=N` decodes every frame of N episodes only and the first, middle
+and last frame (and, for frame folders, every file's header) of the rest.
+"""
 
 from __future__ import annotations
 
@@ -16,6 +21,10 @@ from .lerobot import LeRobotDataset
 from .video import probe
 
 MIN_FRAMES = 3  # what sub-clip sampling (and TCN) needs
+# Frames decoded per read: at most CHUNK_FRAMES and about CHUNK_BYTES of pixels, so a long or
+# high-resolution episode never sits in memory whole; the first read is small, before the frame
+# size is known.
+CHUNK_FRAMES, FIRST_CHUNK_FRAMES, CHUNK_BYTES = 256, 16, 512 * 2**20
 
 
 @dataclass
@@ -30,6 +39,8 @@ class CheckReport:
     lengths: list[int] = field(default_factory=list)
     camera: str | None = None
     fps: float | None = None
+    decoded: str = ""  # which frames were decoded, e.g. "every frame of 3 episodes"
+    decoded_frames: int = 0
     decoded_frames_per_s: float | None = None
     samples_per_s: float | None = None
     problems: list[Problem] = field(default_factory=list)
@@ -65,7 +76,9 @@ class CheckReport:
                        f"max {max(self.lengths)}")
             out += self.histogram()
         if self.decoded_frames_per_s:
-            out.append(f"decode    {self.decoded_frames_per_s:.0f} frames/s (first, middle, last frame of each episode)")
+            out.append(f"decode    {self.decoded_frames_per_s:.0f} frames/s ({self.decoded})")
+        elif self.decoded:
+            out.append(f"decode    no frame decoded ({self.decoded})")
         if self.samples_per_s:
             out.append(f"sampler   {self.samples_per_s:.0f} samples/s (5 frames each, 224 px, one process)")
         if self.problems:
@@ -76,12 +89,15 @@ class CheckReport:
         return out
 
 
-def _frame_files_readable(dataset: VideoDataset, report: CheckReport) -> None:
-    """Every frame file of a folder format exists and has an image header (cheap: no decode)."""
+def _frame_files_readable(dataset: VideoDataset, report: CheckReport, headers: set[int]) -> None:
+    """Every frame file of a folder format exists; those of episodes in `headers` also have an image
+    header (cheap: no decode; episodes decoded whole need no header check)."""
     from PIL import Image, UnidentifiedImageError
 
     if isinstance(dataset, EpicKitchensDataset):
-        paths = [[] if kind != "frames" else [folder / f"frame_{n:010d}.jpg" for n in range(first, first + ep.length)]
+        offset = dataset.frame_offset  # the files the clip reads, one late under the original indexing
+        paths = [[] if kind != "frames" else [folder / f"frame_{n:010d}.jpg" for n in
+                                              range(first + offset, first + offset + ep.length)]
                  for ep, (kind, folder, first) in zip(dataset.episodes, dataset._sources)]
     elif isinstance(dataset, ManifestDataset):
         paths = [[dataset.frame_path(ep.index, i) for i in range(ep.length)] for ep in dataset.episodes]
@@ -96,6 +112,8 @@ def _frame_files_readable(dataset: VideoDataset, report: CheckReport) -> None:
             report.problems.append(Problem(f"{len(missing)} frame file(s) missing, first {missing[0].name}",
                                            str(missing[0].parent), ep.index))
             continue
+        if ep.index not in headers:
+            continue
         for path in files:
             try:
                 with Image.open(path):
@@ -103,6 +121,58 @@ def _frame_files_readable(dataset: VideoDataset, report: CheckReport) -> None:
             except (UnidentifiedImageError, OSError) as e:
                 report.problems.append(Problem(f"corrupt image ({e.__class__.__name__})", str(path), ep.index))
                 break
+
+
+def _whole_episodes(n: int, sample: int | None) -> list[int]:
+    """The episodes decoded frame by frame: all, or `sample` of them evenly spread (first and last included)."""
+    if sample is None or sample >= n:
+        return list(range(n))
+    return np.linspace(0, n - 1, sample).round().astype(int).tolist()  # distinct: spacing >= 1
+
+
+def _decode_problem(error: DatasetError, episode: int) -> Problem:
+    # the Problem names the episode already; readers name it too, in front or behind
+    message = str(error).replace(f"episode {episode}: ", "", 1).removesuffix(f" (episode {episode})")
+    return Problem(message, "", episode)
+
+
+def _decode(dataset: VideoDataset, report: CheckReport, whole: list[int], progress: bool) -> None:
+    """Decode every frame of the episodes `whole` (in chunks) and the first, middle and last frame of
+    the others; the first read that fails is a problem of its episode. Episodes with a problem
+    already are skipped: their problem is reported, and decoding them would mostly repeat it."""
+    from tqdm import tqdm
+
+    whole_set = set(whole)
+    flagged = {p.episode for p in report.problems}
+    plan = [(ep, ep.index in whole_set) for ep in dataset.episodes if ep.index not in flagged and ep.length]
+    total = sum(ep.length if full else len({0, ep.length // 2, ep.length - 1}) for ep, full in plan)
+    chunk, decoded, start = FIRST_CHUNK_FRAMES, 0, time.perf_counter()
+    with tqdm(total=total, desc="decode", unit="frame", disable=not progress) as bar:
+        for ep, full in plan:
+            if not full:
+                indices = sorted({0, ep.length // 2, ep.length - 1})
+                try:
+                    decoded += len(dataset.read_frames(ep.index, indices))
+                except DatasetError as e:
+                    report.problems.append(_decode_problem(e, ep.index))
+                bar.update(len(indices))
+                continue
+            at = 0
+            while at < ep.length:
+                stop = min(at + chunk, ep.length)
+                try:
+                    frames = dataset.read_frames(ep.index, range(at, stop))
+                except DatasetError as e:
+                    report.problems.append(_decode_problem(e, ep.index))
+                    bar.update(ep.length - at)
+                    break
+                decoded += len(frames)
+                bar.update(len(frames))
+                chunk = int(np.clip(CHUNK_BYTES // max(frames[0].nbytes, 1), FIRST_CHUNK_FRAMES, CHUNK_FRAMES))
+                at = stop
+    report.decoded_frames = decoded
+    if decoded:
+        report.decoded_frames_per_s = decoded / (time.perf_counter() - start)
 
 
 def _video_rates(dataset: LeRobotDataset, report: CheckReport) -> None:
@@ -124,11 +194,18 @@ def _video_rates(dataset: LeRobotDataset, report: CheckReport) -> None:
 
 
 def check_dataset(path: str | Path, *, format: str | None = None, camera: str | None = None,
-                  samples: int = 20, seed: int = 0) -> CheckReport:
-    """Open and validate a dataset; decode the first, middle and last frame of every episode."""
+                  frame_offset: int = 0, samples: int = 20, seed: int = 0, sample: int | None = None,
+                  progress: bool = False) -> CheckReport:
+    """Open and validate a dataset; decode every frame of every episode, or with `sample=N` of N
+    episodes evenly spread (first and last included) and the first, middle and last frame of the rest.
+
+    `samples` sampler draws measure samples/s (0: skip); `progress` shows a decode progress bar.
+    """
+    if sample is not None and sample < 0:
+        raise ValueError(f"sample must be >= 0 or None; got {sample}")
     report = CheckReport(path=str(path))
     try:
-        dataset = open_dataset(path, format=format, camera=camera)
+        dataset = open_dataset(path, format=format, camera=camera, frame_offset=frame_offset)
     except DatasetError as e:
         report.problems.append(Problem(str(e)))
         return report
@@ -140,6 +217,9 @@ def check_dataset(path: str | Path, *, format: str | None = None, camera: str | 
     report.frames = int(sum(report.lengths))
     report.unique_texts = len(Counter(ep.text for ep in dataset.episodes if ep.text))
     report.problems = list(dataset.problems)
+    if not dataset.episodes:  # nothing to train on, however valid the files
+        report.problems.append(Problem("no episodes", str(path)))
+        return report
     flagged = {p.episode for p in report.problems}
     for ep in dataset.episodes:
         if ep.length < MIN_FRAMES:
@@ -147,21 +227,20 @@ def check_dataset(path: str | Path, *, format: str | None = None, camera: str | 
                                            ep.source, ep.index))
         elif not ep.text.strip() and ep.index not in flagged:
             report.problems.append(Problem("empty or missing text", ep.source, ep.index))
-    _frame_files_readable(dataset, report)
+
+    n = len(dataset)
+    whole = _whole_episodes(n, sample)
+    if len(whole) == n:
+        report.decoded = f"every frame of {n} episode{'s' * (n != 1)}"
+    elif whole:
+        report.decoded = (f"every frame of {len(whole)} of {n} episodes (--sample {sample}), "
+                          f"first/middle/last frame of the rest")
+    else:
+        report.decoded = f"first/middle/last frame of each of {n} episodes (--sample 0)"
+    _frame_files_readable(dataset, report, headers=set(range(n)) - set(whole))
     if isinstance(dataset, LeRobotDataset):
         _video_rates(dataset, report)
-
-    flagged = {p.episode for p in report.problems}
-    decoded, start = 0, time.perf_counter()
-    for ep in dataset.episodes:
-        if ep.index in flagged or ep.length == 0:
-            continue
-        try:
-            decoded += len(dataset.read_frames(ep.index, sorted({0, ep.length // 2, ep.length - 1})))
-        except DatasetError as e:
-            report.problems.append(Problem(str(e).replace(f"episode {ep.index}: ", "", 1), "", ep.index))
-    if decoded:
-        report.decoded_frames_per_s = decoded / (time.perf_counter() - start)
+    _decode(dataset, report, whole, progress)
 
     usable = [ep for ep in dataset.episodes if ep.length >= MIN_FRAMES and ep.index not in
               {p.episode for p in report.problems}]

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import csv
 import json
+import re
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 
@@ -111,7 +113,7 @@ class EpicKitchensDataset(VideoDataset):
             if frames_dir.is_dir():
                 self._sources.append(("frames", frames_dir, start))
                 source = frames_dir
-                for n in (start, stop):
+                for n in (start + frame_offset, stop + frame_offset):  # the files this clip reads
                     if not (frames_dir / f"frame_{n:010d}.jpg").is_file():
                         self.problems.append(Problem(f"frame_{n:010d}.jpg missing", str(frames_dir), i))
             elif mp4 is not None:
@@ -188,3 +190,56 @@ class PlainVideoDataset(VideoDataset):
         if info is None:
             info = probe(video)  # raises the DatasetError that names the file
         return decode_indices(video, [start + i for i in indices], info)
+
+
+def natural_key(name: str) -> list:
+    """Sort key that orders digit runs by value: 2.png before 10.png (as the manifest's {k}.png indexing)."""
+    return [int(part) if part.isdigit() else part.lower() for part in re.split(r"(\d+)", name)]
+
+
+def frame_files(folder: str | Path) -> list[Path]:
+    """The image files of a frame folder in natural order (0, 1, 2, ..., 10, not 0, 1, 10, 2)."""
+    folder = Path(folder)
+    files = sorted((f for f in folder.iterdir() if f.suffix.lower() in IMAGE_SUFFIXES),
+                   key=lambda f: natural_key(f.name))
+    if not files:
+        raise DatasetError(f"{folder}: no .png/.jpg frames in this folder")
+    return files
+
+
+def read_video(path: str | Path) -> Iterator[np.ndarray]:
+    """Frames of an mp4/webm file, or of a folder of images in natural order, one uint8 (H,W,3) at a time.
+
+    Every frame of a folder must have the first one's size: the first file that does not is named.
+    """
+    p = Path(path)
+    if p.is_dir():
+        files = frame_files(p)
+
+        def images() -> Iterator[np.ndarray]:
+            shape = None
+            for f in files:
+                image = read_image(f)
+                if shape is None:
+                    shape = image.shape
+                elif image.shape != shape:
+                    raise DatasetError(f"{f}: frame of size {image.shape[1]}x{image.shape[0]}, but {files[0].name} "
+                                       f"and the frames before it are {shape[1]}x{shape[0]}; a video's frames "
+                                       f"must share one size")
+                yield image
+
+        return images()
+    if not p.exists():
+        raise DatasetError(f"{p}: no such video file or frame folder")
+
+    def frames() -> Iterator[np.ndarray]:
+        import av
+
+        try:
+            with av.open(str(p)) as container:
+                for frame in container.decode(video=0):
+                    yield frame.to_ndarray(format="rgb24")
+        except av.error.FFmpegError as e:
+            raise DatasetError(f"{p}: unreadable video ({e})") from e
+
+    return frames()

@@ -17,17 +17,23 @@ import torch
 import torch.nn.functional as F
 from torch.utils.data import IterableDataset, get_worker_info
 
-from ..model import resize_shorter_and_crop
+from ..transforms import resize_shorter_and_crop
 from .base import DatasetError, VideoDataset
 
 log = logging.getLogger(__name__)
 
 STACK_ORDER = ("o0", "og", "ot", "ot1", "otext")
 TCN_ORDER = ("tcn0", "tcn1", "tcn2")
+
+
+def frame_roles(tcn: bool = False) -> tuple[str, ...]:
+    """The names of a sample's frames, in the order of its `frames` stack (the losses take them by name)."""
+    return STACK_ORDER + TCN_ORDER if tcn else STACK_ORDER
 Sampling = Literal["auto", "episode", "subclip"]
 Augment = Literal["none", "rctraj", "metaworld"]
-# Formats whose episodes are clips around one narrated action: the original drew sub-clips there.
-CLIP_FORMATS = ("epic-kitchens", "liv-manifest")
+# Formats whose episodes are clips around one narrated action: the original drew sub-clips there
+# (EPIC-KITCHENS only; its LIV-manifest `realrobot` configs take whole episodes).
+CLIP_FORMATS = ("epic-kitchens",)
 
 
 def draw_indices(n: int, rule: str, rng: np.random.Generator, text_alpha: float = 0.95) -> np.ndarray:
@@ -122,8 +128,8 @@ class SamplerConfig:
     image_size: int = 224
     """Output frame size (the model's input size)."""
     sampling: Sampling = "auto"
-    """`episode` (start = 0, goal = last frame), `subclip` (the EPIC rule) or `auto` (subclip for EPIC
-    and LIV-manifest data, episode otherwise: the original's behaviour)."""
+    """`episode` (start = 0, goal = last frame), `subclip` (the EPIC rule) or `auto` (subclip for
+    EPIC-KITCHENS, episode for every other format, LIV manifests included: the original's behaviour)."""
     text_alpha: float = 0.95
     """Sub-clips draw the text frame from the last (1 − text_alpha) of the episode."""
     tcn: bool = False
@@ -163,14 +169,19 @@ class LIVSampler(IterableDataset):
                 bad[ep.index] = f"episode {ep.index}: {ep.source}: {ep.length} frames, the sampler needs {need}"
         if bad and not self.config.skip_bad:
             shown = "\n  ".join(list(bad.values())[:5])
-            raise DatasetError(f"{dataset.root}: {len(bad)} broken episode(s) (pass skip_bad=True to skip them; "
-                               f"`liv data check` lists all):\n  {shown}")
+            raise DatasetError(f"{dataset.root}: {len(bad)} broken episode(s) (skip them with --skip-bad, in "
+                               f"Python skip_bad=True; `liv data check` lists all):\n  {shown}")
         for ep, why in bad.items():
             self._skip(ep, why)
         self.good = [ep.index for ep in dataset.episodes if ep.index not in self.skipped]
         if not self.good:
             raise DatasetError(f"{dataset.root}: no usable episodes")
         self._cache: dict[int, torch.Tensor] | None = None  # decided on the first sample of a stream
+
+    @property
+    def roles(self) -> tuple[str, ...]:
+        """The names of the frames of a sample's `frames` stack, in order."""
+        return frame_roles(self.config.tcn)
 
     def _skip(self, episode: int, why: str) -> None:
         if episode not in self.skipped:

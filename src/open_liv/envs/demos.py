@@ -10,8 +10,8 @@ from typing import Iterator, Literal
 import numpy as np
 
 from ..data.writer import LeRobotWriter
+from ..tasks import TASKS, get_task
 from .metaworld import MetaWorldEnv, expert_policy
-from .tasks import TASKS, get_task
 
 FPS = 80  # MetaWorld's control rate: 5 physics steps of 2.5 ms per action
 SPLIT_SEEDS = {"train": 0, "heldout": 1_000_003}
@@ -50,6 +50,22 @@ class DemoConfig:
     workers: int = 0
     """Simulator processes (0: one per CPU core, at most one per task); tasks run in parallel and are
     written in order, so the dataset is the same for any number of workers."""
+
+    def validate(self) -> None:
+        """Clear errors for settings that cannot make a dataset (before any simulator starts)."""
+        names = [t.strip() for item in self.tasks for t in item.split(",") if t.strip()]
+        if not names:
+            raise ValueError("--tasks is empty")
+        for name in names:
+            get_task(name)  # an unknown name lists the table
+        for flag in ("size", "max_steps", "failure_steps"):
+            if getattr(self, flag) < 1:
+                raise ValueError(f"--{flag.replace('_', '-')} must be >= 1; got {getattr(self, flag)}")
+        for flag in ("episodes", "failures", "steps_after_success", "workers"):
+            if getattr(self, flag) < 0:
+                raise ValueError(f"--{flag.replace('_', '-')} must be >= 0; got {getattr(self, flag)}")
+        if self.episodes + self.failures == 0:
+            raise ValueError("--episodes and --failures are both 0: nothing to write")
 
 
 @dataclass
@@ -165,6 +181,7 @@ def generate(config: DemoConfig, progress: bool = True) -> DemoSummary:
 
     from tqdm.auto import tqdm
 
+    config.validate()
     names = [get_task(t).name for item in config.tasks for t in item.split(",") if t.strip()]  # "a,b" or "a b"
     workers = min(config.workers or os.cpu_count() or 1, len(names))
     writer = LeRobotWriter(config.out, fps=FPS, camera=f"observation.images.{config.camera}", state_dim=18,

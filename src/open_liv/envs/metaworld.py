@@ -16,7 +16,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from .tasks import Task, get_task
+from ..tasks import Task, get_task
 
 BACKENDS = ("egl", "osmesa")
 # Cameras whose image MuJoCo produces rotated by 180 degrees (their up axis points down).

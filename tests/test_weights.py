@@ -11,8 +11,8 @@ from open_clip.model import convert_weights_to_fp16
 from safetensors.torch import save_file
 
 import open_liv
-from open_liv import checkpoints
-from open_liv.checkpoints import CheckpointError
+from open_liv import weights
+from open_liv.weights import CheckpointError
 
 
 def tiny_state(arch="tiny-rn", seed=0):
@@ -146,43 +146,43 @@ def test_truncated_files_are_named_truncated(tmp_path):
     cut = tmp_path / "cut.pt"
     cut.write_bytes(data[: len(data) // 2])
     with pytest.raises(CheckpointError, match=r"cut\.pt: truncated or corrupt"):
-        checkpoints.read_state_dict(cut)
+        weights.read_state_dict(cut)
     st = tmp_path / "full.safetensors"
     save_file(tiny_state(), str(st))
     cut_st = tmp_path / "cut.safetensors"
     cut_st.write_bytes(st.read_bytes()[:-1000])
     with pytest.raises(CheckpointError, match=r"cut\.safetensors: truncated or corrupt"):
-        checkpoints.read_state_dict(cut_st)
+        weights.read_state_dict(cut_st)
 
 
 def test_not_a_checkpoint(tmp_path):
     text = tmp_path / "notes.txt"
     text.write_text("these are not weights\n")
     with pytest.raises(CheckpointError, match="notes.txt: not a checkpoint"):
-        checkpoints.read_state_dict(text)
+        weights.read_state_dict(text)
     empty = tmp_path / "empty.pt"
     empty.write_bytes(b"")
     with pytest.raises(CheckpointError, match="empty file"):
-        checkpoints.read_state_dict(empty)
+        weights.read_state_dict(empty)
     with pytest.raises(FileNotFoundError, match="missing.pt"):
-        checkpoints.read_state_dict(tmp_path / "missing.pt")
+        weights.read_state_dict(tmp_path / "missing.pt")
     nested = tmp_path / "nested.pt"
     torch.save({"epoch": 3, "config": {"lr": 1e-5}}, nested)
     with pytest.raises(CheckpointError, match="no state dict found"):
-        checkpoints.read_state_dict(nested)
+        weights.read_state_dict(nested)
 
 
 def test_pickled_code_is_refused(tmp_path):
     path = tmp_path / "pickle.pt"
     torch.save({"liv": argparse.Namespace(lr=1e-5)}, path)  # any class: unpickling may run code
     with pytest.raises(CheckpointError, match="weights_only"):
-        checkpoints.read_state_dict(path)
+        weights.read_state_dict(path)
 
 
 def test_download_offline_fails_clearly_and_leaves_no_partial_file(tmp_path):
     dest = tmp_path / "cache" / "model.pt"
     with pytest.raises(CheckpointError, match="could not download .*offline"):
-        checkpoints.download("http://127.0.0.1:9/model.pt", dest, timeout=5)
+        weights.download("http://127.0.0.1:9/model.pt", dest, timeout=5)
     assert not dest.exists() and list(dest.parent.iterdir()) == []
 
 
@@ -190,10 +190,10 @@ def test_download_checks_sha256(tmp_path):
     src = tmp_path / "weights.bin"
     src.write_bytes(b"0123456789" * 1000)
     good = hashlib.sha256(src.read_bytes()).hexdigest()
-    dest = checkpoints.download(src.as_uri(), tmp_path / "cache" / "w.bin", sha256=good)
+    dest = weights.download(src.as_uri(), tmp_path / "cache" / "w.bin", sha256=good)
     assert dest.read_bytes() == src.read_bytes()
     with pytest.raises(CheckpointError, match="checksum mismatch"):
-        checkpoints.download(src.as_uri(), tmp_path / "cache" / "bad.bin", sha256="0" * 64)
+        weights.download(src.as_uri(), tmp_path / "cache" / "bad.bin", sha256="0" * 64)
     assert not (tmp_path / "cache" / "bad.bin").exists()
 
 
@@ -202,8 +202,8 @@ def test_tags_resolve_into_the_cache(tmp_path, monkeypatch):
     cached = tmp_path / "liv" / "resnet50" / "model.pt"
     cached.parent.mkdir(parents=True)
     cached.write_bytes(b"x")
-    assert checkpoints.resolve_pretrained("RN50", "liv") == cached
+    assert weights.resolve_pretrained("RN50", "liv") == cached
     with pytest.raises(CheckpointError, match="RN50' only"):
-        checkpoints.resolve_pretrained("tiny-rn", "liv")
-    url = checkpoints._openai_url("RN50")
+        weights.resolve_pretrained("tiny-rn", "liv")
+    url = weights._openai_url("RN50")
     assert url.endswith("/RN50.pt") and len(url.rsplit("/", 2)[-2]) == 64

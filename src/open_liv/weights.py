@@ -8,6 +8,7 @@ like, a truncated file, a file that is not a checkpoint, a TorchScript file load
 from __future__ import annotations
 
 import hashlib
+import logging
 import os
 import pickle
 import struct
@@ -16,7 +17,7 @@ import urllib.error
 import urllib.request
 import zipfile
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 import torch
 from torch import nn
@@ -28,6 +29,7 @@ _OPENAI_EXTRA_KEYS = ("input_resolution", "context_length", "vocab_size", "attn_
 # open_clip DDP training checkpoints (`module.`), and our own LIVModel (`clip.`).
 _PREFIXES = ("module.", "model.", "clip.")
 _MAX_LISTED = 8
+log = logging.getLogger(__name__)
 
 
 class CheckpointError(ValueError):
@@ -117,10 +119,15 @@ def _torch_load(path: Path) -> Any:
 def normalize_state_dict(obj: Any, source: str = "checkpoint") -> dict[str, torch.Tensor]:
     """Unwrap a loaded checkpoint into OpenAI CLIP key names with fp32 tensors.
 
-    Handles `{"liv": ...}` (released LIV and its training snapshots), `{"state_dict": ...}`
+    Handles our own `liv train` checkpoints (their `model` entry), `{"liv": ...}` (released LIV and
+    its training snapshots), `{"state_dict": ...}`
     (open_clip training checkpoints), the prefixes `module.`, `model.`, `clip.`, and OpenAI's three
     extra int entries (and a TorchScript archive's attention mask).
     """
+    if isinstance(obj, Mapping) and obj.get("format") == "open_liv-train" and isinstance(obj.get("model"), Mapping):
+        log.info("%s: a liv train checkpoint; loading its model weights of step %s (not its optimiser)", source,
+                 obj.get("step"))
+        obj = obj["model"]
     if isinstance(obj, Mapping):
         for wrapper in ("liv", "state_dict"):
             if wrapper in obj and isinstance(obj[wrapper], Mapping):
@@ -176,19 +183,10 @@ def describe_state_dict(state: Mapping[str, torch.Tensor]) -> str:
     return ", ".join(parts)
 
 
-def guess_architecture(state: Mapping[str, torch.Tensor]) -> str | None:
-    """The registered architecture whose keys and shapes match `state` exactly, if any."""
-    from .model import ModelConfig, expected_shapes, list_models
-
-    for arch in list_models():
-        shapes = expected_shapes(ModelConfig.from_arch(arch))
-        if set(shapes) == set(state) and all(tuple(state[k].shape) == tuple(s) for k, s in shapes.items()):
-            return arch
-    return None
-
-
-def load_strict(module: nn.Module, state: Mapping[str, torch.Tensor], *, target: str, source: str) -> None:
-    """Load `state` into `module` strictly; on mismatch, raise an error that says what and why."""
+def load_strict(module: nn.Module, state: Mapping[str, torch.Tensor], *, target: str, source: str,
+                guess_architecture: Callable[[Mapping[str, torch.Tensor]], str | None] | None = None) -> None:
+    """Load `state` into `module` strictly; on mismatch, raise an error that says what and why
+    (naming the architecture the file fits, when `guess_architecture` finds one)."""
     own = module.state_dict()
     missing = [k for k in own if k not in state]
     unexpected = [k for k in state if k not in own]
@@ -202,9 +200,10 @@ def load_strict(module: nn.Module, state: Mapping[str, torch.Tensor], *, target:
             lines.append(f"  unexpected keys ({len(unexpected)}): {_listing(unexpected)}")
         if mismatched:
             lines.append(f"  shape mismatches ({len(mismatched)}): {_listing(mismatched)}")
-        guess = guess_architecture(state)
+        guess = guess_architecture(state) if guess_architecture is not None else None
         if guess is not None:
-            lines.append(f"  the file looks like architecture {guess!r}: use create_model({guess!r}, pretrained=...)")
+            lines.append(f"  the file looks like architecture {guess!r}: pass --arch {guess} "
+                         f"(Python: create_model({guess!r}, pretrained=...))")
         else:
             lines.append(f"  the file holds {describe_state_dict(state)}")
         raise CheckpointError("\n".join(lines))
@@ -277,7 +276,8 @@ def download(url: str, dest: str | os.PathLike, *, sha256: str | None = None, ti
     except (urllib.error.URLError, OSError, TimeoutError) as e:
         raise CheckpointError(
             f"could not download {url} ({getattr(e, 'reason', e)}). If this machine is offline, download "
-            f"the file elsewhere and pass its path as pretrained=PATH, or place it at {dest}") from e
+            f"the file elsewhere and place it at {dest}, or pass its path (CLI: --init PATH for liv train, "
+            f"--pretrained PATH elsewhere; Python: pretrained=PATH)") from e
     finally:
         if os.path.exists(tmp_name):
             os.unlink(tmp_name)

@@ -1,0 +1,243 @@
+"""Evaluation: the inference loops over datasets and videos, and the files and figures they write.
+
+`evaluate_dataset` scores a reward model on a (held-out) dataset with the pure metrics of `metrics`;
+`score_video` is `liv reward`; `embed_dataset` is `liv embed`. Every loop runs the model in eval
+mode through `reward.encode_frames` and restores the caller's mode.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+
+from .metrics import goal_confusion, roc_auc, voc
+from .reward import RewardModel, encode_frames, inference
+
+# The scalar metrics of an evaluation, in the order reports print them.
+SCALARS = ("episodes", "successful_episodes", "voc_text", "voc_image", "goal_accuracy", "correct_minus_random",
+           "success_auc", "success_auc_summed_reward", "paraphrase_goal_accuracy", "paraphrase_voc_text")
+
+
+def _mean(values: list[float]) -> float | None:
+    return float(np.mean(values)) if values else None
+
+
+def evaluate_dataset(model, dataset, *, paraphrases: dict[str, Sequence[str]] | None = None,
+                     batch_size: int = 64, progress: bool = True) -> dict:
+    """All reward-quality metrics of a model on a dataset (any format; use a held-out split).
+
+    VOC (text goal, and image goal = the episode's last frame) on successful episodes; goal confusion
+    over the dataset's texts from final values; ROC-AUC of the final value and of the summed reward
+    between successful and failed episodes of the same instruction. With `paraphrases` (instruction →
+    unseen wordings), goal accuracy and VOC with each episode's instruction replaced by its paraphrases.
+
+    A metric that cannot be measured on this dataset is None (absent for success metrics without
+    success labels), with the reason in `result["notes"]`: goal accuracy with fewer than two goals,
+    an AUC without both successful and failed episodes. Episodes without success labels count as
+    successful demonstrations.
+    """
+    from tqdm.auto import tqdm
+
+    if not dataset.episodes:
+        raise ValueError(f"{dataset.root}: the dataset has no episodes to evaluate")
+    texts = sorted({ep.text for ep in dataset.episodes})
+    notes: list[str] = []
+    with inference(model):
+        text_emb = model.encode_text(texts)
+        paraphrases = {t: list(ps) for t, ps in (paraphrases or {}).items() if t in texts}
+        para_texts = sorted({p for ps in paraphrases.values() for p in ps})
+        para_emb = model.encode_text(para_texts) if para_texts else None
+    rows = []
+    for ep in tqdm(dataset.episodes, desc="eval-reward", unit="episode", disable=not progress):
+        z = encode_frames(model, dataset.read_frames(ep.index, range(ep.length)), batch_size)
+        with torch.inference_mode():
+            to_texts = model.similarity(z[:, None], text_emb[None]).cpu().numpy()  # (T, goals)
+            to_last = model.similarity(z, z[-1:]).cpu().numpy()
+            to_para = None if para_emb is None else model.similarity(z[:, None], para_emb[None]).cpu().numpy()
+        rows.append({"episode": ep.index, "text": ep.text, "goal": texts.index(ep.text),
+                     "labelled": ep.success is not None, "success": True if ep.success is None else ep.success,
+                     "values": to_texts, "image": to_last,
+                     "paraphrase_values": to_para})
+    labelled = sum(r["labelled"] for r in rows)
+    if rows and not labelled:
+        notes.append("no success labels: every episode is scored as a demonstration; success AUC needs "
+                     "labelled successful and failed episodes")
+    elif labelled < len(rows):
+        notes.append(f"{len(rows) - labelled} of {len(rows)} episodes have no success label and count as successful")
+    ok = [r for r in rows if r["success"]]
+    per_task = {t: float(np.mean([voc(r["values"][:, r["goal"]]) for r in ok if r["text"] == t]))
+                for t in texts if any(r["text"] == t for r in ok)}
+    result: dict = {"episodes": len(rows), "goals": texts,
+                    "voc_text": _mean([voc(r["values"][:, r["goal"]]) for r in ok]),
+                    "voc_image": _mean([voc(r["image"]) for r in ok]), "voc_per_task": per_task}
+    if labelled:
+        result["successful_episodes"] = len(ok)
+    if not ok:
+        notes.append("no successful episodes: VOC and goal accuracy need demonstrations")
+    if len(texts) < 2:
+        notes.append(f"one goal text ({texts[0]!r}) in the data: goal accuracy and correct - random goal need "
+                     f"at least two")
+    result.update(goal_accuracy=None, correct_minus_random=None)
+    if ok:
+        confusion = goal_confusion(np.stack([r["values"][-1] for r in ok]), [r["goal"] for r in ok])
+        result.update(goal_accuracy=confusion["goal_accuracy"], correct_minus_random=confusion["correct_minus_random"],
+                      confusion=confusion["confusion"].tolist())
+    if labelled:
+        aucs, aucs_summed, weights = [], [], []
+        for t in texts:
+            mine = [r for r in rows if r["text"] == t]
+            good = [r["values"][:, r["goal"]] for r in mine if r["success"]]
+            bad = [r["values"][:, r["goal"]] for r in mine if not r["success"]]
+            if good and bad:
+                aucs.append(roc_auc([v[-1] for v in good], [v[-1] for v in bad]))
+                aucs_summed.append(roc_auc([v[-1] - v[0] for v in good], [v[-1] - v[0] for v in bad]))
+                weights.append(len(good) * len(bad))
+        result["success_auc"] = float(np.average(aucs, weights=weights)) if aucs else None
+        result["success_auc_summed_reward"] = float(np.average(aucs_summed, weights=weights)) if aucs else None
+        if not aucs:
+            why = ("no failed episodes" if len(ok) == len(rows) else "no successful episodes" if not ok
+                   else "no instruction has both successful and failed episodes")
+            notes.append(f"success AUC: {why}")
+    if para_emb is not None and ok:
+        source = {p: t for t, ps in paraphrases.items() for p in ps}
+        hits, vocs = [], []
+        for r in ok:
+            final = r["paraphrase_values"][-1]
+            rivals = [i for i, p in enumerate(para_texts) if source[p] != r["text"]]
+            for p in paraphrases.get(r["text"], []):
+                j = para_texts.index(p)
+                if rivals:
+                    hits.append(bool(final[j] > final[rivals].max()))
+                vocs.append(voc(r["paraphrase_values"][:, j]))
+        result["paraphrase_goal_accuracy"] = _mean(hits)
+        result["paraphrase_voc_text"] = _mean(vocs)
+    result["notes"] = notes
+    result["curves"] = [{"episode": r["episode"], "text": r["text"], "success": r["success"],
+                         "value_text": r["values"][:, r["goal"]].tolist(), "value_image": r["image"].tolist()}
+                        for r in rows]
+    return result
+
+
+def format_evaluation(result: dict) -> list[str]:
+    """The printout of `liv eval-reward`: one metric per line, unmeasurable ones as '-', then the notes."""
+    lines = [f"{'metric':<28} value"]
+    for key in SCALARS:
+        if key in result:
+            v = result[key]
+            lines.append(f"{key:<28} " + ("-" if v is None else f"{v:.3f}" if isinstance(v, float) else str(v)))
+    for task, v in result.get("voc_per_task", {}).items():
+        lines.append(f"  voc_text  {task[:40]:<40} {v:+.3f}")
+    lines += [f"note: {n}" for n in result.get("notes", [])]
+    return lines
+
+
+def save_evaluation(result: dict, dataset, out) -> list[Path]:
+    """Write an `evaluate_dataset` result: metrics.json, curves.json, confusion.png and one reward-curve
+    PNG per goal (its first successful episode, with five frames above). Returns the paths written."""
+    from .plots import confusion_heatmap, reward_curve
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    curves = result.get("curves", [])
+    scalars = {k: v for k, v in result.items() if k != "curves"}
+    paths = [out / "metrics.json", out / "curves.json"]
+    paths[0].write_text(json.dumps(scalars, indent=2) + "\n")
+    paths[1].write_text(json.dumps(curves) + "\n")
+    if "confusion" in result:
+        paths.append(confusion_heatmap(np.array(result["confusion"]), result["goals"], out / "confusion.png",
+                                       title="final value S(last frame, goal text)"))
+    for k, goal in enumerate(result["goals"]):
+        mine = [c for c in curves if c["text"] == goal and c["success"]]
+        if mine:
+            n = len(mine[0]["value_text"])
+            thumbs = dataset.read_frames(mine[0]["episode"], np.linspace(0, n - 1, 5).astype(int))
+            paths.append(reward_curve({"text": np.array(mine[0]["value_text"]),
+                                       "image": np.array(mine[0]["value_image"])}, thumbs,
+                                      out / f"curve_{k:02d}.png", title=goal))
+    return paths
+
+
+def score_video(model, video: str | Path, out: str | Path, *, text: str | None = None, goal_image: Any = None,
+                goal_image_path: str | Path | None = None, units: str = "similarity", fps: float = 30.0,
+                animate: bool = False, model_name: str = "") -> dict:
+    """`liv reward`: values and rewards of one video (file or frame folder) against a text and/or image
+    goal, written to OUT as values.csv, values.json, reward_curve.png (and reward_curve.gif with
+    `animate`). Returns the values.json content."""
+    from .data import read_video
+    from .data.video import probe
+    from .plots import reward_animation, reward_curve
+
+    video, out = Path(video), Path(out)
+    frames = np.stack(list(read_video(video)))
+    values = RewardModel(model, text=text, image=goal_image, units=units).values_all(frames)
+    rewards = {n: np.diff(v) for n, v in values.items()}  # r_t = V(t+1) − V(t), t = 0..T−2
+    if video.is_file():
+        fps = probe(video).fps or fps
+    out.mkdir(parents=True, exist_ok=True)
+    names = list(values)
+    with open(out / "values.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["frame", "time_s"] + [f"value_{n}" for n in names] + [f"reward_{n}" for n in names])
+        for t in range(len(frames)):  # the reward of frame t is the step into it (0 at the first frame)
+            w.writerow([t, round(t / fps, 4)] + [f"{values[n][t]:.6f}" for n in names]
+                       + [f"{rewards[n][t - 1] if t else 0.0:.6f}" for n in names])
+    summary = {"video": str(video), "model": model_name, "units": units, "fps": fps, "text": text,
+               "goal_image": None if goal_image_path is None else str(goal_image_path),
+               "values": {n: v.tolist() for n, v in values.items()},
+               "rewards": {n: r.tolist() for n, r in rewards.items()}}
+    (out / "values.json").write_text(json.dumps(summary, indent=1) + "\n")
+    thumbs = [frames[i] for i in np.linspace(0, len(frames) - 1, min(6, len(frames))).astype(int)]
+    labels = {"text": f'text goal: "{text}"', "image": "image goal"}
+    reward_curve(values, thumbs, out / "reward_curve.png", labels=labels, title=video.name)
+    if animate:
+        reward_animation(values, frames, out / "reward_curve.gif", fps=int(min(fps, 15)))
+    return summary
+
+
+def embed_dataset(model, dataset, out: str | Path, *, batch_size: int = 64, progress: bool = True) -> dict:
+    """`liv embed`: per-frame image embeddings (frames.parquet: episode, frame, embedding) and per-episode
+    text embeddings (episodes.parquet: episode, text, embedding) of a dataset. Each file is written to a
+    temporary name and renamed when complete, so an error never leaves a partial file behind."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    from tqdm.auto import tqdm
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+
+    def vectors(z: np.ndarray):
+        return pa.FixedSizeListArray.from_arrays(pa.array(z.ravel()), z.shape[1])
+
+    fd, tmp = tempfile.mkstemp(dir=out, prefix=".frames.", suffix=".parquet.tmp")
+    os.close(fd)
+    frames_total = 0
+    try:
+        schema = pa.schema([("episode", pa.int64()), ("frame", pa.int64()),
+                            ("embedding", pa.list_(pa.float32(), model.embed_dim))])
+        with pq.ParquetWriter(tmp, schema) as writer:
+            for ep in tqdm(dataset.episodes, desc="embed", unit="episode", disable=not progress):
+                z = encode_frames(model, dataset.read_frames(ep.index, range(ep.length)), batch_size).cpu().numpy()
+                writer.write_table(pa.table({"episode": pa.array([ep.index] * len(z), pa.int64()),
+                                             "frame": pa.array(range(len(z)), pa.int64()),
+                                             "embedding": vectors(z)}, schema=schema))
+                frames_total += len(z)
+        with inference(model):
+            texts = model.encode_text([ep.text for ep in dataset.episodes]).cpu().numpy()
+        episodes_tmp = out / ".episodes.parquet.tmp"
+        pq.write_table(pa.table({"episode": [ep.index for ep in dataset.episodes],
+                                 "text": [ep.text for ep in dataset.episodes], "embedding": vectors(texts)}),
+                       episodes_tmp)
+        os.replace(tmp, out / "frames.parquet")
+        os.replace(episodes_tmp, out / "episodes.parquet")
+    finally:
+        for leftover in (Path(tmp), out / ".episodes.parquet.tmp"):
+            leftover.unlink(missing_ok=True)
+    return {"frames": frames_total, "episodes": len(dataset), "embed_dim": model.embed_dim,
+            "files": [out / "frames.parquet", out / "episodes.parquet"]}

@@ -1,0 +1,162 @@
+"""`liv train`'s configuration: a documented dataclass of every setting, and the named presets."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal, Optional
+
+Objective = Literal["liv", "clip", "vip", "tcn+clip", "liv+vipl"]
+# (clip_weight, vision_weight, lang_weight) of the LIV family; DESIGN.md "LIV".
+OBJECTIVE_WEIGHTS = {"liv": (1.0, 1.0, 0.0), "clip": (1.0, 0.0, 0.0), "vip": (0.0, 1.0, 0.0),
+                     "liv+vipl": (1.0, 1.0, 1.0)}
+
+
+@dataclass
+class TrainConfig:
+    """`liv train`: LIV pre-training and fine-tuning on CPU, one GPU or many (torchrun)."""
+
+    data: Optional[Path] = None
+    """Training dataset (any format `liv data check` reads). Required unless --resume."""
+    out: Path = Path("runs/liv")
+    """Run folder: checkpoints/, metrics.jsonl, TensorBoard events, final/."""
+    arch: str = "tiny-rn"
+    """Architecture (see `liv models`); ignored when --init is a model directory."""
+    init: str = "none"
+    """Initial weights: none (random), a released LIV model.pt / OpenAI CLIP file / open_clip file, a
+    model directory, a `liv train` checkpoint (RUN/checkpoints/step_*.pt), or the tags liv (released LIV
+    RN50) / openai. Presets: finetune starts from liv, pretrain from openai."""
+    allow_torchscript: bool = False
+    """Allow a TorchScript --init file (OpenAI's CLIP downloads); unpickling runs code."""
+    objective: Objective = "liv"
+    """liv (InfoNCE + VIP image goal), clip (InfoNCE), vip (VIP image goal), liv+vipl (+ VIP text goal),
+    tcn+clip (tcn_alpha TCN + (1 - tcn_alpha) InfoNCE)."""
+    clip_weight: Optional[float] = None
+    """Override the objective's InfoNCE weight."""
+    vision_weight: Optional[float] = None
+    """Override the objective's VIP (image goal) weight."""
+    lang_weight: Optional[float] = None
+    """Override the objective's VIP (text goal) weight."""
+    gamma: float = 0.98
+    """Discount: V = S / (1 - gamma)."""
+    num_negatives: int = 0
+    """VIP negatives: one extra log-mean-exp over k permutations of (ot, ot1); TCN negatives for tcn+clip."""
+    temperature: Literal["none", "fixed", "learnable"] = "none"
+    """InfoNCE temperature: none (the original's raw cosines), fixed, or learnable (CLIP's logit_scale)."""
+    temperature_value: float = 0.1
+    """The fixed temperature, or the learnable one's start."""
+    mask_duplicate_texts: bool = False
+    """Samples with the same caption are not InfoNCE negatives of each other."""
+    sampling: Literal["auto", "episode", "subclip"] = "auto"
+    """Whole episodes (start 0, goal last frame) or sub-clips (the EPIC rule); auto as the original:
+    sub-clips for EPIC-KITCHENS, whole episodes for every other format."""
+    text_alpha: float = 0.95
+    """Sub-clips draw the text frame from the last (1 - text_alpha) of the episode."""
+    tcn_alpha: float = 0.5
+    """tcn+clip mix."""
+    freeze: Literal["none", "text", "image"] = "none"
+    """Freeze a tower (`text` is the original's grad_text=False)."""
+    batch_size: int = 32
+    """Samples per step, per process (the global batch is batch_size x processes)."""
+    steps: int = 1000
+    """Total optimiser steps."""
+    minutes: Optional[float] = None
+    """Also stop (checkpointed, with final/) once training has run this many minutes in all, resumes
+    included, so a slower machine still finishes on time."""
+    lr: float = 1e-5
+    """Adam learning rate."""
+    weight_decay: float = 1e-3
+    """Adam's coupled L2 weight decay (the original's; not AdamW)."""
+    augment: Literal["none", "rctraj", "metaworld"] = "none"
+    """Frame augmentation (see the sampler)."""
+    camera: Optional[str] = None
+    """LeRobot camera key."""
+    frame_offset: int = 0
+    """EPIC-KITCHENS only: 1 reads every frame one index late, as the original release did."""
+    strict_text: bool = False
+    """Refuse captions longer than the 77-token context instead of warning once and cutting them."""
+    seed: int = 0
+    """Seeds the model init, the sampler and the negatives."""
+    precision: Literal["auto", "bf16", "fp32"] = "auto"
+    """Tower numerics: auto (bf16 autocast + channels_last where fast), bf16, fp32."""
+    workers: int = 0
+    """DataLoader worker processes per training process."""
+    cache_mb: int = 2048
+    """Keep decoded frames in memory when the (per-process share of the) dataset fits in this many MiB
+    (not with augmentation); 0 turns it off."""
+    skip_bad: bool = False
+    """Skip broken episodes (counted and reported) instead of stopping."""
+    eval_data: Optional[Path] = None
+    """Held-out dataset: its loss is logged as eval/... every eval_every steps."""
+    eval_every: int = 100
+    """Steps between evaluations (and reward-value dumps of held-out episodes)."""
+    eval_batches: int = 4
+    """Batches per evaluation (fixed: the same samples every time)."""
+    curve_episodes: int = 3
+    """Held-out episodes whose per-frame values are written to curves/ at each evaluation."""
+    eval_metrics: bool = True
+    """Also compute the reward-quality metrics (VOC, goal accuracy, success AUC) on --eval-data."""
+    best_metric: str = "voc_text"
+    """Keep RUN/best: the model with the highest eval/<best_metric> so far (e.g. voc_text, goal_accuracy)."""
+    checkpoint_every: int = 500
+    """Steps between checkpoints (and one at the end)."""
+    keep_checkpoints: int = 3
+    """How many recent checkpoints to keep."""
+    log_every: int = 10
+    """Steps between metrics.jsonl / TensorBoard records."""
+    max_nonfinite: int = 10
+    """Stop after this many non-finite losses in a row (each is skipped, counted and reported)."""
+    sync_batchnorm: bool = False
+    """SyncBatchNorm across ranks (CUDA only; BatchNorm statistics are per rank otherwise)."""
+    resume: Optional[Path] = None
+    """Continue the run in this folder at its last checkpoint (with --steps N: up to N total steps)."""
+    progress: bool = True
+    """Show a progress bar."""
+
+    def weights(self) -> tuple[float, float, float]:
+        base = OBJECTIVE_WEIGHTS.get(self.objective, (0.0, 0.0, 0.0))
+        return tuple(b if o is None else o for b, o in zip(base, (self.clip_weight, self.vision_weight,
+                                                                   self.lang_weight)))
+
+    def validate(self) -> None:
+        if self.data is None:
+            raise ValueError("--data is required (or --resume RUN)")
+        if self.objective not in OBJECTIVE_WEIGHTS and self.objective != "tcn+clip":
+            raise ValueError(f"unknown objective {self.objective!r}; one of {', '.join(OBJECTIVE_WEIGHTS)}, tcn+clip")
+        if self.objective != "tcn+clip" and not any(self.weights()):
+            raise ValueError("all objective weights are 0: nothing to train")
+        for name in ("batch_size", "steps", "eval_every", "checkpoint_every", "log_every", "keep_checkpoints"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 1")
+        if not 0.0 <= self.gamma < 1.0:
+            raise ValueError(f"--gamma must lie in [0, 1); got {self.gamma}")
+        if self.minutes is not None and not self.minutes > 0:
+            raise ValueError(f"--minutes must be > 0; got {self.minutes}")
+
+    def to_dict(self) -> dict:
+        return {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "TrainConfig":
+        names = {f.name: f for f in dataclasses.fields(cls)}
+        kwargs = {k: (Path(v) if v is not None and k in ("data", "out", "eval_data", "resume") else v)
+                  for k, v in d.items() if k in names}
+        return cls(**kwargs)
+
+
+PRESETS: dict[str, TrainConfig] = {
+    # The paper's fine-tuning: LIV (1, 1, 0), batch 64, 10k steps, lr 1e-5, RN50.
+    # Starts from the released LIV model, as the original's default config does.
+    "finetune": TrainConfig(arch="RN50", init="liv", objective="liv", batch_size=64, steps=10_000, lr=1e-5,
+                            augment="rctraj"),
+    # The paper's pre-training: LIV + VIP-L (1, 1, 1) with 3 negatives, batch 512, 200k steps, from
+    # OpenAI's CLIP.
+    "pretrain": TrainConfig(arch="RN50", init="openai", objective="liv+vipl", num_negatives=3, batch_size=512,
+                            steps=200_000, lr=1e-5, augment="rctraj"),
+    # FINDINGS.md's best CPU recipe from random init: sub-clips, VIP-L 1 with 3 negatives, InfoNCE at
+    # temperature 0.1, lr 1e-4, batch 32, about 600 steps in 10 minutes.
+    "cpu-small": TrainConfig(arch="tiny-rn", objective="liv+vipl", num_negatives=3, temperature="fixed",
+                             temperature_value=0.1, sampling="subclip", batch_size=32, steps=600, lr=1e-4,
+                             checkpoint_every=200, eval_every=100),
+}
