@@ -27,3 +27,17 @@ def epic_frames():
     if not EPIC_FRAMES.is_dir():
         pytest.skip("../shared/data/epic_open_microwave is not present")
     return sorted(EPIC_FRAMES.glob("frame_*.jpg"))
+
+
+def _has_sim() -> bool:
+    """The [sim] extra (MetaWorld, MuJoCo, gymnasium) is installed; found without importing it, since
+    MuJoCo must not be imported before a headless GL backend is chosen."""
+    import importlib.util
+
+    try:
+        return all(importlib.util.find_spec(name) is not None for name in ("metaworld", "mujoco", "gymnasium"))
+    except (ImportError, ValueError):  # ValueError: blocked in sys.modules (the no-sim tests do that)
+        return False
+
+
+requires_sim = pytest.mark.skipif(not _has_sim(), reason="needs the [sim] extra: pip install 'open-liv[sim]'")

@@ -5,10 +5,13 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import torch
 
 import open_liv
 from open_liv.cli import main
+
+from .conftest import requires_sim
 
 
 def test_models_json(capsys):
@@ -39,11 +42,19 @@ def test_convert_reports_errors_without_traceback(tmp_path, capsys):
 
 def test_similarity_on_real_epic_frames(epic_frames, capsys):
     chosen = [str(p) for p in epic_frames[::28]]
-    assert main(["similarity", *chosen, "--text", "open microwave", "close fridge"]) == 0
+    assert main(["similarity", *chosen, "--text", "open microwave", "close fridge", "--precision", "fp32"]) == 0
     lines = capsys.readouterr().out.strip().splitlines()
     assert len(lines) == 1 + len(chosen)
-    values = [float(v) for v in lines[1].split()[-2:]]
-    assert all(-1.0 <= v <= 1.0 for v in values)
+    printed = [[float(v) for v in line.split()[-2:]] for line in lines[1:]]
+    from PIL import Image
+
+    torch.manual_seed(0)  # the CLI's random initialisation (the autouse seed)
+    model = open_liv.create_model("tiny-rn", precision="fp32")
+    frames = [np.asarray(Image.open(p).convert("RGB")) for p in chosen]
+    with torch.inference_mode():
+        expected = model.similarity(model.encode_image(frames)[:, None], model.encode_text(["open microwave",
+                                                                                         "close fridge"])[None])
+    np.testing.assert_allclose(printed, expected.numpy(), atol=1e-4)
 
 
 def test_console_script_is_installed():
@@ -51,3 +62,128 @@ def test_console_script_is_installed():
     result = subprocess.run([str(script), "models"], capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
     assert "tiny-rn" in result.stdout
+
+
+WITHOUT_SIM = "import sys\nfor name in ('gymnasium', 'metaworld', 'mujoco'):\n    sys.modules[name] = None\n"
+
+
+def run_python(code: str, *args, timeout=300):
+    return subprocess.run([sys.executable, "-c", WITHOUT_SIM + code, *args], capture_output=True, text=True,
+                          timeout=timeout, cwd=Path(__file__).resolve().parents[1])
+
+
+def test_eval_reward_works_without_the_sim_extra(tmp_path):
+    from .factories import write_lerobot_v3
+
+    write_lerobot_v3(tmp_path / "d", [6, 7], ["open the drawer", "press the button"], success=[True, False])
+    result = run_python("from open_liv.cli import main; sys.exit(main(sys.argv[1:]))", "eval-reward", "--data",
+                        str(tmp_path / "d"), "--out", str(tmp_path / "e"))
+    assert result.returncode == 0, result.stderr
+    assert (tmp_path / "e" / "metrics.json").is_file()
+    demos = run_python("from open_liv.cli import main; sys.exit(main(sys.argv[1:]))", "demos", "metaworld",
+                       "--out", str(tmp_path / "x"))
+    assert demos.returncode == 1 and "pip install 'open-liv[sim]'" in demos.stderr
+
+
+def test_collection_without_the_sim_extra_skips_cleanly():
+    result = run_python("import pytest; sys.exit(pytest.main(['--collect-only', '-q', '-p', 'no:cacheprovider', "
+                        "'tests']))")
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    assert "error" not in result.stdout.lower().split("\n")[-2]
+
+
+def test_the_core_imports_neither_the_model_from_data_nor_the_optional_parts():
+    result = run_python(
+        "import open_liv.data, open_liv.data.sampler, open_liv.tasks\n"
+        "assert 'open_liv.model' not in sys.modules and 'open_clip' not in sys.modules, 'data imports the model'\n"
+        "import open_liv.training, open_liv.evaluation, open_liv.reward, open_liv.metrics, open_liv.plots\n"
+        "bad = [m for m in sys.modules if m.startswith(('open_liv.envs', 'open_liv.cli', 'open_liv.quickstart'))]\n"
+        "assert not bad, bad\n")
+    assert result.returncode == 0, result.stderr
+
+
+def test_no_import_cycles_between_modules():
+    """Module-level imports of the package form no cycle (imports inside functions hid two before)."""
+    import ast
+
+    root = Path(open_liv.__file__).parent
+    graph = {}
+    for path in root.rglob("*.py"):
+        name = ".".join(path.relative_to(root.parent).with_suffix("").parts).removesuffix(".__init__")
+        package = name if path.name == "__init__.py" else name.rsplit(".", 1)[0]
+        edges = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.level:
+                base = package.rsplit(".", node.level - 1)[0] if node.level > 1 else package
+                target = f"{base}.{node.module}" if node.module else base
+                edges |= {target} if node.module else {f"{base}.{a.name}" for a in node.names}
+            elif isinstance(node, ast.Import):
+                edges |= {a.name for a in node.names if a.name.startswith("open_liv")}
+        graph[name] = {e for e in edges if e != name}
+    graph = {m: {e for e in es if e in graph} for m, es in graph.items()}
+
+    def cycle_from(start, node, seen):
+        for nxt in graph[node]:
+            if nxt == start:
+                return [node, nxt]
+            if nxt not in seen:
+                seen.add(nxt)
+                found = cycle_from(start, nxt, seen)
+                if found:
+                    return [node, *found]
+        return None
+
+    for module in graph:
+        assert cycle_from(module, module, {module}) is None, f"import cycle: {cycle_from(module, module, {module})}"
+
+
+def test_unknown_commands_exit_2(capsys):
+    import pytest
+
+    with pytest.raises(SystemExit) as info:
+        main(["nosuch", "--help"])
+    assert info.value.code == 2 and "unknown command 'nosuch'" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as info:
+        main(["data", "nosuch"])
+    assert info.value.code == 2 and "liv data: unknown command 'nosuch'" in capsys.readouterr().err
+
+
+def test_output_folders_are_checked_before_any_work(tmp_path, capsys):
+    from .factories import write_lerobot_v3
+
+    write_lerobot_v3(tmp_path / "d", [6, 7], ["a", "b"])
+    (tmp_path / "file").write_text("x")
+    for command in (["eval-reward", "--data", str(tmp_path / "d")], ["embed", "--data", str(tmp_path / "d")],
+                    ["reward", "--video", str(tmp_path / "missing.mp4"), "--text", "push"]):
+        assert main([*command, "--out", str(tmp_path / "file")]) == 1
+        assert "--out " + str(tmp_path / "file") + ": is a file" in capsys.readouterr().err
+        assert main([*command, "--out", "/proc/open-liv-no-such/out"]) == 1
+        assert "cannot write there" in capsys.readouterr().err
+
+
+@requires_sim
+def test_demos_refuse_settings_that_make_no_dataset(tmp_path, capsys):
+    assert main(["demos", "metaworld", "--out", str(tmp_path / "d"), "--size", "0"]) == 1
+    assert "--size must be >= 1; got 0" in capsys.readouterr().err
+    assert main(["demos", "metaworld", "--out", str(tmp_path / "d"), "--episodes", "0"]) == 1
+    assert "nothing to write" in capsys.readouterr().err
+    assert not (tmp_path / "d").exists()
+
+
+def test_frame_offset_applies_to_epic_only(tmp_path, capsys):
+    from .factories import write_manifest
+
+    write_manifest(tmp_path / "m", [5, 6], ["a", "b"])
+    assert main(["eval-reward", "--data", str(tmp_path / "m"), "--frame-offset", "1", "--out", str(tmp_path / "e")]) == 1
+    assert "frame_offset= applies to EPIC-KITCHENS datasets only" in capsys.readouterr().err
+
+
+def test_model_arguments_are_one_group_in_every_command_that_encodes(capsys):
+    import pytest
+
+    for command in ("reward", "eval-reward", "embed", "similarity"):
+        with pytest.raises(SystemExit):
+            main([command, "--help"])
+        out = capsys.readouterr().out
+        for flag in ("--model", "--pretrained", "--allow-torchscript", "--precision", "--strict-text"):
+            assert flag in out, (command, flag)

@@ -3,10 +3,12 @@
 import numpy as np
 import pytest
 
-from open_liv.envs import metaworld as mw
+pytestmark = pytest.mark.slow
+pytest.importorskip("gymnasium", reason="the MetaWorld suite needs the [sim] extra")
+from open_liv.envs import metaworld as mw  # noqa: E402
 
 mw.select_gl_backend()  # before anything imports mujoco
-pytest.importorskip("metaworld")
+pytest.importorskip("metaworld", reason="the MetaWorld suite needs the [sim] extra")
 
 from open_liv.cli import main  # noqa: E402
 from open_liv.data import open_dataset  # noqa: E402

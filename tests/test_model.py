@@ -200,3 +200,44 @@ def test_fast_inference_tower_tracks_weight_updates():
     model.train()
     with torch.no_grad():
         assert model.encode_image(frames).shape == (3, 256)  # training mode: batch statistics, no folding
+
+
+def test_texts_past_the_context_warn_once_or_are_refused(tiny_rn, caplog):
+    long = "open the drawer " * 30  # 90 words: past CLIP's 77 tokens
+    with caplog.at_level("WARNING"):
+        a = tiny_rn.encode_text([long, long])
+        tiny_rn.encode_text([long])
+    warnings = [r for r in caplog.records if "tokens" in r.getMessage()]
+    assert len(warnings) == 1 and "has 92 tokens; the model reads only the first 77" in warnings[0].getMessage()
+    assert torch.equal(a[0], a[1])
+    strict = open_liv.create_model("tiny-rn", precision="fp32")
+    strict.strict_text = True
+    with pytest.raises(ValueError, match="92 tokens"):
+        strict.encode_text([long])
+    strict.encode_text(["open the drawer"])  # short texts are fine
+
+
+def test_model_files_follow_the_umask(tiny_rn, tmp_path):
+    import os
+    import stat
+
+    old = os.umask(0o022)
+    try:
+        tiny_rn.save_pretrained(tmp_path / "m")
+    finally:
+        os.umask(old)
+    for name in ("model.safetensors", "config.json"):
+        assert stat.S_IMODE((tmp_path / "m" / name).stat().st_mode) == 0o644, name
+
+
+def test_a_bad_model_config_names_the_file_and_the_fix(tiny_rn, tmp_path):
+    import json
+
+    tiny_rn.save_pretrained(tmp_path / "m")
+    config = json.loads((tmp_path / "m" / "config.json").read_text())
+    (tmp_path / "m" / "config.json").write_text(json.dumps({k: v for k, v in config.items() if k != "open_clip"}))
+    with pytest.raises(ValueError, match=r"m/config.json: needs `arch` and an `open_clip` block"):
+        open_liv.create_model(tmp_path / "m")
+    (tmp_path / "m" / "config.json").write_text(json.dumps({**config, "gamma": 1.0}))
+    with pytest.raises(ValueError, match=r"m/config.json: gamma must be a number in \[0, 1\)"):
+        open_liv.create_model(tmp_path / "m")

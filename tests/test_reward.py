@@ -12,6 +12,7 @@ from open_liv.data.video import write_video
 from open_liv.metrics import goal_confusion, roc_auc, voc
 from open_liv.reward import RewardModel, relabel
 
+from .conftest import requires_sim
 from .factories import video_frames, write_lerobot_v3
 
 
@@ -134,7 +135,14 @@ def test_eval_reward_on_a_dataset_with_failures(tmp_path, capsys):
                 "paraphrase_goal_accuracy"):
         assert key in metrics, key
     assert metrics["episodes"] == 6 and metrics["successful_episodes"] == 4
-    assert 0.0 <= metrics["success_auc"] <= 1.0 and -1.0 <= metrics["voc_text"] <= 1.0
+    curves = json.loads((tmp_path / "e" / "curves.json").read_text())
+    by_hand = []  # the AUC of final values, successful vs failed episodes of the same instruction
+    for text in ("open the drawer", "press the button"):
+        good = [c["value_text"][-1] for c in curves if c["text"] == text and c["success"]]
+        bad = [c["value_text"][-1] for c in curves if c["text"] == text and not c["success"]]
+        by_hand.append(roc_auc(good, bad))
+    assert metrics["success_auc"] == pytest.approx(np.mean(by_hand))
+    assert metrics["voc_text"] == pytest.approx(np.mean([voc(c["value_text"]) for c in curves if c["success"]]))
     assert (tmp_path / "e" / "confusion.png").is_file() and (tmp_path / "e" / "curve_00.png").is_file()
     assert "goal_accuracy" in capsys.readouterr().out
 
@@ -150,11 +158,11 @@ def test_embed_writes_parquet(tmp_path):
     assert episodes.column("text").to_pylist() == ["a", "b"]
 
 
+@requires_sim
 def test_gym_wrapper_on_a_real_metaworld_env(model):
     from open_liv.envs import metaworld as mw
 
     mw.select_gl_backend()
-    pytest.importorskip("metaworld")
     from open_liv.envs import LIVRewardWrapper
 
     env = LIVRewardWrapper(mw.make_env("drawer-open", size=48, seed=0), model, text="open the drawer")
@@ -175,3 +183,97 @@ def test_gym_wrapper_on_a_real_metaworld_env(model):
     assert raw._saved_kwargs["kind"] == "value"
     env.env.close()
     raw.env.close()
+
+
+def test_frame_folders_are_read_in_natural_order(tmp_path, model, capsys):
+    """`0.png ... 11.png` (the LIV manifest's naming) reads 0, 1, ..., 11, not 0, 1, 10, 11, 2, ..."""
+    from PIL import Image
+
+    frames = video_frames(12, 64, 80)
+    (tmp_path / "clip").mkdir()
+    for i, frame in enumerate(frames):
+        Image.fromarray(frame).save(tmp_path / "clip" / f"{i}.png")
+    model.save_pretrained(tmp_path / "m")
+    assert main(["reward", "--video", str(tmp_path / "clip"), "--model", str(tmp_path / "m"), "--text", "push",
+                 "--precision", "fp32", "--out", str(tmp_path / "out")]) == 0
+    got = json.loads((tmp_path / "out" / "values.json").read_text())["values"]["text"]
+    expected = RewardModel(open_liv.create_model(tmp_path / "m", precision="fp32"), text="push").values(frames)
+    np.testing.assert_allclose(got, expected, atol=1e-5)
+    from open_liv.data import frame_files
+
+    assert [p.name for p in frame_files(tmp_path / "clip")][:4] == ["0.png", "1.png", "2.png", "3.png"]
+
+
+def test_a_frame_folder_of_mixed_sizes_names_the_first_odd_file(tmp_path, capsys):
+    from PIL import Image
+
+    (tmp_path / "clip").mkdir()
+    for i, frame in enumerate(video_frames(4, 32, 48)):
+        Image.fromarray(frame).save(tmp_path / "clip" / f"frame_{i}.jpg")
+    Image.fromarray(video_frames(1, 40, 48)[0]).save(tmp_path / "clip" / "frame_2.jpg")
+    assert main(["reward", "--video", str(tmp_path / "clip"), "--text", "push", "--out", str(tmp_path / "o")]) == 1
+    err = capsys.readouterr().err
+    assert "frame_2.jpg: frame of size 48x40" in err and "48x32" in err
+
+
+def test_one_goal_text_has_no_goal_accuracy(tmp_path, capsys):
+    """An untrained model scored 1.0 on one task: with fewer than two goals the metric is absent."""
+    write_lerobot_v3(tmp_path / "d", [8, 9, 8], ["open the drawer"] * 3, success=[True, True, False])
+    assert main(["eval-reward", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "e")]) == 0
+    metrics = json.loads((tmp_path / "e" / "metrics.json").read_text())
+    assert metrics["goal_accuracy"] is None and metrics["correct_minus_random"] is None
+    assert metrics["paraphrase_goal_accuracy"] is None  # the paraphrases of one task have no rivals either
+    assert metrics["success_auc"] is not None
+    out = capsys.readouterr().out
+    assert "goal_accuracy                -" in out and "note: one goal text ('open the drawer')" in out
+    assert goal_confusion(np.array([[0.3], [0.1]]), [0, 0])["goal_accuracy"] is None
+
+
+def test_no_success_labels_leaves_success_metrics_out(tmp_path, capsys):
+    write_lerobot_v3(tmp_path / "d", [8, 9, 8, 7], ["open the drawer", "press the button"] * 2)
+    assert main(["eval-reward", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "e")]) == 0
+    metrics = json.loads((tmp_path / "e" / "metrics.json").read_text())
+    assert "success_auc" not in metrics and "successful_episodes" not in metrics
+    assert metrics["goal_accuracy"] is not None and metrics["episodes"] == 4
+    assert "NaN" not in (tmp_path / "e" / "metrics.json").read_text()
+    out = capsys.readouterr().out
+    assert "note: no success labels" in out and "success_auc" not in out
+
+
+def test_an_auc_with_one_class_is_null_with_the_reason(tmp_path, capsys):
+    write_lerobot_v3(tmp_path / "d", [8, 9, 8, 7], ["open the drawer", "press the button"] * 2,
+                     success=[True, True, True, True])
+    assert main(["eval-reward", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "e")]) == 0
+    metrics = json.loads((tmp_path / "e" / "metrics.json").read_text())
+    assert metrics["success_auc"] is None and "success AUC: no failed episodes" in metrics["notes"]
+    assert "note: success AUC: no failed episodes" in capsys.readouterr().out
+
+
+def test_embed_leaves_no_partial_file_on_error(tmp_path, capsys):
+    from .factories import write_manifest
+
+    write_manifest(tmp_path / "m", [5, 6, 5], ["a", "b", "c"])
+    (tmp_path / "m" / "video_2" / "3.png").write_bytes(b"broken")
+    assert main(["embed", "--data", str(tmp_path / "m"), "--out", str(tmp_path / "emb")]) == 1
+    assert "video_2/3.png: corrupt image" in capsys.readouterr().err
+    assert list((tmp_path / "emb").iterdir()) == []
+
+
+def test_reward_functions_restore_the_callers_mode(model, tmp_path):
+    from open_liv.evaluation import evaluate_dataset
+    from open_liv.reward import encode_frames
+
+    write_lerobot_v3(tmp_path / "d", [6, 7], ["a", "b"])
+    frames = video_frames(6, 64, 80)
+    model.train()
+    try:
+        eval_values = RewardModel(model, text="push").values(frames)
+        assert model.training
+        encode_frames(model, frames)
+        relabel(model, frames[:-1], frames[1:], ["push"] * 5)
+        evaluate_dataset(model, open_liv.data.open_dataset(tmp_path / "d"), progress=False)
+        assert model.training
+    finally:
+        model.eval()
+    np.testing.assert_allclose(RewardModel(model, text="push").values(frames), eval_values, atol=1e-6)
+    assert not model.training

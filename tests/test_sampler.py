@@ -139,7 +139,7 @@ def test_broken_episode_raises_naming_it(tmp_path):
     write_manifest(tmp_path / "m", [6, 6, 6], ["a", "b", "c"])
     (tmp_path / "m/video_1/3.png").unlink()
     ds = open_dataset(tmp_path / "m")
-    with pytest.raises(DatasetError, match=r"(?s)1 broken episode.*episode 1: .*video_1: frame 3 missing"):
+    with pytest.raises(DatasetError, match=r"(?s)1 broken episode.*--skip-bad.*episode 1: .*video_1: frame 3 missing"):
         LIVSampler(ds, SamplerConfig(image_size=16))
 
 

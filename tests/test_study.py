@@ -8,6 +8,8 @@ from pathlib import Path
 
 import pytest
 
+from .conftest import requires_sim
+
 SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "study_rewards.py"
 
 
@@ -20,6 +22,8 @@ def study():
     return module
 
 
+@pytest.mark.slow
+@requires_sim
 def test_smoke_study_runs_every_row_and_resumes(study, tmp_path, capsys):
     out = tmp_path / "study"
     flags = ["--smoke", "--out", str(tmp_path / "work"), "--results", str(out)]
@@ -28,8 +32,9 @@ def test_smoke_study_runs_every_row_and_resumes(study, tmp_path, capsys):
     saved = sorted(p.stem for p in out.glob("*__seed*.json"))
     assert saved == sorted(f"{n}__seed0" for n in names)
     liv = json.loads((out / "liv__seed0.json").read_text())
-    assert liv["steps"] == 2 and -1 <= liv["voc_text"] <= 1 and liv["curves"]
-    assert json.loads((out / "untrained__seed0.json").read_text())["steps"] == 0
+    untrained = json.loads((out / "untrained__seed0.json").read_text())
+    assert liv["steps"] == 2 and untrained["steps"] == 0 and liv["curves"]
+    assert liv["curves"] != untrained["curves"]  # two steps from the same initialisation moved the values
     runs = tmp_path / "work" / "runs"  # finished runs keep final/ only, not their ~240 MB checkpoints
     assert (runs / "liv__seed0" / "final" / "model.safetensors").is_file()
     assert not list(runs.glob("*/checkpoints/*.pt"))

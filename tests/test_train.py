@@ -151,6 +151,7 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.slow
 def test_ddp_two_processes_equal_one_process_with_the_global_batch(dataset, tmp_path):
     """gloo on CPU, tiny-vit (no BatchNorm): 2 x batch B == 1 x batch 2B, loss and gradients."""
     config = config_for(dataset, tmp_path / "run", arch="tiny-vit", batch_size=3, objective="liv+vipl",
@@ -204,7 +205,7 @@ def test_clear_errors(dataset, tmp_path):
         TrainConfig().validate()
     vit = tmp_path / "vit.pt"
     torch.save(build_model(config_for(dataset, tmp_path, arch="tiny-vit"), torch.device("cpu")).clip.state_dict(), vit)
-    with pytest.raises(CheckpointError, match="looks like architecture 'tiny-vit'"):
+    with pytest.raises(CheckpointError, match="looks like architecture 'tiny-vit': pass --arch tiny-vit"):
         train(config_for(dataset, tmp_path / "run", init=str(vit)))
     with pytest.raises(FileNotFoundError, match="no checkpoints to resume from"):
         resume_config(tmp_path)
@@ -247,3 +248,123 @@ def test_time_budget_stops_checkpointed_and_counts_across_resumes(dataset, tmp_p
     assert more.step == 3 and not more.out_of_time and more.seconds > result.seconds
     with pytest.raises(ValueError, match="--minutes must be > 0"):
         train(config_for(dataset, tmp_path / "bad", minutes=0))
+
+
+def test_resume_applies_the_flags_it_may_change_and_refuses_the_rest(dataset, tmp_path, capsys):
+    run = tmp_path / "run"
+    assert main(["train", "--data", str(dataset), "--out", str(run), "--steps", "2", "--batch-size", "2",
+                 "--precision", "fp32", "--no-progress"]) == 0
+    capsys.readouterr()
+    code = main(["train", "--resume", str(run), "--lr", "1", "--batch-size", "4", "--out", str(tmp_path / "x"),
+                 "--steps", "3"])
+    assert code == 1
+    err = capsys.readouterr().err
+    assert "cannot change on resume: --batch-size, --lr, --out" in err and "--steps" in err.split("allowed")[1]
+    assert len(checkpoint_paths(run)) == 1 and not (tmp_path / "x").exists()  # nothing ran
+    assert main(["train", "--resume", str(run), "--steps", "3", "--log-every", "3", "--no-progress"]) == 0
+    saved = json.loads((run / "config.json").read_text())
+    assert saved["steps"] == 3 and saved["log_every"] == 3 and saved["batch_size"] == 2  # the run's own batch
+    assert main(["train", "--preset", "cpu-small", "--resume", str(run), "--steps", "4"]) == 1
+    assert "--preset" in capsys.readouterr().err
+
+
+def test_metrics_are_not_repeated_after_a_resume(dataset, tmp_path):
+    run = train(config_for(dataset, tmp_path / "run", steps=4)).run  # checkpoints at 2 and 4
+    (run / "checkpoints" / "step_00000004.pt").unlink()  # killed after logging steps 3 and 4
+    (run / "final").rename(tmp_path / "old-final")
+    train(resume_config(run, steps=5))
+    steps = [json.loads(line)["step"] for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert steps == [1, 2, 3, 4, 5]
+
+
+def test_out_must_be_new_empty_or_a_run(dataset, tmp_path, capsys):
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "config.json").write_text('{"my": "settings"}')
+    with pytest.raises(FileExistsError, match="is not empty and is not a training run"):
+        train(config_for(dataset, mine, steps=1))
+    assert (mine / "config.json").read_text() == '{"my": "settings"}'
+    (tmp_path / "file").write_text("x")
+    assert main(["train", "--data", str(dataset), "--out", str(tmp_path / "file"), "--no-progress"]) == 1
+    assert "is a file" in capsys.readouterr().err
+    assert main(["train", "--data", str(dataset), "--out", "/proc/open-liv-no-such/run", "--steps", "1",
+                 "--no-progress"]) == 1
+    assert "cannot write there" in capsys.readouterr().err
+    crashed = train(config_for(dataset, tmp_path / "crashed", steps=1)).run  # ours, but no checkpoint survived
+    for p in [*checkpoint_paths(crashed), crashed / "final" / "config.json", crashed / "final" / "model.safetensors"]:
+        p.unlink()
+    (crashed / "final").rmdir()
+    assert train(config_for(dataset, crashed, steps=2)).step == 2
+
+
+def test_a_corrupt_newest_checkpoint_falls_back_to_the_previous(dataset, tmp_path, caplog):
+    run = train(config_for(dataset, tmp_path / "run", steps=4)).run
+    newest = checkpoint_paths(run)[-1]
+    newest.write_bytes(newest.read_bytes()[:1000])
+    with caplog.at_level("WARNING"):
+        result = train(resume_config(run, steps=5))
+    assert result.step == 5
+    assert "step_00000004.pt: unreadable checkpoint" in caplog.text and "step_00000002.pt (step 2)" in caplog.text
+    for path in checkpoint_paths(run):
+        path.write_bytes(b"junk")
+    with pytest.raises(CheckpointError, match="no readable checkpoint"):
+        train(resume_config(run, steps=6))
+
+
+def test_ctrl_c_checkpoints_says_how_to_resume_and_exits_130(dataset, tmp_path, monkeypatch, capsys):
+    import signal
+
+    import open_liv.training.loop as loop
+
+    real, calls = loop.batch_loss, {"n": 0}
+
+    def interrupted_at_step_2(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            signal.raise_signal(signal.SIGINT)  # a real SIGINT, delivered to the handler train installs
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(loop, "batch_loss", interrupted_at_step_2)
+    run = tmp_path / "run"
+    code = main(["train", "--data", str(dataset), "--out", str(run), "--steps", "6", "--batch-size", "4",
+                 "--lr", "1e-4", "--precision", "fp32", "--sampling", "subclip", "--checkpoint-every", "100",
+                 "--no-progress"])
+    assert code == 130
+    assert f"liv train --resume {run}" in capsys.readouterr().err
+    assert [p.name for p in checkpoint_paths(run)] == ["step_00000002.pt"] and not (run / "final").exists()
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler is restored
+    monkeypatch.setattr(loop, "batch_loss", real)
+    assert main(["train", "--resume", str(run), "--no-progress"]) == 0
+    whole = train(config_for(dataset, tmp_path / "whole", steps=6, batch_size=4, checkpoint_every=100))
+    a, b = params(run), params(whole.run)
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], atol=1e-6, rtol=1e-5)
+
+
+def test_presets_start_from_released_weights_and_say_where_to_put_them_offline(dataset, tmp_path, monkeypatch,
+                                                                             capsys):
+    from open_liv import weights
+    from open_liv.training import PRESETS
+
+    assert PRESETS["finetune"].init == "liv" and PRESETS["pretrain"].init == "openai"
+    assert PRESETS["cpu-small"].init == "none"
+    monkeypatch.setenv("OPEN_LIV_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setattr(weights, "LIV_URL", "http://127.0.0.1:9/model.pt")  # a closed port: as offline
+    code = main(["train", "--preset", "finetune", "--data", str(dataset), "--out", str(tmp_path / "run"),
+                 "--no-progress"])
+    assert code == 1
+    err = capsys.readouterr().err
+    assert str(tmp_path / "cache" / "liv" / "resnet50" / "model.pt") in err and "--init none" in err
+    assert not checkpoint_paths(tmp_path / "run")
+
+
+def test_an_own_checkpoint_as_init_loads_its_weights_and_says_which_step(dataset, tmp_path, caplog):
+    run = train(config_for(dataset, tmp_path / "run", steps=2)).run
+    checkpoint = checkpoint_paths(run)[-1]
+    with caplog.at_level("INFO"):
+        model = build_model(config_for(dataset, tmp_path / "next", init=str(checkpoint)), torch.device("cpu"))
+    assert "liv train checkpoint" in caplog.text and "step 2" in caplog.text
+    saved = torch.load(checkpoint, weights_only=True)["model"]
+    assert all(torch.equal(v, saved[k]) for k, v in model.clip.state_dict().items())
+    with pytest.raises(ValueError, match="is a `liv train` run folder, not a model: pass .*final"):
+        build_model(config_for(dataset, tmp_path / "next", init=str(run)), torch.device("cpu"))

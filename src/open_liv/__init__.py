@@ -12,12 +12,14 @@ __version__ = "0.1.0"
 
 _EXPORTS = {"CheckpointError": "weights", "LIVModel": "model", "ModelConfig": "model", "create_model": "model",
             "list_models": "model", "RewardModel": "reward", "relabel": "reward", "encode_frames": "reward"}
+_SUBMODULES = ("data", "evaluation", "metrics", "model", "objectives", "plots", "reward", "tasks", "training",
+               "transforms", "weights")
 __all__ = sorted([*_EXPORTS, "objectives"])
 
 
 def __getattr__(name: str):
-    if name == "objectives":
-        return importlib.import_module(".objectives", __name__)
+    if name in _SUBMODULES:
+        return importlib.import_module(f".{name}", __name__)
     if name in _EXPORTS:
         return getattr(importlib.import_module(f".{_EXPORTS[name]}", __name__), name)
     raise AttributeError(f"module 'open_liv' has no attribute {name!r}")

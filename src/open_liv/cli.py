@@ -213,12 +213,12 @@ def train_command(argv: list[str]) -> int:
                              f"Start a new run with --out to change them")
         config = resume_config(config.resume, **{k: getattr(config, k) for k in given if k != "resume"})
     result = train(config)
-    if result.final is None:  # not rank 0 of a torchrun job
-        return 130 if result.interrupted else 0
     if result.interrupted:
-        print(f"interrupted at step {result.step}: checkpoint written; continue with: liv train --resume {result.run}",
-              file=sys.stderr)
+        print(f"liv train: interrupted at step {result.step}, checkpointed; continue with: liv train --resume "
+              f"{result.run}", file=sys.stderr)
         return 130
+    if result.final is None:  # not rank 0 of a torchrun job
+        return 0
     print(f"trained {result.step} steps in {result.seconds / 60:.1f} min -> {result.final} (metrics: "
           f"{result.run / 'metrics.jsonl'}"
           + (f"; stopped by --minutes {config.minutes:g}" if result.out_of_time else "")
@@ -432,9 +432,18 @@ def _show_library_messages() -> None:
     """The library reports through `logging` (skipped episodes, long texts, fallbacks); show them as `liv: ...`."""
     import logging
 
+    class Stderr(logging.StreamHandler):
+        @property
+        def stream(self):  # whatever sys.stderr is now (a test's capture, a redirect)
+            return sys.stderr
+
+        @stream.setter
+        def stream(self, value) -> None:
+            pass
+
     logger = logging.getLogger("open_liv")
     if not logger.handlers:
-        handler = logging.StreamHandler(sys.stderr)
+        handler = Stderr()
         handler.setFormatter(logging.Formatter("liv: %(message)s"))
         logger.addHandler(handler)
         logger.setLevel(logging.INFO)

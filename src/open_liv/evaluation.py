@@ -87,8 +87,9 @@ def evaluate_dataset(model, dataset, *, paraphrases: dict[str, Sequence[str]] | 
     result.update(goal_accuracy=None, correct_minus_random=None)
     if ok:
         confusion = goal_confusion(np.stack([r["values"][-1] for r in ok]), [r["goal"] for r in ok])
-        result.update(goal_accuracy=confusion["goal_accuracy"], correct_minus_random=confusion["correct_minus_random"],
-                      confusion=confusion["confusion"].tolist())
+        result.update(goal_accuracy=confusion["goal_accuracy"], correct_minus_random=confusion["correct_minus_random"])
+        if len(texts) >= 2:
+            result["confusion"] = confusion["confusion"].tolist()
     if labelled:
         aucs, aucs_summed, weights = [], [], []
         for t in texts:

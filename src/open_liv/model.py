@@ -353,6 +353,9 @@ def _read_model_config(directory: Path) -> ModelConfig:
         raw = json.loads((directory / CONFIG_NAME).read_text())
     except json.JSONDecodeError as e:
         raise ValueError(f"{directory / CONFIG_NAME}: not valid JSON ({e})") from e
+    if raw.get("format") == "open_liv-run":
+        raise ValueError(f"{directory} is a `liv train` run folder, not a model: pass {directory / 'final'} (or "
+                         f"best/, or one of its checkpoints/step_*.pt as weights)")
     if raw.get("format") != FORMAT_NAME:
         raise ValueError(f"{directory / CONFIG_NAME}: not an open-liv model config (format={raw.get('format')!r})")
     if raw.get("format_version", 0) > FORMAT_VERSION:

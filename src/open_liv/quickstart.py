@@ -130,8 +130,13 @@ class _State:
 
 def run_quickstart(config: QuickstartConfig, say: Callable[[str], None] = print) -> QuickstartResult:
     """Run (or continue) the quickstart in `config.out`; `say` prints each stage's progress."""
+    from .outputs import writable_dir
+
     config.validate()
+    if config.out.exists() and not config.out.is_dir():
+        raise FileExistsError(f"--out {config.out} is a file; pick a folder")
     state = _State(config)
+    writable_dir(config.out)
     state.save()
     out = config.out
     tasks = config.task_names()

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import logging
 import os
-import pickle
-import zipfile
 from pathlib import Path
 
 import torch
@@ -52,7 +50,7 @@ def resume_config(run: Path, steps: int | None = None, **overrides) -> TrainConf
 def _read(path: Path) -> dict:
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
-    except (RuntimeError, EOFError, OSError, pickle.UnpicklingError, zipfile.BadZipFile) as e:
+    except Exception as e:  # a file cut short fails anywhere in torch.load's readers
         raise CheckpointError(f"{path}: unreadable checkpoint ({str(e).splitlines()[0]})") from e
     if not isinstance(state, dict) or state.get("format") != "open_liv-train":
         raise CheckpointError(f"{path}: not an open-liv training checkpoint")

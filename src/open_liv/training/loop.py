@@ -404,7 +404,7 @@ def train(config: TrainConfig) -> TrainResult:
                 save_checkpoint(run, model, optimizer, config, step, counters)
             if interrupted:
                 if d.main:
-                    bar.write(f"interrupted: checkpoint of step {step} written; continue with --resume {run}")
+                    bar.write(f"interrupted (Ctrl-C): checkpoint of step {step} written to {run / 'checkpoints'}")
                 break
             if out_of_time:
                 if d.main:
