@@ -1,10 +1,11 @@
 #!/usr/bin/env bash
 # Installs the system libraries that headless MuJoCo rendering needs (EGL via Mesa, and OSMesa as a
-# fallback). Idempotent: installs nothing when everything is already there. Run as root on Debian or
+# fallback) and Chromium with its WebDriver for the report's browser test. Idempotent: installs
+# nothing when everything is already there. Run as root on Debian or
 # Ubuntu; elsewhere it only says what to install.
 set -euo pipefail
 
-packages=(libegl1 libgl1-mesa-dri libosmesa6 libglfw3)
+packages=(libegl1 libgl1-mesa-dri libosmesa6 libglfw3 chromium chromium-driver)
 
 missing=()
 if command -v dpkg-query >/dev/null 2>&1; then
@@ -18,7 +19,7 @@ else
 fi
 
 if [ ${#missing[@]} -eq 0 ]; then
-    echo "setup_system: rendering libraries present (${packages[*]})"
+    echo "setup_system: rendering libraries and Chromium present (${packages[*]})"
     exit 0
 fi
 

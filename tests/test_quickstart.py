@@ -38,7 +38,7 @@ def test_quickstart_writes_every_file_and_prints_the_table(first_run):
     for path in ("data/train/meta/info.json", "data/heldout/meta/info.json", "train/final/config.json",
                  "train/metrics.jsonl", "metrics.json", "progress_curves.png", "confusion.png",
                  "eval/trained/metrics.json", "eval/untrained/metrics.json", "eval/trained/curve_00.png",
-                 "eval/trained/curve_01.png", "quickstart.json"):
+                 "eval/trained/curve_01.png", "quickstart.json", "report.html"):
         assert (out / path).is_file(), path
     assert len(list((out / "train" / "checkpoints").glob("*.pt"))) == 1  # the latest, to resume or extend
     metrics = json.loads((out / "metrics.json").read_text())
@@ -51,6 +51,8 @@ def test_quickstart_writes_every_file_and_prints_the_table(first_run):
     # (0.23 at seed 0), on 2 held-out expert episodes
     assert metrics["trained"]["voc_image"] > metrics["untrained"]["voc_image"] + 0.05
     assert format_table(metrics).splitlines()[0].split() == ["metric", "trained", "untrained"]
+    page = (out / "report.html").read_text()
+    assert "reward report: quickstart (trained vs untrained)" in page and page.count("<tr class='episode'") == 4
     state = json.loads((out / "quickstart.json").read_text())
     assert set(state["done"]) == {"demos-train", "demos-heldout", "train", "evaluate"}
 

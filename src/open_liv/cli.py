@@ -299,7 +299,9 @@ def eval_reward(args: EvalRewardArgs) -> int:
 
         paraphrases = {t.instruction: t.paraphrases for t in TASKS.values()}
     result = evaluate_dataset(model, dataset, paraphrases=paraphrases)
-    save_evaluation(result, dataset, args.out)
+    save_evaluation(result, dataset, args.out, source={"data": str(args.data.resolve()), "camera": args.camera,
+                                                       "frame_offset": args.frame_offset,
+                                                       "image_size": model.image_size})
     print("\n".join(format_evaluation(result)))
     print(f"wrote {args.out}/metrics.json, curves.json" + (", confusion.png" if "confusion" in result else "")
           + ", curve_*.png")
@@ -335,6 +337,50 @@ def embed(args: EmbedArgs) -> int:
     written = embed_dataset(model, dataset, args.out, batch_size=args.batch_size)
     print(f"wrote {args.out}/frames.parquet ({written['frames']} x {written['embed_dim']}) and episodes.parquet "
           f"({written['episodes']} x {written['embed_dim']})")
+    return 0
+
+
+@dataclass
+class ReportArgs:
+    """A self-contained HTML reward report (open it from disk, offline): the metrics, the goal confusion
+    and every episode with a player (frames beside their value curves). Either --eval DIR (an
+    eval-reward output, or a quickstart folder: trained vs untrained) or --video V with a goal."""
+
+    eval: Optional[Path] = None
+    """An `liv eval-reward` output folder or a `liv quickstart` folder."""
+    data: Optional[Path] = None
+    """With --eval: the dataset, when it is no longer where the evaluation recorded it."""
+    video: Optional[Path] = None
+    """An mp4/webm file or a frame folder, scored against --text and/or --goal-image."""
+    weights: Model = field(default_factory=ModelArgs)
+    text: Optional[str] = None
+    """With --video: the text goal."""
+    goal_image: Optional[Path] = None
+    """With --video: the image goal (a PNG/JPEG)."""
+    out: Optional[Path] = None
+    """The .html file to write (default: DIR/report.html with --eval, report.html beside --video)."""
+
+
+def report(args: ReportArgs) -> int:
+    from .report import report_from_evaluation, report_from_video
+
+    if (args.eval is None) == (args.video is None):
+        raise ValueError("give either --eval DIR (an evaluation) or --video V (with --text and/or --goal-image)")
+    if args.eval is not None:
+        if args.text is not None or args.goal_image is not None:
+            raise ValueError("--text and --goal-image go with --video; an evaluation has its own goals")
+        if args.out is not None and args.out.is_dir():
+            raise ValueError(f"--out {args.out} is a folder; give the .html file to write")
+        path = report_from_evaluation(args.eval, args.out, data=args.data)
+    else:
+        from .data.base import read_image
+
+        if args.text is None and args.goal_image is None:
+            raise ValueError("give a goal: --text \"...\", --goal-image IMG, or both")
+        out = args.out or args.video.with_name(f"{args.video.stem}_report.html")
+        goal = None if args.goal_image is None else read_image(args.goal_image)
+        path = report_from_video(args.weights.load(), args.video, out, text=args.text, goal_image=goal)
+    print(f"wrote {path} ({path.stat().st_size / 2**20:.1f} MB; open it in a browser, no server needed)")
     return 0
 
 
@@ -388,6 +434,7 @@ _COMMANDS = {
     "reward": (RewardArgs, reward),
     "eval-reward": (EvalRewardArgs, eval_reward),
     "embed": (EmbedArgs, embed),
+    "report": (ReportArgs, report),
     "data": {"check": (DataCheckArgs, data_check)},
     "demos": {"metaworld": (None, demos_metaworld)},
     "quickstart": (None, quickstart),

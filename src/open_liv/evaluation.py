@@ -139,15 +139,19 @@ def format_evaluation(result: dict) -> list[str]:
     return lines
 
 
-def save_evaluation(result: dict, dataset, out) -> list[Path]:
+def save_evaluation(result: dict, dataset, out, *, source: dict | None = None) -> list[Path]:
     """Write an `evaluate_dataset` result: metrics.json, curves.json, confusion.png and one reward-curve
-    PNG per goal (its first successful episode, with five frames above). Returns the paths written."""
+    PNG per goal (its first successful episode, with five frames above). `source` (the dataset path,
+    camera, frame offset and the model's input size) goes into metrics.json, so `liv report` can
+    re-read the frames. Returns the paths written."""
     from .plots import confusion_heatmap, reward_curve
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     curves = result.get("curves", [])
     scalars = {k: v for k, v in result.items() if k != "curves"}
+    if source is not None:
+        scalars["source"] = source
     paths = [out / "metrics.json", out / "curves.json"]
     paths[0].write_text(json.dumps(scalars, indent=2) + "\n")
     paths[1].write_text(json.dumps(curves) + "\n")

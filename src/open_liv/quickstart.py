@@ -183,8 +183,12 @@ def run_quickstart(config: QuickstartConfig, say: Callable[[str], None] = print)
           lambda: metrics.update(_evaluate(config)))
     if not metrics:
         metrics = json.loads((out / "metrics.json").read_text())
-    files = sorted(p for p in [out / "metrics.json", out / "progress_curves.png", out / "confusion.png",
-                               out / "train" / "final"] if p.exists())
+    if not (out / "report.html").exists():  # cheap: re-reads 64 frames per held-out episode
+        from .report import report_from_evaluation
+
+        report_from_evaluation(out, out / "report.html", progress=config.progress)
+    files = sorted(p for p in [out / "metrics.json", out / "report.html", out / "progress_curves.png",
+                               out / "confusion.png", out / "train" / "final"] if p.exists())
     files += sorted((out / "eval" / "trained").glob("curve_*.png"))
     return QuickstartResult(out, metrics, dict(state.done), files, metrics.get("train_steps", 0), state.resumed)
 
@@ -224,7 +228,9 @@ def _evaluate(config: QuickstartConfig) -> dict:
     results = {}
     for name, model in models.items():
         result = evaluate_dataset(model, dataset, paraphrases=paraphrases, progress=config.progress)
-        save_evaluation(result, dataset, out / "eval" / name)
+        save_evaluation(result, dataset, out / "eval" / name,
+                        source={"data": str((out / "data" / "heldout").resolve()), "camera": None, "frame_offset": 0,
+                                "image_size": model.image_size})
         results[name] = {k: v for k, v in result.items() if k not in ("curves", "confusion")}
     last = load_checkpoint(out / "train")
     summary = {"trained": results["trained"], "untrained": results["untrained"], "train_steps": int(last["step"]),

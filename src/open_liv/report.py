@@ -1,0 +1,418 @@
+"""The reward report: one self-contained HTML page per evaluation, opened from disk, offline.
+
+A page holds the metrics table (one column per model), the goal-confusion heat map, the list of
+episodes (task, success, VOC) and a player: the episode's frames beside its value curves (text goal,
+image goal, one line per model) and the per-step reward of the first model, on one time axis. A
+slider and play/pause scrub the video and move a marker on every curve; hovering a curve shows that
+frame; space plays, the arrow keys step. Frames are embedded as JPEG at the model's input size; an
+episode longer than `MAX_FRAMES` keeps `MAX_FRAMES` evenly spaced frames (first and last included):
+the slider still indexes every original frame, the image shown is the nearest kept frame, and the
+markers sit at that frame's values. No network access, no server: charts are plain SVG drawn by the
+page's own script.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import io
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+MAX_FRAMES = 64
+"""Frames kept per episode; 60 episodes of 112 px frames make a page of about 15 MB."""
+JPEG_QUALITY = 85
+COLOURS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b")
+
+
+@dataclass
+class Series:
+    """One curve of an episode: a label, its colour and one value per original frame."""
+
+    label: str
+    values: Sequence[float]
+    colour: str = COLOURS[0]
+
+
+@dataclass
+class EpisodeView:
+    """What the player shows of one episode."""
+
+    name: str
+    task: str
+    length: int
+    frames: list[np.ndarray]
+    """The kept frames, uint8 (H,W,3), one per index of `kept`."""
+    kept: list[int]
+    series: list[Series]
+    success: bool | None = None
+    voc: dict[str, float | None] = field(default_factory=dict)
+    """VOC with the text goal, per model."""
+    reward: Series | None = None
+    """Per-step reward r_t = V(t+1) − V(t) (length − 1 values)."""
+
+
+def kept_frames(length: int, limit: int = MAX_FRAMES) -> list[int]:
+    """The frame indices a report embeds: all of them up to `limit`, else `limit` evenly spaced ones."""
+    if length <= limit:
+        return list(range(length))
+    return sorted({int(round(x)) for x in np.linspace(0, length - 1, limit)})
+
+
+def jpeg_data_uri(frame: np.ndarray, size: int | None = None) -> str:
+    """A frame as a `data:image/jpeg;base64,...` URI, resized (shorter side, centre crop) to `size`."""
+    from PIL import Image
+
+    frame = np.asarray(frame)
+    if size is not None and frame.shape[:2] != (size, size):
+        import torch
+
+        from .transforms import resize_shorter_and_crop
+
+        t = torch.from_numpy(np.ascontiguousarray(frame)).permute(2, 0, 1)[None].float()
+        frame = resize_shorter_and_crop(t, size)[0].round().clamp(0, 255).byte().permute(1, 2, 0).numpy()
+    buffer = io.BytesIO()
+    Image.fromarray(frame).save(buffer, format="JPEG", quality=JPEG_QUALITY)
+    return "data:image/jpeg;base64," + base64.b64encode(buffer.getvalue()).decode()
+
+
+def _cell(value) -> str:
+    if value is None:
+        return "–"
+    if isinstance(value, float):
+        return "nan" if not np.isfinite(value) else f"{value:.3f}"
+    return html.escape(str(value))
+
+
+def _metrics_table(metrics: dict[str, dict]) -> str:
+    from .evaluation import SCALARS
+
+    models = list(metrics)
+    rows = [f"<tr><th>metric</th>{''.join(f'<th>{html.escape(m)}</th>' for m in models)}</tr>"]
+    for key in SCALARS:
+        if any(key in metrics[m] for m in models):
+            rows.append(f"<tr><td>{key}</td>{''.join(f'<td>{_cell(metrics[m].get(key))}</td>' for m in models)}</tr>")
+    notes = [f"<li><b>{html.escape(m)}</b>: {html.escape(n)}</li>" for m in models for n in metrics[m].get("notes", [])]
+    return (f"<table class='metrics'>{''.join(rows)}</table>"
+            + (f"<ul class='notes'>{''.join(notes)}</ul>" if notes else ""))
+
+
+def _confusion_table(matrix: Sequence[Sequence[float]], goals: Sequence[str], title: str) -> str:
+    from matplotlib import colormaps
+
+    m = np.asarray(matrix, dtype=float)
+    finite = m[np.isfinite(m)]
+    lo, hi = (float(finite.min()), float(finite.max())) if finite.size else (0.0, 1.0)
+    cmap = colormaps["viridis"]
+    head = "".join(f"<th class='goal'>{html.escape(g)}</th>" for g in goals)
+    rows = [f"<tr><th>video's task \\ goal text</th>{head}</tr>"]
+    for i, goal in enumerate(goals):
+        cells = []
+        for j in range(len(goals)):
+            v = m[i, j]
+            if not np.isfinite(v):
+                cells.append("<td></td>")
+                continue
+            r, g, b, _ = cmap((v - lo) / (hi - lo) if hi > lo else 0.5)
+            ink = "#000" if 0.299 * r + 0.587 * g + 0.114 * b > 0.5 else "#fff"
+            cells.append(f"<td style='background:rgb({int(255 * r)},{int(255 * g)},{int(255 * b)});color:{ink}'>"
+                         f"{v:.2f}</td>")
+        rows.append(f"<tr><th>{html.escape(goal)}</th>{''.join(cells)}</tr>")
+    return f"<h3>{html.escape(title)}</h3><table class='confusion'>{''.join(rows)}</table>"
+
+
+def _episode_json(ep: EpisodeView, image_size: int | None) -> dict:
+    return {"name": ep.name, "task": ep.task, "length": ep.length, "kept": ep.kept,
+            "frames": [jpeg_data_uri(f, image_size) for f in ep.frames],
+            "series": [{"label": s.label, "colour": s.colour, "values": [round(float(v), 5) for v in s.values]}
+                       for s in ep.series],
+            "reward": None if ep.reward is None else {"label": ep.reward.label, "colour": ep.reward.colour,
+                                                       "values": [round(float(v), 5) for v in ep.reward.values]}}
+
+
+def write_report(path: str | Path, episodes: Sequence[EpisodeView], *, title: str,
+                 metrics: dict[str, dict] | None = None, confusion: tuple | None = None,
+                 image_size: int | None = None, subtitle: str = "") -> Path:
+    """Write the page to `path` (atomically) and return it. `metrics`: {model: evaluate_dataset result};
+    `confusion`: (matrix, goals, title); frames are resized to `image_size` (the model's input size)."""
+    if not episodes:
+        raise ValueError("a report needs at least one episode")
+    models = [s.label for s in episodes[0].series]
+    voc_models = list(episodes[0].voc)
+    rows = []
+    for i, ep in enumerate(episodes):
+        flag = "–" if ep.success is None else ("✓" if ep.success else "✗")
+        vocs = "".join(f"<td>{_cell(ep.voc.get(m))}</td>" for m in voc_models)
+        rows.append(f"<tr class='episode' data-index='{i}' tabindex='0'><td>{html.escape(ep.name)}</td>"
+                    f"<td>{html.escape(ep.task)}</td><td class='flag'>{flag}</td>{vocs}</tr>")
+    voc_head = "".join(f"<th>VOC text, {html.escape(m)}</th>" for m in voc_models)
+    data = {"title": title, "episodes": [_episode_json(ep, image_size) for ep in episodes], "models": models}
+    payload = json.dumps(data).replace("</", "<\\/")  # no "</script>" inside the data block
+    parts = [
+        "<!doctype html><html lang='en'><head><meta charset='utf-8'>",
+        f"<title>{html.escape(title)}</title><style>{_CSS}</style></head><body>",
+        f"<h1>{html.escape(title)}</h1>" + (f"<p class='subtitle'>{html.escape(subtitle)}</p>" if subtitle else ""),
+        "<div class='top'>",
+        f"<section id='metrics'><h2>Metrics</h2>{_metrics_table(metrics)}</section>" if metrics else "",
+        f"<section id='confusion'>{_confusion_table(*confusion)}</section>" if confusion else "",
+        "</div>",
+        "<section id='player'><h2 id='player-title'></h2><div class='player'>",
+        "<div class='stage'><img id='frame' alt='frame'><div id='frame-label'></div></div>",
+        "<div class='charts'><svg id='chart' width='640' height='260'></svg>",
+        "<svg id='reward-chart' width='640' height='110'></svg></div></div>",
+        "<div class='controls'><button id='play' type='button'>▶ play</button>",
+        "<input id='slider' type='range' min='0' max='0' value='0' step='1'>",
+        "<span class='hint'>space: play/pause · ←/→: step a frame · hover a curve: show that frame</span></div>",
+        "</section>",
+        f"<section id='episodes'><h2>Episodes ({len(episodes)})</h2><table id='episode-list'>"
+        f"<tr><th>episode</th><th>task</th><th>success</th>{voc_head}</tr>{''.join(rows)}</table></section>",
+        f"<script id='report-data' type='application/json'>{payload}</script>",
+        f"<script>{_JS}</script></body></html>",
+    ]
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text("".join(parts), encoding="utf-8")
+    tmp.replace(path)
+    return path
+
+
+# ----------------------------------------------------------------------------------------------------
+# From an evaluation (liv eval-reward, liv quickstart) and from one video (liv reward)
+
+
+def _evaluations(folder: Path) -> dict[str, Path]:
+    """{model name: evaluation folder} for an eval-reward output or a quickstart folder (trained first)."""
+    if (folder / "metrics.json").is_file() and (folder / "curves.json").is_file():
+        return {folder.name: folder}
+    found = {p.name: p for p in sorted((folder / "eval").glob("*")) if (p / "curves.json").is_file()}
+    if not found:
+        raise FileNotFoundError(f"{folder}: neither an eval-reward output (metrics.json + curves.json) nor a "
+                                f"quickstart folder (eval/<model>/curves.json)")
+    return dict(sorted(found.items(), key=lambda kv: kv[0] != "trained"))
+
+
+def report_from_evaluation(folder: str | Path, out: str | Path | None = None, *, data: str | Path | None = None,
+                           progress: bool = True) -> Path:
+    """The report of an `liv eval-reward` output folder, or of a `liv quickstart` folder (its trained and
+    untrained models side by side). Frames are re-read from the dataset the evaluation recorded (or
+    `data`); writes FOLDER/report.html unless `out` is given."""
+    from tqdm.auto import tqdm
+
+    from .data import DatasetError, open_dataset
+
+    folder = Path(folder)
+    evaluations = _evaluations(folder)
+    metrics = {name: json.loads((p / "metrics.json").read_text()) for name, p in evaluations.items()}
+    curves = {name: json.loads((p / "curves.json").read_text()) for name, p in evaluations.items()}
+    first = next(iter(metrics.values()))
+    source = dict(first.get("source") or {})
+    if data is not None:
+        source["data"] = str(data)
+    if not source.get("data"):
+        raise ValueError(f"{folder}: the evaluation does not record its dataset (written by an older open-liv); "
+                         f"pass --data D")
+    try:
+        dataset = open_dataset(source["data"], camera=source.get("camera"), frame_offset=source.get("frame_offset", 0))
+    except DatasetError as e:
+        raise DatasetError(f"the dataset this evaluation was made on cannot be read ({e}); pass --data D "
+                           f"with its new place") from e
+    by_episode = {name: {c["episode"]: c for c in cs} for name, cs in curves.items()}
+    names = list(curves)
+    episodes = []
+    for c in tqdm(curves[names[0]], desc="report", unit="episode", disable=not progress):
+        index = c["episode"]
+        if index >= len(dataset) or dataset.episodes[index].length != len(c["value_text"]):
+            raise DatasetError(f"{source['data']}: episode {index} is not the one evaluated (it has "
+                               f"{dataset.episodes[index].length if index < len(dataset) else 'no'} frames, the "
+                               f"evaluation {len(c['value_text'])}); pass --data with the evaluated dataset")
+        length = len(c["value_text"])
+        kept = kept_frames(length)
+        series, vocs = [], {}
+        for k, name in enumerate(names):
+            mine = by_episode[name][index]
+            label = f"{name}: " if len(names) > 1 else ""
+            series.append(Series(f"{label}text goal", mine["value_text"], COLOURS[(2 * k) % len(COLOURS)]))
+            series.append(Series(f"{label}image goal (last frame)", mine["value_image"],
+                                 COLOURS[(2 * k + 1) % len(COLOURS)]))
+            from .metrics import voc
+
+            vocs[name] = voc(mine["value_text"])
+        reward = Series(f"{names[0] + ': ' if len(names) > 1 else ''}reward, text goal",
+                        np.diff(c["value_text"]), "#444444")
+        episodes.append(EpisodeView(name=f"episode {index}", task=c["text"], length=length,
+                                    frames=list(dataset.read_frames(index, kept)), kept=kept, series=series,
+                                    success=c["success"], voc=vocs, reward=reward))
+    confusion = None
+    if "confusion" in first:
+        confusion = (first["confusion"], first["goals"], f"goal confusion ({names[0]}): mean final value S(last "
+                                                         f"frame, goal text)")
+    title = f"reward report: {folder.name}" + (f" ({' vs '.join(names)})" if len(names) > 1 else "")
+    subtitle = f"{len(episodes)} episodes of {source['data']}" + (
+        f", camera {source['camera']}" if source.get("camera") else "")
+    return write_report(Path(out) if out else folder / "report.html", episodes, title=title, metrics=metrics,
+                        confusion=confusion, image_size=source.get("image_size"), subtitle=subtitle)
+
+
+def report_from_video(model, video: str | Path, out: str | Path, *, text: str | None = None,
+                      goal_image=None, units: str = "similarity") -> Path:
+    """The report of one video (a file or a frame folder) against a text and/or image goal, as `liv reward`."""
+    from .data import read_video
+    from .reward import RewardModel
+
+    video = Path(video)
+    frames = np.stack(list(read_video(video)))
+    values = RewardModel(model, text=text, image=goal_image, units=units).values_all(frames)
+    labels = {"text": f"text goal: {text}", "image": "image goal"}
+    series = [Series(labels[n], v, COLOURS[k]) for k, (n, v) in enumerate(values.items())]
+    primary = "text" if "text" in values else "image"
+    kept = kept_frames(len(frames))
+    from .metrics import voc
+
+    episode = EpisodeView(name=video.name, task=text or "(image goal)", length=len(frames),
+                          frames=[frames[i] for i in kept], kept=kept, series=series,
+                          voc={"model": voc(values[primary])},
+                          reward=Series(f"reward, {primary} goal", np.diff(values[primary]), "#444444"))
+    return write_report(out, [episode], title=f"reward report: {video.name}", image_size=model.image_size,
+                        subtitle=f"{len(frames)} frames; units: {units}")
+
+
+_CSS = """
+body{font-family:system-ui,-apple-system,Segoe UI,Helvetica,Arial,sans-serif;margin:16px 24px;color:#222}
+h1{font-size:20px;margin:0 0 4px} h2{font-size:16px;margin:16px 0 8px} h3{font-size:13px;margin:4px 0}
+.subtitle{color:#666;margin:0 0 8px;font-size:13px} .top{display:flex;gap:32px;flex-wrap:wrap}
+table{border-collapse:collapse;font-size:12px} td,th{padding:3px 8px;border-bottom:1px solid #eee;text-align:right}
+th:first-child,td:first-child{text-align:left} .notes{font-size:12px;color:#a15c00;max-width:520px}
+.confusion td{text-align:center;min-width:44px} .confusion th.goal{writing-mode:vertical-rl;transform:rotate(180deg)}
+tr.episode{cursor:pointer} tr.episode:hover{background:#f2f6fb} tr.episode.selected{background:#dbe8f7}
+.flag{text-align:center} .player{display:flex;gap:16px;align-items:flex-start;flex-wrap:wrap}
+.charts{display:flex;flex-direction:column;gap:4px}
+.stage img{width:224px;height:224px;image-rendering:pixelated;border:1px solid #ccc;background:#000}
+#frame-label{font-size:12px;color:#555;margin-top:4px} .controls{display:flex;gap:12px;align-items:center;margin:8px 0}
+#slider{width:560px} .hint{font-size:11px;color:#888} svg text{font-size:11px;fill:#555}
+button{font-size:13px;padding:3px 10px}
+"""
+
+_JS = r"""
+(function () {
+  const data = JSON.parse(document.getElementById('report-data').textContent);
+  const SVG = 'http://www.w3.org/2000/svg';
+  const img = document.getElementById('frame'), slider = document.getElementById('slider');
+  const label = document.getElementById('frame-label'), playButton = document.getElementById('play');
+  const charts = [document.getElementById('chart'), document.getElementById('reward-chart')];
+  const M = {left: 56, right: 170, top: 20, bottom: 22};
+  let current = null, frame = 0, timer = null;
+
+  function el(name, attrs, parent) {
+    const e = document.createElementNS(SVG, name);
+    for (const k in attrs) e.setAttribute(k, attrs[k]);
+    if (parent) parent.appendChild(e);
+    return e;
+  }
+  function fmt(v, span) {
+    const digits = Math.max(0, Math.min(6, 2 - Math.floor(Math.log10(span || 1))));
+    return (Math.abs(v) < 0.5 * Math.pow(10, -digits) ? 0 : v).toFixed(digits);
+  }
+  function scales(svg, n, lists) {
+    const w = +svg.getAttribute('width'), h = +svg.getAttribute('height');
+    let lo = Infinity, hi = -Infinity;
+    for (const v of lists) for (const x of v) { if (x < lo) lo = x; if (x > hi) hi = x; }
+    if (!(hi > lo)) { lo -= 0.5; hi += 0.5; }
+    const pad = 0.05 * (hi - lo); lo -= pad; hi += pad;
+    return {w, h, lo, hi,
+      x: t => M.left + (n > 1 ? t / (n - 1) : 0) * (w - M.left - M.right),
+      y: v => M.top + (1 - (v - lo) / (hi - lo)) * (h - M.top - M.bottom),
+      frameAt: px => Math.max(0, Math.min(n - 1, Math.round((px - M.left) / (w - M.left - M.right) * (n - 1))))};
+  }
+  function drawPanel(svg, ep, series, yLabel, withXLabel) {
+    while (svg.firstChild) svg.removeChild(svg.firstChild);
+    const s = scales(svg, ep.length, series.map(c => c.values));
+    el('line', {x1: M.left, x2: s.w - M.right, y1: s.h - M.bottom, y2: s.h - M.bottom, stroke: '#999'}, svg);
+    el('line', {x1: M.left, x2: M.left, y1: M.top, y2: s.h - M.bottom, stroke: '#999'}, svg);
+    for (const v of [s.lo, (s.lo + s.hi) / 2, s.hi]) {
+      el('text', {x: M.left - 4, y: s.y(v) + 4, 'text-anchor': 'end'}, svg).textContent = fmt(v, s.hi - s.lo);
+    }
+    if (withXLabel) {
+      el('text', {x: M.left, y: s.h - 6}, svg).textContent = '0';
+      el('text', {x: s.w - M.right, y: s.h - 6, 'text-anchor': 'end'}, svg).textContent = String(ep.length - 1);
+      el('text', {x: (M.left + s.w - M.right) / 2, y: s.h - 6, 'text-anchor': 'middle'}, svg).textContent = 'frame';
+    }
+    el('text', {x: M.left, y: 12}, svg).textContent = yLabel;
+    const cursor = el('line', {class: 'cursor', y1: M.top, y2: s.h - M.bottom, stroke: '#bbb', 'stroke-dasharray': '3,3'}, svg);
+    const markers = [];
+    series.forEach((c, j) => {
+      const pts = c.values.map((v, t) => s.x(t).toFixed(1) + ',' + s.y(v).toFixed(1)).join(' ');
+      el('polyline', {points: pts, fill: 'none', stroke: c.colour, 'stroke-width': 2}, svg);
+      el('text', {x: s.w - M.right + 8, y: M.top + 12 + 14 * j, fill: c.colour, style: 'fill:' + c.colour}, svg).textContent = c.label;
+      markers.push({c, dot: el('circle', {r: 4, fill: c.colour, stroke: '#fff', 'stroke-width': 1, class: 'marker'}, svg)});
+    });
+    svg.addEventListener('mousemove', ev => {
+      const box = svg.getBoundingClientRect();
+      show(s.frameAt((ev.clientX - box.left) * s.w / box.width));
+    });
+    return {s, cursor, markers};
+  }
+  function nearestKept(ep, t) {
+    let best = 0;
+    for (let i = 0; i < ep.kept.length; i++) if (Math.abs(ep.kept[i] - t) < Math.abs(ep.kept[best] - t)) best = i;
+    return best;
+  }
+  function show(t) {
+    if (!current) return;
+    const ep = current.ep;
+    frame = Math.max(0, Math.min(ep.length - 1, t | 0));
+    slider.value = frame;
+    const k = nearestKept(ep, frame), shown = ep.kept[k];
+    img.src = ep.frames[k];
+    img.dataset.frame = shown;
+    label.textContent = 'frame ' + frame + ' of ' + (ep.length - 1) + (shown !== frame ? ' (showing kept frame ' + shown + ')' : '');
+    let n = 0;
+    for (const panel of current.panels) {
+      panel.cursor.setAttribute('x1', panel.s.x(shown)); panel.cursor.setAttribute('x2', panel.s.x(shown));
+      for (const m of panel.markers) {
+        const i = Math.min(shown, m.c.values.length - 1), v = m.c.values[i];
+        m.dot.setAttribute('cx', panel.s.x(i)); m.dot.setAttribute('cy', panel.s.y(v));
+        m.dot.setAttribute('data-frame', i); m.dot.setAttribute('data-value', v);
+        m.dot.setAttribute('id', 'marker-' + (n++));
+      }
+    }
+  }
+  function open(index) {
+    stop();
+    const ep = data.episodes[index];
+    document.querySelectorAll('tr.episode').forEach(r => r.classList.toggle('selected', +r.dataset.index === index));
+    document.getElementById('player-title').textContent = ep.name + ': ' + ep.task;
+    const panels = [drawPanel(charts[0], ep, ep.series, 'value S', !ep.reward)];
+    if (ep.reward) panels.push(drawPanel(charts[1], ep, [ep.reward], 'reward', true));
+    charts[1].style.display = ep.reward ? '' : 'none';
+    slider.max = ep.length - 1;
+    current = {index, ep, panels};
+    document.body.dataset.episode = index;
+    show(0);
+  }
+  function stop() { if (timer) { clearInterval(timer); timer = null; } playButton.textContent = '▶ play'; }
+  function play() {
+    if (timer) return stop();
+    if (frame >= current.ep.length - 1) show(0);
+    playButton.textContent = '❚❚ pause';
+    timer = setInterval(() => { if (frame >= current.ep.length - 1) stop(); else show(frame + 1); }, 100);
+  }
+  slider.addEventListener('input', () => show(+slider.value));
+  playButton.addEventListener('click', play);
+  document.querySelectorAll('tr.episode').forEach(r => {
+    r.addEventListener('click', () => { open(+r.dataset.index); document.getElementById('player').scrollIntoView({block: 'nearest'}); });
+  });
+  document.addEventListener('keydown', ev => {
+    if (ev.target.tagName === 'INPUT' && ev.key !== ' ') return;  // the slider steps itself
+    if (ev.key === ' ') { ev.preventDefault(); play(); }
+    else if (ev.key === 'ArrowRight') { ev.preventDefault(); stop(); show(frame + 1); }
+    else if (ev.key === 'ArrowLeft') { ev.preventDefault(); stop(); show(frame - 1); }
+  });
+  window.report = {open, show, data};
+  open(0);
+})();
+"""

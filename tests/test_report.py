@@ -1,0 +1,176 @@
+"""`liv report`: the self-contained HTML page, built from an evaluation and from one video, and driven
+in a real headless Chromium (Selenium): no console errors, the episode list, the slider moving the
+image and the markers, the downsampling rule, keyboard play."""
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from open_liv.cli import main
+from open_liv.report import MAX_FRAMES, kept_frames
+
+from .factories import video_frames, write_lerobot_v3
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser") or shutil.which("google-chrome")
+CHROMEDRIVER = shutil.which("chromedriver")
+
+
+def test_kept_frames_rule():
+    assert kept_frames(10) == list(range(10))
+    long = kept_frames(500)
+    assert len(long) == MAX_FRAMES and long[0] == 0 and long[-1] == 499
+
+
+@pytest.fixture(scope="module")
+def evaluation(tmp_path_factory):
+    root = tmp_path_factory.mktemp("report")
+    lengths = [12, 9, 80, 10]  # episode 2 is longer than MAX_FRAMES: the page keeps 64 of its frames
+    write_lerobot_v3(root / "data", lengths, ["open the drawer", "press the button"] * 2,
+                     success=[True, True, True, False], max_episodes_per_file=None)
+    assert main(["eval-reward", "--data", str(root / "data"), "--out", str(root / "eval"), "--precision",
+                 "fp32"]) == 0
+    assert main(["report", "--eval", str(root / "eval")]) == 0
+    return root
+
+
+def test_report_from_an_evaluation_is_one_offline_file(evaluation):
+    page = (evaluation / "eval" / "report.html").read_text()
+    assert page.count("<tr class='episode'") == 4
+    assert "http://" not in page.replace("http://www.w3.org/2000/svg", "") and "https://" not in page
+    assert "<script src" not in page and "<link" not in page
+    data = json.loads(page.split("<script id='report-data' type='application/json'>")[1].split("</script>")[0])
+    assert [len(e["kept"]) for e in data["episodes"]] == [12, 9, MAX_FRAMES, 10]
+    curves = json.loads((evaluation / "eval" / "curves.json").read_text())
+    np.testing.assert_allclose(data["episodes"][2]["series"][0]["values"], curves[2]["value_text"], atol=1e-5)
+
+
+def test_report_errors(evaluation, tmp_path, capsys):
+    assert main(["report", "--eval", str(tmp_path)]) == 1
+    assert "neither an eval-reward output" in capsys.readouterr().err
+    moved = tmp_path / "eval"
+    shutil.copytree(evaluation / "eval", moved)
+    source = json.loads((moved / "metrics.json").read_text())
+    source["source"]["data"] = str(tmp_path / "gone")
+    (moved / "metrics.json").write_text(json.dumps(source))
+    assert main(["report", "--eval", str(moved)]) == 1
+    err = capsys.readouterr().err
+    assert "cannot be read" in err and "gone: no such file or folder" in err and "--data" in err
+    assert main(["report", "--eval", str(moved), "--data", str(evaluation / "data")]) == 0
+    assert main(["report", "--video", str(tmp_path / "x.mp4")]) == 1
+    assert "give a goal" in capsys.readouterr().err
+
+
+def test_report_from_a_video(tmp_path):
+    from PIL import Image
+
+    (tmp_path / "clip").mkdir()
+    for i, frame in enumerate(video_frames(20, 64, 80)):
+        Image.fromarray(frame).save(tmp_path / "clip" / f"{i}.png")
+    Image.fromarray(video_frames(20, 64, 80)[-1]).save(tmp_path / "goal.png")
+    assert main(["report", "--video", str(tmp_path / "clip"), "--text", "move the block", "--goal-image",
+                 str(tmp_path / "goal.png"), "--out", str(tmp_path / "r.html")]) == 0
+    page = (tmp_path / "r.html").read_text()
+    data = json.loads(page.split("<script id='report-data' type='application/json'>")[1].split("</script>")[0])
+    (episode,) = data["episodes"]
+    assert episode["length"] == 20 and [s["label"] for s in episode["series"]] == [
+        "text goal: move the block", "image goal"]
+    assert episode["series"][1]["values"][-1] == pytest.approx(1.0, abs=1e-4)  # the last frame is the goal
+
+
+@pytest.fixture(scope="module")
+def browser():
+    if CHROMIUM is None or CHROMEDRIVER is None:
+        if os.environ.get("CI") == "true":
+            pytest.fail("CI=true but Chromium/ChromeDriver are missing: scripts/setup_system.sh installs them")
+        pytest.skip("no Chromium + ChromeDriver here (Debian: apt-get install chromium chromium-driver, or run "
+                    "scripts/setup_system.sh as root)")
+    webdriver = pytest.importorskip("selenium.webdriver")
+    options = webdriver.ChromeOptions()
+    options.binary_location = CHROMIUM
+    for flag in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage", "--no-first-run",
+                 "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                 "--window-size=1280,1000"):
+        options.add_argument(flag)
+    options.set_capability("goog:loggingPrefs", {"browser": "ALL"})
+    from selenium.webdriver.chrome.service import Service
+
+    driver = webdriver.Chrome(options=options, service=Service(CHROMEDRIVER))
+    yield driver
+    driver.quit()
+
+
+def test_the_page_in_a_real_browser(evaluation, browser, tmp_path):
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.common.keys import Keys
+
+    page = evaluation / "eval" / "report.html"
+    browser.get(page.as_uri())
+    errors = [e for e in browser.get_log("browser") if e["level"] in ("SEVERE", "ERROR")]
+    assert not errors, errors
+    rows = browser.find_elements(By.CSS_SELECTOR, "#episode-list tr.episode")
+    assert len(rows) == 4
+    data = browser.execute_script("return window.report.data")
+
+    def set_slider(k):
+        browser.execute_script("const s = document.getElementById('slider'); s.value = arguments[0];"
+                               "s.dispatchEvent(new Event('input'));", k)
+
+    def marker(n=0):
+        dot = browser.find_element(By.ID, f"marker-{n}")
+        return int(dot.get_attribute("data-frame")), float(dot.get_attribute("data-value"))
+
+    set_slider(7)  # episode 0 keeps every frame: frame 7's image, the marker at value 7 of each curve
+    episode = data["episodes"][0]
+    assert browser.find_element(By.ID, "frame").get_attribute("src") == episode["frames"][7]
+    for n, series in enumerate(episode["series"]):
+        frame, value = marker(n)
+        assert frame == 7 and value == pytest.approx(series["values"][7], abs=1e-6)
+    reward = marker(len(episode["series"]))
+    assert reward == (7, pytest.approx(episode["reward"]["values"][7], abs=1e-6))
+
+    rows[2].click()  # the 80-frame episode: frame 33 shows its nearest kept frame
+    assert browser.execute_script("return document.body.dataset.episode") == "2"
+    episode = data["episodes"][2]
+    set_slider(33)
+    nearest = min(range(len(episode["kept"])), key=lambda i: abs(episode["kept"][i] - 33))
+    assert browser.find_element(By.ID, "frame").get_attribute("src") == episode["frames"][nearest]
+    frame, value = marker(0)
+    assert frame == episode["kept"][nearest] and value == pytest.approx(episode["series"][0]["values"][frame])
+    assert browser.find_element(By.ID, "slider").get_attribute("max") == "79"
+
+    body = browser.find_element(By.TAG_NAME, "body")
+    body.send_keys(Keys.ARROW_RIGHT)
+    assert browser.find_element(By.ID, "slider").get_attribute("value") == "34"
+    body.send_keys(Keys.SPACE)  # plays: the frame advances on its own
+    browser.implicitly_wait(0)
+    import time
+
+    time.sleep(0.5)
+    body.send_keys(Keys.SPACE)
+    assert int(browser.find_element(By.ID, "slider").get_attribute("value")) > 34
+
+    from selenium.webdriver.common.action_chains import ActionChains
+
+    rows[0].click()  # hovering the chart at the last frame's x shows the last frame
+    chart = browser.find_element(By.ID, "chart")
+    width = chart.size["width"]
+    x_last = 56 + (width - 56 - 170) - width / 2  # the plot's right edge (margins 56 and 170 px), from the centre
+    ActionChains(browser).move_to_element_with_offset(chart, int(x_last), 0).perform()
+    assert browser.find_element(By.ID, "slider").get_attribute("value") == "11"
+    set_slider(7)
+    browser.execute_script("window.scrollTo(0, 0)")
+    shot = tmp_path / "report.png"
+    browser.save_screenshot(str(shot))
+    assert shot.stat().st_size > 10_000
+    assert not [e for e in browser.get_log("browser") if e["level"] in ("SEVERE", "ERROR")]
+    if os.environ.get("OPEN_LIV_SCREENSHOT"):  # how docs/report.png is made, of OPEN_LIV_REPORT_PAGE if given
+        if os.environ.get("OPEN_LIV_REPORT_PAGE"):
+            browser.get(Path(os.environ["OPEN_LIV_REPORT_PAGE"]).resolve().as_uri())
+            browser.execute_script("window.report.open(0); window.report.show(Math.floor("
+                                   "window.report.data.episodes[0].length * 0.6))")
+            browser.save_screenshot(str(shot))
+        shutil.copyfile(shot, Path(os.environ["OPEN_LIV_SCREENSHOT"]))
