@@ -24,7 +24,7 @@ from typing import Sequence
 import numpy as np
 
 MAX_FRAMES = 64
-"""Frames kept per episode; 60 episodes of 112 px frames make a page of about 15 MB."""
+"""Frames kept per episode; the quickstart's 60 episodes of 112 px frames make a page of 17 MB."""
 JPEG_QUALITY = 85
 COLOURS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b")
 
@@ -237,7 +237,7 @@ def report_from_evaluation(folder: str | Path, out: str | Path | None = None, *,
             mine = by_episode[name][index]
             label = f"{name}: " if len(names) > 1 else ""
             series.append(Series(f"{label}text goal", mine["value_text"], COLOURS[(2 * k) % len(COLOURS)]))
-            series.append(Series(f"{label}image goal (last frame)", mine["value_image"],
+            series.append(Series(f"{label}image goal", mine["value_image"],
                                  COLOURS[(2 * k + 1) % len(COLOURS)]))
             from .metrics import voc
 
