@@ -362,8 +362,11 @@ class ReportArgs:
 
 
 def report(args: ReportArgs) -> int:
+    from .outputs import writable_dir
     from .report import report_from_evaluation, report_from_video
 
+    if args.out is not None and not args.out.is_dir():
+        writable_dir(args.out.parent)
     if (args.eval is None) == (args.video is None):
         raise ValueError("give either --eval DIR (an evaluation) or --video V (with --text and/or --goal-image)")
     if args.eval is not None:
