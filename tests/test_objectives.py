@@ -240,3 +240,17 @@ def test_losses_run_in_fp32_for_bf16_inputs_and_inside_autocast():
     outside = objectives.liv_loss(**liv_inputs(e), lang_weight=1.0).total
     assert inside.dtype == torch.float32
     assert inside.item() == pytest.approx(outside.item(), abs=1e-6)
+
+
+def test_liv_loss_with_a_tcn_term_adds_tcn_weight_times_tcn():
+    e0, eg, et, et1, etext, text, t0, t1, t2 = [0.3 * x for x in embeddings(9, seed=14)]
+    terms = objectives.liv_loss(e0=e0, eg=eg, et=et, et1=et1, etext=etext, text_emb=text, tcn_weight=0.25,
+                                tcn0=t0, tcn1=t1, tcn2=t2, generator=torch.Generator().manual_seed(6))
+    g = torch.Generator().manual_seed(6)  # no VIP negatives: the TCN term draws first
+    perms = [(torch.randperm(B, generator=g).tolist(), torch.randperm(B, generator=g).tolist()) for _ in range(3)]
+    assert terms.tcn.item() == pytest.approx(hand_tcn(t0, t1, t2, perms), abs=1e-5)
+    expected = hand_infonce(etext, text) + hand_vip(e0, et, et1, eg) + 0.25 * hand_tcn(t0, t1, t2, perms)
+    assert terms.total.item() == pytest.approx(expected, abs=1e-5)
+    assert "loss/tcn" in terms.metrics()
+    with pytest.raises(ValueError, match="tcn0, tcn1, tcn2"):
+        objectives.liv_loss(e0=e0, eg=eg, et=et, et1=et1, etext=etext, text_emb=text, tcn_weight=0.25)

@@ -368,3 +368,19 @@ def test_an_own_checkpoint_as_init_loads_its_weights_and_says_which_step(dataset
     assert all(torch.equal(v, saved[k]) for k, v in model.clip.state_dict().items())
     with pytest.raises(ValueError, match="is a `liv train` run folder, not a model: pass .*final"):
         build_model(config_for(dataset, tmp_path / "next", init=str(run)), torch.device("cpu"))
+
+
+def test_a_tcn_term_on_the_liv_objective(dataset, tmp_path):
+    config = config_for(dataset, tmp_path / "run", steps=2, objective="liv+vipl", tcn_weight=0.5)
+    batch = fixed_batch(config)
+    assert batch["frames"].shape[1] == 8  # o0, og, ot, ot1, otext + the TCN triplet
+    idx = batch["indices"][:, 5:]
+    assert bool((idx[:, 0] < idx[:, 1]).all() and (idx[:, 1] < idx[:, 2]).all())
+    result = train(config)
+    logged = json.loads((result.run / "metrics.jsonl").read_text().splitlines()[-1])
+    assert logged["loss/total"] == pytest.approx(logged["loss/infonce"] + logged["loss/vip_image"]
+                                                 + logged["loss/vip_text"] + 0.5 * logged["loss/tcn"], abs=1e-4)
+    with pytest.raises(ValueError, match="--tcn-weight must be >= 0"):
+        config_for(dataset, tmp_path / "x", tcn_weight=-1.0).validate()
+    with pytest.raises(ValueError, match="tcn\\+clip mixes it with --tcn-alpha"):
+        config_for(dataset, tmp_path / "x", objective="tcn+clip", tcn_weight=0.5).validate()

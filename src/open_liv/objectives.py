@@ -171,8 +171,13 @@ def liv_loss(
     texts: Sequence[str] | Tensor | None = None,
     mask_duplicate_texts: bool = False,
     generator: torch.Generator | None = None,
+    tcn_weight: float = 0.0,
+    tcn0: Tensor | None = None,
+    tcn1: Tensor | None = None,
+    tcn2: Tensor | None = None,
 ) -> LossTerms:
-    """LIV = clip_weight·InfoNCE(etext, text) + vision_weight·VIP(goal eg) + lang_weight·VIP(goal text).
+    """LIV = clip_weight·InfoNCE(etext, text) + vision_weight·VIP(goal eg) + lang_weight·VIP(goal text)
+    [+ tcn_weight·TCN(tcn0 < tcn1 < tcn2), 3 negatives, computed after the VIP terms' negatives].
 
     Keywords name the embeddings of the sampler's frame stack (o0, og, ot, ot1, otext) and of the
     sample's text. Fine-tuning uses weights
@@ -192,6 +197,11 @@ def liv_loss(
         terms.vip_text = vip_loss(e0=e0, eg=text_emb, et=et, et1=et1, gamma=gamma, num_negatives=num_negatives,
                                   generator=generator)
         total = total + lang_weight * terms.vip_text
+    if tcn_weight:
+        if tcn0 is None or tcn1 is None or tcn2 is None:
+            raise ValueError("tcn_weight needs the TCN triplet's embeddings tcn0, tcn1, tcn2")
+        terms.tcn = tcn_loss(tcn0=tcn0, tcn1=tcn1, tcn2=tcn2, num_negatives=3, generator=generator)
+        total = total + tcn_weight * terms.tcn
     terms.total = total
     return terms
 

@@ -55,6 +55,9 @@ class TrainConfig:
     """Sub-clips draw the text frame from the last (1 - text_alpha) of the episode."""
     tcn_alpha: float = 0.5
     """tcn+clip mix."""
+    tcn_weight: float = 0.0
+    """Add tcn_weight x TCN (R3M's time-contrastive loss, 3 negatives) to a LIV-family objective; the
+    sampler then also draws the three sorted frames TCN needs."""
     freeze: Literal["none", "text", "image"] = "none"
     """Freeze a tower (`text` is the original's grad_text=False)."""
     batch_size: int = 32
@@ -114,6 +117,10 @@ class TrainConfig:
     progress: bool = True
     """Show a progress bar."""
 
+    def uses_tcn(self) -> bool:
+        """The objective has a TCN term (so samples carry the TCN triplet)."""
+        return self.objective == "tcn+clip" or self.tcn_weight > 0
+
     def weights(self) -> tuple[float, float, float]:
         base = OBJECTIVE_WEIGHTS.get(self.objective, (0.0, 0.0, 0.0))
         return tuple(b if o is None else o for b, o in zip(base, (self.clip_weight, self.vision_weight,
@@ -131,6 +138,10 @@ class TrainConfig:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1")
         if not 0.0 <= self.gamma < 1.0:
             raise ValueError(f"--gamma must lie in [0, 1); got {self.gamma}")
+        if self.tcn_weight < 0:
+            raise ValueError(f"--tcn-weight must be >= 0; got {self.tcn_weight}")
+        if self.tcn_weight and self.objective == "tcn+clip":
+            raise ValueError("--tcn-weight adds TCN to a LIV-family objective; tcn+clip mixes it with --tcn-alpha")
         if self.minutes is not None and not self.minutes > 0:
             raise ValueError(f"--minutes must be > 0; got {self.minutes}")
 

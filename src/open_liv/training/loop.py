@@ -61,7 +61,7 @@ def batch_loss(model: nn.Module, batch: dict, config: TrainConfig, step: int,
     live = model.module if hasattr(model, "module") else model
     collect = gather if distributed else (lambda x: x)
     frames = batch["frames"]  # (B, K, 3, S, S) uint8, the K frames named by frame_roles
-    roles = frame_roles(tcn=config.objective == "tcn+clip")
+    roles = frame_roles(tcn=config.uses_tcn())
     b, k = frames.shape[:2]
     if k != len(roles):
         raise ValueError(f"a batch of {k} frames per sample does not match the objective's frame stack {roles}")
@@ -82,10 +82,12 @@ def batch_loss(model: nn.Module, batch: dict, config: TrainConfig, step: int,
                                         texts=ids, mask_duplicate_texts=config.mask_duplicate_texts,
                                         generator=generator)
     clip_w, vision_w, lang_w = config.weights()
+    tcn = {k: e[k] for k in ("tcn0", "tcn1", "tcn2")} if config.tcn_weight else {}
     return objectives.liv_loss(e0=e["o0"], eg=e["og"], et=e["ot"], et1=e["ot1"], etext=e["otext"], text_emb=text,
                                clip_weight=clip_w, vision_weight=vision_w, lang_weight=lang_w, gamma=config.gamma,
                                num_negatives=config.num_negatives, temperature=temperature, texts=ids,
-                               mask_duplicate_texts=config.mask_duplicate_texts, generator=generator)
+                               mask_duplicate_texts=config.mask_duplicate_texts, generator=generator,
+                               tcn_weight=config.tcn_weight, **tcn)
 
 
 def build_model(config: TrainConfig, device: torch.device, *, load_init: bool = True) -> LIVModel:
@@ -135,7 +137,7 @@ def build_optimizer(model: nn.Module, config: TrainConfig) -> torch.optim.Optimi
 def build_sampler(path: Path, config: TrainConfig, image_size: int, d: Dist, seed: int) -> LIVSampler:
     dataset = open_dataset(path, camera=config.camera, frame_offset=config.frame_offset)
     sampler_config = SamplerConfig(image_size=image_size, sampling=config.sampling, text_alpha=config.text_alpha,
-                                   tcn=config.objective == "tcn+clip", augment=config.augment, seed=seed,
+                                   tcn=config.uses_tcn(), augment=config.augment, seed=seed,
                                    skip_bad=config.skip_bad, cache_mb=config.cache_mb)
     return LIVSampler(dataset, sampler_config, rank=d.rank, world_size=d.world)
 
