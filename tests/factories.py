@@ -34,7 +34,8 @@ def nearest_frame(frame: np.ndarray, candidates: np.ndarray) -> int:
 
 
 def write_lerobot_v3(root: Path, lengths, tasks, *, fps: int = 10, codec: str = "libx264",
-                     max_episodes_per_file: int | None = 2, success=None, seed: int = 0) -> list[np.ndarray]:
+                     max_episodes_per_file: int | None = 2, success=None, seed: int = 0,
+                     kinds=None) -> list[np.ndarray]:
     writer = LeRobotWriter(root, fps=fps, camera=CAMERA, state_dim=4, action_dim=2, success=success is not None,
                            codec=codec, max_episodes_per_file=max_episodes_per_file)
     videos = []
@@ -43,7 +44,8 @@ def write_lerobot_v3(root: Path, lengths, tasks, *, fps: int = 10, codec: str = 
         state = np.arange(n * 4, dtype=np.float32).reshape(n, 4) + 1000 * k
         action = np.full((n, 2), k, dtype=np.float32)
         flags = None if success is None else [success[k] and i == n - 1 for i in range(n)]
-        writer.add_episode(frames, task, state=state, action=action, success=flags)
+        writer.add_episode(frames, task, state=state, action=action, success=flags,
+                           kind=None if kinds is None else kinds[k])
         videos.append(frames)
     writer.close()
     return videos

@@ -186,6 +186,7 @@ def test_demos_write_a_lerobot_dataset_with_success_labels(tmp_path):
     assert ds.format == "lerobot-v3.0" and ds.camera == "observation.images.corner" and ds.problems == []
     assert [e.text for e in ds.episodes] == ["press the button"] * 3
     assert [e.success for e in ds.episodes] == [True, False, False]
+    assert [e.kind for e in ds.episodes] == ["expert", "random", "other-expert"]  # mixed failures alternate
     assert [e.length for e in ds.episodes][1:] == [30, 30]
     expert = ds.episodes[0]
     flags = expert.fields["success"]

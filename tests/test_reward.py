@@ -277,3 +277,20 @@ def test_reward_functions_restore_the_callers_mode(model, tmp_path):
         model.eval()
     np.testing.assert_allclose(RewardModel(model, text="push").values(frames), eval_values, atol=1e-6)
     assert not model.training
+
+
+def test_success_auc_per_failure_kind(tmp_path, capsys):
+    """Random actions are an easy failure and another task's expert a hard one: each gets its own AUC."""
+    kinds = ["expert", "random", "other-expert", "expert", "random", "other-expert"]
+    write_lerobot_v3(tmp_path / "d", [8, 9, 8, 7, 9, 8], ["open the drawer"] * 3 + ["press the button"] * 3,
+                     success=[True, False, False, True, False, False], kinds=kinds)
+    assert [e.kind for e in open_liv.data.open_dataset(tmp_path / "d").episodes] == kinds
+    assert main(["eval-reward", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "e")]) == 0
+    metrics = json.loads((tmp_path / "e" / "metrics.json").read_text())
+    curves = json.loads((tmp_path / "e" / "curves.json").read_text())
+    for kind in ("random", "other-expert"):
+        by_hand = [roc_auc([c["value_text"][-1] for c in curves if c["text"] == t and c["success"]],
+                           [c["value_text"][-1] for c, k in zip(curves, kinds) if c["text"] == t and k == kind])
+                   for t in ("open the drawer", "press the button")]
+        assert metrics["success_auc_by_failure_kind"][kind] == pytest.approx(np.mean(by_hand))
+    assert "success_auc vs other-expert failures" in capsys.readouterr().out

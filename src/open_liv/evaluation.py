@@ -63,6 +63,7 @@ def evaluate_dataset(model, dataset, *, paraphrases: dict[str, Sequence[str]] | 
             to_para = None if para_emb is None else model.similarity(z[:, None], para_emb[None]).cpu().numpy()
         rows.append({"episode": ep.index, "text": ep.text, "goal": texts.index(ep.text),
                      "labelled": ep.success is not None, "success": True if ep.success is None else ep.success,
+                     "kind": ep.kind,
                      "values": to_texts, "image": to_last,
                      "paraphrase_values": to_para})
     labelled = sum(r["labelled"] for r in rows)
@@ -102,6 +103,9 @@ def evaluate_dataset(model, dataset, *, paraphrases: dict[str, Sequence[str]] | 
                 weights.append(len(good) * len(bad))
         result["success_auc"] = float(np.average(aucs, weights=weights)) if aucs else None
         result["success_auc_summed_reward"] = float(np.average(aucs_summed, weights=weights)) if aucs else None
+        kinds = sorted({r["kind"] for r in rows if not r["success"] and r["kind"]})
+        if kinds:  # random actions are an easy failure; another task's expert is the hard one
+            result["success_auc_by_failure_kind"] = {kind: _failure_auc(rows, texts, kind) for kind in kinds}
         if not aucs:
             why = ("no failed episodes" if len(ok) == len(rows) else "no successful episodes" if not ok
                    else "no instruction has both successful and failed episodes")
@@ -126,6 +130,18 @@ def evaluate_dataset(model, dataset, *, paraphrases: dict[str, Sequence[str]] | 
     return result
 
 
+def _failure_auc(rows: list[dict], texts: list[str], kind: str) -> float | None:
+    """Success AUC of the final value against the failed episodes of one kind, per instruction, weighted."""
+    aucs, weights = [], []
+    for t in texts:
+        good = [r["values"][-1, r["goal"]] for r in rows if r["text"] == t and r["success"]]
+        bad = [r["values"][-1, r["goal"]] for r in rows if r["text"] == t and not r["success"] and r["kind"] == kind]
+        if good and bad:
+            aucs.append(roc_auc(good, bad))
+            weights.append(len(good) * len(bad))
+    return float(np.average(aucs, weights=weights)) if aucs else None
+
+
 def format_evaluation(result: dict) -> list[str]:
     """The printout of `liv eval-reward`: one metric per line, unmeasurable ones as '-', then the notes."""
     lines = [f"{'metric':<28} value"]
@@ -133,6 +149,8 @@ def format_evaluation(result: dict) -> list[str]:
         if key in result:
             v = result[key]
             lines.append(f"{key:<28} " + ("-" if v is None else f"{v:.3f}" if isinstance(v, float) else str(v)))
+    for kind, v in result.get("success_auc_by_failure_kind", {}).items():
+        lines.append(f"  success_auc vs {kind} failures{'':<{max(0, 12 - len(kind))}} " + ("-" if v is None else f"{v:.3f}"))
     for task, v in result.get("voc_per_task", {}).items():
         lines.append(f"  voc_text  {task[:40]:<40} {v:+.3f}")
     lines += [f"note: {n}" for n in result.get("notes", [])]

@@ -36,6 +36,9 @@ class Episode:
     text: str
     source: str
     fields: dict[str, np.ndarray] = field(default_factory=dict)
+    kind: str | None = None
+    """How the episode was made, where the dataset records it (the MetaWorld demos: expert, random,
+    other-expert)."""
 
     @property
     def success(self) -> bool | None:

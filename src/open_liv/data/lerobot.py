@@ -130,7 +130,8 @@ class LeRobotDataset(VideoDataset):
             video_path = self.root / self.info["video_path"].format(
                 video_key=self.camera, chunk_index=row[f"{key}/chunk_index"], file_index=row[f"{key}/file_index"])
             self._add_episode(ep, int(row["length"]), columns, data_path, video_path,
-                              float(row[f"{key}/from_timestamp"]), list(row.get("tasks") or []))
+                              float(row[f"{key}/from_timestamp"]), list(row.get("tasks") or []),
+                              row.get("open_liv/kind"))
             to_ts = row.get(f"{key}/to_timestamp")
             if to_ts is not None and columns is not None and len(columns["timestamp"]):
                 last = float(row[f"{key}/from_timestamp"]) + float(columns["timestamp"][-1])
@@ -183,7 +184,7 @@ class LeRobotDataset(VideoDataset):
 
     # --- shared ---------------------------------------------------------------------------------
     def _add_episode(self, ep: int, length: int, columns: dict | None, data_path: Path, video_path: Path,
-                     offset: float, listed_tasks: list[str]) -> None:
+                     offset: float, listed_tasks: list[str], kind: str | None = None) -> None:
         if ep != len(self.episodes):
             raise DatasetError(f"{self.root}: episode indices must run 0..N-1 in order; found {ep} after "
                                f"{len(self.episodes) - 1}")
@@ -216,7 +217,7 @@ class LeRobotDataset(VideoDataset):
         if not text.strip():
             self.problems.append(Problem("empty or missing task text", str(data_path), ep))
         fields = {name: np.asarray(columns[col])[:length] for col, name in FIELD_COLUMNS.items() if col in columns}
-        self.episodes.append(Episode(ep, length, text, source, fields))
+        self.episodes.append(Episode(ep, length, text, source, fields, kind))
         self._video_paths.append(video_path)
         self._video_offsets.append(offset)
         self._timestamps.append(timestamps)

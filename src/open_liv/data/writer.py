@@ -136,8 +136,11 @@ class LeRobotWriter:
 
     # --- episodes -------------------------------------------------------------------------------
     def add_episode(self, frames: np.ndarray, task: str, *, state: np.ndarray | None = None,
-                    action: np.ndarray | None = None, success: Sequence[bool] | None = None) -> int:
-        """Append one episode: uint8 (T,H,W,3) frames, its task text and per-frame fields."""
+                    action: np.ndarray | None = None, success: Sequence[bool] | None = None,
+                    kind: str | None = None) -> int:
+        """Append one episode: uint8 (T,H,W,3) frames, its task text and per-frame fields. `kind` (how the
+        episode was made, e.g. expert / random / other-expert) goes into the episode metadata as
+        `open_liv/kind`, which `Episode.kind` reads back."""
         frames = np.asarray(frames)
         if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8 or len(frames) == 0:
             raise ValueError(f"frames must be non-empty uint8 (T,H,W,3); got {frames.dtype} {frames.shape}")
@@ -185,6 +188,7 @@ class LeRobotWriter:
             f"videos/{self.camera}/from_timestamp": from_ts,
             f"videos/{self.camera}/to_timestamp": from_ts + n / self.fps,
             "meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0,
+            **({} if kind is None else {"open_liv/kind": str(kind)}),
         })
         self.total_frames += n
         self._data_episodes += 1

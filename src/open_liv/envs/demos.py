@@ -111,7 +111,8 @@ def _seed(config: DemoConfig, task: str) -> int:
 
 
 def task_episodes(config: DemoConfig, task_name: str) -> Iterator[tuple[str, tuple]]:
-    """The episodes of one task in order: ("expert" | "failure", (frames, states, actions, success))."""
+    """The episodes of one task in order: (kind, (frames, states, actions, success)), kind one of
+    "expert", "random", "other-expert"."""
     import warnings
 
     warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high")  # MetaWorld's experts, every step
@@ -131,8 +132,7 @@ def task_episodes(config: DemoConfig, task_name: str) -> Iterator[tuple[str, tup
                 act = lambda obs: rng.uniform(-1.0, 1.0, size=4)  # noqa: E731
             else:
                 act = expert_policy(others[int(rng.integers(len(others)))]).get_action
-            yield "failure", rollout(env, act, rng, noise=0.0, max_steps=config.failure_steps,
-                                     stop_after_success=None)
+            yield kind, rollout(env, act, rng, noise=0.0, max_steps=config.failure_steps, stop_after_success=None)
     finally:
         env.close()
 
@@ -196,7 +196,8 @@ def generate(config: DemoConfig, progress: bool = True) -> DemoSummary:
         episodes = ((name, kind, episode) for name in names for kind, episode in task_episodes(config, name))
     try:
         for name, kind, (frames, states, actions, success) in episodes:
-            writer.add_episode(frames, get_task(name).instruction, state=states, action=actions, success=success)
+            writer.add_episode(frames, get_task(name).instruction, state=states, action=actions, success=success,
+                               kind=kind)
             if kind == "expert":
                 summary.expert[name].append(any(success))
             else:
