@@ -255,3 +255,25 @@ def test_parallel_workers_write_the_same_dataset(tmp_path):
     for i in range(len(a)):
         fa, fb = (d.read_frames(i, range(d.episodes[i].length)).astype(float) for d in (a, b))
         assert np.abs(fa - fb).mean() < 2.0, i  # measured up to 0.9 when they differ
+
+
+def test_mt1_placements_walk_metaworlds_own_list(tmp_path):
+    """A held-out set drawn another way: each episode starts at MetaWorld's MT1(env, seed=1) placement k."""
+    import metaworld
+
+    config = DemoConfig(out=tmp_path / "mt1", tasks=["drawer-close"], episodes=2, failures=1, size=32,
+                        max_steps=20, failure_steps=5, placements="mt1", workers=1)
+    generate(config, progress=False)
+    ds = open_dataset(tmp_path / "mt1")
+    benchmark = metaworld.MT1("drawer-close-v3", seed=1)
+    for k, ep in enumerate(ds.episodes):
+        env = benchmark.train_classes["drawer-close-v3"]()
+        env.set_task(benchmark.train_tasks[k])
+        obs, _ = env.reset()
+        np.testing.assert_allclose(ep.fields["state"][0], obs[:18], atol=1e-6)
+        env.close()
+    seeded = DemoConfig(out=tmp_path / "seeded", tasks=["drawer-close"], episodes=2, size=32, max_steps=20,
+                        split="heldout", workers=1)
+    generate(seeded, progress=False)
+    other = open_dataset(tmp_path / "seeded")
+    assert not np.allclose(other.episodes[0].fields["state"][0], ds.episodes[0].fields["state"][0])

@@ -39,6 +39,10 @@ class DemoConfig:
     """Std of Gaussian noise added to the expert's actions."""
     split: Literal["train", "heldout"] = "train"
     """Which placements: the two splits use disjoint seeds."""
+    placements: Literal["seeded", "mt1"] = "seeded"
+    """seeded: drawn per episode from the split's seed (default); mt1: MetaWorld's own placement list,
+    `metaworld.MT1(env_name, seed=1 + seed).train_tasks` in order, a held-out set drawn another way
+    (experts and failures walk it alike)."""
     seed: int = 0
     """Added to the split's seed."""
     max_steps: int = 300
@@ -119,7 +123,8 @@ def task_episodes(config: DemoConfig, task_name: str) -> Iterator[tuple[str, tup
     task = get_task(task_name)
     seed = _seed(config, task.name)
     rng = np.random.default_rng(seed)
-    env = MetaWorldEnv(task, size=config.size, camera=config.camera, seed=seed)
+    env = MetaWorldEnv(task, size=config.size, camera=config.camera, seed=seed,
+                       mt1_seed=1 + config.seed if config.placements == "mt1" else None)
     expert = expert_policy(task)
     others = [t for t in TASKS.values() if t.name != task.name]
     try:

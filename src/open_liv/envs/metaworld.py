@@ -84,23 +84,29 @@ class MetaWorldEnv(gym.Env):
     """One MetaWorld v3 task as a gymnasium env whose `render()` is the upright camera frame.
 
     Object placements are drawn per `reset` from the env's seeded generator (so one seed gives one
-    sequence of placements: use different seeds for train and held-out splits).
+    sequence of placements: use different seeds for train and held-out splits). With `mt1_seed`, the
+    resets walk MetaWorld's own placement list instead, `metaworld.MT1(env_name, seed=mt1_seed)
+    .train_tasks` in order (50 per task, then from the start again): a set drawn another way.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 80}
 
-    def __init__(self, task: str | Task, *, size: int = 112, camera: str = "corner", seed: int = 0):
+    def __init__(self, task: str | Task, *, size: int = 112, camera: str = "corner", seed: int = 0,
+                 mt1_seed: int | None = None):
         select_gl_backend()
         import metaworld
         import mujoco
 
         self.task = task if isinstance(task, Task) else get_task(task)
         self.size, self.camera, self.render_mode = size, camera, "rgb_array"
-        benchmark = metaworld.MT1(self.task.env_name, seed=seed)
+        benchmark = metaworld.MT1(self.task.env_name, seed=seed if mt1_seed is None else mt1_seed)
         env = benchmark.train_classes[self.task.env_name]()
         env.set_task(benchmark.train_tasks[0])
-        env._freeze_rand_vec = False  # a fresh placement at every reset, drawn from env.np_random
-        env.seeded_rand_vec = True
+        self._placements = None if mt1_seed is None else list(benchmark.train_tasks)
+        self._resets = 0
+        if self._placements is None:
+            env._freeze_rand_vec = False  # a fresh placement at every reset, drawn from env.np_random
+            env.seeded_rand_vec = True
         env.seed(seed)
         self.env = env
         model = env.model
@@ -125,6 +131,9 @@ class MetaWorldEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
         if seed is not None:
             self.env.seed(seed)
+        if self._placements is not None:  # set_task fixes the placement that the next reset uses
+            self.env.set_task(self._placements[self._resets % len(self._placements)])
+            self._resets += 1
         obs, info = self.env.reset()
         return obs, info
 
