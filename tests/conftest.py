@@ -9,6 +9,10 @@ import open_liv
 SHARED_DATA = Path(os.environ.get("OPEN_LIV_SHARED", Path(__file__).resolve().parents[2] / "shared")) / "data"
 EPIC_FRAMES = SHARED_DATA / "epic_open_microwave"
 
+# "auto" would convert every test's fresh random model to OpenVINO (seconds each); the backends have
+# their own tests (test_backends.py), which name the backend they check
+os.environ["OPEN_LIV_BACKEND"] = "torch"
+
 
 @pytest.fixture(autouse=True)
 def _seed():

@@ -168,3 +168,26 @@ def truncate_keeping_header(path: Path, keep: float = 0.6) -> None:
 def write_empty_lerobot(root: Path, *, fps: int = 10) -> Path:
     """A LeRobot v3.0 dataset closed without any episode (what `--episodes 0` writes)."""
     return LeRobotWriter(root, fps=fps, camera=CAMERA).close()
+
+
+def fit_to_video(frames: np.ndarray, text: str, *, steps: int = 40, every: int = 3, seed: int = 0):
+    """A tiny-rn (fp32, eval mode) fitted in seconds so that S(frame t, text) rises from -0.5 to 0.5
+    over `frames` (fitted on every `every`-th frame): a model whose embeddings move along a video, unlike
+    a random one's, so numeric errors in the values and per-step rewards show."""
+    import torch
+
+    import open_liv
+
+    torch.manual_seed(seed)
+    model = open_liv.create_model("tiny-rn", precision="fp32").train()
+    x = model.preprocess(frames[::every])
+    target = torch.linspace(-0.5, 0.5, len(frames))[::every]
+    tokens = model.tokenize([text])
+    optimiser = torch.optim.Adam(model.clip.parameters(), lr=1e-3)
+    for _ in range(steps):
+        values = model.similarity(model.encode_image(x, preprocess=False), model.encode_text(tokens))
+        loss = torch.nn.functional.mse_loss(values, target)
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+    return model.eval()

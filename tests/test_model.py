@@ -188,7 +188,7 @@ def test_fast_inference_tower_tracks_weight_updates():
 
     with torch.inference_mode():
         folded = model.encode_image(frames)
-    assert model._inference_tower is not None
+    assert model.inference_engine is not None
     assert torch.nn.functional.cosine_similarity(folded, unfolded()).min() > 0.999
     with torch.no_grad():
         model.clip.visual.attnpool.c_proj.weight.mul_(-1.0)

@@ -25,6 +25,9 @@ class ModelArgs:
     """Allow TorchScript --pretrained files (OpenAI's CLIP downloads); unpickling them runs code."""
     precision: Literal["auto", "bf16", "fp32"] = "auto"
     """Tower numerics: auto (bf16 + channels_last where this machine runs it fast), bf16, fp32."""
+    backend: Literal["auto", "torch", "compile", "openvino"] = "auto"
+    """Who runs inference: auto (OpenVINO on a CPU where it is installed, else torch; $OPEN_LIV_BACKEND
+    pins it), torch (eager), compile (torch.compile, compiled per batch size on first use), openvino."""
     strict_text: bool = False
     """Refuse texts longer than the 77-token context instead of warning and cutting them."""
 
@@ -32,7 +35,7 @@ class ModelArgs:
         from .model import create_model
 
         model = create_model(self.model, pretrained=self.pretrained, allow_torchscript=self.allow_torchscript,
-                             precision=self.precision)
+                             precision=self.precision, backend=self.backend)
         model.strict_text = self.strict_text
         return model
 

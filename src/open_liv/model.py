@@ -22,7 +22,8 @@ from open_clip.model import CLIP
 from open_clip.tokenizer import SimpleTokenizer
 from torch import nn
 
-from . import weights
+from . import backends, weights
+from .backends import fold_batchnorm  # noqa: F401  (public here since the first release)
 from .transforms import preprocess_frames
 
 DEFAULT_GAMMA = 0.98
@@ -125,27 +126,6 @@ def fast_dtype(device: torch.device) -> torch.dtype | None:
 PRECISIONS = ("auto", "bf16", "fp32")
 
 
-def fold_batchnorm(module: nn.Module) -> nn.Module:
-    """Fold every eval-mode BatchNorm2d into the Conv2d before it, in place (inference only).
-
-    Covers ModifiedResNet's `convN`/`bnN` siblings and `downsample` Sequentials (conv, then bn).
-    """
-    from torch.nn.utils.fusion import fuse_conv_bn_eval
-
-    for child in module.children():
-        fold_batchnorm(child)
-    children = dict(module.named_children())
-    pairs = [(f"conv{n[2:]}", n) for n in children if n.startswith("bn")]
-    if isinstance(module, nn.Sequential):
-        pairs += list(zip(children, list(children)[1:]))
-    for conv_name, bn_name in pairs:
-        conv, bn = children.get(conv_name), children.get(bn_name)
-        if isinstance(conv, nn.Conv2d) and isinstance(bn, nn.BatchNorm2d):
-            setattr(module, conv_name, fuse_conv_bn_eval(conv, bn))
-            setattr(module, bn_name, nn.Identity())
-    return module
-
-
 # ----------------------------------------------------------------------------------------------------
 # The model
 
@@ -154,17 +134,20 @@ class LIVModel(nn.Module):
     """An open_clip CLIP used as LIV: image/text embeddings whose cosine similarity is a value.
 
     `precision` selects the tower numerics: "auto" (bf16 autocast + channels_last where the device
-    runs bf16 fast, else fp32), "bf16" or "fp32" (the original's eager path). Outputs are always fp32.
+    runs bf16 fast, else fp32), "bf16" or "fp32" (the original's eager path). `backend` selects who
+    runs them outside training and autograd (`open_liv.backends`): "auto", "torch", "compile" or
+    "openvino". Outputs are always fp32.
     """
 
-    def __init__(self, config: ModelConfig, precision: str = "auto"):
+    def __init__(self, config: ModelConfig, precision: str = "auto", backend: str = "auto"):
         super().__init__()
         self.config = config
         self.clip = CLIP(**config.open_clip)
         self.tokenizer = SimpleTokenizer(context_length=config.context_length)
         self._precision = "fp32"
-        self._inference_tower: tuple[tuple, nn.Module] | None = None
+        self._engine: tuple[tuple, Any] | None = None
         self.precision = precision
+        self.backend = backend
         self.strict_text = False
         """Raise on a text longer than the context instead of warning once and cutting it."""
         self._warned_texts: set[str] = set()
@@ -196,6 +179,20 @@ class LIVModel(nn.Module):
             raise ValueError(f"precision must be one of {PRECISIONS}; got {value!r}")
         self._precision = value
         self._apply_memory_format()
+
+    @property
+    def backend(self) -> str:
+        return self._backend
+
+    @backend.setter
+    def backend(self, value: str) -> None:
+        if value not in backends.BACKENDS:
+            raise ValueError(f"backend must be one of {backends.BACKENDS}; got {value!r}")
+        self._backend = value
+
+    def resolved_backend(self) -> str:
+        """The backend that runs inference here ("auto" resolved for this device and install)."""
+        return backends.resolve_backend(self._backend, self.device)
 
     def autocast_dtype(self) -> torch.dtype | None:
         """The dtype the towers run in under autocast (None: fp32)."""
@@ -272,31 +269,44 @@ class LIVModel(nn.Module):
         With `preprocess=False`, `frames` must already be normalised (B,3,S,S) float tensors.
         """
         x = self.preprocess(frames) if preprocess else frames.to(self.device)
+        engine = self.inference_engine()
+        if engine is not None:
+            return engine.encode_image(x)
         if self._uses_channels_last():
             x = x.contiguous(memory_format=torch.channels_last)
-        tower = self._fast_inference_tower()
         with self._tower_context():
-            z = self.clip.encode_image(x) if tower is None else tower(x.to(self.autocast_dtype()))
-        return z.float()
+            return self.clip.encode_image(x).float()
 
-    def _fast_inference_tower(self) -> nn.Module | None:
-        """Outside training and autograd, a conv tower with BatchNorm folded in, in the fast dtype.
+    def inference_engine(self):
+        """Outside training and autograd, the backend's engine for the current weights (None inside).
 
-        Rebuilt whenever a weight changes (an optimiser step or a load bumps the tensor versions).
+        Rebuilt whenever a weight changes (an optimiser step or a load bumps the tensor versions), the
+        precision, the backend or the device changes.
         """
-        if self.training or torch.is_grad_enabled() or not self._uses_channels_last():
+        if self.training or torch.is_grad_enabled():
             return None
-        params = list(self.clip.visual.parameters()) + list(self.clip.visual.buffers())
-        key = (self.autocast_dtype(), self.device, tuple((t.data_ptr(), t._version) for t in params))
-        if self._inference_tower is None or self._inference_tower[0] != key:
-            tower = fold_batchnorm(copy.deepcopy(self.clip.visual).eval())
-            tower = tower.to(dtype=self.autocast_dtype(), memory_format=torch.channels_last).requires_grad_(False)
-            self._inference_tower = (key, tower)
-        return self._inference_tower[1]
+        backend = self.resolved_backend()
+        key = (self._backend, backend, self.autocast_dtype(), self.device, backends.weights_version(self))
+        if self._engine is None or self._engine[0] != key:
+            self._engine = None  # free the old engine's copy first
+            try:
+                engine = backends.ENGINES[backend](self)
+            except Exception as e:
+                if self._backend != "auto" or backend == "torch":
+                    raise
+                # "auto" never fails where the eager path works: say why, and run eager
+                log.warning("the %s backend failed to build for %s (%s: %s); running the torch backend instead",
+                            backend, self.config.arch, type(e).__name__, e)
+                engine = backends.ENGINES["torch"](self)
+            self._engine = (key, engine)
+        return self._engine[1]
 
     def encode_text(self, texts: str | Sequence[str] | torch.Tensor) -> torch.Tensor:
         """(B,D) float32 text embeddings, not normalised; `texts` are strings or token ids."""
         tokens = texts if isinstance(texts, torch.Tensor) else self.tokenize(texts)
+        engine = self.inference_engine()
+        if engine is not None:
+            return engine.encode_text(tokens.to(self.device))
         with self._tower_context():
             z = self.clip.encode_text(tokens.to(self.device))
         return z.float()
@@ -395,13 +405,14 @@ def create_model(
     device: str | torch.device | None = None,
     allow_torchscript: bool = False,
     gamma: float = DEFAULT_GAMMA,
+    backend: str = "auto",
 ) -> LIVModel:
     """Build a model by architecture name, or load a `save_pretrained` directory.
 
     `pretrained` loads weights into an architecture: a released LIV `model.pt`, a LIV training
     snapshot, an OpenAI CLIP file, an open_clip state dict or a safetensors file; or a tag
     (`"liv"`, `"openai"`) fetched into the cache. TorchScript files need `allow_torchscript=True`.
-    The model is returned in eval mode.
+    `backend` picks the inference engine (see `LIVModel`). The model is returned in eval mode.
     """
     if is_model_directory(name_or_path):
         if pretrained is not None:
@@ -429,4 +440,5 @@ def create_model(
     if device is not None:
         model.to(device)
     model.precision = precision
+    model.backend = backend
     return model.eval()

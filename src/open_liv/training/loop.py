@@ -110,6 +110,9 @@ def build_model(config: TrainConfig, device: torch.device, *, load_init: bool = 
             raise CheckpointError(f"{e}\n--init {config.init} (the default of this preset) needs those weights; "
                                   f"--init none trains from random weights") from e
     model.strict_text = config.strict_text
+    # the in-training evaluations see new weights every time: an engine converted or compiled per
+    # weights would cost more than it saves
+    model.backend = "torch"
     if config.temperature == "learnable":
         with torch.no_grad():
             model.clip.logit_scale.fill_(math.log(1.0 / config.temperature_value))
