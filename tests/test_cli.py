@@ -181,9 +181,9 @@ def test_frame_offset_applies_to_epic_only(tmp_path, capsys):
 def test_model_arguments_are_one_group_in_every_command_that_encodes(capsys):
     import pytest
 
-    for command in ("reward", "eval-reward", "embed", "similarity", "report"):
+    for command in ("reward", "eval-reward", "embed", "similarity", "report", "relabel"):
         with pytest.raises(SystemExit):
             main([command, "--help"])
         out = capsys.readouterr().out
-        for flag in ("--model", "--pretrained", "--allow-torchscript", "--precision", "--strict-text"):
+        for flag in ("--model", "--pretrained", "--allow-torchscript", "--precision", "--backend", "--strict-text"):
             assert flag in out, (command, flag)

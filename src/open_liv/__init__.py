@@ -11,8 +11,9 @@ import importlib
 __version__ = "0.1.0"
 
 _EXPORTS = {"CheckpointError": "weights", "LIVModel": "model", "ModelConfig": "model", "create_model": "model",
-            "list_models": "model", "RewardModel": "reward", "relabel": "reward", "encode_frames": "reward"}
-_SUBMODULES = ("data", "evaluation", "metrics", "model", "objectives", "plots", "reward", "tasks", "training",
+            "list_models": "model", "RewardModel": "reward", "relabel": "reward", "encode_frames": "reward",
+            "relabel_dataset": "relabelling"}
+_SUBMODULES = ("data", "evaluation", "metrics", "model", "objectives", "plots", "relabelling", "reward", "tasks", "training",
                "transforms", "weights")
 __all__ = sorted([*_EXPORTS, "objectives"])
 

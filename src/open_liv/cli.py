@@ -344,6 +344,47 @@ def embed(args: EmbedArgs) -> int:
 
 
 @dataclass
+class RelabelArgs:
+    """Per-transition rewards S(t+1, goal) - S(t, goal) of every frame of a dataset or a replay-buffer
+    .npz (obs, episode, task), streamed in chunks and written as parquet (episode, frame, [row,] reward,
+    text; the reward is null on each episode's last frame). A killed run continues where it stopped."""
+
+    data: Path
+    """A dataset (any format `liv data check` reads) or a replay-buffer .npz."""
+    out: Path
+    """The .parquet file to write (unfinished work waits in OUT.parts/)."""
+    weights: Model = field(default_factory=ModelArgs)
+    text_from_task: bool = False
+    """The goal of each episode is its own instruction (the dataset's text, the buffer's task)."""
+    text: Optional[str] = None
+    """One text goal for every episode instead."""
+    units: Literal["similarity", "value"] = "similarity"
+    """similarity: S(t+1) - S(t); value: the same divided by 1 - gamma (the paper's eq. 2)."""
+    camera: Optional[str] = None
+    """LeRobot camera key."""
+    frame_offset: int = 0
+    """EPIC-KITCHENS only: 1 reads every frame one index late, as the original release did."""
+    batch_size: int = 64
+    """Frames per forward pass."""
+
+
+def relabel(args: RelabelArgs) -> int:
+    from .outputs import writable_dir
+    from .relabelling import relabel_dataset
+
+    if args.data.suffix == ".npz" and (args.camera is not None or args.frame_offset):
+        raise ValueError("--camera and --frame-offset apply to datasets, not to a replay-buffer .npz")
+    writable_dir(args.out.parent)
+    model = args.weights.load()
+    result = relabel_dataset(model, args.data, args.out, text=args.text, text_from_task=args.text_from_task,
+                             units=args.units, batch_size=args.batch_size, camera=args.camera,
+                             frame_offset=args.frame_offset)
+    print(f"wrote {result['file']}: {result['transitions']} transitions of {result['episodes']} episodes "
+          f"({result['frames']} frames, {result['frames'] / max(result['seconds'], 1e-9):.0f} frames/s this run)")
+    return 0
+
+
+@dataclass
 class ReportArgs:
     """A self-contained HTML reward report (open it from disk, offline): the metrics, the goal confusion
     and every episode with a player (frames beside their value curves). Either --eval DIR (an
@@ -440,6 +481,7 @@ _COMMANDS = {
     "reward": (RewardArgs, reward),
     "eval-reward": (EvalRewardArgs, eval_reward),
     "embed": (EmbedArgs, embed),
+    "relabel": (RelabelArgs, relabel),
     "report": (ReportArgs, report),
     "data": {"check": (DataCheckArgs, data_check)},
     "demos": {"metaworld": (None, demos_metaworld)},

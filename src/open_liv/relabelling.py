@@ -1,0 +1,274 @@
+"""Relabelling: per-transition LIV rewards for a whole dataset or replay buffer, streamed to parquet.
+
+A transition is frame t -> t+1 of one episode; its reward is S(t+1, goal) - S(t, goal) (in value units,
+divided by 1 - gamma), null on each episode's last frame, whose next frame belongs to no transition.
+The goal is each episode's own instruction (`text_from_task`) or one text for everything.
+
+Sources: anything `open_dataset` reads, or a replay buffer `.npz` with
+- `obs`: (N,H,W,3) or (N,3,H,W) uint8 frames, the rows of each episode contiguous and in time order;
+- `episode`: (N,) integer episode ids (a new id, or a change of id, starts an episode);
+- `task`: (N,) strings, the instruction of each row (needed with `text_from_task`).
+An `.npz` saved without compression (`np.savez`) is memory-mapped, so its size does not matter;
+a compressed one (`np.savez_compressed`) is read into memory whole.
+
+Work runs in chunks of frames, written as parquet parts under OUT.parts/ as each finishes, so a
+killed run resumes where it stopped; the parts are joined into OUT at the end. Memory stays bounded
+by a chunk of frames. Columns: episode, frame (index in the episode), row (npz only), reward, text.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+import time
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+
+from .reward import DEFAULT_BATCH, encode_frames, inference
+
+CHUNK_FRAMES = 1024  # frames in memory at once (one chunk)
+PART_FRAMES = 16384  # frames per parquet part (the unit of resumption)
+_MANIFEST = "manifest.json"
+
+
+@dataclass(frozen=True)
+class Chunk:
+    """Frames [start, stop) of one episode (stop may be one past the rewards' range: the next frame)."""
+
+    episode: int
+    start: int
+    stop: int
+    length: int  # the episode's length
+
+
+class ReplayBuffer:
+    """A replay-buffer `.npz` (obs, episode, task) as episodes of contiguous rows."""
+
+    def __init__(self, path: str | os.PathLike):
+        self.path = Path(path)
+        try:
+            with zipfile.ZipFile(self.path) as archive:
+                names = {Path(n).stem for n in archive.namelist()}
+        except (zipfile.BadZipFile, OSError) as e:
+            raise ValueError(f"{self.path}: not a readable .npz ({e})") from e
+        missing = {"obs", "episode"} - names
+        if missing:
+            raise ValueError(f"{self.path}: a replay buffer needs arrays obs and episode (and task for "
+                             f"--text-from-task); missing {sorted(missing)}, has {sorted(names)}")
+        self.obs = _open_member(self.path, "obs")
+        if self.obs.ndim != 4 or self.obs.dtype != np.uint8 or 3 not in (self.obs.shape[1], self.obs.shape[3]):
+            raise ValueError(f"{self.path}: obs must be uint8 (N,H,W,3) or (N,3,H,W) frames; got {self.obs.dtype} "
+                             f"{self.obs.shape}")
+        ids = np.asarray(_open_member(self.path, "episode"))
+        if ids.shape != (len(self.obs),):
+            raise ValueError(f"{self.path}: episode must hold one id per row of obs ({len(self.obs)}); got shape "
+                             f"{ids.shape}")
+        self.tasks = np.asarray(_open_member(self.path, "task")).astype(str) if "task" in names else None
+        if self.tasks is not None and self.tasks.shape != (len(self.obs),):
+            raise ValueError(f"{self.path}: task must hold one string per row of obs ({len(self.obs)}); got shape "
+                             f"{self.tasks.shape}")
+        starts = np.flatnonzero(np.r_[True, ids[1:] != ids[:-1]])
+        self.starts = starts
+        self.lengths = np.diff(np.r_[starts, len(ids)])
+        self.ids = ids[starts]
+
+    def __len__(self) -> int:
+        return len(self.starts)
+
+    def text(self, episode: int) -> str:
+        if self.tasks is None:
+            raise ValueError(f"{self.path}: no task array, so there is no instruction per episode; pass --text")
+        start, stop = self.starts[episode], self.starts[episode] + self.lengths[episode]
+        texts = set(self.tasks[start:stop])
+        if len(texts) != 1:
+            raise ValueError(f"{self.path}: episode {self.ids[episode]} (rows {start}..{stop - 1}) has "
+                             f"{len(texts)} different tasks; one instruction per episode is needed")
+        return texts.pop()
+
+    def frames(self, episode: int, start: int, stop: int) -> np.ndarray:
+        first = self.starts[episode]
+        return np.ascontiguousarray(self.obs[first + start:first + stop])
+
+
+def _open_member(path: Path, name: str) -> np.ndarray:
+    """One array of an .npz: memory-mapped when stored uncompressed, else read whole."""
+    with zipfile.ZipFile(path) as archive:
+        info = archive.getinfo(f"{name}.npy")
+        if info.compress_type == zipfile.ZIP_STORED:
+            with open(path, "rb") as f:  # the local header's own name/extra lengths give the data offset
+                f.seek(info.header_offset + 26)
+                name_len, extra_len = np.frombuffer(f.read(4), "<u2")
+                f.seek(info.header_offset + 30 + int(name_len) + int(extra_len))
+                version = np.lib.format.read_magic(f)
+                read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                               else np.lib.format.read_array_header_2_0)
+                shape, fortran, dtype = read_header(f)
+                if not dtype.hasobject:
+                    return np.memmap(path, dtype=dtype, mode="r", shape=shape, offset=f.tell(),
+                                     order="F" if fortran else "C")
+        with archive.open(info) as member:
+            return np.lib.format.read_array(member, allow_pickle=False)
+
+
+class _DatasetSource:
+    def __init__(self, dataset):
+        self.dataset = dataset
+        self.lengths = [ep.length for ep in dataset.episodes]
+        self.ids = [ep.index for ep in dataset.episodes]
+        self.starts = None
+
+    def text(self, episode: int) -> str:
+        return self.dataset.episodes[episode].text
+
+    def frames(self, episode: int, start: int, stop: int) -> np.ndarray:
+        return self.dataset.read_frames(self.dataset.episodes[episode].index, range(start, stop))
+
+
+def plan(lengths, chunk_frames: int | None = None) -> list[Chunk]:
+    """The chunks of every episode in order; each reads one frame past its rewards (but the last)."""
+    chunk_frames = chunk_frames or CHUNK_FRAMES
+    chunks = []
+    for episode, length in enumerate(lengths):
+        for start in range(0, max(int(length) - 1, 1), chunk_frames):
+            chunks.append(Chunk(episode, start, min(start + chunk_frames + 1, int(length)), int(length)))
+    return chunks
+
+
+def _rows(chunk: Chunk) -> int:
+    """Output rows of a chunk: one per transition, plus the null of the episode's last frame."""
+    return chunk.stop - chunk.start - (0 if chunk.stop == chunk.length else 1)
+
+
+def _parts(chunks: list[Chunk]) -> list[list[Chunk]]:
+    parts, current, count = [], [], 0
+    for chunk in chunks:
+        current.append(chunk)
+        count += _rows(chunk)
+        if count >= PART_FRAMES:
+            parts.append(current)
+            current, count = [], 0
+    if current:
+        parts.append(current)
+    return parts
+
+
+def _fingerprint(model, source_path: Path, reader, texts: list[str], **settings) -> dict:
+    """What the parts depend on: a resumed run must match it exactly."""
+    from .backends import weights_hash
+
+    stat = source_path.stat() if source_path.is_file() else None
+    episodes = hashlib.sha256(json.dumps([[int(n) for n in reader.lengths], texts]).encode()).hexdigest()[:24]
+    return {"source": str(source_path.resolve()), "source_size": stat.st_size if stat else None,
+            "source_mtime": stat.st_mtime if stat else None, "episodes": episodes, "weights": weights_hash(model),
+            "chunk_frames": CHUNK_FRAMES, "part_frames": PART_FRAMES, **settings}
+
+
+def relabel_dataset(model, source: str | os.PathLike | Any, out: str | os.PathLike, *, text: str | None = None,
+                    text_from_task: bool = False, units: str = "similarity", batch_size: int = DEFAULT_BATCH,
+                    progress: bool = True, camera: str | None = None, frame_offset: int = 0) -> dict:
+    """Per-transition rewards of every episode of `source` (a dataset path or object, or a replay-buffer
+    .npz) toward its own instruction (`text_from_task`) or `text`, written to the parquet file `out`.
+
+    Resumes a killed run of the same settings; refuses to mix parts of other settings.
+    Returns {"frames", "transitions", "episodes", "seconds", "file"}.
+    """
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    from tqdm.auto import tqdm
+
+    if text_from_task == (text is not None):
+        raise ValueError("give the goal: either text_from_task=True (each episode's instruction; --text-from-task) "
+                         "or one text for every episode (--text)")
+    if text is not None and not text.strip():
+        raise ValueError("--text is empty; the goal needs words")
+    if units not in ("similarity", "value"):
+        raise ValueError(f"units must be 'similarity' or 'value'; got {units!r}")
+    out = Path(out)
+    if out.suffix != ".parquet":
+        raise ValueError(f"--out {out}: give a .parquet file to write")
+    if out.is_dir():
+        raise ValueError(f"--out {out} is a folder; give the .parquet file to write")
+    if isinstance(source, (str, os.PathLike)) and Path(source).suffix == ".npz":
+        reader, source_path, is_buffer = ReplayBuffer(source), Path(source), True
+    else:
+        from .data import open_dataset
+
+        dataset = open_dataset(source, camera=camera, frame_offset=frame_offset) if isinstance(
+            source, (str, os.PathLike)) else source
+        reader, source_path, is_buffer = _DatasetSource(dataset), Path(dataset.root), False
+    if len(reader.lengths) == 0:
+        raise ValueError(f"{source_path}: no episodes to relabel")
+    texts = [text] * len(reader.lengths) if text is not None else [reader.text(e) for e in range(len(reader.lengths))]
+
+    parts_dir = out.with_name(out.name + ".parts")
+    fingerprint = _fingerprint(model, source_path, reader, texts, text=text, units=units, camera=camera,
+                               frame_offset=frame_offset)
+    manifest = parts_dir / _MANIFEST
+    if parts_dir.exists():
+        found = json.loads(manifest.read_text()) if manifest.is_file() else None
+        if found != fingerprint:
+            raise ValueError(f"{parts_dir} holds an unfinished relabelling with other settings (model, data, goal "
+                             f"or units); remove it to start over, or pick another --out")
+    else:
+        parts_dir.mkdir(parents=True)
+        manifest.write_text(json.dumps(fingerprint, indent=2) + "\n")
+
+    scale = 1.0 / (1.0 - model.gamma) if units == "value" else 1.0
+    with inference(model):
+        distinct = sorted(set(texts))
+        goals = dict(zip(distinct, model.encode_text(distinct)))
+    schema = pa.schema([("episode", pa.int64()), ("frame", pa.int64())]
+                       + ([("row", pa.int64())] if is_buffer else [])
+                       + [("reward", pa.float32()), ("text", pa.dictionary(pa.int32(), pa.string()))])
+    parts = _parts(plan(reader.lengths))
+    total = sum(int(n) for n in reader.lengths)
+    todo = [k for k in range(len(parts)) if not (parts_dir / f"part-{k:05d}.parquet").is_file()]
+    start_time = time.perf_counter()
+    bar = tqdm(total=total, initial=total - sum(_rows(c) for k in todo for c in parts[k]), desc="relabel", unit="frame", disable=not progress)
+    for k in todo:
+        columns: dict[str, list] = {name: [] for name in schema.names}
+        for chunk in parts[k]:
+            frames = reader.frames(chunk.episode, chunk.start, chunk.stop)
+            goal = goals[texts[chunk.episode]]
+            with inference(model):
+                values = (model.similarity(encode_frames(model, frames, batch_size), goal) * scale).cpu().numpy()
+            last = chunk.stop == chunk.length  # this chunk holds the episode's last frame
+            rewards = np.diff(values).tolist() + ([None] if last else [])
+            frame_ids = np.arange(chunk.start, chunk.start + len(rewards))
+            columns["episode"].append(np.full(len(rewards), reader.ids[chunk.episode]))
+            columns["frame"].append(frame_ids)
+            if is_buffer:
+                columns["row"].append(reader.starts[chunk.episode] + frame_ids)
+            columns["reward"].extend(rewards)
+            columns["text"].extend([texts[chunk.episode]] * len(rewards))
+            bar.update(len(rewards))
+        table = pa.table({name: (pa.array(np.concatenate(v), pa.int64()) if name in ("episode", "frame", "row")
+                                 else pa.array(v, schema.field(name).type)) for name, v in columns.items()},
+                         schema=schema)
+        fd, tmp = tempfile.mkstemp(dir=parts_dir, prefix=".part.", suffix=".tmp")
+        os.close(fd)
+        try:
+            pq.write_table(table, tmp)
+            os.replace(tmp, parts_dir / f"part-{k:05d}.parquet")
+        finally:
+            Path(tmp).unlink(missing_ok=True)
+    bar.close()
+    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        with pq.ParquetWriter(tmp, schema) as writer:
+            for k in range(len(parts)):
+                writer.write_table(pq.read_table(parts_dir / f"part-{k:05d}.parquet", schema=schema))
+        os.replace(tmp, out)
+    finally:
+        Path(tmp).unlink(missing_ok=True)
+    shutil.rmtree(parts_dir)
+    return {"frames": total, "transitions": total - len(reader.lengths), "episodes": len(reader.lengths),
+            "seconds": time.perf_counter() - start_time, "file": out}
