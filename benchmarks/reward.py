@@ -1,11 +1,13 @@
-"""RewardModel.values() throughput, fp32 eager vs the default path, and memory on a long video.
+"""RewardModel.values() throughput of every inference path against fp32 eager, and memory on a long video.
 
-Throughput: the same uint8 frames (at the model's input size) scored against a text goal by both
-paths in this process, alternating, medians. Memory: a 30 000-frame video streamed one frame at a
+Throughput: the same uint8 (H,W,3) frames (at the model's input size, so preprocessing is the layout
+change, a cast and a normalisation) scored against a text goal, batch 64; the paths of
+`benchmarks/encode.py` (fp32 eager, torch, compile, openvino), each in a process of its own, the
+processes alternating, medians of 3. Memory: a 30 000-frame video streamed one frame at a
 time from a generator through `values()` with the default path; resident memory is read every
 2 000 frames and must stay bounded (frames are never all in memory, only the (T,) values are kept).
 
-    python benchmarks/reward.py [--frames 256] [--long 30000]
+    python benchmarks/reward.py [--frames 256] [--long 30000] [--paths fp32 torch openvino]
 """
 
 from __future__ import annotations
@@ -27,23 +29,20 @@ def rss_mib() -> float:
         return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
 
 
-def throughput(arch: str, n: int, rounds: int = 3) -> tuple[float, float]:
+def throughput(arch: str, n: int, path: str) -> float:
+    """values() frames/s of one path (run in a worker process)."""
+    from encode import PATHS
+
     torch.manual_seed(0)
-    model = open_liv.create_model(arch, precision="fp32")
+    model = open_liv.create_model(arch, precision=PATHS[path][0], backend=PATHS[path][1])
     size = model.image_size
     frames = np.random.default_rng(0).integers(0, 256, (n, size, size, 3), dtype=np.uint8)
-    speeds = {"fp32": [], "auto": []}
-    for precision in speeds:
-        model.precision = precision
-        RewardModel(model, text="open the drawer").values(frames[:32])  # warm-up
-    for _ in range(rounds):
-        for precision in speeds:
-            model.precision = precision
-            rm = RewardModel(model, text="open the drawer")
-            start = time.perf_counter()
-            rm.values(frames)
-            speeds[precision].append(n / (time.perf_counter() - start))
-    return statistics.median(speeds["fp32"]), statistics.median(speeds["auto"])
+    rm = RewardModel(model, text="open the drawer")
+    rm.values(frames[:64])  # warm-up: the engine is built (compiled, converted) here
+    rm.values(frames[:n % 64 or 64])  # and the trailing batch's shape
+    start = time.perf_counter()
+    rm.values(frames)
+    return n / (time.perf_counter() - start)
 
 
 def long_video(n: int, size: int = 112):
@@ -57,14 +56,31 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--frames", type=int, default=256)
     parser.add_argument("--long", type=int, default=30_000)
+    parser.add_argument("--paths", nargs="+", default=["fp32", "torch", "compile", "openvino"])
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--worker", nargs=3, metavar=("ARCH", "FRAMES", "PATH"), help=argparse.SUPPRESS)
     args = parser.parse_args()
-    print(f"# reward benchmark, {torch.get_num_threads()} threads, torch {torch.__version__}")
-    print(f"{'arch':<8} {'fp32 eager frames/s':>20} {'default frames/s':>17} {'ratio':>6}")
-    for arch, n in (("RN50", min(args.frames, 128)), ("tiny-rn", args.frames)):
-        fp32, fast = throughput(arch, n)
-        print(f"{arch:<8} {fp32:>20.1f} {fast:>17.1f} {fast / fp32:>5.2f}x")
+    if args.worker:
+        print(throughput(args.worker[0], int(args.worker[1]), args.worker[2]))
+        return
+    import subprocess
+    import sys
 
-    model = open_liv.create_model("tiny-rn")
+    print(f"# reward benchmark, {torch.get_num_threads()} threads, torch {torch.__version__}")
+    print("| arch | frames | " + " | ".join(args.paths) + " |\n|---|---|" + "---|" * len(args.paths))
+    for arch, n in (("RN50", min(args.frames, 128)), ("tiny-rn", args.frames)):
+        speeds = {path: [] for path in args.paths}
+        for _ in range(args.rounds):
+            for path in args.paths:
+                out = subprocess.run([sys.executable, __file__, "--worker", arch, str(n), path], check=True,
+                                     capture_output=True, text=True).stdout
+                speeds[path].append(float(out.strip().splitlines()[-1]))
+        fp32 = statistics.median(speeds["fp32"]) if "fp32" in speeds else None
+        print(f"| {arch} | {n} | " + " | ".join(
+            f"{statistics.median(speeds[p]):.1f}" + (f" ({statistics.median(speeds[p]) / fp32:.2f}x)" if fp32 else "")
+            for p in args.paths) + " |", flush=True)
+
+    model = open_liv.create_model("tiny-rn")  # the default backend (auto)
     rm = RewardModel(model, text="open the drawer")
     readings = []
 
@@ -77,7 +93,8 @@ def main() -> None:
     start = time.perf_counter()
     values = rm.values(frames())
     elapsed = time.perf_counter() - start
-    print(f"\nstreamed {len(values)} frames (tiny-rn, 112 px) in {elapsed:.1f} s ({len(values) / elapsed:.0f} frames/s)")
+    print(f"\nstreamed {len(values)} frames (tiny-rn, 112 px, backend {model.resolved_backend()}) in {elapsed:.1f} s "
+          f"({len(values) / elapsed:.0f} frames/s)")
     print("resident memory every 2000 frames (MiB): " + ", ".join(f"{r:.0f}" for r in readings))
     print(f"growth over the last half: {readings[-1] - readings[len(readings) // 2]:+.1f} MiB")
 

@@ -49,7 +49,8 @@ def _check_tolerance(values: np.ndarray, reference: np.ndarray) -> None:
     rewards, reference_rewards = np.diff(values), np.diff(reference)
     value_error = np.abs(values - reference).max()
     reward_error = np.abs(rewards - reference_rewards).max() / np.abs(reference_rewards).mean()
-    assert value_error <= 1e-2 and reward_error <= 0.1, f"max |dS| {value_error:.4f}, max |dr| / mean |r| {reward_error:.3f}"
+    assert value_error <= 1e-2 and reward_error <= 0.1, (f"max |dS| {value_error:.4f}, "
+                                                         f"max |dr| / mean |r| {reward_error:.3f}")
 
 
 @pytest.mark.parametrize("backend, precision", [

@@ -75,13 +75,13 @@ def test_a_killed_run_resumes_to_the_same_file(tiny_rn, tmp_path, small_chunks, 
     calls = {"n": 0}
     real = relabel_module.encode_frames
 
-    def dies_on_the_third_chunk(*args, **kwargs):
+    def dies_on_the_third_batch_of_chunks(*args, **kwargs):
         calls["n"] += 1
         if calls["n"] == 3:
             raise KeyboardInterrupt
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(relabel_module, "encode_frames", dies_on_the_third_chunk)
+    monkeypatch.setattr(relabel_module, "encode_frames", dies_on_the_third_batch_of_chunks)
     with pytest.raises(KeyboardInterrupt):
         relabel_dataset(tiny_rn, tmp_path / "data", tmp_path / "r.parquet", text="push", progress=False)
     parts = tmp_path / "r.parquet.parts"
@@ -90,7 +90,9 @@ def test_a_killed_run_resumes_to_the_same_file(tiny_rn, tmp_path, small_chunks, 
         relabel_dataset(tiny_rn, tmp_path / "data", tmp_path / "r.parquet", text="open", progress=False)
     calls["n"] = -100
     relabel_dataset(tiny_rn, tmp_path / "data", tmp_path / "r.parquet", text="push", progress=False)
-    assert calls["n"] == -100 + 4  # the finished part was not computed again: 4 of the 6 chunks remained
+    # the finished part was not computed again: of the 5 groups of chunks (part 0: 2, part 1: 2 (the
+    # one-frame episode shares a group with the next chunk), part 2: 1) 3 remained
+    assert calls["n"] == -100 + 3
     assert pq.read_table(tmp_path / "r.parquet").equals(pq.read_table(tmp_path / "whole.parquet"))
 
 
@@ -110,7 +112,8 @@ def test_bad_input_gets_clear_errors(tiny_rn, tmp_path):
     with pytest.raises(ValueError, match="no task array"):
         relabel_dataset(tiny_rn, tmp_path / "no_task.npz", out, text_from_task=True)
     np.savez(tmp_path / "no_obs.npz", frames=frames, episode=np.zeros(4, int))
-    with pytest.raises(ValueError, match=r"no_obs.npz: a replay buffer needs arrays obs and episode.*missing \['obs'\]"):
+    with pytest.raises(ValueError, match=r"no_obs.npz: a replay buffer needs arrays obs and episode.*"
+                                         r"missing \['obs'\]"):
         relabel_dataset(tiny_rn, tmp_path / "no_obs.npz", out, text="push")
     np.savez(tmp_path / "mixed.npz", obs=frames, episode=np.zeros(4, int), task=["a", "a", "b", "b"])
     with pytest.raises(ValueError, match=r"episode 0 \(rows 0..3\) has 2 different tasks"):
@@ -128,7 +131,8 @@ def test_cli_relabel(tmp_path, capsys):
     write_manifest(tmp_path / "data", LENGTHS, TEXTS)
     out = tmp_path / "labels" / "r.parquet"
     assert main(["relabel", "--data", str(tmp_path / "data"), "--text-from-task", "--out", str(out)]) == 0
-    assert f"wrote {out}: {sum(LENGTHS) - 3} transitions of 3 episodes ({sum(LENGTHS)} frames" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert f"wrote {out}: {sum(LENGTHS) - 3} transitions of 3 episodes ({sum(LENGTHS)} frames" in printed
     assert pq.read_table(out).num_rows == sum(LENGTHS)
     frames = video_frames(4, 32, 32)
     np.savez(tmp_path / "b.npz", obs=frames, episode=np.zeros(4, int))

@@ -220,7 +220,8 @@ class OpenVINOEngine:
 
         self.model = model
         self.dtype = model.autocast_dtype()
-        self.folder = folder = openvino_dir() / f"{model.config.arch}-{weights_hash(model)}-ov{ov.__version__.split('-')[0]}"
+        version = ov.__version__.split("-")[0]
+        self.folder = folder = openvino_dir() / f"{model.config.arch}-{weights_hash(model)}-ov{version}"
         start = time.perf_counter()
         if not (folder / "image.xml").is_file() or not (folder / "text.xml").is_file():
             self._convert(model, folder)

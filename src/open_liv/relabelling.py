@@ -27,13 +27,13 @@ import time
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import numpy as np
 
 from .reward import DEFAULT_BATCH, encode_frames, inference
 
-CHUNK_FRAMES = 1024  # frames in memory at once (one chunk)
+CHUNK_FRAMES = 1024  # frames of one episode per chunk, and of consecutive chunks encoded together
 PART_FRAMES = 16384  # frames per parquet part (the unit of resumption)
 _MANIFEST = "manifest.json"
 
@@ -159,6 +159,31 @@ def _parts(chunks: list[Chunk]) -> list[list[Chunk]]:
     return parts
 
 
+def _groups(chunks: list[Chunk]) -> Iterator[list[Chunk]]:
+    """Consecutive chunks of about CHUNK_FRAMES frames together: short episodes share full batches."""
+    group, count = [], 0
+    for chunk in chunks:
+        group.append(chunk)
+        count += chunk.stop - chunk.start
+        if count >= CHUNK_FRAMES:
+            yield group
+            group, count = [], 0
+    if group:
+        yield group
+
+
+def _values(model, reader, group: list[Chunk], goals: dict, texts: list[str], batch_size: int) -> list[np.ndarray]:
+    """S(frame, goal) of every frame of each chunk of `group`, encoded as one stream of batches
+    (chunks of another frame size are encoded on their own)."""
+    frames = [reader.frames(c.episode, c.start, c.stop) for c in group]
+    with inference(model):
+        if len({f.shape[1:] for f in frames}) == 1:
+            embeddings = encode_frames(model, np.concatenate(frames), batch_size).split([len(f) for f in frames])
+        else:
+            embeddings = [encode_frames(model, f, batch_size) for f in frames]
+        return [model.similarity(z, goals[texts[c.episode]]).cpu().numpy() for c, z in zip(group, embeddings)]
+
+
 def _fingerprint(model, source_path: Path, reader, texts: list[str], **settings) -> dict:
     """What the parts depend on: a resumed run must match it exactly."""
     from .backends import weights_hash
@@ -231,24 +256,23 @@ def relabel_dataset(model, source: str | os.PathLike | Any, out: str | os.PathLi
     total = sum(int(n) for n in reader.lengths)
     todo = [k for k in range(len(parts)) if not (parts_dir / f"part-{k:05d}.parquet").is_file()]
     start_time = time.perf_counter()
-    bar = tqdm(total=total, initial=total - sum(_rows(c) for k in todo for c in parts[k]), desc="relabel", unit="frame", disable=not progress)
+    done = total - sum(_rows(c) for k in todo for c in parts[k])
+    bar = tqdm(total=total, initial=done, desc="relabel", unit="frame", disable=not progress)
     for k in todo:
         columns: dict[str, list] = {name: [] for name in schema.names}
-        for chunk in parts[k]:
-            frames = reader.frames(chunk.episode, chunk.start, chunk.stop)
-            goal = goals[texts[chunk.episode]]
-            with inference(model):
-                values = (model.similarity(encode_frames(model, frames, batch_size), goal) * scale).cpu().numpy()
-            last = chunk.stop == chunk.length  # this chunk holds the episode's last frame
-            rewards = np.diff(values).tolist() + ([None] if last else [])
-            frame_ids = np.arange(chunk.start, chunk.start + len(rewards))
-            columns["episode"].append(np.full(len(rewards), reader.ids[chunk.episode]))
-            columns["frame"].append(frame_ids)
-            if is_buffer:
-                columns["row"].append(reader.starts[chunk.episode] + frame_ids)
-            columns["reward"].extend(rewards)
-            columns["text"].extend([texts[chunk.episode]] * len(rewards))
-            bar.update(len(rewards))
+        for group in _groups(parts[k]):
+            for chunk, values in zip(group, _values(model, reader, group, goals, texts, batch_size)):
+                values = values * scale
+                last = chunk.stop == chunk.length  # this chunk holds the episode's last frame
+                rewards = np.diff(values).tolist() + ([None] if last else [])
+                frame_ids = np.arange(chunk.start, chunk.start + len(rewards))
+                columns["episode"].append(np.full(len(rewards), reader.ids[chunk.episode]))
+                columns["frame"].append(frame_ids)
+                if is_buffer:
+                    columns["row"].append(reader.starts[chunk.episode] + frame_ids)
+                columns["reward"].extend(rewards)
+                columns["text"].extend([texts[chunk.episode]] * len(rewards))
+                bar.update(len(rewards))
         table = pa.table({name: (pa.array(np.concatenate(v), pa.int64()) if name in ("episode", "frame", "row")
                                  else pa.array(v, schema.field(name).type)) for name, v in columns.items()},
                          schema=schema)
