@@ -10,8 +10,14 @@ runs, so the study can be run in parts; seed 0 of every row runs before the extr
 writes RESULTS/study.md (the table, mean ± std over seeds) and RESULTS/study_curves.png (average value
 curves, text and image goal: LIV vs CLIP vs VIP-I). Data and training runs go to OUT.
 
+Every run is also scored on two more held-out sets (EXTRA_SETS): `validation`, where recipes are
+chosen (other placements, mixed failures: success AUC against random-action and other-expert failures
+apart), and `mt1` (MetaWorld's own placement list, random failures of another length). `--rescore`
+adds them to saved results that lack them, from the run's final model in OUT/runs.
+
     python benchmarks/study_rewards.py                      # the full study (about 2.5 h on 2 cores)
     python benchmarks/study_rewards.py --rows liv clip      # some rows only
+    python benchmarks/study_rewards.py --rescore            # score saved runs on the extra held-out sets
     python benchmarks/study_rewards.py --smoke --out /tmp/s --results /tmp/s/results   # tests
 """
 
@@ -69,24 +75,51 @@ def rows(seeds: int) -> list[Row]:
     ]
 
 
-def make_data(out: Path, args) -> tuple[Path, Path]:
-    """The quickstart's splits (the same seeds and sizes), generated once."""
+# Held-out sets besides the reported test split (which keeps its settings above): each run is scored on
+# them too. "validation" is where recipes are chosen (other placements: the heldout split's seed + 1;
+# failures mixed, random-action and another task's expert); "mt1" is drawn another way (MetaWorld's own
+# placement list, random-action failures of another length), a check that a win is not our split's.
+EXTRA_SETS = {
+    "validation": dict(split="heldout", seed=1, failure_kind="mixed"),
+    "mt1": dict(split="heldout", placements="mt1", failure_kind="random", failure_steps=100),
+}
+
+
+def make_set(out: Path, name: str, args, **settings) -> Path:
+    """One split of demos, generated once (a `.complete` marker: a killed generation starts over)."""
     from open_liv.envs.demos import DemoConfig, generate
 
-    paths = []
-    for split, episodes, failures in (("train", args.episodes, 0), ("heldout", args.heldout_episodes,
-                                                                     args.heldout_failures)):
-        target = out / "data" / split
-        done = target / ".complete"
-        if not done.exists():
-            if target.exists():
-                shutil.rmtree(target)
-            generate(DemoConfig(out=target, tasks=args.tasks, episodes=episodes, failures=failures,
-                                failure_kind="random", size=args.size, split=split, workers=args.workers),
-                     progress=not args.smoke)
-            done.write_text("")
-        paths.append(target)
-    return paths[0], paths[1]
+    target = out / "data" / name
+    done = target / ".complete"
+    if not done.exists():
+        if target.exists():
+            shutil.rmtree(target)
+        generate(DemoConfig(out=target, tasks=args.tasks, size=args.size, workers=args.workers, **settings),
+                 progress=not args.smoke)
+        done.write_text("")
+    return target
+
+
+def make_data(out: Path, args) -> tuple[Path, Path]:
+    """The quickstart's splits (the same seeds and sizes), generated once."""
+    train = make_set(out, "train", args, episodes=args.episodes, failures=0, failure_kind="random", split="train")
+    heldout = make_set(out, "heldout", args, episodes=args.heldout_episodes, failures=args.heldout_failures,
+                       failure_kind="random", split="heldout")
+    return train, heldout
+
+
+def score_sets(model, out: Path, args) -> dict:
+    """The model's metrics on every extra held-out set (see EXTRA_SETS)."""
+    from open_liv.data import open_dataset
+    from open_liv.evaluation import evaluate_dataset
+
+    scores = {}
+    for name, settings in EXTRA_SETS.items():
+        data = make_set(out, name, args, episodes=args.heldout_episodes, failures=args.heldout_failures, **settings)
+        metrics = evaluate_dataset(model, open_dataset(data), progress=False)
+        scores[name] = {k: metrics.get(k) for k in (*METRICS[:5], "voc_per_task", "success_auc_by_failure_kind",
+                                                    "episodes", "successful_episodes")}
+    return scores
 
 
 def run_one(row: Row, seed: int, train_data: Path, heldout: Path, out: Path, args) -> dict:
@@ -119,7 +152,7 @@ def run_one(row: Row, seed: int, train_data: Path, heldout: Path, out: Path, arg
         model = create_model(args.arch)
     paraphrases = {t.instruction: t.paraphrases for t in TASKS.values()}
     metrics = evaluate_dataset(model, open_dataset(heldout), paraphrases=paraphrases, progress=False)
-    return {"row": row.name, "label": row.label, "seed": seed, "steps": steps,
+    return {"sets": score_sets(model, out, args), "row": row.name, "label": row.label, "seed": seed, "steps": steps,
             "seconds": round(time.perf_counter() - start, 1), "overrides": row.overrides,
             **{k: metrics.get(k) for k in (*METRICS, "voc_per_task", "episodes", "successful_episodes")},
             "curves": [{"success": True, **{k: np.round(c[k], 4).tolist() for k in ("value_text", "value_image")}}
@@ -156,6 +189,60 @@ def table(results: dict[str, list[dict]], study_rows: list[Row]) -> str:
     return "\n".join(lines)
 
 
+def rescore(results_dir: Path, out: Path, args, study_rows: list[Row]) -> tuple[int, list[str]]:
+    """Add the extra held-out sets to saved results that lack them, from each run's final model (kept in
+    OUT/runs); returns (rescored, names of results whose model is gone)."""
+    import torch
+
+    from open_liv.model import create_model
+
+    by_name = {r.name: r for r in study_rows}
+    done, missing = 0, []
+    for path in sorted(results_dir.glob("*__seed*.json")):
+        result = json.loads(path.read_text())
+        if "sets" in result or result["row"] not in by_name or (args.rows and result["row"] not in args.rows):
+            continue
+        if by_name[result["row"]].trained:
+            final = out / "runs" / path.stem / "final"
+            if not final.is_dir():
+                missing.append(path.stem)
+                continue
+            model = create_model(final)
+        else:
+            torch.manual_seed(result["seed"])  # the trained rows' initialisation, as run_one makes it
+            model = create_model(args.arch)
+        result["sets"] = score_sets(model, out, args)
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(result) + "\n")
+        tmp.replace(path)
+        done += 1
+        print(f"   rescored {path.stem}: " + "; ".join(
+            f"{name} VOC text {m['voc_text']:.2f}, success AUC {m['success_auc'] or float('nan'):.2f}"
+            for name, m in result["sets"].items()), flush=True)
+    return done, missing
+
+
+def sets_table(results: dict[str, list[dict]], study_rows: list[Row]) -> str:
+    """Per extra held-out set: the rows' means ± std over the seeds scored on it."""
+    lines = []
+    for name in EXTRA_SETS:
+        head = ["row", "seeds", "VOC text", "VOC image", "goal acc.", "success AUC", "AUC vs random",
+                "AUC vs other-expert"]
+        rows = []
+        for row in study_rows:
+            scored = [r["sets"][name] for r in results.get(row.name, []) if name in r.get("sets", {})]
+            if scored:
+                kinds = [s.get("success_auc_by_failure_kind") or {} for s in scored]
+                cells = [mean_std([s[m] for s in scored]) for m in ("voc_text", "voc_image", "goal_accuracy",
+                                                                   "success_auc")]
+                cells += [mean_std([k.get(kind) for k in kinds]) for kind in ("random", "other-expert")]
+                rows.append(f"| {row.label} | {len(scored)} | " + " | ".join(cells) + " |")
+        if rows:
+            lines += ["", f"Held-out set `{name}` ({EXTRA_SETS[name]}):", "", "| " + " | ".join(head) + " |",
+                      "|" + "---|" * len(head), *rows]
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, default=Path("runs/study"), help="data and training runs")
@@ -173,6 +260,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rows", nargs="*", default=None, help="run only these rows (names)")
     parser.add_argument("--workers", type=int, default=0, help="simulator processes for the demos (0: one per core)")
     parser.add_argument("--smoke", action="store_true", help="2 tasks, 1 episode, 2 steps, batch 4, 32 px, 1 seed")
+    parser.add_argument("--rescore", action="store_true",
+                        help="only add the extra held-out sets to saved results that lack them (no training)")
     args = parser.parse_args(argv)
     if args.smoke:
         args.tasks, args.episodes, args.heldout_episodes, args.heldout_failures = ["button-press", "drawer-close"], 1, 1, 1
@@ -182,7 +271,7 @@ def main(argv: list[str] | None = None) -> int:
     if unknown:
         parser.error(f"unknown rows {sorted(unknown)}; rows: {', '.join(r.name for r in study_rows)}")
     out = args.out
-    settings = {k: v for k, v in vars(args).items() if k not in ("out", "results", "rows", "smoke", "seeds",
+    settings = {k: v for k, v in vars(args).items() if k not in ("out", "results", "rows", "smoke", "seeds", "rescore",
                                                                  "workers")}
     results_dir = args.results
     settings_file = results_dir / "settings.json"  # what the saved results depend on (seeds may be added later)
@@ -192,12 +281,16 @@ def main(argv: list[str] | None = None) -> int:
     settings_file.write_text(json.dumps(settings, indent=2) + "\n")
     start = time.perf_counter()
     train_data, heldout = make_data(out, args)
+    if args.rescore:
+        done, missing = rescore(results_dir, out, args, study_rows)
+        print(f"rescored {done} results" + (f"; {len(missing)} have no model left in {out / 'runs'} (their runs "
+                                              f"must train again: {', '.join(missing)})" if missing else ""))
     for seed in range(max(r.seeds for r in study_rows)):  # seed 0 of every row first
         for row in study_rows:
             if (args.rows and row.name not in args.rows) or seed >= row.seeds:
                 continue
             path = results_dir / f"{row.name}__seed{seed}.json"
-            if path.exists():
+            if path.exists() or args.rescore:
                 continue
             print(f"== {row.label}, seed {seed}", flush=True)
             result = run_one(row, seed, train_data, heldout, out, args)
@@ -213,7 +306,7 @@ def main(argv: list[str] | None = None) -> int:
     for path in sorted(results_dir.glob("*__seed*.json")):
         r = json.loads(path.read_text())
         results.setdefault(r["row"], []).append(r)
-    text = table(results, study_rows)
+    text = table(results, study_rows) + sets_table(results, study_rows)
     (results_dir / "study.md").write_text(text + "\n")
     print(text)
     compared = {label: results[name] for name, label in (("liv", "LIV"), ("clip", "CLIP"), ("vip", "VIP-I"))

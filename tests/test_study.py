@@ -34,6 +34,9 @@ def test_smoke_study_runs_every_row_and_resumes(study, tmp_path, capsys):
     liv = json.loads((out / "liv__seed0.json").read_text())
     untrained = json.loads((out / "untrained__seed0.json").read_text())
     assert liv["steps"] == 2 and untrained["steps"] == 0 and liv["curves"]
+    assert set(liv["sets"]) == {"validation", "mt1"}  # the extra held-out sets, scored as the run finishes
+    assert liv["sets"]["validation"]["voc_text"] is not None
+    assert set(liv["sets"]["validation"]["success_auc_by_failure_kind"]) <= {"random", "other-expert"}
     assert liv["curves"] != untrained["curves"]  # two steps from the same initialisation moved the values
     runs = tmp_path / "work" / "runs"  # finished runs keep final/ only, not their ~240 MB checkpoints
     assert (runs / "liv__seed0" / "final" / "model.safetensors").is_file()
@@ -46,6 +49,17 @@ def test_smoke_study_runs_every_row_and_resumes(study, tmp_path, capsys):
     assert study.main(flags) == 0  # everything finished: nothing rerun
     assert "== " not in capsys.readouterr().out
     assert {p: p.stat().st_mtime_ns for p in out.glob("*__seed*.json")} == before
+    assert "Held-out set `validation`" in table and "Held-out set `mt1`" in table
+    for name in ("liv", "clip"):  # results saved before the extra sets existed
+        path = out / f"{name}__seed0.json"
+        path.write_text(json.dumps({k: v for k, v in json.loads(path.read_text()).items() if k != "sets"}))
+    import shutil
+
+    shutil.rmtree(runs / "clip__seed0")  # ... one of them with its model gone
+    assert study.main([*flags, "--rescore"]) == 0
+    printed = capsys.readouterr().out
+    assert "rescored 1 results; 1 have no model left" in printed and "clip__seed0" in printed
+    assert json.loads((out / "liv__seed0.json").read_text())["sets"] == liv["sets"]  # the same model, the same scores
     with pytest.raises(SystemExit):  # other settings in the same folder are refused
         study.main([*flags, "--arch", "tiny-vit"])
 

@@ -239,8 +239,10 @@ def relabel_dataset(model, source: str | os.PathLike | Any, out: str | os.PathLi
     if parts_dir.exists():
         found = json.loads(manifest.read_text()) if manifest.is_file() else None
         if found != fingerprint:
-            raise ValueError(f"{parts_dir} holds an unfinished relabelling with other settings (model, data, goal "
-                             f"or units); remove it to start over, or pick another --out")
+            differ = sorted(k for k in fingerprint if (found or {}).get(k) != fingerprint[k])
+            raise ValueError(f"{parts_dir} holds an unfinished relabelling with other settings ({', '.join(differ)} "
+                             f"differ); run it again with its settings, remove the folder to start over, or pick "
+                             f"another --out")
     else:
         parts_dir.mkdir(parents=True)
         manifest.write_text(json.dumps(fingerprint, indent=2) + "\n")
