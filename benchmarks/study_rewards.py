@@ -72,7 +72,31 @@ def rows(seeds: int) -> list[Row]:
             {"objective": "liv+vipl", "num_negatives": 3, "temperature": "fixed", "temperature_value": 0.1}, seeds),
         Row("vipl-1-learnable", "LIV + VIP-L 1, 3 negatives, learnable temperature (from 0.1)",
             {"objective": "liv+vipl", "num_negatives": 3, "temperature": "learnable", "temperature_value": 0.1}),
+        *search_rows(),
     ]
+
+
+# The recipe search (at most 8 candidates, the quickstart's budget: tiny-rn, 600 steps x 32), each a change
+# of cpu-small ("best"). The decision rule was fixed before these runs: rank by the mean text VOC over 3
+# seeds on the validation set, subject to validation goal accuracy >= 0.97; a gap smaller than the larger
+# seed std is a tie, and a tie keeps the pure LIV recipe. Seed 0 first; a candidate is within reach (gets
+# seeds 1 and 2) when its seed-0 validation text VOC is at least cpu-small's 3-seed mean minus its std.
+CPU_SMALL = {"objective": "liv+vipl", "num_negatives": 3, "temperature": "fixed", "temperature_value": 0.1}
+SEARCH_SEEDS: dict[str, int] = {}  # candidates within reach and their seed count
+
+
+def search_rows() -> list[Row]:
+    candidates = [
+        ("s-tcn0.1", "cpu-small + TCN 0.1", {"tcn_weight": 0.1}),
+        ("s-tcn0.3", "cpu-small + TCN 0.3", {"tcn_weight": 0.3}),
+        ("s-tcn1", "cpu-small + TCN 1", {"tcn_weight": 1.0}),
+        ("s-neg7", "cpu-small with 7 VIP negatives", {"num_negatives": 7}),
+        ("s-aug", "cpu-small + metaworld augmentation", {"augment": "metaworld"}),
+        ("s-lr3e-4", "cpu-small, lr 3e-4", {"lr": 3e-4}),
+        ("s-tcn0.3-lr3e-4", "cpu-small + TCN 0.3, lr 3e-4", {"tcn_weight": 0.3, "lr": 3e-4}),
+        ("s-tcn0.3-aug", "cpu-small + TCN 0.3 + metaworld augmentation", {"tcn_weight": 0.3, "augment": "metaworld"}),
+    ]
+    return [Row(name, label, {**CPU_SMALL, **changes}, SEARCH_SEEDS.get(name, 1)) for name, label, changes in candidates]
 
 
 # Held-out sets besides the reported test split (which keeps its settings above): each run is scored on
