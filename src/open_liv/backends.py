@@ -27,6 +27,7 @@ import os
 import shutil
 import tempfile
 import time
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -232,7 +233,8 @@ class OpenVINOEngine:
             os.utime(folder)  # most recently used: kept by the pruning
         core = ov.Core()
         hint = "bf16" if self.dtype == torch.bfloat16 else "f32"
-        common = {"INFERENCE_PRECISION_HINT": hint}
+        # torch's thread count bounds OpenVINO's too, so one knob sizes a worker process (planning, LCBC)
+        common = {"INFERENCE_PRECISION_HINT": hint, "INFERENCE_NUM_THREADS": torch.get_num_threads()}
         image = core.read_model(folder / "image.xml")
         self.image_throughput = core.compile_model(image, "CPU", {**common, "PERFORMANCE_HINT": "THROUGHPUT"})
         self.image_latency = core.compile_model(image, "CPU", {**common, "PERFORMANCE_HINT": "LATENCY"})
@@ -253,7 +255,8 @@ class OpenVINOEngine:
         ctx = model.config.context_length
         visual = copy.deepcopy(model.clip.visual).float().eval().to(memory_format=torch.contiguous_format)
         text = _TextTower(copy.deepcopy(model.clip).float().eval())
-        with torch.no_grad():
+        with torch.no_grad(), warnings.catch_warnings():
+            warnings.filterwarnings("ignore", category=FutureWarning, module="torch.jit")  # OpenVINO traces
             image_model = ov.convert_model(visual, example_input=torch.zeros(1, 3, size, size),
                                            input=[(-1, 3, size, size)])
             text_model = ov.convert_model(text, example_input=torch.zeros(1, ctx, dtype=torch.long),

@@ -385,6 +385,129 @@ def relabel(args: RelabelArgs) -> int:
 
 
 @dataclass
+class PlanArgs:
+    """Plan with a reward in MetaWorld: each episode starts from the scripted expert's state some steps
+    before its first success on a held-out placement; CEM (one open-loop plan, the paper's protocol) or
+    MPPI (receding horizon) searches action sequences on the true simulator, scored by the reward's value
+    of their final frame toward the goal, and the plan is executed. Success = MetaWorld's success flag
+    at any executed step. Writes OUT/summary.json, OUT/episodes/*.json, OUT/values.png and videos; a
+    killed run continues where it stopped."""
+
+    task: str
+    """MetaWorld task (see the task table, e.g. drawer-close)."""
+    out: Path
+    """Output folder."""
+    weights: Model = field(default_factory=ModelArgs)
+    text: Optional[str] = None
+    """The goal text (default: the task's instruction). Another task's instruction is the random-goal control."""
+    goal_image: Optional[Path] = None
+    """An image goal (PNG/JPEG of the render's size), alone or beside --text."""
+    reward: Literal["model", "oracle"] = "model"
+    """model: the LIV value of the final frame; oracle: MetaWorld's shaped reward of the final state."""
+    planner: Literal["cem", "mppi", "random"] = "cem"
+    """cem, mppi, or random actions (the baseline; no reward)."""
+    episodes: int = 20
+    """Episodes (held-out placements 0..N-1)."""
+    steps_before_success: int = 10
+    """The warm start: this many expert steps before its first success."""
+    iterations: int = 1
+    """CEM iterations (1 or 3 in the paper) or MPPI iterations per step."""
+    population: int = 200
+    """CEM sequences per iteration."""
+    elite_fraction: float = 0.1
+    """CEM elites."""
+    horizon: Optional[int] = None
+    """Planning horizon (default: CEM 20, MPPI 12)."""
+    paths: int = 32
+    """MPPI sequences per step (K)."""
+    receding: bool = False
+    """CEM: plan again before every step (MPPI always does)."""
+    steps: Optional[int] = None
+    """Executed steps (default: the CEM horizon; 20 for MPPI and random)."""
+    size: Optional[int] = None
+    """Render size (default: the model's input size; 112 with --reward oracle)."""
+    camera: str = "corner"
+    """MetaWorld camera (the one the model was trained on)."""
+    seed: int = 0
+    """Shifts the placements and seeds the planner's noise."""
+    workers: int = 1
+    """Processes planning different episodes (one env and one model each)."""
+    videos: int = 2
+    """MP4 + GIF of the first N episodes with the instruction on the frame."""
+
+
+def plan(args: PlanArgs) -> int:
+    import dataclasses
+
+    from .outputs import writable_dir
+    from .planning import CEMConfig, MPPIConfig, PlanSettings, plan_to_folder
+
+    try:
+        from .envs.metaworld import select_gl_backend
+    except ImportError as e:  # the sim extra is optional
+        raise SystemExit(f"liv plan needs the simulation extra: pip install 'open-liv[sim]' ({e})")
+    from .tasks import get_task
+
+    get_task(args.task)  # an unknown task lists the table before anything is written
+    if args.text is not None and not args.text.strip():
+        raise ValueError("--text is empty; give the instruction to plan for (or leave it out for the task's own)")
+    default_model = ModelArgs()
+    if args.reward == "oracle" or args.planner == "random":
+        what = "--reward oracle" if args.reward == "oracle" else "--planner random"
+        if args.weights != default_model:
+            raise ValueError(f"{what} uses no model; leave out --model/--pretrained/--precision/--backend")
+        if args.text is not None or args.goal_image is not None:
+            raise ValueError(f"{what} has no goal to give: --text and --goal-image go with --reward model")
+    if args.planner == "random" and (args.iterations != 1 or args.receding):
+        raise ValueError("--iterations and --receding do not apply to --planner random")
+    writable_dir(args.out)
+    select_gl_backend()
+    model_id, size, factory = None, args.size or 112, None
+    reward = "none" if args.planner == "random" else args.reward
+    if reward == "model":
+        import functools
+
+        from .backends import weights_hash
+        from .model import create_model
+
+        model = args.weights.load()
+        model_id, size = f"{model.config.arch}-{weights_hash(model)}", args.size or model.image_size
+        model.inference_engine()  # converts (and caches) once here, not in every worker
+        factory = functools.partial(create_model, args.weights.model, pretrained=args.weights.pretrained,
+                                    allow_torchscript=args.weights.allow_torchscript,
+                                    precision=args.weights.precision, backend=args.weights.backend)
+    goal = None
+    if args.goal_image is not None:
+        from .data.base import read_image
+
+        goal = read_image(args.goal_image)
+    cem = CEMConfig(horizon=args.horizon or 20, population=args.population, elite_fraction=args.elite_fraction,
+                    iterations=args.iterations)
+    mppi = dataclasses.replace(MPPIConfig(), horizon=args.horizon or 12, paths=args.paths, iterations=args.iterations)
+    settings = PlanSettings(task=args.task, planner=args.planner, reward=reward, model_factory=factory,
+                            text=args.text, goal_image=goal, steps_before_success=args.steps_before_success,
+                            size=size, camera=args.camera, cem=cem, mppi=mppi,
+                            receding=True if args.receding else None, steps=args.steps, seed=args.seed)
+    try:
+        settings.validate()
+    except ValueError as e:
+        if goal is not None and "goal image" in str(e):
+            raise ValueError(f"{args.goal_image}: {e}") from None
+        raise
+    summary = plan_to_folder(settings, args.episodes, args.out, model_id=model_id, workers=args.workers,
+                             videos=args.videos)
+    split = summary["seconds_split"]
+    print(f"{summary['task']}: {summary['successes']}/{summary['episodes']} episodes solved "
+          f"({summary['success_rate']:.0%}) with {summary['planner']} on the {summary['reward']} reward"
+          + (f" toward \"{summary['text']}\"" if summary["text"] else "")
+          + (f"; {summary['skipped']} placements skipped (the expert never succeeded)" if summary["skipped"] else ""))
+    print(f"{summary['seconds_per_episode']:.1f} s per episode (physics {split['physics']:.1f} s, rendering "
+          f"{split['render']:.1f} s, reward {split['score']:.1f} s)")
+    print(f"wrote {args.out}/summary.json, values.png, episodes/" + (", videos/" if args.videos else ""))
+    return 0
+
+
+@dataclass
 class ReportArgs:
     """A self-contained HTML reward report (open it from disk, offline): the metrics, the goal confusion
     and every episode with a player (frames beside their value curves). Either --eval DIR (an
@@ -483,6 +606,7 @@ _COMMANDS = {
     "embed": (EmbedArgs, embed),
     "relabel": (RelabelArgs, relabel),
     "report": (ReportArgs, report),
+    "plan": (PlanArgs, plan),
     "data": {"check": (DataCheckArgs, data_check)},
     "demos": {"metaworld": (None, demos_metaworld)},
     "quickstart": (None, quickstart),

@@ -124,3 +124,56 @@ def progress_curves(curves: dict[str, Sequence[dict]], path: str | Path, *, titl
     fig.savefig(path, dpi=90, bbox_inches="tight")
     plt.close(fig)
     return Path(path)
+
+
+def captioned(frames: np.ndarray, caption: str, *, scale: int = 3, flags: Sequence[str] | None = None) -> np.ndarray:
+    """(T,H',W',3) frames enlarged `scale` times (nearest) with the caption (and a per-frame flag such as
+    "success") drawn in a bar at the bottom, for rollout videos."""
+    from PIL import Image, ImageDraw, ImageFont
+
+    frames = np.asarray(frames)
+    font = ImageFont.load_default(size=max(10, 5 * scale))
+    out = []
+    for t, frame in enumerate(frames):
+        image = Image.fromarray(frame).resize((frame.shape[1] * scale, frame.shape[0] * scale), Image.NEAREST)
+        draw = ImageDraw.Draw(image)
+        bar = font.size + 8
+        draw.rectangle([0, image.height - bar, image.width, image.height], fill=(0, 0, 0))
+        draw.text((4, image.height - bar + 3), caption, fill=(255, 255, 255), font=font)
+        flag = flags[t] if flags is not None else ""
+        if flag:
+            draw.text((4, 3), flag, fill=(40, 220, 40), font=font, stroke_width=2, stroke_fill=(0, 0, 0))
+        out.append(np.asarray(image))
+    return np.stack(out)
+
+
+def write_gif(frames: np.ndarray, path: str | Path, *, fps: int = 10) -> Path:
+    """An animated GIF of uint8 (T,H,W,3) frames, looping."""
+    from PIL import Image
+
+    images = [Image.fromarray(f) for f in np.asarray(frames)]
+    images[0].save(path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0, optimize=True)
+    return Path(path)
+
+
+def episode_values(curves: Sequence[dict], path: str | Path, *, title: str = "", ylabel: str = "value") -> Path:
+    """Per-episode value curves over executed steps ({"values": [...], "success": bool}), successes in
+    green and failures in grey, with the first success marked."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(5.5, 3.2))
+    for curve in curves:
+        v = np.asarray(curve["values"], dtype=float)
+        ax.plot(np.arange(len(v)), v, color="tab:green" if curve["success"] else "0.6", lw=1.2, alpha=0.8)
+        if curve.get("first_success") is not None:
+            t = curve["first_success"] + 1  # the frame after the step that succeeded
+            ax.plot([t], [v[min(t, len(v) - 1)]], "o", color="tab:green", ms=4)
+    ax.plot([], [], color="tab:green", label="success")
+    ax.plot([], [], color="0.6", label="failure")
+    ax.set_xlabel("executed step")
+    ax.set_ylabel(ylabel)
+    ax.legend(loc="best", fontsize=8)
+    if title:
+        ax.set_title(title, fontsize=9)
+    fig.savefig(path, dpi=100, bbox_inches="tight")
+    plt.close(fig)
+    return Path(path)

@@ -78,6 +78,8 @@ class EnvState:
     path_length: int
     prev_obs: np.ndarray
     rand_vec: np.ndarray
+    last_stable_obs: np.ndarray | None = None
+    sim_exception: bool = False  # once set, MetaWorld's step returns the last stable observation
 
 
 class MetaWorldEnv(gym.Env):
@@ -153,8 +155,10 @@ class MetaWorldEnv(gym.Env):
         spec = self._mujoco.mjtState.mjSTATE_INTEGRATION
         physics = np.empty(self._mujoco.mj_stateSize(m, spec))
         self._mujoco.mj_getState(m, d, physics, spec)
+        stable = self.env._last_stable_obs
         return EnvState(physics, int(self.env.curr_path_length), np.array(self.env._prev_obs, copy=True),
-                        np.array(self.env._last_rand_vec, copy=True))
+                        np.array(self.env._last_rand_vec, copy=True),
+                        None if stable is None else np.array(stable, copy=True), bool(self.env._did_see_sim_exception))
 
     def set_state(self, state: EnvState) -> None:
         """Restore a snapshot taken in the current episode (same placement)."""
@@ -162,10 +166,16 @@ class MetaWorldEnv(gym.Env):
             raise ValueError("the snapshot belongs to another episode (object placement differs); reset to it "
                              "first or take the snapshot in this episode")
         m, d = self.env.model, self.env.data
-        self._mujoco.mj_setState(m, d, state.physics, self._mujoco.mjtState.mjSTATE_INTEGRATION)
-        self._mujoco.mj_forward(m, d)
+        spec = self._mujoco.mjtState.mjSTATE_INTEGRATION
+        self._mujoco.mj_setState(m, d, state.physics, spec)
+        self._mujoco.mj_forward(m, d)  # positions for rendering and the reward
+        # mj_forward rewrites the solver's warm start (part of the integration state); put it back, so
+        # the next step from a restored snapshot repeats bit for bit
+        self._mujoco.mj_setState(m, d, state.physics, spec)
         self.env.curr_path_length = state.path_length
         self.env._prev_obs = np.array(state.prev_obs, copy=True)
+        self.env._last_stable_obs = None if state.last_stable_obs is None else np.array(state.last_stable_obs, copy=True)
+        self.env._did_see_sim_exception = state.sim_exception
 
     def close(self) -> None:
         self.renderer.close()

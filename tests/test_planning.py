@@ -1,0 +1,204 @@
+"""Planning: CEM and MPPI over the true simulator (real MuJoCo), scored by the final frame."""
+
+import json
+
+import numpy as np
+import pytest
+
+from .conftest import requires_sim
+
+pytestmark = requires_sim
+
+
+class RecordingScorer:
+    """Scores sequences by a fixed function of the final frame, recording what it was given."""
+
+    name = "recording"
+    needs_frames = True
+
+    def __init__(self):
+        self.calls = []
+
+    def __call__(self, finals):
+        self.calls.append(finals)
+        return finals.frames.reshape(len(finals.frames), -1).mean(axis=1).astype(float)
+
+
+@pytest.fixture(scope="module")
+def env():
+    from open_liv.envs.metaworld import MetaWorldEnv
+
+    env = MetaWorldEnv("button-press", size=32)
+    yield env
+    env.close()
+
+
+def test_cem_finds_a_better_sequence_with_more_iterations_and_starts_uniform():
+    """On a toy quadratic (no simulator) CEM-3 beats CEM-1; the first iteration spans [-1, 1]."""
+    from open_liv.planning import CEMConfig, Finals, plan_cem
+
+    target = np.linspace(-0.8, 0.8, 5 * 4).reshape(5, 4)
+
+    class Quadratic:
+        seconds = {}
+
+        def __init__(self):
+            self.batches = []
+
+        def rollout(self, actions, render):
+            self.batches.append(actions)
+            return Finals(None, -((actions - target) ** 2).sum(axis=(1, 2)), *np.zeros((2, len(actions)), bool))
+
+    class Oracle:
+        name, needs_frames = "oracle", False
+
+        def __call__(self, finals):
+            return finals.rewards
+
+    scores = {}
+    for iterations in (1, 3):
+        dynamics = Quadratic()
+        plan = plan_cem(dynamics, Oracle(), CEMConfig(horizon=5, population=200, iterations=iterations),
+                        np.random.default_rng(0))
+        scores[iterations] = plan.score
+        first = dynamics.batches[0]
+        assert first.shape == (200, 5, 4) and first.min() < -0.95 and first.max() > 0.95
+        assert np.isclose(plan.score, -((plan.actions - target) ** 2).sum())  # the best sequence is returned
+    assert scores[3] > scores[1] + 1.0
+
+
+def test_mppi_noise_is_trajopts_filter():
+    from open_liv.planning import MPPI, MPPIConfig
+
+    config = MPPIConfig(horizon=6, paths=3)
+    mppi = MPPI(config)
+    mppi.mean[:] = 0.0
+    actions = mppi.perturbed(np.random.default_rng(5))
+    eps = np.random.default_rng(5).standard_normal((3, 6, 4))
+    for t in range(2, 6):  # in place: eps[t - 1] is already filtered
+        eps[:, t] = 0.25 * eps[:, t] + 0.8 * eps[:, t - 1] + 0.0 * eps[:, t - 2]
+    np.testing.assert_allclose(actions, np.clip(eps, -1, 1))
+    mppi.mean = np.arange(24.0).reshape(6, 4)
+    mppi.advance()
+    np.testing.assert_array_equal(mppi.mean[-2:], [[20, 21, 22, 23]] * 2)
+
+
+def test_planning_leaves_the_real_env_bit_exact(env):
+    """Imagined rollouts restore the env: stepping it afterwards equals a twin that never planned."""
+    from open_liv.envs.metaworld import MetaWorldEnv
+    from open_liv.planning import CEMConfig, SimulatorDynamics, plan_cem, warm_start
+
+    assert warm_start(env, 7, 15) is not None
+    twin = MetaWorldEnv("button-press", size=32)
+    try:
+        assert warm_start(twin, 7, 15) is not None
+        before = env.get_state()
+        plan_cem(SimulatorDynamics(env), RecordingScorer(), CEMConfig(horizon=8, population=12, iterations=2),
+                 np.random.default_rng(0))
+        after = env.get_state()
+        np.testing.assert_array_equal(after.physics, before.physics)
+        assert after.path_length == before.path_length
+        np.testing.assert_array_equal(after.prev_obs, before.prev_obs)
+        for action in np.random.default_rng(1).uniform(-1, 1, (10, 4)):
+            a, ra, *_ = env.step(action)
+            b, rb, *_ = twin.step(action)
+            np.testing.assert_array_equal(a, b)
+            assert ra == rb
+    finally:
+        twin.close()
+
+
+def test_the_score_reads_the_final_frame_only(env):
+    """One frame per sequence reaches the scorer, and it is the frame after the sequence's last action."""
+    from open_liv.planning import CEMConfig, SimulatorDynamics, plan_cem, warm_start
+
+    warm_start(env, 3, 10)
+    start = env.get_state()
+    scorer = RecordingScorer()
+    plan = plan_cem(SimulatorDynamics(env), scorer, CEMConfig(horizon=6, population=5), np.random.default_rng(2))
+    (finals,) = scorer.calls
+    assert finals.frames.shape == (5, 32, 32, 3)
+    for action in plan.actions:  # replay the chosen sequence in the real env
+        env.step(action)
+    chosen = int(np.argmax(scorer(finals)))
+    np.testing.assert_array_equal(env.render(), finals.frames[chosen])
+    env.set_state(start)
+
+
+def test_oracle_cem_solves_an_easy_warm_start_where_random_actions_fail(env):
+    from open_liv.planning import CEMConfig, OracleScorer, run_episode, warm_start
+
+    solved, random_solved = [], []
+    for seed in (0, 1, 2):
+        assert warm_start(env, seed, 5) is not None
+        start = env.get_state()
+        result = run_episode(env, OracleScorer(), "cem", np.random.default_rng(seed),
+                             cem=CEMConfig(horizon=8, population=40))
+        solved.append(result.success)
+        assert result.success == (result.first_success is not None)
+        env.set_state(start)
+        random_solved.append(run_episode(env, None, "random", np.random.default_rng(seed), steps=8).success)
+    assert all(solved) and not any(random_solved)
+
+
+def test_mppi_runs_receding_horizon_with_a_model_reward(env, tiny_rn):
+    """A model scorer with MPPI: one plan per executed step, and a value per frame for the curve."""
+    from open_liv.planning import ModelScorer, MPPIConfig, run_episode, warm_start
+    from open_liv.reward import RewardModel
+
+    warm_start(env, 0, 10)
+    scorer = ModelScorer(RewardModel(tiny_rn, text="press the button"))
+    result = run_episode(env, scorer, "mppi", np.random.default_rng(0), mppi=MPPIConfig(horizon=4, paths=6),
+                         steps=3, stop_at_success=False, record_frames=True)
+    assert len(result.plan_scores) == 3 and len(result.actions) == 3
+    assert len(result.values) == 4 and result.frames.shape == (4, 32, 32, 3)
+    np.testing.assert_allclose(result.values, scorer.values(result.frames), atol=1e-6)
+
+
+def test_liv_plan_end_to_end_writes_and_resumes(tmp_path, capsys):
+    from open_liv.cli import main
+
+    out = tmp_path / "plan"
+    flags = ["plan", "--task", "button-press", "--out", str(out), "--reward", "oracle", "--episodes", "2",
+             "--population", "40", "--horizon", "8",
+             "--steps-before-success", "5", "--videos", "1", "--size", "32"]
+    assert main(flags) == 0
+    printed = capsys.readouterr().out
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["episodes"] == 2 and f"{summary['successes']}/2 episodes solved" in printed
+    episode = json.loads((out / "episodes" / "episode_000.json").read_text())
+    assert episode["placement_seed"] != json.loads((out / "episodes" / "episode_001.json").read_text())["placement_seed"]
+    assert (out / "videos" / "episode_000.gif").stat().st_size > 1000
+    assert (out / "videos" / "episode_000.mp4").stat().st_size > 1000
+    assert (out / "values.png").stat().st_size > 1000
+    before = {p: p.stat().st_mtime_ns for p in (out / "episodes").glob("*.json")}
+    assert main(flags) == 0  # everything finished: nothing planned again
+    assert {p: p.stat().st_mtime_ns for p in (out / "episodes").glob("*.json")} == before
+    assert main([*flags[:-2], "--size", "32", "--iterations", "3"]) == 1
+    assert "other settings (cem differ)" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--task", "drawer-jiggle"], "unknown MetaWorld task 'drawer-jiggle'"),
+    (["--task", "button-press", "--text", "  "], "--text is empty"),
+    (["--task", "button-press", "--reward", "oracle", "--text", "press it"], "--text and --goal-image go with"),
+    (["--task", "button-press", "--planner", "random", "--iterations", "3"], "do not apply to --planner random"),
+])
+def test_liv_plan_refuses_bad_input(tmp_path, capsys, extra, message):
+    from open_liv.cli import main
+
+    assert main(["plan", "--out", str(tmp_path / "p"), *extra]) != 0
+    assert message in capsys.readouterr().err
+
+
+def test_a_goal_image_of_another_size_names_both_sizes(tmp_path, capsys):
+    from PIL import Image
+
+    from open_liv.cli import main
+
+    goal = tmp_path / "goal.png"
+    Image.fromarray(np.zeros((48, 64, 3), np.uint8)).save(goal)
+    assert main(["plan", "--task", "button-press", "--out", str(tmp_path / "p"), "--goal-image", str(goal),
+                 "--size", "32"]) != 0
+    err = capsys.readouterr().err
+    assert str(goal) in err and "64x48 px" in err and "32x32 px" in err
