@@ -146,34 +146,41 @@ def score_sets(model, out: Path, args) -> dict:
     return scores
 
 
-def run_one(row: Row, seed: int, train_data: Path, heldout: Path, out: Path, args) -> dict:
+def train_row(row: Row, seed: int, train_data: Path, out: Path, args):
+    """The row's model for a seed, trained into OUT/runs/<row>__seed<k> (continued if killed) unless its
+    final/ is there already; the untrained row is the trained rows' initialisation. Returns (model, steps)."""
     import torch
 
-    from open_liv.data import open_dataset
-    from open_liv.evaluation import evaluate_dataset
     from open_liv.model import create_model
-    from open_liv.tasks import TASKS
     from open_liv.training import PRESETS, checkpoint_paths, resume_config, train
 
-    start = time.perf_counter()
-    steps = 0
-    if row.trained:
-        run = out / "runs" / f"{row.name}__seed{seed}"
-        if checkpoint_paths(run):
-            config = resume_config(run, progress=not args.smoke)
-        else:
-            if run.exists():
-                shutil.rmtree(run)
-            config = dataclasses.replace(PRESETS["cpu-small"], **{**BASE, **row.overrides}, data=train_data, out=run,
-                                         arch=args.arch, steps=args.steps, batch_size=args.batch_size, seed=seed,
-                                         checkpoint_every=max(args.steps // 3, 1), keep_checkpoints=1, eval_data=None,
-                                         progress=not args.smoke, log_every=max(args.steps // 20, 1))
-        result = train(config)
-        steps = result.step
-        model = create_model(result.final)
-    else:
+    if not row.trained:
         torch.manual_seed(seed)  # the trained rows' initialisation
-        model = create_model(args.arch)
+        return create_model(args.arch), 0
+    run = out / "runs" / f"{row.name}__seed{seed}"
+    final = run / "final"
+    if (final / "model.safetensors").is_file() and not checkpoint_paths(run):
+        return create_model(final), args.steps  # finished earlier (its checkpoints were removed)
+    if checkpoint_paths(run):
+        config = resume_config(run, progress=not args.smoke)
+    else:
+        if run.exists():
+            shutil.rmtree(run)
+        config = dataclasses.replace(PRESETS["cpu-small"], **{**BASE, **row.overrides}, data=train_data, out=run,
+                                     arch=args.arch, steps=args.steps, batch_size=args.batch_size, seed=seed,
+                                     checkpoint_every=max(args.steps // 3, 1), keep_checkpoints=1, eval_data=None,
+                                     progress=not args.smoke, log_every=max(args.steps // 20, 1))
+    result = train(config)
+    return create_model(result.final), result.step
+
+
+def run_one(row: Row, seed: int, train_data: Path, heldout: Path, out: Path, args) -> dict:
+    from open_liv.data import open_dataset
+    from open_liv.evaluation import evaluate_dataset
+    from open_liv.tasks import TASKS
+
+    start = time.perf_counter()
+    model, steps = train_row(row, seed, train_data, out, args)
     paraphrases = {t.instruction: t.paraphrases for t in TASKS.values()}
     metrics = evaluate_dataset(model, open_dataset(heldout), paraphrases=paraphrases, progress=False)
     return {"sets": score_sets(model, out, args), "row": row.name, "label": row.label, "seed": seed, "steps": steps,
@@ -267,7 +274,7 @@ def sets_table(results: dict[str, list[dict]], study_rows: list[Row]) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> int:
+def parse_args(argv: list[str] | None = None, parser_out: list | None = None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, default=Path("runs/study"), help="data and training runs")
     parser.add_argument("--results", type=Path, default=Path(__file__).parent / "study_rewards",
@@ -290,6 +297,15 @@ def main(argv: list[str] | None = None) -> int:
     if args.smoke:
         args.tasks, args.episodes, args.heldout_episodes, args.heldout_failures = ["button-press", "drawer-close"], 1, 1, 1
         args.size, args.steps, args.batch_size, args.seeds, args.workers = 32, 2, 4, 1, 1
+    if parser_out is not None:
+        parser_out.append(parser)
+    return args
+
+
+def main(argv: list[str] | None = None) -> int:
+    found: list = []
+    args = parse_args(argv, found)
+    parser = found[0]
     study_rows = rows(args.seeds)
     unknown = set(args.rows or []) - {r.name for r in study_rows}
     if unknown:

@@ -202,3 +202,38 @@ def test_a_goal_image_of_another_size_names_both_sizes(tmp_path, capsys):
                  "--size", "32"]) != 0
     err = capsys.readouterr().err
     assert str(goal) in err and "64x48 px" in err and "32x32 px" in err
+
+
+@pytest.mark.slow
+def test_planning_study_smoke_runs_every_stage_and_resumes(tmp_path, capsys):
+    """benchmarks/study_planning.py at its --smoke size: k chosen by the rule, every stage's cells saved,
+    the tables written, and a rerun plans nothing again."""
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "study_planning.py"
+    spec = importlib.util.spec_from_file_location("study_planning", script)
+    study = importlib.util.module_from_spec(spec)
+    sys.modules["study_planning"] = study
+    spec.loader.exec_module(study)
+    results = tmp_path / "results"
+    flags = ["--smoke", "--out", str(tmp_path / "out"), "--reward-out", str(tmp_path / "reward"),
+             "--results", str(results)]
+    assert study.main(flags) == 0
+    k = json.loads((results / "k" / "button-press.json").read_text())
+    assert k["k"] == 5 and {"random", "oracle"} <= set(k["tried"][0])
+    cells = sorted(p.stem for p in (results / "cells").glob("*.json"))
+    assert cells == sorted(f"button-press__{r}__{s}" for r, s in [
+        ("oracle", "cem1"), ("cpu-small", "cem1"), ("untrained", "cem1"), ("cpu-small", "cem1-othergoal"),
+        ("untrained", "cem1-othergoal"), ("oracle", "cem3"), ("cpu-small", "cem3"), ("untrained", "cem3"),
+        ("oracle", "mppi"), ("cpu-small", "mppi")])
+    other = json.loads((results / "cells" / "button-press__cpu-small__cem1-othergoal.json").read_text())
+    assert other["text"] == "turn the faucet on"  # the next task's instruction, not the task's own
+    table = (results / "study.md").read_text()
+    assert "Random-goal control" in table and "| oracle (MetaWorld reward) |" in table
+    capsys.readouterr()
+    before = {p: p.stat().st_mtime_ns for p in results.rglob("*.json")}
+    assert study.main(flags) == 0
+    assert "== " not in capsys.readouterr().out
+    assert {p: p.stat().st_mtime_ns for p in results.rglob("*.json")} == before

@@ -7,6 +7,7 @@ changing scene flags there makes later envs render black.
 
 from __future__ import annotations
 
+import functools
 import os
 import subprocess
 import sys
@@ -70,6 +71,14 @@ def select_gl_backend() -> str:
                        "MUJOCO_GL to a backend that works here")
 
 
+@functools.lru_cache(maxsize=32)
+def _mt1(env_name: str, seed: int):
+    """metaworld.MT1 (about 1 s: it resets an env 50 times to draw its placement list), once per process."""
+    import metaworld
+
+    return metaworld.MT1(env_name, seed=seed)
+
+
 @dataclass
 class EnvState:
     """Everything `step` depends on: MuJoCo's integration state and MetaWorld's episode state."""
@@ -96,12 +105,11 @@ class MetaWorldEnv(gym.Env):
     def __init__(self, task: str | Task, *, size: int = 112, camera: str = "corner", seed: int = 0,
                  mt1_seed: int | None = None):
         select_gl_backend()
-        import metaworld
         import mujoco
 
         self.task = task if isinstance(task, Task) else get_task(task)
         self.size, self.camera, self.render_mode = size, camera, "rgb_array"
-        benchmark = metaworld.MT1(self.task.env_name, seed=seed if mt1_seed is None else mt1_seed)
+        benchmark = _mt1(self.task.env_name, seed if mt1_seed is None else mt1_seed)
         env = benchmark.train_classes[self.task.env_name]()
         env.set_task(benchmark.train_tasks[0])
         self._placements = None if mt1_seed is None else list(benchmark.train_tasks)

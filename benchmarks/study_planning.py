@@ -1,0 +1,251 @@
+"""The planning study: LIV rewards for model-based planning in MetaWorld (the paper's planning section,
+LOREL's protocol on the true simulator instead of LOREL's learned SV2P video model).
+
+Each episode starts from the scripted expert's state k steps before its first success on a held-out
+placement (seeds no demo split uses). One open-loop CEM plan of 20 actions (200 sequences, top 10 %
+elites, 1 or 3 iterations) is searched on the simulator, scored by the reward of each sequence's final
+frame (or, for the oracle, MetaWorld's reward of the final state), and the best sequence is executed;
+success = MetaWorld's flag at any executed step.
+
+Stages, each saved as it finishes (a rerun skips finished work; episodes are saved one by one):
+  1. k per task: the largest of K_CANDIDATES at which random actions succeed in <= 10 % and the oracle
+     (CEM-1) in >= 80 % of the episodes; both rates are reported for every k tried.
+  2. CEM-1 for every reward: oracle, the reward study's chosen recipe (cpu-small), LIV, CLIP, untrained.
+  3. The random-goal control: CEM-1 under another task's instruction (success on the intended task
+     must fall).
+  4. CEM-3 for every reward (a stronger optimiser exploits weak rewards).
+  5. MPPI with a receding horizon for the oracle and the chosen recipe.
+The learned rewards are the reward study's rows (benchmarks/study_rewards.py), trained by this script
+into the reward study's OUT when their model is missing (about 12 min each), the same models the
+reward study scores. Writes RESULTS/study.md (the tables) beside the per-cell JSON files.
+
+    python benchmarks/study_planning.py --reward-out runs/study           # the study (~2 h on 2 cores)
+    python benchmarks/study_planning.py --smoke --out /tmp/p --results /tmp/p/results   # tests
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+TASKS = ["drawer-close", "button-press", "faucet-open", "drawer-open", "door-open"]
+K_CANDIDATES = (5, 10, 15, 20, 30)
+# reward name -> the reward study's row (None: MetaWorld's own reward)
+REWARDS = {"oracle": None, "cpu-small": "best", "liv": "liv", "clip": "clip", "untrained": "untrained"}
+LABELS = {"oracle": "oracle (MetaWorld reward)", "cpu-small": "cpu-small (chosen recipe)", "liv": "LIV",
+          "clip": "CLIP (InfoNCE only)", "untrained": "untrained", "random": "random actions"}
+
+
+def reward_study():
+    spec = importlib.util.spec_from_file_location("study_rewards", HERE / "study_rewards.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["study_rewards"] = module  # dataclasses look their module up
+    spec.loader.exec_module(module)
+    return module
+
+
+def models(args) -> dict[str, Path]:
+    """A model directory per learned reward: the reward study's runs (trained when missing)."""
+    study = reward_study()
+    reward_args = study.parse_args(["--out", str(args.reward_out)] + (["--smoke"] if args.smoke else []))
+    rows = {r.name: r for r in study.rows(3)}
+    train_data = None
+    dirs = {}
+    for name in args.rewards:
+        row_name = REWARDS[name]
+        if row_name is None:
+            continue
+        target = args.out / "models" / f"{row_name}__seed{args.model_seed}"
+        if not (target / "model.safetensors").is_file():
+            print(f"== model for {name}: the reward study's row {row_name!r}, seed {args.model_seed}", flush=True)
+            if train_data is None:  # the reward study's training split (generated once, as it does)
+                train_data = study.make_set(args.reward_out, "train", reward_args, episodes=reward_args.episodes,
+                                            failures=0, failure_kind="random", split="train")
+            model, _ = study.train_row(rows[row_name], args.model_seed, train_data, args.reward_out, reward_args)
+            model.save_pretrained(target)
+        dirs[name] = target
+    return dirs
+
+
+def settings_for(task: str, reward: str, k: int, args, model_dirs, *, planner="cem", iterations=1, text=None):
+    import functools
+
+    from open_liv.model import create_model
+    from open_liv.planning import CEMConfig, MPPIConfig, PlanSettings
+
+    learned = reward not in ("oracle", "random")
+    return PlanSettings(task=task, planner="random" if reward == "random" else planner,
+                        reward="none" if reward == "random" else ("oracle" if reward == "oracle" else "model"),
+                        model_factory=functools.partial(create_model, str(model_dirs[reward])) if learned else None,
+                        text=text, steps_before_success=k, size=args.size,
+                        cem=CEMConfig(horizon=args.horizon, population=args.population, iterations=iterations),
+                        mppi=MPPIConfig(), steps=args.horizon, seed=args.seed)
+
+
+def cell(name: str, settings, args, model_dirs, reward: str) -> dict:
+    """One (task, reward, planner) cell: its episodes planned (resumably) and its summary saved."""
+    from open_liv.planning import plan_to_folder
+
+    path = args.results / "cells" / f"{name}.json"
+    if path.exists():
+        return json.loads(path.read_text())
+    start = time.perf_counter()
+    model_id = str(model_dirs.get(reward)) if reward in model_dirs else None
+    summary = plan_to_folder(settings, args.episodes, args.out / "cells" / name, model_id=model_id,
+                             workers=args.workers, videos=args.videos, progress=not args.smoke)
+    summary = {"cell": name, **{k: summary[k] for k in ("task", "planner", "reward", "text", "steps_before_success",
+                                                         "episodes", "successes", "success_rate", "skipped",
+                                                         "seconds_per_episode", "seconds_split")},
+               "settings": summary["settings"], "wall_seconds": round(time.perf_counter() - start, 1)}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(summary, indent=2) + "\n")
+    print(f"   {name}: {summary['successes']}/{summary['episodes']} ({summary['wall_seconds']:.0f} s)", flush=True)
+    return summary
+
+
+def choose_k(task: str, args, model_dirs) -> dict:
+    """Scan K_CANDIDATES upwards; keep the largest k with random <= 10 % and oracle >= 80 %."""
+    path = args.results / "k" / f"{task}.json"
+    if path.exists():
+        return json.loads(path.read_text())
+    tried, chosen = [], None
+    for k in args.k_candidates:
+        rates = {}
+        for reward in ("random", "oracle"):
+            summary = cell(f"k/{task}__k{k}__{reward}", settings_for(task, reward, k, args, model_dirs), args,
+                           model_dirs, reward)
+            rates[reward] = summary["success_rate"]
+        tried.append({"k": k, **rates})
+        if rates["oracle"] < 0.8:
+            break  # harder starts only lower the oracle's rate
+        if rates["random"] <= 0.1:
+            chosen = k
+    fallback = chosen is None
+    if fallback:  # no k meets both: the one that separates the oracle from random the most
+        chosen = max(tried, key=lambda t: t["oracle"] - t["random"])["k"]
+    result = {"task": task, "k": chosen, "meets_rule": not fallback, "tried": tried}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(result, indent=2) + "\n")
+    print(f"== {task}: k = {chosen} ({'meets' if not fallback else 'no k meets'} the rule; tried "
+          + ", ".join(f"k {t['k']}: random {t['random']:.0%} oracle {t['oracle']:.0%}" for t in tried) + ")",
+          flush=True)
+    return result
+
+
+def other_instruction(task: str) -> tuple[str, str]:
+    """The random-goal control's instruction for a task: the next task's in the study's list."""
+    from open_liv.tasks import get_task
+
+    other = TASKS[(TASKS.index(task) + 1) % len(TASKS)] if task in TASKS else "button-press"
+    return other, get_task(other).instruction
+
+
+def rate(results: dict, name: str) -> str:
+    r = results.get(name)
+    return "–" if r is None or r["success_rate"] is None else f"{r['success_rate']:.0%}"
+
+
+def tables(args) -> str:
+    results = {json.loads(p.read_text())["cell"]: json.loads(p.read_text())
+               for p in (args.results / "cells").rglob("*.json")}
+    ks = {t: json.loads((args.results / "k" / f"{t}.json").read_text()) for t in args.tasks
+          if (args.results / "k" / f"{t}.json").exists()}
+    lines = [f"Planning study: {len(args.tasks)} tasks, {args.episodes} episodes per cell, CEM {args.population} "
+             f"sequences x {args.horizon} actions, top 10 % elites; rewards from the reward study's seed-"
+             f"{args.model_seed} models.", "", "Warm starts (k expert steps before success) and the rule's check:", "",
+             "| task | k | random actions | oracle CEM-1 | k tried (random / oracle) |", "|---|---|---|---|---|"]
+    for task, k in ks.items():
+        chosen = next(t for t in k["tried"] if t["k"] == k["k"])
+        lines.append(f"| {task} | {k['k']}{'' if k['meets_rule'] else ' (rule not met)'} | {chosen['random']:.0%} | "
+                     f"{chosen['oracle']:.0%} | " + ", ".join(f"{t['k']}: {t['random']:.0%} / {t['oracle']:.0%}"
+                                                             for t in k["tried"]) + " |")
+
+    def grid(title: str, suffix: str, rewards) -> list[str]:
+        out = ["", title, "", "| reward | " + " | ".join(args.tasks) + " | mean | episodes |",
+               "|---|" + "---|" * (len(args.tasks) + 2)]
+        for reward in rewards:
+            names = [f"{task}__{reward}__{suffix}" for task in args.tasks]
+            found = [results[n] for n in names if n in results]
+            if not found:
+                continue
+            mean = np.mean([r["success_rate"] for r in found])
+            out.append(f"| {LABELS[reward]} | " + " | ".join(rate(results, n) for n in names)
+                       + f" | **{mean:.0%}**{'' if len(found) == len(names) else f' ({len(found)} tasks)'} | "
+                       f"{sum(r['episodes'] for r in found)} |")
+        return out
+
+    lines += grid("CEM, 1 iteration (success rate per task):", "cem1", REWARDS)
+    lines += grid("CEM, 3 iterations:", "cem3", REWARDS)
+    lines += grid("Random-goal control, CEM-1 under the next task's instruction (success on the intended task):",
+                  "cem1-othergoal", [r for r in REWARDS if r != "oracle"])
+    lines += grid("MPPI, receding horizon (VIP's defaults: horizon 12, 32 sequences, kappa 5), 20 steps:",
+                  "mppi", ["oracle", "cpu-small"])
+    walls = sum(r["wall_seconds"] for r in results.values())
+    lines += ["", f"Wall time of all cells: {walls / 3600:.2f} h ({args.workers} planning process"
+              f"{'es' if args.workers > 1 else ''})."]
+    return "\n".join(lines) + "\n"
+
+
+def parse_args(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", type=Path, default=Path("runs/study_planning"), help="episodes and models")
+    parser.add_argument("--reward-out", type=Path, default=Path("runs/study"),
+                        help="the reward study's OUT: its demos and trained runs (models are trained there if missing)")
+    parser.add_argument("--results", type=Path, default=HERE / "study_planning")
+    parser.add_argument("--tasks", nargs="+", default=TASKS)
+    parser.add_argument("--episodes", type=int, default=20)
+    parser.add_argument("--population", type=int, default=200)
+    parser.add_argument("--horizon", type=int, default=20)
+    parser.add_argument("--size", type=int, default=112)
+    parser.add_argument("--model-seed", type=int, default=1, help="which seed of the reward study's rows")
+    parser.add_argument("--seed", type=int, default=0, help="placements and planner noise")
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--videos", type=int, default=1, help="MP4 + GIF of the first N episodes per cell")
+    parser.add_argument("--rewards", nargs="+", default=list(REWARDS), choices=list(REWARDS))
+    parser.add_argument("--stages", nargs="+", default=["cem1", "othergoal", "cem3", "mppi"],
+                        choices=["cem1", "othergoal", "cem3", "mppi"])
+    parser.add_argument("--smoke", action="store_true",
+                        help="1 task, 1 episode, 3 rewards, one k, small plans, 32 px, 1 worker")
+    args = parser.parse_args(argv)
+    args.k_candidates = K_CANDIDATES
+    if args.smoke:
+        args.tasks, args.episodes, args.population, args.horizon = ["button-press"], 1, 16, 6
+        args.size, args.workers, args.videos, args.k_candidates = 32, 1, 0, (5,)
+        args.rewards = ["oracle", "cpu-small", "untrained"]
+    return args
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    start = time.perf_counter()
+    args.results.mkdir(parents=True, exist_ok=True)
+    model_dirs = models(args)
+    ks = {task: choose_k(task, args, model_dirs)["k"] for task in args.tasks}
+    stages = {
+        "cem1": [(task, reward, "cem1", dict(iterations=1)) for task in args.tasks for reward in args.rewards],
+        "othergoal": [(task, reward, "cem1-othergoal", dict(iterations=1, text=other_instruction(task)[1]))
+                      for task in args.tasks for reward in args.rewards if reward != "oracle"],
+        "cem3": [(task, reward, "cem3", dict(iterations=3)) for task in args.tasks for reward in args.rewards],
+        "mppi": [(task, reward, "mppi", dict(planner="mppi")) for task in args.tasks for reward in args.rewards
+                 if reward in ("oracle", "cpu-small")],
+    }
+    for stage in args.stages:
+        for task, reward, suffix, options in stages[stage]:
+            cell(f"{task}__{reward}__{suffix}", settings_for(task, reward, ks[task], args, model_dirs, **options),
+                 args, model_dirs, reward)
+    text = tables(args)
+    (args.results / "study.md").write_text(text)
+    print(text)
+    print(f"wrote {args.results}/study.md ({(time.perf_counter() - start) / 60:.1f} min this run)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
