@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from dataclasses import dataclass, field
@@ -508,6 +509,113 @@ def plan(args: PlanArgs) -> int:
 
 
 @dataclass
+class BCTrainArgs:
+    """Behaviour cloning on frozen embeddings (the paper's LCBC): every frame of the demo dataset's
+    expert episodes is embedded once by the frozen encoder (cached on disk, keyed by the weights, the
+    dataset, preprocessing, precision and backend), and an MLP learns the action from [image embedding,
+    task encoding, proprioception] with MSE. Writes RUN/policy.json, RUN/checkpoints/, RUN/metrics.jsonl."""
+
+    out: Path
+    """Run folder."""
+    data: Optional[Path] = None
+    """Demo dataset with actions and states (`liv demos metaworld`); failure episodes are skipped."""
+    weights: Model = field(default_factory=ModelArgs)
+    task_encoding: Literal["text", "onehot"] = "text"
+    """text: the encoder's embedding of the instruction; onehot: one code per task."""
+    proprio: Literal["hand", "none"] = "hand"
+    """hand: hand position + gripper (state[:4], the paper's FrankaKitchen setting); none: its MetaWorld one."""
+    no_image: bool = False
+    """Task encoding + proprioception only: the baseline that shows what vision adds."""
+    preset: Literal["default", "metaworld-paper"] = "default"
+    """metaworld-paper: the paper's MetaWorld MLP ([1024]x3, batch 4096)."""
+    hidden: list[int] = field(default_factory=lambda: [256, 256])
+    """MLP hidden widths."""
+    batchnorm: bool = True
+    """BatchNorm on the policy input (as R3M; --no-batchnorm turns it off)."""
+    lr: float = 1e-3
+    batch_size: int = 32
+    steps: int = 20000
+    seed: int = 0
+    checkpoint_every: int = 2000
+    camera: Optional[str] = None
+    """LeRobot camera key."""
+    resume: bool = False
+    """Continue the run in --out from its last checkpoint (only --steps may change)."""
+
+
+def bc_train(args: BCTrainArgs) -> int:
+    from .outputs import writable_dir
+    from .policy import PRESETS, BCConfig, resume_bc, train_bc
+
+    defaults = BCTrainArgs(out=args.out)
+    if args.resume:
+        changed = [f.name for f in dataclasses.fields(args) if f.name not in ("out", "steps", "resume")
+                   and getattr(args, f.name) != getattr(defaults, f.name)]
+        if changed:
+            raise ValueError(f"--resume continues {args.out} with its own settings; these flags cannot apply: "
+                             + ", ".join("--" + c.replace("_", "-") for c in changed))
+        result = resume_bc(args.out, steps=args.steps if args.steps != defaults.steps else None)
+    else:
+        writable_dir(args.out)
+        preset = {k: v for k, v in PRESETS[args.preset].items() if getattr(args, k) == getattr(defaults, k)}
+        w = args.weights
+        encoder = {"model": w.model, "pretrained": w.pretrained, "allow_torchscript": w.allow_torchscript,
+                   "precision": w.precision, "backend": w.backend}
+        config = BCConfig(data=args.data, out=args.out, encoder=encoder, task_encoding=args.task_encoding,
+                          proprio=args.proprio, no_image=args.no_image, hidden=list(args.hidden),
+                          batchnorm=args.batchnorm, lr=args.lr, batch_size=args.batch_size, steps=args.steps,
+                          seed=args.seed, checkpoint_every=args.checkpoint_every, camera=args.camera)
+        result = train_bc(dataclasses.replace(config, **preset))
+    skipped = sum(result["skipped"].values())
+    print(f"trained {result['run']} to step {result['step']} on {result['frames']} frames (loss {result['loss']:.4f}, "
+          f"{result['seconds']:.0f} s)" + (f"; skipped {skipped} failure episodes" if skipped else ""))
+    return 0
+
+
+@dataclass
+class BCEvalArgs:
+    """Roll out a `liv bc train` run's checkpoints in MetaWorld on held-out placements (never the demos'),
+    each frame rendered at the training size and camera and embedded by the same frozen encoder.
+    Success = MetaWorld's flag at any step within --max-steps. Writes RUN/eval.json (per task and
+    checkpoint; the best and the last), success entries in RUN/metrics.jsonl, RUN/success.png and
+    RUN/videos/ (MP4 + GIF with the instruction on the frame)."""
+
+    run: Path
+    """A `liv bc train` run folder."""
+    episodes_per_task: int = 10
+    max_steps: int = 150
+    """Step limit per episode (about twice the expert's episode length)."""
+    checkpoints: str = "all"
+    """all, last, or comma-separated steps."""
+    tasks: Optional[list[str]] = None
+    """Tasks to roll out (default: the ones the policy was trained on)."""
+    workers: int = 1
+    """Processes (tasks are split between them)."""
+    videos: int = 1
+    """Episodes per task recorded at the last checkpoint."""
+
+
+def bc_eval(args: BCEvalArgs) -> int:
+    from .policy import evaluate_run
+
+    summary = evaluate_run(args.run, episodes_per_task=args.episodes_per_task, max_steps=args.max_steps,
+                           checkpoints=args.checkpoints, tasks=args.tasks, workers=args.workers, videos=args.videos)
+    steps = sorted(summary["checkpoints"], key=int)
+    tasks = summary["tasks"]
+    print(f"{'step':>8} " + " ".join(f"{t:>14}" for t in tasks) + f" {'mean':>6}")
+    for s in steps:
+        c = summary["checkpoints"][s]
+        print(f"{s:>8} " + " ".join(f"{c['per_task'][t]['successes']:>7}/{c['per_task'][t]['episodes']:<6}"
+                                     for t in tasks) + f" {c['mean_success']:>6.0%}")
+    print(f"best step {summary['best']} ({summary['best_mean_success']:.0%}; the best of {len(steps)} evaluated "
+          f"checkpoints, an optimistic pick), last step {summary['last']} ({summary['last_mean_success']:.0%})"
+          + (f"; rendered vs h264 frame embeddings: mean cosine {summary['h264_cosine']:.4f}"
+             if summary["h264_cosine"] is not None else ""))
+    print(f"wrote {args.run}/eval.json, success.png" + (", videos/" if args.videos else ""))
+    return 0
+
+
+@dataclass
 class ReportArgs:
     """A self-contained HTML reward report (open it from disk, offline): the metrics, the goal confusion
     and every episode with a player (frames beside their value curves). Either --eval DIR (an
@@ -607,6 +715,7 @@ _COMMANDS = {
     "relabel": (RelabelArgs, relabel),
     "report": (ReportArgs, report),
     "plan": (PlanArgs, plan),
+    "bc": {"train": (BCTrainArgs, bc_train), "eval": (BCEvalArgs, bc_eval)},
     "data": {"check": (DataCheckArgs, data_check)},
     "demos": {"metaworld": (None, demos_metaworld)},
     "quickstart": (None, quickstart),

@@ -177,3 +177,24 @@ def episode_values(curves: Sequence[dict], path: str | Path, *, title: str = "",
     fig.savefig(path, dpi=100, bbox_inches="tight")
     plt.close(fig)
     return Path(path)
+
+
+def success_curves(curves: dict[str, Sequence[tuple[int, float]]], path: str | Path, *, title: str = "") -> Path:
+    """Rollout success rate over training steps, one line per task and their mean in black."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(5.5, 3.2))
+    for name, points in curves.items():
+        steps, rates = zip(*points)
+        ax.plot(steps, rates, "o-", lw=1, ms=3, alpha=0.7, label=name)
+    steps = [s for s, _ in next(iter(curves.values()))]
+    mean = [np.mean([dict(points)[s] for points in curves.values()]) for s in steps]
+    ax.plot(steps, mean, "o-", color="black", lw=2.2, label="mean")
+    ax.set_xlabel("training step")
+    ax.set_ylabel("success rate")
+    ax.set_ylim(-0.03, 1.03)
+    ax.legend(loc="best", fontsize=7, ncol=2)
+    if title:
+        ax.set_title(title, fontsize=9)
+    fig.savefig(path, dpi=100, bbox_inches="tight")
+    plt.close(fig)
+    return Path(path)

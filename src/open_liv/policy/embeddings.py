@@ -1,0 +1,81 @@
+"""Frozen-encoder embeddings of every frame of a dataset, computed once and cached on disk.
+
+The cache key holds everything an embedding depends on: the weights' hash, the dataset (its path,
+episode lengths and texts, and the size and modification time of its files), the preprocessing (the
+model's input size), the precision and the inference backend. A change to any of them is a new key,
+so a stale cache is never read.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+CACHE_VERSION = 1  # bump when what is stored (or how frames are read) changes
+
+
+def cache_root() -> Path:
+    """$OPEN_LIV_CACHE/embeddings (default ~/.cache/open_liv/embeddings)."""
+    from ..weights import cache_dir
+
+    return cache_dir() / "embeddings"
+
+
+def dataset_signature(dataset) -> dict:
+    """What identifies a dataset's frames: path, camera, episodes, and its files' sizes and times."""
+    root = Path(dataset.root).resolve()
+    files = sorted(p for p in (root.rglob("*") if root.is_dir() else [root]) if p.is_file())
+    stats = hashlib.sha256()
+    for p in files:
+        st = p.stat()
+        stats.update(f"{p.relative_to(root) if root.is_dir() else p.name}:{st.st_size}:{st.st_mtime_ns}\n".encode())
+    episodes = hashlib.sha256(json.dumps([[ep.length, ep.text] for ep in dataset.episodes]).encode())
+    return {"root": str(root), "format": dataset.format, "camera": getattr(dataset, "camera", None),
+            "episodes": episodes.hexdigest()[:24], "files": stats.hexdigest()[:24]}
+
+
+def embedding_key(model, dataset) -> dict:
+    from ..backends import weights_hash
+
+    dtype = model.autocast_dtype()
+    return {"version": CACHE_VERSION, "arch": model.config.arch, "weights": weights_hash(model),
+            "image_size": model.image_size, "precision": str(dtype or "float32"),
+            "backend": model.resolved_backend(), "dataset": dataset_signature(dataset)}
+
+
+def dataset_embeddings(model, dataset, *, cache: str | os.PathLike | None = None, batch_size: int = 64,
+                       progress: bool = True) -> tuple[np.ndarray, dict]:
+    """(frames, D) float32 image embeddings of every frame of every episode, in episode order, and the
+    cache entry's key. Read from the cache when its key matches, else computed and written atomically."""
+    from tqdm.auto import tqdm
+
+    from ..reward import encode_frames
+
+    key = embedding_key(model, dataset)
+    name = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:32]
+    folder = Path(cache) if cache is not None else cache_root()
+    path = folder / f"{name}.npy"
+    total = sum(ep.length for ep in dataset.episodes)
+    if path.is_file():
+        z = np.load(path, mmap_mode="r")
+        if z.shape == (total, model.embed_dim):
+            return np.asarray(z), key
+    parts = []
+    for ep in tqdm(dataset.episodes, desc="embed frames", unit="episode", disable=not progress):
+        parts.append(encode_frames(model, dataset.read_frames(ep.index, range(ep.length)), batch_size).numpy())
+    z = np.concatenate(parts).astype(np.float32)
+    folder.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{name}.", suffix=".npy")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.save(f, z)
+        os.replace(tmp, path)
+        path.with_suffix(".json").write_text(json.dumps(key, indent=2) + "\n")
+    finally:
+        Path(tmp).unlink(missing_ok=True)
+    return z, key

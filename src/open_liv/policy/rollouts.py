@@ -1,0 +1,227 @@
+"""Rollout evaluation of BC policies in MetaWorld: held-out placements, the frame rendered at the
+training size and camera and embedded by the same frozen encoder, the envs of a task stepped as one
+batch, tasks split over processes. Success = MetaWorld's success flag at any step within `max_steps`
+(an episode stops at its first success)."""
+
+from __future__ import annotations
+
+import json
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+
+from .training import InputLayout, load_policy, make_encoder, policy_inputs, task_codes
+
+# Placements no demo split (train 0.., heldout 1_000_003..) nor the planning study (3_000_017..) uses.
+EVAL_SEED = 5_000_011
+STATE_DIM = 18  # the current half of MetaWorld's stacked observation, as the demos record it
+
+
+def placement_seeds(task: str, episodes: int, offset: int = 0) -> list[int]:
+    """Reset seeds of a task's evaluation episodes."""
+    base = EVAL_SEED + offset + zlib.crc32(task.encode()) % 100_000 * 100
+    return [base + i for i in range(episodes)]
+
+
+class PolicyActor:
+    """A frozen encoder + BC policy acting on batches of (frame, observation) for one instruction."""
+
+    def __init__(self, policy, layout: InputLayout, encoder):
+        self.policy, self.layout, self.encoder = policy, layout, encoder
+        self._codes: dict[str, np.ndarray] = {}
+
+    def __call__(self, frames: np.ndarray, obs: np.ndarray, text: str) -> np.ndarray:
+        from ..reward import encode_frames
+
+        if text not in self._codes:
+            self._codes[text] = task_codes(self.layout, [text], self.encoder)
+        image = encode_frames(self.encoder, frames).numpy() if self.layout.image_dim else None
+        x = policy_inputs(self.layout, image, np.repeat(self._codes[text], len(obs), 0), obs[:, :STATE_DIM])
+        with torch.no_grad():
+            return np.clip(self.policy(torch.from_numpy(x)).numpy(), -1.0, 1.0)
+
+
+@dataclass
+class TaskRollouts:
+    task: str
+    success: list[bool]
+    first_success: list[int | None]
+    frames: list[np.ndarray]
+    """Recorded episodes' frames (T,H,W,3), the first `record` episodes."""
+    actions: list[np.ndarray]
+
+    @property
+    def rate(self) -> float:
+        return float(np.mean(self.success))
+
+
+def rollout_task(envs: list, seeds: list[int], act: Callable[[np.ndarray, np.ndarray], np.ndarray], *,
+                 max_steps: int = 150, record: int = 0) -> TaskRollouts:
+    """Run one episode per env from placement `seeds[i]`, all envs stepped together: `act(frames, obs)`
+    gets the frames and observations of the envs still running and returns their actions."""
+    obs = [env.reset(seed=int(s))[0] for env, s in zip(envs, seeds)]
+    n = len(envs)
+    success, first = [False] * n, [None] * n
+    recorded = [[] for _ in range(min(record, n))]
+    actions = [[] for _ in range(n)]
+    active = list(range(n))
+    for t in range(max_steps):
+        frames = np.stack([envs[i].render() for i in active])
+        for j, i in enumerate(active):
+            if i < len(recorded):
+                recorded[i].append(frames[j])
+        chosen = np.asarray(act(frames, np.stack([obs[i] for i in active])))
+        still = []
+        for j, i in enumerate(active):
+            obs[i], _, _, truncated, info = envs[i].step(chosen[j])
+            actions[i].append(np.asarray(chosen[j], dtype=np.float32))
+            if info["success"]:
+                success[i], first[i] = True, t
+            elif not truncated:
+                still.append(i)
+        active = still
+        if not active:
+            break
+    for i in range(len(recorded)):  # the frame after the last step
+        recorded[i].append(envs[i].render())
+    return TaskRollouts(envs[0].task.name, success, first, [np.stack(r) for r in recorded],
+                        [np.stack(a) if a else np.zeros((0, 4), np.float32) for a in actions])
+
+
+def h264_cosine(encoder, frames: np.ndarray, *, fps: int = 80) -> float:
+    """Mean cosine between the embedding of each rendered frame and that of its h264-decoded copy
+    (training frames come from mp4 with the demo writer's settings; rollout frames are raw renders)."""
+    import tempfile
+
+    from ..data.video import decode_indices, write_video
+    from ..reward import encode_frames
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "frames.mp4"
+        write_video(path, frames, fps, gop=2, crf=23)
+        decoded = np.stack(decode_indices(path, range(len(frames))))
+    a, b = encode_frames(encoder, frames), encode_frames(encoder, decoded)
+    return float(torch.nn.functional.cosine_similarity(a, b, dim=-1).mean())
+
+
+def _evaluate_tasks(run: str, checkpoints: list[str], tasks: list[str], episodes: int, max_steps: int,
+                    record: int, threads: int | None) -> dict:
+    """One process's share: every checkpoint on its tasks (the encoder and envs built once)."""
+    from ..envs.metaworld import MetaWorldEnv
+    from ..tasks import get_task
+
+    if threads:
+        torch.set_num_threads(threads)
+    _, meta, _ = load_policy(Path(run), Path(checkpoints[0]))
+    layout = InputLayout(**{k: v for k, v in meta["layout"].items() if k != "dim"})
+    needs_encoder = layout.image_dim > 0 or layout.task_encoding == "text"
+    encoder = make_encoder(meta["config"]["encoder"]) if needs_encoder else None
+    out: dict[str, Any] = {"per_checkpoint": {}, "videos": {}, "h264_cosine": {}}
+    for task in tasks:
+        text = get_task(task).instruction
+        envs = [MetaWorldEnv(task, size=meta["image_size"], camera=meta["camera"]) for _ in range(episodes)]
+        try:
+            for k, checkpoint in enumerate(checkpoints):
+                policy, _, step = load_policy(Path(run), Path(checkpoint))
+                actor = PolicyActor(policy, layout, encoder)
+                last = k == len(checkpoints) - 1
+                result = rollout_task(envs, placement_seeds(task, episodes),
+                                      lambda f, o: actor(f, o, text), max_steps=max_steps,
+                                      record=record if last else (1 if k == 0 and layout.image_dim else 0))
+                out["per_checkpoint"].setdefault(str(step), {})[task] = {
+                    "success": result.rate, "episodes": len(result.success), "successes": int(sum(result.success)),
+                    "first_success": result.first_success}
+                if k == 0 and layout.image_dim and result.frames:
+                    out["h264_cosine"][task] = h264_cosine(encoder, result.frames[0])
+                if last:
+                    out["videos"][task] = [(f, s) for f, s in zip(result.frames, result.first_success)]
+        finally:
+            for env in envs:
+                env.close()
+    return out
+
+
+def evaluate_run(run: str | Path, *, episodes_per_task: int = 10, max_steps: int = 150, checkpoints: str = "all",
+                 tasks: list[str] | None = None, workers: int = 1, videos: int = 1, progress: bool = True) -> dict:
+    """Roll out a run's checkpoints (`all`, `last`, or comma-separated steps) on held-out placements and
+    write RUN/eval.json, success entries in RUN/metrics.jsonl, RUN/success.png and RUN/videos/."""
+    import os
+
+    from ..data.video import write_video
+    from ..plots import captioned, write_gif
+    from ..tasks import TASKS, get_task
+    from .training import _checkpoint_paths
+
+    run = Path(run)
+    _, meta, _ = load_policy(run)
+    paths = _checkpoint_paths(run)
+    if checkpoints == "last":
+        paths = paths[-1:]
+    elif checkpoints != "all":
+        wanted = {int(s) for s in checkpoints.split(",") if s.strip()}
+        paths = [p for p in paths if int(p.stem.split("_")[1]) in wanted]
+        missing = wanted - {int(p.stem.split("_")[1]) for p in paths}
+        if missing:
+            raise ValueError(f"{run}: no checkpoint at steps {sorted(missing)}; it has "
+                             f"{[int(p.stem.split('_')[1]) for p in _checkpoint_paths(run)]}")
+    if episodes_per_task < 1 or max_steps < 1:
+        raise ValueError(f"--episodes-per-task and --max-steps must be >= 1; got {episodes_per_task}, {max_steps}")
+    names_by_text = {t.instruction: t.name for t in TASKS.values()}
+    trained = [names_by_text.get(text) for text in meta["layout"]["tasks"]]
+    if tasks is None:
+        unknown = [text for text, name in zip(meta["layout"]["tasks"], trained) if name is None]
+        if unknown:
+            raise ValueError(f"{run}: instructions {unknown} are no MetaWorld task's; give --tasks to roll out")
+        tasks = trained
+    tasks = [get_task(t).name for t in tasks]
+    workers = max(1, min(workers, len(tasks)))
+    shares = [tasks[i::workers] for i in range(workers)]
+    jobs = [(str(run), [str(p) for p in paths], share, episodes_per_task, max_steps, videos,
+             max(1, (os.cpu_count() or 1) // workers) if workers > 1 else None) for share in shares]
+    if workers == 1:
+        parts = [_evaluate_tasks(*jobs[0])]
+    else:
+        import multiprocessing as mp
+
+        with mp.get_context("spawn").Pool(workers) as pool:
+            parts = pool.starmap(_evaluate_tasks, jobs)
+    per_checkpoint: dict[str, dict] = {}
+    videos_out, cosines = {}, {}
+    for part in parts:
+        for step, results in part["per_checkpoint"].items():
+            per_checkpoint.setdefault(step, {}).update(results)
+        videos_out.update(part["videos"])
+        cosines.update(part["h264_cosine"])
+    summary = {"episodes_per_task": episodes_per_task, "max_steps": max_steps, "tasks": tasks, "checkpoints": {}}
+    with open(run / "metrics.jsonl", "a") as log:
+        for step in sorted(per_checkpoint, key=int):
+            results = {t: per_checkpoint[step][t] for t in tasks}
+            mean = float(np.mean([r["success"] for r in results.values()]))
+            summary["checkpoints"][step] = {"mean_success": mean, "per_task": results}
+            log.write(json.dumps({"step": int(step), "success/mean": mean,
+                                  **{f"success/{t}": r["success"] for t, r in results.items()}}) + "\n")
+    steps = sorted(summary["checkpoints"], key=int)
+    best = max(steps, key=lambda s: (summary["checkpoints"][s]["mean_success"], int(s)))
+    summary.update(best=int(best), last=int(steps[-1]), best_mean_success=summary["checkpoints"][best]["mean_success"],
+                   last_mean_success=summary["checkpoints"][steps[-1]]["mean_success"],
+                   h264_cosine=float(np.mean(list(cosines.values()))) if cosines else None,
+                   h264_cosine_per_task=cosines)
+    (run / "eval.json").write_text(json.dumps(summary, indent=2) + "\n")
+    if videos_out:
+        (run / "videos").mkdir(exist_ok=True)
+        for task, episodes in videos_out.items():
+            for k, (frames, first) in enumerate(episodes):
+                flags = ["success" if first is not None and t > first else "" for t in range(len(frames))]
+                shown = captioned(frames, get_task(task).instruction, flags=flags)
+                write_video(run / "videos" / f"{task}_{k}.mp4", shown, fps=20)
+                write_gif(shown[::2], run / "videos" / f"{task}_{k}.gif", fps=10)
+    from ..plots import success_curves
+
+    success_curves({t: [(int(s), summary["checkpoints"][s]["per_task"][t]["success"]) for s in steps] for t in tasks},
+                   run / "success.png", title=f"{run.name}: success over training ({episodes_per_task} episodes "
+                   f"per task and checkpoint)")
+    return summary

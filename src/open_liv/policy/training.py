@@ -1,0 +1,286 @@
+"""Language-conditioned behaviour cloning (the paper's LCBC) on frozen embeddings: an MLP from
+[image embedding, task encoding, proprioception] to the demo's action, trained with MSE.
+
+Proprioception is the hand position and gripper opening only (`state[:4]`, `--proprio hand`, the
+paper's FrankaKitchen setting) or nothing (`none`, its MetaWorld setting). Object and goal positions are
+never an input: with them a policy needs no vision.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal, Optional
+
+import numpy as np
+import torch
+from torch import nn
+
+PROPRIO_DIMS = {"hand": 4, "none": 0}  # MetaWorld's state: hand xyz, gripper, then object poses
+
+
+@dataclass
+class BCConfig:
+    """`liv bc train`: an MLP policy on a frozen encoder's embeddings of a demo dataset."""
+
+    data: Optional[Path] = None
+    """Demo dataset with actions and states (e.g. `liv demos metaworld`); only expert episodes are used."""
+    out: Path = Path("runs/bc")
+    """Run folder: policy.json, checkpoints/, metrics.jsonl."""
+    encoder: dict = field(default_factory=dict)
+    """The frozen encoder (create_model arguments: model, pretrained, precision, backend)."""
+    task_encoding: Literal["text", "onehot"] = "text"
+    """The encoder's text embedding of the instruction, or one-hot per task."""
+    proprio: Literal["hand", "none"] = "hand"
+    """hand: hand position and gripper (state[:4]); none: no proprioception."""
+    no_image: bool = False
+    """Leave the image embedding out (the baseline that shows what vision adds)."""
+    hidden: list[int] = field(default_factory=lambda: [256, 256])
+    """MLP hidden widths (ReLU)."""
+    batchnorm: bool = True
+    """BatchNorm on the input, as R3M's policies (without it raw embeddings, whose frames differ little,
+    learn far slower: on two demos, loss 0.09 vs 0.011 after 400 steps)."""
+    lr: float = 1e-3
+    batch_size: int = 32
+    steps: int = 20000
+    seed: int = 0
+    checkpoint_every: int = 2000
+    """Steps between checkpoints (all kept: each is a few hundred KB; `liv bc eval` scores them)."""
+    log_every: int = 100
+    camera: Optional[str] = None
+    """LeRobot camera key."""
+    progress: bool = True
+
+    def validate(self) -> None:
+        for name in ("lr", "batch_size", "steps", "checkpoint_every", "log_every"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"--{name.replace('_', '-')} must be > 0; got {getattr(self, name)}")
+        if any(h < 1 for h in self.hidden):
+            raise ValueError(f"--hidden widths must be >= 1; got {self.hidden}")
+        if self.no_image and self.task_encoding == "text" and not self.encoder:
+            raise ValueError("--task-encoding text needs an encoder for the instruction")
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        return {**d, "data": None if self.data is None else str(self.data), "out": str(self.out)}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "BCConfig":
+        d = dict(d)
+        d["data"] = None if d.get("data") is None else Path(d["data"])
+        d["out"] = Path(d["out"])
+        return cls(**{k: v for k, v in d.items() if k in {f.name for f in dataclasses.fields(cls)}})
+
+
+# The paper's MetaWorld policy (its LCBC table): tested for a few steps, never run by the study.
+PRESETS = {"default": {}, "metaworld-paper": {"hidden": [1024, 1024, 1024], "batch_size": 4096}}
+
+
+class BCPolicy(nn.Module):
+    """MLP [input] -> hidden (ReLU) -> action, optional BatchNorm on the input."""
+
+    def __init__(self, in_dim: int, action_dim: int, hidden: list[int], batchnorm: bool = True):
+        super().__init__()
+        layers: list[nn.Module] = [nn.BatchNorm1d(in_dim)] if batchnorm else []
+        width = in_dim
+        for h in hidden:
+            layers += [nn.Linear(width, h), nn.ReLU()]
+            width = h
+        layers.append(nn.Linear(width, action_dim))
+        self.net = nn.Sequential(*layers)
+        self.in_dim, self.action_dim = in_dim, action_dim
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x)
+
+
+@dataclass
+class InputLayout:
+    """How a policy input is assembled: what each part is and the task table."""
+
+    image_dim: int
+    task_encoding: str
+    tasks: list[str]
+    """The instructions, in one-hot order."""
+    task_dim: int
+    proprio: str
+
+    @property
+    def dim(self) -> int:
+        return self.image_dim + self.task_dim + PROPRIO_DIMS[self.proprio]
+
+
+def task_codes(layout: InputLayout, texts: list[str], model=None) -> np.ndarray:
+    """(n, task_dim) encodings of instructions: the model's text embeddings, or one-hot rows."""
+    if layout.task_encoding == "onehot":
+        unknown = sorted(set(texts) - set(layout.tasks))
+        if unknown:
+            raise ValueError(f"no one-hot code for {unknown}: the policy was trained on {layout.tasks}")
+        return np.eye(len(layout.tasks), dtype=np.float32)[[layout.tasks.index(t) for t in texts]]
+    from ..reward import inference
+
+    with inference(model):
+        return model.encode_text(list(texts)).numpy().astype(np.float32)
+
+
+def policy_inputs(layout: InputLayout, image: np.ndarray | None, task: np.ndarray, state: np.ndarray) -> np.ndarray:
+    """(n, dim) policy inputs from image embeddings (n, D) (None with no image), task codes (n, task_dim)
+    and MetaWorld states (n, >=4): only the proprioceptive part of the state is read."""
+    proprio = np.asarray(state, dtype=np.float32)[:, :PROPRIO_DIMS[layout.proprio]]
+    parts = ([] if layout.image_dim == 0 else [np.asarray(image, dtype=np.float32)]) + [task, proprio]
+    return np.concatenate(parts, axis=1)
+
+
+def demo_arrays(dataset, config: BCConfig, model) -> tuple[np.ndarray, np.ndarray, InputLayout, dict]:
+    """Inputs and actions of every frame of the dataset's expert episodes, and what was skipped."""
+    from .embeddings import dataset_embeddings
+
+    episodes = [ep for ep in dataset.episodes if ep.kind in (None, "expert")]
+    skipped = {"not expert": len(dataset.episodes) - len(episodes)}
+    if not episodes:
+        raise ValueError(f"{dataset.root}: no expert episodes to imitate ({len(dataset.episodes)} episodes, all "
+                         f"failures)")
+    for ep in episodes:
+        for name in ("action", "state"):
+            if name not in ep.fields:
+                raise ValueError(f"{dataset.root}: episode {ep.index} has no {name} (behaviour cloning needs "
+                                 f"actions and states, e.g. a `liv demos metaworld` dataset)")
+    image = None
+    image_dim = 0
+    if not config.no_image:
+        z, _ = dataset_embeddings(model, dataset, progress=config.progress)
+        offsets = np.cumsum([0] + [ep.length for ep in dataset.episodes])
+        image = np.concatenate([z[offsets[ep.index]:offsets[ep.index] + ep.length] for ep in episodes])
+        image_dim = z.shape[1]
+    tasks = sorted({ep.text for ep in episodes})
+    task_dim = len(tasks) if config.task_encoding == "onehot" else model.embed_dim
+    layout = InputLayout(image_dim, config.task_encoding, tasks, task_dim, config.proprio)
+    codes = task_codes(layout, tasks, model)
+    task = np.concatenate([np.repeat(codes[tasks.index(ep.text)][None], ep.length, 0) for ep in episodes])
+    state = np.concatenate([ep.fields["state"] for ep in episodes])
+    actions = np.concatenate([ep.fields["action"] for ep in episodes]).astype(np.float32)
+    return policy_inputs(layout, image, task, state), actions, layout, skipped
+
+
+def _checkpoint_paths(run: Path) -> list[Path]:
+    return sorted((run / "checkpoints").glob("step_*.pt"))
+
+
+def _save(run: Path, policy, optimizer, generator, step: int) -> Path:
+    path = run / "checkpoints" / f"step_{step:08d}.pt"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    torch.save({"format": "open_liv-bc", "step": step, "policy": policy.state_dict(),
+                "optimizer": optimizer.state_dict(), "generator": generator.get_state()}, tmp)
+    os.replace(tmp, path)
+    return path
+
+
+def load_policy(run: Path, checkpoint: Path | None = None) -> tuple[BCPolicy, dict, int]:
+    """The policy of a run (its last checkpoint unless given), the run's policy.json and the step."""
+    run = Path(run)
+    meta_file = run / "policy.json"
+    if not meta_file.is_file():
+        raise FileNotFoundError(f"{run}: no policy.json; is it a `liv bc train` run folder?")
+    meta = json.loads(meta_file.read_text())
+    paths = [checkpoint] if checkpoint is not None else _checkpoint_paths(run)[-1:]
+    if not paths:
+        raise FileNotFoundError(f"{run}/checkpoints: no checkpoint yet; train first (liv bc train)")
+    state = torch.load(paths[0], map_location="cpu", weights_only=True)
+    if state.get("format") != "open_liv-bc":
+        raise ValueError(f"{paths[0]}: not a `liv bc train` checkpoint")
+    config = BCConfig.from_dict(meta["config"])
+    policy = BCPolicy(meta["layout"]["dim"], meta["action_dim"], config.hidden, config.batchnorm)
+    policy.load_state_dict(state["policy"])
+    policy.eval()
+    return policy, meta, int(state["step"])
+
+
+def make_encoder(spec: dict):
+    """The frozen encoder from a run's encoder spec (create_model's arguments)."""
+    from ..model import create_model
+
+    return create_model(spec.get("model", "tiny-rn"), pretrained=spec.get("pretrained"),
+                        allow_torchscript=spec.get("allow_torchscript", False),
+                        precision=spec.get("precision", "auto"), backend=spec.get("backend", "auto"))
+
+
+def resume_bc(run: str | os.PathLike, *, steps: int | None = None, progress: bool = True) -> dict:
+    """Continue the run in `run` from its last checkpoint (to `steps` in all when given)."""
+    run = Path(run)
+    meta_file = run / "policy.json"
+    if not meta_file.is_file():
+        raise FileNotFoundError(f"--resume {run}: no policy.json there (nothing to continue)")
+    saved = BCConfig.from_dict(json.loads(meta_file.read_text())["config"])
+    return train_bc(dataclasses.replace(saved, out=run, progress=progress, steps=steps or saved.steps), resume=True)
+
+
+def train_bc(config: BCConfig, *, resume: bool = False) -> dict:
+    """Train a policy (`resume`: continue the one in config.out, see `resume_bc`); returns
+    {"run", "step", "loss", "seconds", "frames", "skipped"}.
+
+    Checkpoints are atomic; a resumed run draws the same batches as an uninterrupted one.
+    """
+    from tqdm.auto import tqdm
+
+    from ..data import open_dataset
+
+    run = Path(config.out)
+    meta_file = run / "policy.json"
+    if not resume and meta_file.exists():
+        raise FileExistsError(f"{run} holds a policy run already; continue it with --resume or pick another --out")
+    config.validate()
+    if config.data is None:
+        raise ValueError("--data is required: the demo dataset to imitate")
+    torch.manual_seed(config.seed)
+    model = make_encoder(config.encoder) if (not config.no_image or config.task_encoding == "text") else None
+    dataset = open_dataset(config.data, camera=config.camera)
+    x, y, layout, skipped = demo_arrays(dataset, config, model)
+    policy = BCPolicy(layout.dim, y.shape[1], config.hidden, config.batchnorm)
+    optimizer = torch.optim.Adam(policy.parameters(), lr=config.lr)
+    generator = torch.Generator().manual_seed(config.seed)
+    step = 0
+    if resume and _checkpoint_paths(run):
+        state = torch.load(_checkpoint_paths(run)[-1], map_location="cpu", weights_only=True)
+        policy.load_state_dict(state["policy"])
+        optimizer.load_state_dict(state["optimizer"])
+        generator.set_state(state["generator"])
+        step = int(state["step"])
+    run.mkdir(parents=True, exist_ok=True)
+    meta = {"config": config.to_dict(), "layout": {**dataclasses.asdict(layout), "dim": layout.dim},
+            "action_dim": int(y.shape[1]), "frames": int(len(x)), "skipped": skipped,
+            "image_size": int(dataset.read_frames(0, [0]).shape[1]),
+            "camera": str(getattr(dataset, "camera", None) or "corner").removeprefix("observation.images.")}
+    meta_file.write_text(json.dumps(meta, indent=2) + "\n")
+    xs, ys = torch.from_numpy(x), torch.from_numpy(y)
+    start, loss_value, window = time.perf_counter(), math.nan, []
+    bar = tqdm(total=config.steps, initial=step, desc="bc train", unit="step", disable=not config.progress)
+    policy.train()
+    with open(run / "metrics.jsonl", "a") as log:
+        while step < config.steps:
+            index = torch.randint(len(xs), (config.batch_size,), generator=generator)
+            loss = nn.functional.mse_loss(policy(xs[index]), ys[index])
+            if not torch.isfinite(loss):
+                raise FloatingPointError(f"the BC loss is {loss.item()} at step {step + 1}; lower --lr")
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+            step += 1
+            window.append(loss.item())
+            if step % config.log_every == 0 or step == config.steps:
+                loss_value = float(np.mean(window))
+                window = []
+                log.write(json.dumps({"step": step, "loss": loss_value}) + "\n")
+                log.flush()
+                bar.set_postfix(loss=f"{loss_value:.4f}")
+            if step % config.checkpoint_every == 0 or step == config.steps:
+                _save(run, policy, optimizer, generator, step)
+            bar.update(1)
+    bar.close()
+    return {"run": run, "step": step, "loss": loss_value, "seconds": time.perf_counter() - start,
+            "frames": len(x), "skipped": skipped}
