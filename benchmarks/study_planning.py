@@ -9,7 +9,9 @@ success = MetaWorld's flag at any executed step.
 
 Stages, each saved as it finishes (a rerun skips finished work; episodes are saved one by one):
   1. k per task: the largest of K_CANDIDATES at which random actions succeed in <= 10 % and the oracle
-     (CEM-1) in >= 80 % of the episodes; both rates are reported for every k tried.
+     (CEM-1) in >= 80 % of the episodes (the scan stops at the first k where the oracle falls below 80 %;
+     when no grid point meets the rule, the steps between the last two are tried); both rates are
+     reported for every k tried.
   2. CEM-1 for every reward: oracle, the reward study's chosen recipe (cpu-small), LIV, CLIP, untrained.
   3. The random-goal control: CEM-1 under another task's instruction (success on the intended task
      must fall).
@@ -91,13 +93,16 @@ def settings_for(task: str, reward: str, k: int, args, model_dirs, *, planner="c
 
 def cell(name: str, settings, args, model_dirs, reward: str) -> dict:
     """One (task, reward, planner) cell: its episodes planned (resumably) and its summary saved."""
-    from open_liv.planning import plan_to_folder
+    from open_liv.planning import plan_to_folder, settings_record
 
     path = args.results / "cells" / f"{name}.json"
-    if path.exists():
-        return json.loads(path.read_text())
-    start = time.perf_counter()
     model_id = str(model_dirs.get(reward)) if reward in model_dirs else None
+    if path.exists():
+        saved = json.loads(path.read_text())
+        if saved["settings"] != settings_record(settings, model_id):
+            raise ValueError(f"{path} was planned with other settings (e.g. another k); delete it to plan it again")
+        return saved
+    start = time.perf_counter()
     summary = plan_to_folder(settings, args.episodes, args.out / "cells" / name, model_id=model_id,
                              workers=args.workers, videos=args.videos, progress=not args.smoke)
     summary = {"cell": name, **{k: summary[k] for k in ("task", "planner", "reward", "text", "steps_before_success",
@@ -116,17 +121,30 @@ def choose_k(task: str, args, model_dirs) -> dict:
     if path.exists():
         return json.loads(path.read_text())
     tried, chosen = [], None
-    for k in args.k_candidates:
+
+    def attempt(k: int) -> dict:
         rates = {}
         for reward in ("random", "oracle"):
             summary = cell(f"k/{task}__k{k}__{reward}", settings_for(task, reward, k, args, model_dirs), args,
                            model_dirs, reward)
             rates[reward] = summary["success_rate"]
         tried.append({"k": k, **rates})
+        return rates
+
+    for k in args.k_candidates:
+        rates = attempt(k)
         if rates["oracle"] < 0.8:
             break  # harder starts only lower the oracle's rate
         if rates["random"] <= 0.1:
             chosen = k
+    if chosen is None and len(tried) >= 2:  # the grid stepped over the window: try the steps in between
+        for k in range(tried[-2]["k"] + 1, tried[-1]["k"]):
+            rates = attempt(k)
+            if rates["oracle"] < 0.8:
+                break
+            if rates["random"] <= 0.1:
+                chosen = k
+        tried.sort(key=lambda t: t["k"])
     fallback = chosen is None
     if fallback:  # no k meets both: the one that separates the oracle from random the most
         chosen = max(tried, key=lambda t: t["oracle"] - t["random"])["k"]
