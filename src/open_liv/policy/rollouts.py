@@ -109,8 +109,10 @@ def h264_cosine(encoder, frames: np.ndarray, *, fps: int = 80) -> float:
 
 
 def _evaluate_tasks(run: str, checkpoints: list[str], tasks: list[str], episodes: int, max_steps: int,
-                    record: int, threads: int | None) -> dict:
+                    record: int, threads: int | None, progress: bool = True, position: int = 0) -> dict:
     """One process's share: every checkpoint on its tasks (the encoder and envs built once)."""
+    from tqdm.auto import tqdm
+
     from ..envs.metaworld import MetaWorldEnv
     from ..tasks import get_task
 
@@ -121,6 +123,8 @@ def _evaluate_tasks(run: str, checkpoints: list[str], tasks: list[str], episodes
     needs_encoder = layout.image_dim > 0 or layout.task_encoding == "text"
     encoder = make_encoder(meta["config"]["encoder"]) if needs_encoder else None
     out: dict[str, Any] = {"per_checkpoint": {}, "videos": {}, "h264_cosine": {}}
+    bar = tqdm(total=len(tasks) * len(checkpoints) * episodes, desc=f"bc eval {', '.join(tasks)}", unit="episode",
+               position=position, disable=not progress)
     for task in tasks:
         text = get_task(task).instruction
         envs = [MetaWorldEnv(task, size=meta["image_size"], camera=meta["camera"]) for _ in range(episodes)]
@@ -139,9 +143,12 @@ def _evaluate_tasks(run: str, checkpoints: list[str], tasks: list[str], episodes
                     out["h264_cosine"][task] = h264_cosine(encoder, result.frames[0])
                 if last:
                     out["videos"][task] = [(f, s) for f, s in zip(result.frames, result.first_success)]
+                bar.update(episodes)
+                bar.set_postfix(step=step, success=f"{result.rate:.0%}")
         finally:
             for env in envs:
                 env.close()
+    bar.close()
     return out
 
 
@@ -181,7 +188,8 @@ def evaluate_run(run: str | Path, *, episodes_per_task: int = 10, max_steps: int
     workers = max(1, min(workers, len(tasks)))
     shares = [tasks[i::workers] for i in range(workers)]
     jobs = [(str(run), [str(p) for p in paths], share, episodes_per_task, max_steps, videos,
-             max(1, (os.cpu_count() or 1) // workers) if workers > 1 else None) for share in shares]
+             max(1, (os.cpu_count() or 1) // workers) if workers > 1 else None, progress, k)
+            for k, share in enumerate(shares)]
     if workers == 1:
         parts = [_evaluate_tasks(*jobs[0])]
     else:
