@@ -15,8 +15,8 @@ Stages, each saved as it finishes (a rerun skips finished work; episodes are sav
   2. CEM-1 for every reward: oracle, the reward study's chosen recipe (cpu-small), LIV, CLIP, untrained.
   3. The random-goal control: CEM-1 under another task's instruction (success on the intended task
      must fall).
-  4. CEM-3 for every reward (a stronger optimiser exploits weak rewards).
-  5. MPPI with a receding horizon for the oracle and the chosen recipe.
+  4. MPPI with a receding horizon for the oracle and the chosen recipe.
+  5. CEM-3 for every reward (a stronger optimiser exploits weak rewards; the longest stage, last).
 The learned rewards are the reward study's rows (benchmarks/study_rewards.py), trained by this script
 into the reward study's OUT when their model is missing (about 12 min each), the same models the
 reward study scores. Writes RESULTS/study.md (the tables) beside the per-cell JSON files.
@@ -227,7 +227,7 @@ def parse_args(argv=None):
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--videos", type=int, default=1, help="MP4 + GIF of the first N episodes per cell")
     parser.add_argument("--rewards", nargs="+", default=list(REWARDS), choices=list(REWARDS))
-    parser.add_argument("--stages", nargs="+", default=["cem1", "othergoal", "cem3", "mppi"],
+    parser.add_argument("--stages", nargs="+", default=["cem1", "othergoal", "mppi", "cem3"],
                         choices=["cem1", "othergoal", "cem3", "mppi"])
     parser.add_argument("--smoke", action="store_true",
                         help="1 task, 1 episode, 3 rewards, one k, small plans, 32 px, 1 worker")
