@@ -21,8 +21,9 @@ The learned rewards are the reward study's rows (benchmarks/study_rewards.py), t
 into the reward study's OUT when their model is missing (about 12 min each), the same models the
 reward study scores. Writes RESULTS/study.md (the tables) beside the per-cell JSON files.
 
-    python benchmarks/study_planning.py --reward-out runs/study           # the study (~2 h on 2 cores)
-    python benchmarks/study_planning.py --smoke --out /tmp/p --results /tmp/p/results   # tests
+    python benchmarks/study_planning.py --reward-out runs/study           # the study (~3.5 h on 2 cores)
+    python benchmarks/study_planning.py --table                           # study.md from the cells so far
+    python benchmarks/study_planning.py --smoke --out /tmp/p --reward-out /tmp/p/reward --results /tmp/p/results
 """
 
 from __future__ import annotations
@@ -66,6 +67,10 @@ def models(args) -> dict[str, Path]:
             continue
         target = args.out / "models" / f"{row_name}__seed{args.model_seed}"
         if not (target / "model.safetensors").is_file():
+            run = args.reward_out / "runs" / f"{row_name}__seed{args.model_seed}"
+            if (run / "checkpoints").is_dir() and not (run / "final" / "model.safetensors").is_file():
+                raise RuntimeError(f"{run} is a reward-study run that has not finished (it may be training now); "
+                                   f"let the reward study finish it first")
             print(f"== model for {name}: the reward study's row {row_name!r}, seed {args.model_seed}", flush=True)
             if train_data is None:  # the reward study's training split (generated once, as it does)
                 train_data = study.make_set(args.reward_out, "train", reward_args, episodes=reward_args.episodes,
@@ -101,6 +106,9 @@ def cell(name: str, settings, args, model_dirs, reward: str) -> dict:
         saved = json.loads(path.read_text())
         if saved["settings"] != settings_record(settings, model_id):
             raise ValueError(f"{path} was planned with other settings (e.g. another k); delete it to plan it again")
+        if saved["episodes"] + saved["skipped"] != args.episodes:
+            raise ValueError(f"{path} holds {saved['episodes'] + saved['skipped']} episodes, not --episodes "
+                             f"{args.episodes}; delete it to plan it again")
         return saved
     start = time.perf_counter()
     summary = plan_to_folder(settings, args.episodes, args.out / "cells" / name, model_id=model_id,
@@ -118,8 +126,14 @@ def cell(name: str, settings, args, model_dirs, reward: str) -> dict:
 def choose_k(task: str, args, model_dirs) -> dict:
     """Scan K_CANDIDATES upwards; keep the largest k with random <= 10 % and oracle >= 80 %."""
     path = args.results / "k" / f"{task}.json"
+    study = {k: getattr(args, k) for k in ("episodes", "population", "horizon", "size", "seed", "model_seed")}
+    study["k_candidates"] = list(args.k_candidates)
     if path.exists():
-        return json.loads(path.read_text())
+        saved = json.loads(path.read_text())
+        if saved.get("study") != study:
+            raise ValueError(f"{path} chose k in a study with other settings ({saved.get('study')}); pick another "
+                             f"--results or delete it")
+        return saved
     tried, chosen = [], None
 
     def attempt(k: int) -> dict:
@@ -148,7 +162,7 @@ def choose_k(task: str, args, model_dirs) -> dict:
     fallback = chosen is None
     if fallback:  # no k meets both: the one that separates the oracle from random the most
         chosen = max(tried, key=lambda t: t["oracle"] - t["random"])["k"]
-    result = {"task": task, "k": chosen, "meets_rule": not fallback, "tried": tried}
+    result = {"task": task, "k": chosen, "meets_rule": not fallback, "tried": tried, "study": study}
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(result, indent=2) + "\n")
     print(f"== {task}: k = {chosen} ({'meets' if not fallback else 'no k meets'} the rule; tried "
@@ -194,10 +208,10 @@ def tables(args) -> str:
             if not found:
                 continue
             mean = np.mean([r["success_rate"] for r in found])
+            partial = "" if len(found) == len(names) else f" ({len(found)} of {len(names)} tasks)"
             out.append(f"| {LABELS[reward]} | " + " | ".join(rate(results, n) for n in names)
-                       + f" | **{mean:.0%}**{'' if len(found) == len(names) else f' ({len(found)} tasks)'} | "
-                       f"{sum(r['episodes'] for r in found)} |")
-        return out
+                       + f" | **{mean:.0%}**{partial} | {sum(r['episodes'] for r in found)} |")
+        return out if len(out) > 5 else out[:3] + ["(not run yet)"]
 
     lines += grid("CEM, 1 iteration (success rate per task):", "cem1", REWARDS)
     lines += grid("CEM, 3 iterations:", "cem3", REWARDS)
@@ -229,6 +243,7 @@ def parse_args(argv=None):
     parser.add_argument("--rewards", nargs="+", default=list(REWARDS), choices=list(REWARDS))
     parser.add_argument("--stages", nargs="+", default=["cem1", "othergoal", "mppi", "cem3"],
                         choices=["cem1", "othergoal", "cem3", "mppi"])
+    parser.add_argument("--table", action="store_true", help="only write study.md from the saved cells")
     parser.add_argument("--smoke", action="store_true",
                         help="1 task, 1 episode, 3 rewards, one k, small plans, 32 px, 1 worker")
     args = parser.parse_args(argv)
@@ -244,6 +259,10 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     start = time.perf_counter()
     args.results.mkdir(parents=True, exist_ok=True)
+    if args.table:
+        (args.results / "study.md").write_text(tables(args))
+        print((args.results / "study.md").read_text())
+        return 0
     model_dirs = models(args)
     ks = {task: choose_k(task, args, model_dirs)["k"] for task in args.tasks}
     stages = {

@@ -83,6 +83,26 @@ def test_mppi_noise_is_trajopts_filter():
     np.testing.assert_array_equal(mppi.mean[-2:], [[20, 21, 22, 23]] * 2)
 
 
+def test_mppi_weighs_model_scores_on_the_value_scale():
+    """Cosines 0.05 apart are a strong preference once scaled to S / (1 - gamma), as kappa expects."""
+    from open_liv.planning import MPPI, Finals, MPPIConfig
+
+    class TwoPaths:
+        def rollout(self, actions, render):
+            return Finals(None, np.array([0.0, 0.05]), *np.zeros((2, 2), bool))
+
+    class Cosines:
+        name, needs_frames, value_scale = "model", False, 50.0
+
+        def __call__(self, finals):
+            return finals.rewards
+
+    mppi = MPPI(MPPIConfig(horizon=3, paths=2))
+    perturbed = mppi.perturbed(np.random.default_rng(0))
+    mppi.plan(TwoPaths(), Cosines(), np.random.default_rng(0))
+    np.testing.assert_allclose(mppi.mean, perturbed[1], atol=1e-4)  # exp(-12.5): all weight on the better path
+
+
 def test_planning_leaves_the_real_env_bit_exact(env):
     """Imagined rollouts restore the env: stepping it afterwards equals a twin that never planned."""
     from open_liv.envs.metaworld import MetaWorldEnv
@@ -202,6 +222,9 @@ def test_a_goal_image_of_another_size_names_both_sizes(tmp_path, capsys):
                  "--size", "32"]) != 0
     err = capsys.readouterr().err
     assert str(goal) in err and "64x48 px" in err and "32x32 px" in err
+    assert main(["plan", "--task", "button-press", "--out", str(tmp_path / "p"), "--goal-image", str(goal),
+                 "--text", "press the button"]) != 0
+    assert "give one goal" in capsys.readouterr().err
 
 
 @pytest.mark.slow

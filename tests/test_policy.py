@@ -147,6 +147,7 @@ def test_liv_bc_train_and_eval_end_to_end(tmp_path, demos, capsys):
     assert main(["bc", "train", "--out", str(run), "--data", str(demos), "--model", "tiny-rn", "--steps", "20",
                  "--checkpoint-every", "10", "--hidden", "32", "32", "--task-encoding", "onehot"]) == 0
     assert "skipped 1 failure episodes" in capsys.readouterr().out
+    assert (run / "encoder" / "model.safetensors").is_file()  # the random-init encoder, kept for the rollouts
     assert main(["bc", "eval", "--run", str(run), "--episodes-per-task", "2", "--max-steps", "8"]) == 0
     printed = capsys.readouterr().out
     summary = json.loads((run / "eval.json").read_text())

@@ -402,7 +402,7 @@ class PlanArgs:
     text: Optional[str] = None
     """The goal text (default: the task's instruction). Another task's instruction is the random-goal control."""
     goal_image: Optional[Path] = None
-    """An image goal (PNG/JPEG of the render's size), alone or beside --text."""
+    """An image goal (PNG/JPEG of the render's size) instead of --text."""
     reward: Literal["model", "oracle"] = "model"
     """model: the LIV value of the final frame; oracle: MetaWorld's shaped reward of the final state."""
     planner: Literal["cem", "mppi", "random"] = "cem"
@@ -472,7 +472,8 @@ def plan(args: PlanArgs) -> int:
         from .model import create_model
 
         model = args.weights.load()
-        model_id, size = f"{model.config.arch}-{weights_hash(model)}", args.size or model.image_size
+        model_id = f"{model.config.arch}-{weights_hash(model)}-{model.autocast_dtype() or 'fp32'}-{model.resolved_backend()}"
+        size = args.size or model.image_size
         model.inference_engine()  # converts (and caches) once here, not in every worker
         factory = functools.partial(create_model, args.weights.model, pretrained=args.weights.pretrained,
                                     allow_torchscript=args.weights.allow_torchscript,
@@ -498,6 +499,9 @@ def plan(args: PlanArgs) -> int:
     summary = plan_to_folder(settings, args.episodes, args.out, model_id=model_id, workers=args.workers,
                              videos=args.videos)
     split = summary["seconds_split"]
+    if not summary["episodes"]:
+        raise RuntimeError(f"the scripted expert never succeeded from the {summary['skipped']} placements, so no "
+                           f"episode could start; nothing was planned")
     print(f"{summary['task']}: {summary['successes']}/{summary['episodes']} episodes solved "
           f"({summary['success_rate']:.0%}) with {summary['planner']} on the {summary['reward']} reward"
           + (f" toward \"{summary['text']}\"" if summary["text"] else "")
@@ -534,7 +538,8 @@ class BCTrainArgs:
     """BatchNorm on the policy input (as R3M; --no-batchnorm turns it off)."""
     lr: float = 1e-3
     batch_size: int = 32
-    steps: int = 20000
+    steps: Optional[int] = None
+    """Optimiser steps in all (default 20 000; with --resume, the run's own)."""
     seed: int = 0
     checkpoint_every: int = 2000
     camera: Optional[str] = None
@@ -554,7 +559,7 @@ def bc_train(args: BCTrainArgs) -> int:
         if changed:
             raise ValueError(f"--resume continues {args.out} with its own settings; these flags cannot apply: "
                              + ", ".join("--" + c.replace("_", "-") for c in changed))
-        result = resume_bc(args.out, steps=args.steps if args.steps != defaults.steps else None)
+        result = resume_bc(args.out, steps=args.steps)
     else:
         writable_dir(args.out)
         preset = {k: v for k, v in PRESETS[args.preset].items() if getattr(args, k) == getattr(defaults, k)}
@@ -563,12 +568,13 @@ def bc_train(args: BCTrainArgs) -> int:
                    "precision": w.precision, "backend": w.backend}
         config = BCConfig(data=args.data, out=args.out, encoder=encoder, task_encoding=args.task_encoding,
                           proprio=args.proprio, no_image=args.no_image, hidden=list(args.hidden),
-                          batchnorm=args.batchnorm, lr=args.lr, batch_size=args.batch_size, steps=args.steps,
+                          batchnorm=args.batchnorm, lr=args.lr, batch_size=args.batch_size, steps=args.steps or 20000,
                           seed=args.seed, checkpoint_every=args.checkpoint_every, camera=args.camera)
         result = train_bc(dataclasses.replace(config, **preset))
-    skipped = sum(result["skipped"].values())
+    skipped = ", ".join(f"{n} {'failure' if k == 'not expert' else 'unsuccessful expert'} episodes"
+                        for k, n in result["skipped"].items())
     print(f"trained {result['run']} to step {result['step']} on {result['frames']} frames (loss {result['loss']:.4f}, "
-          f"{result['seconds']:.0f} s)" + (f"; skipped {skipped} failure episodes" if skipped else ""))
+          f"{result['seconds']:.0f} s)" + (f"; skipped {skipped}" if skipped else ""))
     return 0
 
 

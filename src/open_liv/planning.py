@@ -52,6 +52,7 @@ class OracleScorer:
 
     name = "oracle"
     needs_frames = False
+    value_scale = 1.0  # MPPI's kappa applies to scores times this
 
     def __call__(self, finals: Finals) -> np.ndarray:
         return np.asarray(finals.rewards, dtype=np.float64) + 10.0 * np.asarray(finals.success, dtype=np.float64)
@@ -64,6 +65,9 @@ class ModelScorer:
 
     def __init__(self, reward: RewardModel, name: str = "model"):
         self.reward, self.name = reward, name
+        # MPPI weighs sequences by exp(kappa x score): on the paper's value scale S / (1 - gamma), not raw
+        # cosines (a spread of ~0.05 across sequences would make the weights nearly uniform)
+        self.value_scale = 1.0 / (1.0 - reward.model.gamma) / reward.scale
 
     def __call__(self, finals: Finals) -> np.ndarray:
         return self.values(finals.frames)
@@ -219,7 +223,8 @@ class MPPI:
         for _ in range(self.config.iterations):
             actions = self.perturbed(rng)
             scores = _scores(scorer, dynamics.rollout(actions, render=scorer.needs_frames), seconds)
-            weights = np.exp(self.config.kappa * (scores - scores.max()))
+            scale = getattr(scorer, "value_scale", 1.0)
+            weights = np.exp(self.config.kappa * scale * (scores - scores.max()))
             self.mean = np.tensordot(weights / weights.sum(), actions, axes=1)
             best_score = max(best_score, float(scores.max()))
             per_iteration.append(float(scores.max()))
@@ -265,10 +270,11 @@ def run_episode(env, scorer: Scorer | None, planner: PlannerName, rng: np.random
                 stop_at_success: bool = True) -> EpisodeResult:
     """Plan from the env's current state and execute in it; success = MetaWorld's flag at any executed step.
 
-    `cem`: one open-loop plan of `horizon` actions, all executed (the paper's protocol), or with
-    `receding=True` a new plan before every step. `mppi`: receding horizon (the default), or one
-    open-loop plan. `random`: uniform random actions, the baseline. `steps` (default: the CEM horizon,
-    else 20) caps the executed steps; an episode stops at its first success unless told otherwise.
+    `cem`: one open-loop plan of `horizon` actions, all executed (the paper's protocol; with `steps`
+    beyond the horizon the next plan starts where it ended), or with `receding=True` a new plan before
+    every step. `mppi`: receding horizon (the default), or open-loop plans of its horizon one after
+    another. `random`: uniform random actions, the baseline. `steps` (default: the CEM horizon, else 20)
+    caps the executed steps; an episode stops at its first success unless told otherwise.
     """
     cem, mppi = cem or CEMConfig(), mppi or MPPIConfig()
     if planner not in ("cem", "mppi", "random"):
@@ -368,7 +374,7 @@ class PlanSettings:
     text: str | None = None
     """The goal text (default: the task's instruction)."""
     goal_image: np.ndarray | None = None
-    """An image goal (H,W,3), alone or beside the text."""
+    """An image goal (H,W,3) instead of the text."""
     steps_before_success: int = 10
     size: int = 112
     camera: str = "corner"
@@ -377,7 +383,7 @@ class PlanSettings:
     receding: bool | None = None
     steps: int | None = None
     seed: int = 0
-    """Placements are PLACEMENT_SEED + seed + episode; the planner's noise is seeded per episode too."""
+    """Placements are PLACEMENT_SEED + 10 000 x seed + episode; the planner's noise is seeded per episode too."""
     record_episodes: int = 0
     """Keep the frames of the first this many episodes (for videos)."""
 
@@ -394,6 +400,8 @@ class PlanSettings:
         if self.planner != "random" and self.reward == "none":
             raise ValueError(f"the {self.planner} planner needs a reward (model or oracle)")
         if self.goal_image is not None:
+            if self.text is not None:
+                raise ValueError("give one goal: --text or --goal-image (a plan scores its final frames against one)")
             shape = np.shape(self.goal_image)
             if len(shape) != 3 or shape[2] != 3:
                 raise ValueError(f"the goal image must be (H, W, 3) RGB; got shape {shape}")
@@ -405,9 +413,12 @@ class PlanSettings:
             raise ValueError(f"steps before success must be >= 1; got {self.steps_before_success}")
         (self.cem if self.planner == "cem" else self.mppi).validate()
 
-    def goal_text(self) -> str:
+    def goal_text(self) -> str | None:
+        """The text the reward scores toward (None with an image goal)."""
         from .tasks import get_task
 
+        if self.goal_image is not None:
+            return None
         return self.text if self.text is not None else get_task(self.task).instruction
 
 
@@ -425,14 +436,13 @@ class EpisodeRunner:
             self.scorer = OracleScorer()
         elif settings.reward == "model":
             model = settings.model_factory()
-            text = settings.goal_text() if (settings.text is not None or settings.goal_image is None) else None
-            self.scorer = ModelScorer(RewardModel(model, text=text, image=settings.goal_image,
+            self.scorer = ModelScorer(RewardModel(model, text=settings.goal_text(), image=settings.goal_image,
                                                   batch_size=max(settings.cem.population, settings.mppi.paths)))
 
     def run(self, episode: int) -> dict[str, Any]:
         """The episode's summary (and `frames` when recorded); None-success when the expert never got there."""
         s = self.settings
-        seed = PLACEMENT_SEED + s.seed + episode
+        seed = PLACEMENT_SEED + 10_000 * s.seed + episode
         expert_steps = warm_start(self.env, seed, s.steps_before_success)
         if expert_steps is None:
             return {"episode": episode, "placement_seed": seed, "skipped": "the scripted expert did not succeed"}
@@ -440,7 +450,7 @@ class EpisodeRunner:
         result = run_episode(self.env, self.scorer, s.planner, rng, cem=s.cem, mppi=s.mppi, steps=s.steps,
                              receding=s.receding, record_frames=episode < s.record_episodes)
         out = {"episode": episode, "placement_seed": seed, "expert_steps_to_success": expert_steps,
-               **result.summary()}
+               "start_steps_before_success": min(s.steps_before_success, expert_steps), **result.summary()}
         if result.frames is not None:
             out["frames"] = result.frames
         return out
@@ -538,10 +548,14 @@ def plan_to_folder(settings: PlanSettings, episodes: int, out, *, model_id: str 
     path = lambda i: out / "episodes" / f"episode_{i:03d}.json"  # noqa: E731
     todo = [i for i in range(episodes) if not path(i).exists()]
     videos = min(videos, episodes)
-    if any(not (out / "videos" / f"episode_{i:03d}.gif").exists() for i in range(videos)):
-        todo = sorted(set(todo) | set(range(videos)))  # a video lost to a kill is planned again
+    lost = [i for i in range(videos) if i not in todo and not (out / "videos" / f"episode_{i:03d}.gif").exists()
+            and "skipped" not in json.loads(path(i).read_text())]
+    todo = sorted(set(todo) | set(lost))  # a video lost to a kill is planned again
     settings = dataclasses.replace(settings, record_episodes=videos)
-    caption = settings.goal_text() if settings.reward != "oracle" or settings.text else f"oracle: {settings.task}"
+    if settings.reward == "oracle":
+        caption = f"oracle: {settings.task}"
+    else:
+        caption = settings.goal_text() or f"goal image ({settings.task})"
     bar = tqdm(total=episodes, initial=episodes - len(todo), desc=f"plan {settings.task} ({settings.planner})",
                unit="episode", disable=not progress)
     try:

@@ -122,6 +122,12 @@ def _evaluate_tasks(run: str, checkpoints: list[str], tasks: list[str], episodes
     layout = InputLayout(**{k: v for k, v in meta["layout"].items() if k != "dim"})
     needs_encoder = layout.image_dim > 0 or layout.task_encoding == "text"
     encoder = make_encoder(meta["config"]["encoder"]) if needs_encoder else None
+    if encoder is not None and meta.get("encoder_weights"):
+        from ..backends import weights_hash
+
+        if weights_hash(encoder) != meta["encoder_weights"]:
+            raise ValueError(f"{run}: the encoder {meta['config']['encoder'].get('model')} is not the one the policy "
+                             f"was trained on (its weights changed); evaluate with the training encoder")
     out: dict[str, Any] = {"per_checkpoint": {}, "videos": {}, "h264_cosine": {}}
     bar = tqdm(total=len(tasks) * len(checkpoints) * episodes, desc=f"bc eval {', '.join(tasks)}", unit="episode",
                position=position, disable=not progress)

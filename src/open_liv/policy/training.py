@@ -140,8 +140,10 @@ def demo_arrays(dataset, config: BCConfig, model) -> tuple[np.ndarray, np.ndarra
     """Inputs and actions of every frame of the dataset's expert episodes, and what was skipped."""
     from .embeddings import dataset_embeddings
 
-    episodes = [ep for ep in dataset.episodes if ep.kind in (None, "expert")]
-    skipped = {"not expert": len(dataset.episodes) - len(episodes)}
+    experts = [ep for ep in dataset.episodes if ep.kind in (None, "expert")]
+    episodes = [ep for ep in experts if ep.success is not False]  # an expert that timed out is no demo
+    skipped = {"not expert": len(dataset.episodes) - len(experts), "unsuccessful": len(experts) - len(episodes)}
+    skipped = {k: v for k, v in skipped.items() if v}
     if not episodes:
         raise ValueError(f"{dataset.root}: no expert episodes to imitate ({len(dataset.episodes)} episodes, all "
                          f"failures)")
@@ -153,9 +155,11 @@ def demo_arrays(dataset, config: BCConfig, model) -> tuple[np.ndarray, np.ndarra
     image = None
     image_dim = 0
     if not config.no_image:
-        z, _ = dataset_embeddings(model, dataset, progress=config.progress)
-        offsets = np.cumsum([0] + [ep.length for ep in dataset.episodes])
-        image = np.concatenate([z[offsets[ep.index]:offsets[ep.index] + ep.length] for ep in episodes])
+        z, skipped["embedding_key"] = dataset_embeddings(model, dataset, progress=config.progress)
+        starts, start = {}, 0  # rows of z follow dataset.episodes (indices may skip skipped episodes)
+        for ep in dataset.episodes:
+            starts[id(ep)], start = start, start + ep.length
+        image = np.concatenate([z[starts[id(ep)]:starts[id(ep)] + ep.length] for ep in episodes])
         image_dim = z.shape[1]
     tasks = sorted({ep.text for ep in episodes})
     task_dim = len(tasks) if config.task_encoding == "onehot" else model.embed_dim
@@ -201,6 +205,17 @@ def load_policy(run: Path, checkpoint: Path | None = None) -> tuple[BCPolicy, di
     return policy, meta, int(state["step"])
 
 
+def _random_init(spec: dict) -> bool:
+    """An architecture name without weights (not a model directory or file)."""
+    return not Path(spec.get("model", "tiny-rn")).exists() and not spec.get("pretrained")
+
+
+def _weights(model) -> str:
+    from ..backends import weights_hash
+
+    return weights_hash(model)
+
+
 def make_encoder(spec: dict):
     """The frozen encoder from a run's encoder spec (create_model's arguments)."""
     from ..model import create_model
@@ -239,8 +254,20 @@ def train_bc(config: BCConfig, *, resume: bool = False) -> dict:
         raise ValueError("--data is required: the demo dataset to imitate")
     torch.manual_seed(config.seed)
     model = make_encoder(config.encoder) if (not config.no_image or config.task_encoding == "text") else None
+    if model is not None and _random_init(config.encoder):
+        # an architecture at random init exists only in this process: keep it, so evaluation rolls out
+        # with the very weights the policy was trained on
+        model.save_pretrained(run / "encoder")
+        config = dataclasses.replace(config, encoder={**config.encoder, "model": str((run / "encoder").resolve()),
+                                                      "pretrained": None})
     dataset = open_dataset(config.data, camera=config.camera)
     x, y, layout, skipped = demo_arrays(dataset, config, model)
+    embedding_key = skipped.pop("embedding_key", None)
+    if resume and meta_file.is_file():
+        before = json.loads(meta_file.read_text()).get("embedding_key")
+        if before != embedding_key:
+            raise ValueError(f"--resume {run}: the frozen embeddings differ from the ones this run was trained on "
+                             f"(the dataset or the encoder changed); start a new run")
     policy = BCPolicy(layout.dim, y.shape[1], config.hidden, config.batchnorm)
     optimizer = torch.optim.Adam(policy.parameters(), lr=config.lr)
     generator = torch.Generator().manual_seed(config.seed)
@@ -253,10 +280,15 @@ def train_bc(config: BCConfig, *, resume: bool = False) -> dict:
         step = int(state["step"])
     run.mkdir(parents=True, exist_ok=True)
     meta = {"config": config.to_dict(), "layout": {**dataclasses.asdict(layout), "dim": layout.dim},
-            "action_dim": int(y.shape[1]), "frames": int(len(x)), "skipped": skipped,
+            "action_dim": int(y.shape[1]), "frames": int(len(x)), "skipped": skipped, "embedding_key": embedding_key,
+            "encoder_weights": None if model is None else _weights(model),
             "image_size": int(dataset.read_frames(0, [0]).shape[1]),
             "camera": str(getattr(dataset, "camera", None) or "corner").removeprefix("observation.images.")}
     meta_file.write_text(json.dumps(meta, indent=2) + "\n")
+    log_file = run / "metrics.jsonl"
+    if log_file.exists():  # lines past the checkpoint resumed from were lost with the kill: drop them
+        kept = [line for line in log_file.read_text().splitlines() if line and json.loads(line)["step"] <= step]
+        log_file.write_text("".join(line + "\n" for line in kept))
     xs, ys = torch.from_numpy(x), torch.from_numpy(y)
     start, loss_value, window = time.perf_counter(), math.nan, []
     bar = tqdm(total=config.steps, initial=step, desc="bc train", unit="step", disable=not config.progress)
