@@ -10,7 +10,7 @@ every policy is rolled out --episodes per task at its half-way and final checkpo
 expert on the same placements is the ceiling. Every policy's evaluation is saved as it finishes
 (RESULTS/<config>__seed<k>.json); a rerun skips finished ones. Writes RESULTS/study.md.
 
-    python benchmarks/study_bc.py --reward-out runs/study          # the study (~2 h on 2 cores)
+    python benchmarks/study_bc.py --reward-out runs/study          # the study (~2.5 h on 2 cores)
     python benchmarks/study_bc.py --smoke --out /tmp/b --reward-out /tmp/b/reward --results /tmp/b/results
 """
 
@@ -61,9 +61,11 @@ def encoders(args) -> dict[str, Path]:
 
 
 def demos(args) -> Path:
+    import zlib
+
     from open_liv.envs.demos import DemoConfig, generate
 
-    target = args.out / "data" / f"train{args.demos}"
+    target = args.out / "data" / f"train{args.demos}-{args.size}px-{zlib.crc32(' '.join(args.tasks).encode()):08x}"
     if not (target / ".complete").exists():
         shutil.rmtree(target, ignore_errors=True)
         generate(DemoConfig(out=target, tasks=args.tasks, episodes=args.demos, size=args.size, split="train",
@@ -79,11 +81,14 @@ def run_policy(config: dict, seed: int, data: Path, dirs: dict, args) -> dict:
     run = args.out / "policies" / f"{config['name']}__seed{seed}"
     start = time.perf_counter()
     encoder = {"model": str(dirs.get(config["encoder"], dirs.get("untrained", "tiny-rn")))}
-    if not (_checkpoint_paths(run) and int(_checkpoint_paths(run)[-1].stem.split("_")[1]) == args.steps):
-        shutil.rmtree(run, ignore_errors=True)  # a killed training starts over: a policy trains in minutes
-        train_bc(BCConfig(data=data, out=run, encoder=encoder, task_encoding=config["task_encoding"],
-                          no_image=config.get("no_image", False), steps=args.steps,
-                          checkpoint_every=args.steps // 2, seed=seed, progress=not args.smoke))
+    wanted = BCConfig(data=data, out=run, encoder=encoder, task_encoding=config["task_encoding"],
+                      no_image=config.get("no_image", False), steps=args.steps, checkpoint_every=args.steps // 2,
+                      seed=seed, progress=not args.smoke)
+    done = (_checkpoint_paths(run) and int(_checkpoint_paths(run)[-1].stem.split("_")[1]) == args.steps
+            and json.loads((run / "policy.json").read_text())["config"] == wanted.to_dict())
+    if not done:  # a killed or differently configured training starts over: a policy trains in minutes
+        shutil.rmtree(run, ignore_errors=True)
+        train_bc(wanted)
     trained = time.perf_counter() - start
     summary = evaluate_run(run, episodes_per_task=args.episodes, max_steps=args.max_steps, workers=args.workers,
                            videos=1 if seed == 0 else 0, progress=not args.smoke)
@@ -94,7 +99,22 @@ def run_policy(config: dict, seed: int, data: Path, dirs: dict, args) -> dict:
             "per_task_last": {t: r["success"] for t, r in
                               summary["checkpoints"][str(summary["last"])]["per_task"].items()},
             "h264_cosine": summary["h264_cosine"], "train_seconds": round(trained, 1),
-            "seconds": round(time.perf_counter() - start, 1)}
+            "seconds": round(time.perf_counter() - start, 1), "settings": study_settings(args)}
+
+
+def study_settings(args) -> dict:
+    """What a saved result depends on: a rerun with other settings must not reuse it."""
+    return {k: getattr(args, k) for k in ("tasks", "demos", "steps", "episodes", "max_steps", "size", "model_seed")}
+
+
+def saved(path: Path, args) -> dict | None:
+    if not path.exists():
+        return None
+    result = json.loads(path.read_text())
+    if result.get("settings") != study_settings(args):
+        raise ValueError(f"{path} comes from a study with other settings ({result.get('settings')}); pick another "
+                         f"--results or delete it")
+    return result
 
 
 def expert_ceiling(args) -> dict:
@@ -105,8 +125,8 @@ def expert_ceiling(args) -> dict:
     from open_liv.policy.rollouts import placement_seeds, rollout_task
 
     path = args.results / "expert.json"
-    if path.exists():
-        return json.loads(path.read_text())
+    if saved(path, args) is not None:
+        return saved(path, args)
     warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high")
     rates = {}
     for task in args.tasks:
@@ -118,7 +138,7 @@ def expert_ceiling(args) -> dict:
         rates[task] = result.rate
         for env in envs:
             env.close()
-    out = {"per_task": rates, "mean": float(np.mean(list(rates.values())))}
+    out = {"per_task": rates, "mean": float(np.mean(list(rates.values()))), "settings": study_settings(args)}
     path.write_text(json.dumps(out, indent=2) + "\n")
     return out
 
@@ -182,7 +202,7 @@ def main(argv=None) -> int:
     for seed in range(args.seeds):  # every configuration's seed 0 first
         for config in configs(args):
             path = args.results / f"{config['name']}__seed{seed}.json"
-            if not path.exists():
+            if saved(path, args) is None:
                 print(f"== {config['name']}, seed {seed}", flush=True)
                 result = run_policy(config, seed, data, dirs, args)
                 path.write_text(json.dumps(result) + "\n")
