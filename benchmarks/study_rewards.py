@@ -53,8 +53,9 @@ class Row:
 BASE = dict(objective="liv", num_negatives=0, temperature="none", sampling="subclip", lang_weight=None)
 
 
-def rows(seeds: int) -> list[Row]:
-    """The paper's comparison (Fig. 5/6 and the ablations), as rows of the study."""
+def rows(seeds: int, smoke: bool = False) -> list[Row]:
+    """The paper's comparison (Fig. 5/6 and the ablations), as rows of the study, then the recipe search
+    (with `smoke`, only the search rows that cover its kinds of change: TCN with augmentation, lr)."""
     return [
         Row("untrained", "untrained", trained=False, seeds=1),
         Row("liv", "LIV (InfoNCE + VIP-I), sub-clips", {}, seeds),
@@ -72,7 +73,7 @@ def rows(seeds: int) -> list[Row]:
             {"objective": "liv+vipl", "num_negatives": 3, "temperature": "fixed", "temperature_value": 0.1}, seeds),
         Row("vipl-1-learnable", "LIV + VIP-L 1, 3 negatives, learnable temperature (from 0.1)",
             {"objective": "liv+vipl", "num_negatives": 3, "temperature": "learnable", "temperature_value": 0.1}),
-        *search_rows(),
+        *[r for r in search_rows() if not smoke or r.name in SMOKE_SEARCH_ROWS],
     ]
 
 
@@ -83,6 +84,7 @@ def rows(seeds: int) -> list[Row]:
 # seeds 1 and 2) when its seed-0 validation text VOC is at least cpu-small's 3-seed mean minus its std.
 CPU_SMALL = {"objective": "liv+vipl", "num_negatives": 3, "temperature": "fixed", "temperature_value": 0.1}
 SEARCH_SEEDS: dict[str, int] = {}  # candidates within reach and their seed count
+SMOKE_SEARCH_ROWS = ("s-tcn0.3-aug", "s-lr3e-4")
 
 
 def search_rows() -> list[Row]:
@@ -306,7 +308,7 @@ def main(argv: list[str] | None = None) -> int:
     found: list = []
     args = parse_args(argv, found)
     parser = found[0]
-    study_rows = rows(args.seeds)
+    study_rows = rows(args.seeds, smoke=args.smoke)
     unknown = set(args.rows or []) - {r.name for r in study_rows}
     if unknown:
         parser.error(f"unknown rows {sorted(unknown)}; rows: {', '.join(r.name for r in study_rows)}")

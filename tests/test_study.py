@@ -28,7 +28,7 @@ def test_smoke_study_runs_every_row_and_resumes(study, tmp_path, capsys):
     out = tmp_path / "study"
     flags = ["--smoke", "--out", str(tmp_path / "work"), "--results", str(out)]
     assert study.main(flags) == 0
-    names = [r.name for r in study.rows(1)]
+    names = [r.name for r in study.rows(1, smoke=True)]
     saved = sorted(p.stem for p in out.glob("*__seed*.json"))
     assert saved == sorted(f"{n}__seed0" for n in names)
     liv = json.loads((out / "liv__seed0.json").read_text())
