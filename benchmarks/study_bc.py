@@ -186,7 +186,8 @@ def parse_args(argv=None):
     parser.add_argument("--smoke", action="store_true", help="1 task, 1 demo, 2 encoders, 20 steps, 1 episode")
     args = parser.parse_args(argv)
     if args.smoke:
-        args.tasks, args.encoders, args.demos, args.steps, args.episodes = ["button-press"], ["untrained", "liv"], 1, 20, 1
+        args.tasks, args.encoders = ["button-press"], ["untrained", "liv"]
+        args.demos, args.steps, args.episodes = 1, 20, 1
         args.max_steps, args.seeds, args.size, args.workers = 10, 1, 32, 1
     return args
 

@@ -217,7 +217,8 @@ def tables(args) -> str:
     lines += grid("CEM, 3 iterations:", "cem3", REWARDS)
     lines += grid("Random-goal control, CEM-1 under the next task's instruction (success on the intended task):",
                   "cem1-othergoal", [r for r in REWARDS if r != "oracle"])
-    lines += grid("MPPI, receding horizon (VIP's defaults: horizon 12, 32 sequences, kappa 5), 20 steps:",
+    lines += grid("MPPI, receding horizon (VIP's defaults: horizon 12, 32 sequences, kappa 5 on S / (1 - gamma)), "
+                  "20 steps:",
                   "mppi", ["oracle", "cpu-small"])
     walls = sum(r["wall_seconds"] for r in results.values())
     lines += ["", f"Wall time of all cells: {walls / 3600:.2f} h ({args.workers} planning process"

@@ -187,7 +187,8 @@ def test_liv_plan_end_to_end_writes_and_resumes(tmp_path, capsys):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["episodes"] == 2 and f"{summary['successes']}/2 episodes solved" in printed
     episode = json.loads((out / "episodes" / "episode_000.json").read_text())
-    assert episode["placement_seed"] != json.loads((out / "episodes" / "episode_001.json").read_text())["placement_seed"]
+    second = json.loads((out / "episodes" / "episode_001.json").read_text())
+    assert episode["placement_seed"] != second["placement_seed"]
     assert (out / "videos" / "episode_000.gif").stat().st_size > 1000
     assert (out / "videos" / "episode_000.mp4").stat().st_size > 1000
     assert (out / "values.png").stat().st_size > 1000

@@ -472,7 +472,8 @@ def plan(args: PlanArgs) -> int:
         from .model import create_model
 
         model = args.weights.load()
-        model_id = f"{model.config.arch}-{weights_hash(model)}-{model.autocast_dtype() or 'fp32'}-{model.resolved_backend()}"
+        dtype = model.autocast_dtype() or "fp32"
+        model_id = f"{model.config.arch}-{weights_hash(model)}-{dtype}-{model.resolved_backend()}"
         size = args.size or model.image_size
         model.inference_engine()  # converts (and caches) once here, not in every worker
         factory = functools.partial(create_model, args.weights.model, pretrained=args.weights.pretrained,
