@@ -184,6 +184,27 @@ def rate(results: dict, name: str) -> str:
     return "–" if r is None or r["success_rate"] is None else f"{r['success_rate']:.0%}"
 
 
+def value_gains(args, suffix: str) -> list[str]:
+    """Mean value gain of the executed plan (its final value minus the start's) over solved and failed
+    episodes per task: does a learned value rank a solved plan above a failed one of the same task? Read
+    from the episodes under --out (absent there: no table)."""
+    out = ["", f"Value gain of the executed plan ({suffix}), solved / failed episodes (count), learned rewards:", "",
+           "| reward | " + " | ".join(args.tasks) + " |", "|---|" + "---|" * len(args.tasks)]
+    for reward in [r for r in REWARDS if r != "oracle"]:
+        cells = []
+        for task in args.tasks:
+            episodes = [json.loads(p.read_text()) for p in
+                        sorted((args.out / "cells" / f"{task}__{reward}__{suffix}" / "episodes").glob("*.json"))]
+            if not episodes:
+                break
+            gains = {ok: [e["plan_scores"][0] - e["values"][0] for e in episodes if e["success"] is ok]
+                     for ok in (True, False)}
+            cells.append(" / ".join(f"{np.mean(g):.3f} ({len(g)})" if g else "– (0)" for g in gains.values()))
+        if len(cells) == len(args.tasks):
+            out.append(f"| {LABELS[reward]} | " + " | ".join(cells) + " |")
+    return out if len(out) > 5 else []
+
+
 def tables(args) -> str:
     results = {json.loads(p.read_text())["cell"]: json.loads(p.read_text())
                for p in (args.results / "cells").rglob("*.json")}
@@ -220,6 +241,7 @@ def tables(args) -> str:
     lines += grid("MPPI, receding horizon (VIP's defaults: horizon 12, 32 sequences, kappa 5 on S / (1 - gamma)), "
                   "20 steps:",
                   "mppi", ["oracle", "cpu-small"])
+    lines += value_gains(args, "cem3")
     walls = sum(r["wall_seconds"] for r in results.values())
     lines += ["", f"Wall time of all cells: {walls / 3600:.2f} h ({args.workers} planning process"
               f"{'es' if args.workers > 1 else ''})."]
