@@ -10,6 +10,7 @@ every policy is rolled out --episodes per task at its half-way and final checkpo
 expert on the same placements is the ceiling. Every policy's evaluation is saved as it finishes
 (RESULTS/<config>__seed<k>.json); a rerun skips finished ones. Writes RESULTS/study.md.
 
+    python benchmarks/bc_plateau.py --reward-out runs/study        # sets --steps (15 000), ~15 min
     python benchmarks/study_bc.py --reward-out runs/study          # the study (~2.5 h on 2 cores)
     python benchmarks/study_bc.py --smoke --out /tmp/b --reward-out /tmp/b/reward --results /tmp/b/results
 """
@@ -176,7 +177,8 @@ def parse_args(argv=None):
     parser.add_argument("--tasks", nargs="+", default=DEFAULT_TASKS)
     parser.add_argument("--encoders", nargs="+", default=list(ENCODERS), choices=list(ENCODERS))
     parser.add_argument("--demos", type=int, default=50, help="expert demos per task")
-    parser.add_argument("--steps", type=int, default=20000, help="policy steps (checkpoints at half and end)")
+    parser.add_argument("--steps", type=int, default=15000,  # where bc_plateau.py's held-out MSE flattens
+                        help="policy steps (checkpoints at half and end)")
     parser.add_argument("--episodes", type=int, default=10, help="rollouts per task and checkpoint")
     parser.add_argument("--max-steps", type=int, default=150)
     parser.add_argument("--seeds", type=int, default=3)
