@@ -162,6 +162,12 @@ def table(args, results: dict[str, list[dict]], ceiling: dict) -> str:
                      + " | ".join(f"{np.mean([r['per_task_last'][t] for r in runs]):.0%}" for t in args.tasks) + " |")
     lines.append(f"| scripted expert (ceiling) | – | – | {ceiling['mean']:.0%} | – | "
                  + " | ".join(f"{ceiling['per_task'][t]:.0%}" for t in args.tasks) + " |")
+    cosines = {c["encoder"]: np.mean([r["h264_cosine"] for r in results[c["name"]]]) for c in configs(args)
+               if results.get(c["name"]) and results[c["name"]][0].get("h264_cosine") is not None}
+    if cosines:
+        lines += ["", "Mean cosine between a rendered frame's embedding and its h264-decoded copy's (training frames "
+                  "come from mp4, rollout frames are raw renders): "
+                  + ", ".join(f"{LABELS[e]} {c:.4f}" for e, c in cosines.items()) + "."]
     walls = sum(r["seconds"] for runs in results.values() for r in runs)
     lines += ["", f"Wall time of the policies (training + evaluation): {walls / 3600:.2f} h."]
     return "\n".join(lines) + "\n"
@@ -185,6 +191,7 @@ def parse_args(argv=None):
     parser.add_argument("--model-seed", type=int, default=1, help="which seed of the reward study's rows")
     parser.add_argument("--size", type=int, default=112)
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--table", action="store_true", help="only write study.md from the saved results")
     parser.add_argument("--smoke", action="store_true", help="1 task, 1 demo, 2 encoders, 20 steps, 1 episode")
     args = parser.parse_args(argv)
     if args.smoke:
@@ -198,14 +205,16 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     start = time.perf_counter()
     args.results.mkdir(parents=True, exist_ok=True)
-    dirs = encoders(args)
-    data = demos(args)
-    ceiling = expert_ceiling(args)
+    if not args.table:
+        dirs, data = encoders(args), demos(args)
+    ceiling = saved(args.results / "expert.json", args) if args.table else expert_ceiling(args)
     results: dict[str, list[dict]] = {}
     for seed in range(args.seeds):  # every configuration's seed 0 first
         for config in configs(args):
             path = args.results / f"{config['name']}__seed{seed}.json"
             if saved(path, args) is None:
+                if args.table:
+                    continue
                 print(f"== {config['name']}, seed {seed}", flush=True)
                 result = run_policy(config, seed, data, dirs, args)
                 path.write_text(json.dumps(result) + "\n")
