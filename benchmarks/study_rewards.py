@@ -82,6 +82,10 @@ def rows(seeds: int, smoke: bool = False) -> list[Row]:
 # seeds on the validation set, subject to validation goal accuracy >= 0.97; a gap smaller than the larger
 # seed std is a tie, and a tie keeps the pure LIV recipe. Seed 0 first; a candidate is within reach (gets
 # seeds 1 and 2) when its seed-0 validation text VOC is at least cpu-small's 3-seed mean minus its std.
+# Amended 2026-12-15, before any search row had a result: also subject to a validation voc_other_text
+# (text VOC under the other tasks' instructions, benchmarks/other_words.py) of at most 0.3. cpu-small's
+# curves rise under any instruction (0.83-0.89 over 3 seeds, against its own 0.91-0.94; LIV, CLIP and
+# TCN+CLIP 0.1 stay within -0.17..0.07): text VOC alone rewards visual progress, not language.
 CPU_SMALL = {"objective": "liv+vipl", "num_negatives": 3, "temperature": "fixed", "temperature_value": 0.1}
 SEARCH_SEEDS: dict[str, int] = {}  # candidates within reach and their seed count
 SMOKE_SEARCH_ROWS = ("s-tcn0.3-aug", "s-lr3e-4")
@@ -143,7 +147,8 @@ def score_sets(model, out: Path, args) -> dict:
     for name, settings in EXTRA_SETS.items():
         data = make_set(out, name, args, episodes=args.heldout_episodes, failures=args.heldout_failures, **settings)
         metrics = evaluate_dataset(model, open_dataset(data), progress=False)
-        scores[name] = {k: metrics.get(k) for k in (*METRICS[:5], "voc_per_task", "success_auc_by_failure_kind",
+        scores[name] = {k: metrics.get(k) for k in (*METRICS[:5], "voc_other_text", "voc_per_task",
+                                                    "success_auc_by_failure_kind",
                                                     "episodes", "successful_episodes")}
     return scores
 
@@ -187,7 +192,8 @@ def run_one(row: Row, seed: int, train_data: Path, heldout: Path, out: Path, arg
     metrics = evaluate_dataset(model, open_dataset(heldout), paraphrases=paraphrases, progress=False)
     return {"sets": score_sets(model, out, args), "row": row.name, "label": row.label, "seed": seed, "steps": steps,
             "seconds": round(time.perf_counter() - start, 1), "overrides": row.overrides,
-            **{k: metrics.get(k) for k in (*METRICS, "voc_per_task", "episodes", "successful_episodes")},
+            **{k: metrics.get(k) for k in (*METRICS, "voc_other_text", "voc_per_task", "episodes",
+                                           "successful_episodes")},
             "curves": [{"success": True, **{k: np.round(c[k], 4).tolist() for k in ("value_text", "value_image")}}
                        for c in metrics["curves"] if c["success"]]}
 

@@ -147,6 +147,29 @@ def test_eval_reward_on_a_dataset_with_failures(tmp_path, capsys):
     assert "goal_accuracy" in capsys.readouterr().out
 
 
+def test_voc_under_other_instructions_by_hand(tmp_path, model):
+    from open_liv.data import open_dataset
+    from open_liv.evaluation import evaluate_dataset
+    from open_liv.reward import encode_frames
+
+    texts = ["open the drawer", "press the button", "open the drawer"]
+    write_lerobot_v3(tmp_path / "d", [7, 9, 8], texts, success=[True, True, False])
+    dataset = open_dataset(tmp_path / "d")
+    goals = sorted(set(texts))
+    with torch.inference_mode():
+        text_emb = model.encode_text(goals)
+        by_hand = []  # each successful episode's VOC toward every instruction but its own
+        for ep in dataset.episodes[:2]:
+            z = encode_frames(model, dataset.read_frames(ep.index, range(ep.length)))
+            values = model.similarity(z[:, None], text_emb[None]).numpy()
+            by_hand += [voc(values[:, j]) for j in range(len(goals)) if goals[j] != ep.text]
+    metrics = evaluate_dataset(model, dataset, progress=False)
+    assert metrics["voc_other_text"] == pytest.approx(np.mean(by_hand), abs=1e-6)
+    write_lerobot_v3(tmp_path / "one", [7, 9], ["open the drawer"] * 2)
+    alone = evaluate_dataset(model, open_dataset(tmp_path / "one"), progress=False)
+    assert alone["voc_other_text"] is None and any("voc_other_text" in n for n in alone["notes"])
+
+
 def test_embed_writes_parquet(tmp_path):
     import pyarrow.parquet as pq
 

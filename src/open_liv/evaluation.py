@@ -21,7 +21,8 @@ from .metrics import goal_confusion, roc_auc, voc
 from .reward import RewardModel, encode_frames, inference
 
 # The scalar metrics of an evaluation, in the order reports print them.
-SCALARS = ("episodes", "successful_episodes", "voc_text", "voc_image", "goal_accuracy", "correct_minus_random",
+SCALARS = ("episodes", "successful_episodes", "voc_text", "voc_other_text", "voc_image", "goal_accuracy",
+           "correct_minus_random",
            "success_auc", "success_auc_summed_reward", "paraphrase_goal_accuracy", "paraphrase_voc_text")
 
 
@@ -33,7 +34,9 @@ def evaluate_dataset(model, dataset, *, paraphrases: dict[str, Sequence[str]] | 
                      batch_size: int = 64, progress: bool = True) -> dict:
     """All reward-quality metrics of a model on a dataset (any format; use a held-out split).
 
-    VOC (text goal, and image goal = the episode's last frame) on successful episodes; goal confusion
+    VOC (text goal, and image goal = the episode's last frame) on successful episodes, and the text VOC
+    under every other instruction of the dataset (`voc_other_text`: near 0 for a reward that follows the
+    words, near `voc_text` for one that tracks progress whatever it is told); goal confusion
     over the dataset's texts from final values; ROC-AUC of the final value and of the summed reward
     between successful and failed episodes of the same instruction. With `paraphrases` (instruction →
     unseen wordings), goal accuracy and VOC with each episode's instruction replaced by its paraphrases.
@@ -83,9 +86,12 @@ def evaluate_dataset(model, dataset, *, paraphrases: dict[str, Sequence[str]] | 
     if not ok:
         notes.append("no successful episodes: VOC and goal accuracy need demonstrations")
     if len(texts) < 2:
-        notes.append(f"one goal text ({texts[0]!r}) in the data: goal accuracy and correct - random goal need "
-                     f"at least two")
-    result.update(goal_accuracy=None, correct_minus_random=None)
+        notes.append(f"one goal text ({texts[0]!r}) in the data: goal accuracy, correct - random goal and "
+                     f"voc_other_text need at least two")
+    result.update(goal_accuracy=None, correct_minus_random=None, voc_other_text=None)
+    if ok and len(texts) >= 2:
+        result["voc_other_text"] = _mean([voc(r["values"][:, j]) for r in ok for j in range(len(texts))
+                                          if j != r["goal"]])
     if ok:
         confusion = goal_confusion(np.stack([r["values"][-1] for r in ok]), [r["goal"] for r in ok])
         result.update(goal_accuracy=confusion["goal_accuracy"], correct_minus_random=confusion["correct_minus_random"])
