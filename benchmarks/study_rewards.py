@@ -18,6 +18,7 @@ adds them to saved results that lack them, from the run's final model in OUT/run
     python benchmarks/study_rewards.py                      # the full study (about 2.5 h on 2 cores)
     python benchmarks/study_rewards.py --rows liv clip      # some rows only
     python benchmarks/study_rewards.py --rescore            # score saved runs on the extra held-out sets
+    python benchmarks/study_rewards.py --suite ten --seeds 1 --rows untrained liv clip best   # all ten tasks
     python benchmarks/study_rewards.py --smoke --out /tmp/s --results /tmp/s/results   # tests
 """
 
@@ -35,6 +36,7 @@ import numpy as np
 
 from open_liv.quickstart import DEFAULT_TASKS
 
+RESULTS = Path(__file__).parent / "study_rewards"
 METRICS = ("voc_text", "voc_image", "goal_accuracy", "correct_minus_random", "success_auc",
            "paraphrase_goal_accuracy", "paraphrase_voc_text")
 
@@ -284,10 +286,13 @@ def sets_table(results: dict[str, list[dict]], study_rows: list[Row]) -> str:
 
 def parse_args(argv: list[str] | None = None, parser_out: list | None = None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--out", type=Path, default=Path("runs/study"), help="data and training runs")
-    parser.add_argument("--results", type=Path, default=Path(__file__).parent / "study_rewards",
-                        help="per-run results, the table and the figure")
-    parser.add_argument("--tasks", nargs="+", default=DEFAULT_TASKS)
+    parser.add_argument("--suite", choices=("six", "ten"), default="six",
+                        help="six: the quickstart's tasks; ten: every task of the task table (its own --out and "
+                             "--results defaults: runs/study-ten, RESULTS/ten)")
+    parser.add_argument("--out", type=Path, default=None, help="data and training runs (default runs/study)")
+    parser.add_argument("--results", type=Path, default=None,
+                        help=f"per-run results, the table and the figure (default {RESULTS})")
+    parser.add_argument("--tasks", nargs="+", default=None, help="tasks (default: the suite's)")
     parser.add_argument("--episodes", type=int, default=15, help="expert training episodes per task")
     parser.add_argument("--heldout-episodes", type=int, default=5)
     parser.add_argument("--heldout-failures", type=int, default=5)
@@ -302,6 +307,15 @@ def parse_args(argv: list[str] | None = None, parser_out: list | None = None):
     parser.add_argument("--rescore", action="store_true",
                         help="only add the extra held-out sets to saved results that lack them (no training)")
     args = parser.parse_args(argv)
+    ten = args.suite == "ten"
+    args.out = args.out or Path("runs/study-ten" if ten else "runs/study")
+    args.results = args.results or (RESULTS / "ten" if ten else RESULTS)
+    if args.tasks is None:
+        from open_liv.tasks import TASKS
+
+        args.tasks = list(TASKS) if ten else list(DEFAULT_TASKS)
+    elif ten:
+        parser.error("--suite ten runs every task of the task table; give --tasks or --suite, not both")
     if args.smoke:
         args.tasks, args.episodes, args.heldout_episodes, args.heldout_failures = ["button-press", "drawer-close"], 1, 1, 1
         args.size, args.steps, args.batch_size, args.seeds, args.workers = 32, 2, 4, 1, 1
@@ -319,14 +333,17 @@ def main(argv: list[str] | None = None) -> int:
     if unknown:
         parser.error(f"unknown rows {sorted(unknown)}; rows: {', '.join(r.name for r in study_rows)}")
     out = args.out
-    settings = {k: v for k, v in vars(args).items() if k not in ("out", "results", "rows", "smoke", "seeds", "rescore",
-                                                                 "workers")}
+    skip = ("out", "results", "rows", "smoke", "seeds", "rescore", "suite", "workers")
+    settings = {k: v for k, v in vars(args).items() if k not in skip}
     results_dir = args.results
-    settings_file = results_dir / "settings.json"  # what the saved results depend on (seeds may be added later)
-    if settings_file.exists() and json.loads(settings_file.read_text()) != settings:
-        parser.error(f"{out} holds a study with other settings ({settings_file}); pick another --out")
-    results_dir.mkdir(parents=True, exist_ok=True)
-    settings_file.write_text(json.dumps(settings, indent=2) + "\n")
+    # what the saved results and the generated data depend on (seeds may be added later)
+    for folder, flag in ((results_dir, "--results"), (out, "--out")):
+        saved = folder / "settings.json"
+        if saved.exists() and json.loads(saved.read_text()) != settings:
+            parser.error(f"{folder} holds a study with other settings ({saved}); pick another {flag}")
+    for folder in (results_dir, out):
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / "settings.json").write_text(json.dumps(settings, indent=2) + "\n")
     start = time.perf_counter()
     train_data, heldout = make_data(out, args)
     if args.rescore:

@@ -72,3 +72,20 @@ def test_rows_cover_the_papers_comparison(study):
     assert rows["liv-episode"].overrides["sampling"] == "episode" and rows["liv-mask"].overrides["mask_duplicate_texts"]
     temps = {rows[n].overrides.get("temperature", "none") for n in ("vipl-1", "best", "vipl-1-learnable")}
     assert temps == {"none", "fixed", "learnable"}
+
+
+def test_ten_task_suite_and_a_data_folder_of_another_study(study, tmp_path, capsys):
+    args = study.parse_args(["--suite", "ten"])
+    assert len(args.tasks) == 10 and args.out == Path("runs/study-ten") and args.results == study.RESULTS / "ten"
+    assert study.parse_args([]).tasks == study.DEFAULT_TASKS
+    with pytest.raises(SystemExit):
+        study.parse_args(["--suite", "ten", "--tasks", "push"])
+    assert "give --tasks or --suite" in capsys.readouterr().err
+    # a six-task --out must not hand its demos to a ten-task study (the data has no settings of its own)
+    work = tmp_path / "work"
+    work.mkdir()
+    (work / "settings.json").write_text(json.dumps({"tasks": study.DEFAULT_TASKS}))
+    with pytest.raises(SystemExit):
+        study.main(["--suite", "ten", "--out", str(work), "--results", str(tmp_path / "results")])
+    err = capsys.readouterr().err
+    assert f"{work} holds a study with other settings" in err and "pick another --out" in err
