@@ -18,6 +18,7 @@ adds them to saved results that lack them, from the run's final model in OUT/run
     python benchmarks/study_rewards.py                      # the full study (about 2.5 h on 2 cores)
     python benchmarks/study_rewards.py --rows liv clip      # some rows only
     python benchmarks/study_rewards.py --rescore            # score saved runs on the extra held-out sets
+    python benchmarks/study_rewards.py --rescore --retrain --rows best   # ... training again runs whose model is gone
     python benchmarks/study_rewards.py --suite ten --seeds 1 --rows untrained liv clip best   # all ten tasks
     python benchmarks/study_rewards.py --smoke --out /tmp/s --results /tmp/s/results   # tests
 """
@@ -230,11 +231,15 @@ def table(results: dict[str, list[dict]], study_rows: list[Row]) -> str:
     return "\n".join(lines)
 
 
-def rescore(results_dir: Path, out: Path, args, study_rows: list[Row]) -> tuple[int, list[str]]:
+def rescore(results_dir: Path, train_data: Path, heldout: Path, out: Path, args,
+            study_rows: list[Row]) -> tuple[int, list[str]]:
     """Add the extra held-out sets to saved results that lack them, from each run's final model (kept in
-    OUT/runs); returns (rescored, names of results whose model is gone)."""
+    OUT/runs; with --retrain, a model that is gone trains again and its test-split text VOC is recorded
+    beside the saved one); returns (rescored, names of results whose model is gone)."""
     import torch
 
+    from open_liv.data import open_dataset
+    from open_liv.evaluation import evaluate_dataset
     from open_liv.model import create_model
 
     by_name = {r.name: r for r in study_rows}
@@ -243,12 +248,20 @@ def rescore(results_dir: Path, out: Path, args, study_rows: list[Row]) -> tuple[
         result = json.loads(path.read_text())
         if "sets" in result or result["row"] not in by_name or (args.rows and result["row"] not in args.rows):
             continue
-        if by_name[result["row"]].trained:
+        row = by_name[result["row"]]
+        if row.trained:
             final = out / "runs" / path.stem / "final"
-            if not final.is_dir():
+            if not final.is_dir() and not args.retrain:
                 missing.append(path.stem)
                 continue
-            model = create_model(final)
+            if final.is_dir():
+                model = create_model(final)
+            else:  # the same row, seed and data: a deterministic retrain gives the saved model back
+                model, _ = train_row(row, result["seed"], train_data, out, args)
+                shutil.rmtree(out / "runs" / path.stem / "checkpoints", ignore_errors=True)
+                again = evaluate_dataset(model, open_dataset(heldout), progress=False)["voc_text"]
+                result["retrained_voc_text"] = again
+                print(f"   retrained {path.stem}: test-split VOC text {again:.4f} (saved {result['voc_text']:.4f})")
         else:
             torch.manual_seed(result["seed"])  # the trained rows' initialisation, as run_one makes it
             model = create_model(args.arch)
@@ -306,7 +319,11 @@ def parse_args(argv: list[str] | None = None, parser_out: list | None = None):
     parser.add_argument("--smoke", action="store_true", help="2 tasks, 1 episode, 2 steps, batch 4, 32 px, 1 seed")
     parser.add_argument("--rescore", action="store_true",
                         help="only add the extra held-out sets to saved results that lack them (no training)")
+    parser.add_argument("--retrain", action="store_true",
+                        help="with --rescore: train again the runs whose model is gone (same row, seed and data)")
     args = parser.parse_args(argv)
+    if args.retrain and not args.rescore:
+        parser.error("--retrain applies with --rescore only (a plain run trains what is missing anyway)")
     ten = args.suite == "ten"
     args.out = args.out or Path("runs/study-ten" if ten else "runs/study")
     args.results = args.results or (RESULTS / "ten" if ten else RESULTS)
@@ -333,7 +350,7 @@ def main(argv: list[str] | None = None) -> int:
     if unknown:
         parser.error(f"unknown rows {sorted(unknown)}; rows: {', '.join(r.name for r in study_rows)}")
     out = args.out
-    skip = ("out", "results", "rows", "smoke", "seeds", "rescore", "suite", "workers")
+    skip = ("out", "results", "rows", "smoke", "seeds", "rescore", "retrain", "suite", "workers")
     settings = {k: v for k, v in vars(args).items() if k not in skip}
     results_dir = args.results
     # what the saved results and the generated data depend on (seeds may be added later)
@@ -347,9 +364,9 @@ def main(argv: list[str] | None = None) -> int:
     start = time.perf_counter()
     train_data, heldout = make_data(out, args)
     if args.rescore:
-        done, missing = rescore(results_dir, out, args, study_rows)
+        done, missing = rescore(results_dir, train_data, heldout, out, args, study_rows)
         print(f"rescored {done} results" + (f"; {len(missing)} have no model left in {out / 'runs'} (their runs "
-                                              f"must train again: {', '.join(missing)})" if missing else ""))
+                                              f"must train again, --retrain: {', '.join(missing)})" if missing else ""))
     for seed in range(max(r.seeds for r in study_rows)):  # seed 0 of every row first
         for row in study_rows:
             if (args.rows and row.name not in args.rows) or seed >= row.seeds:

@@ -60,6 +60,10 @@ def test_smoke_study_runs_every_row_and_resumes(study, tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "rescored 1 results; 1 have no model left" in printed and "clip__seed0" in printed
     assert json.loads((out / "liv__seed0.json").read_text())["sets"] == liv["sets"]  # the same model, the same scores
+    assert study.main([*flags, "--rescore", "--retrain"]) == 0  # clip's run trains again, from the same seed
+    clip = json.loads((out / "clip__seed0.json").read_text())
+    assert clip["retrained_voc_text"] == pytest.approx(clip["voc_text"], abs=1e-6)  # training is deterministic
+    assert set(clip["sets"]) == {"validation", "mt1"}
     with pytest.raises(SystemExit):  # other settings in the same folder are refused
         study.main([*flags, "--arch", "tiny-vit"])
 
