@@ -89,6 +89,10 @@ def rows(seeds: int, smoke: bool = False) -> list[Row]:
 # (text VOC under the other tasks' instructions, benchmarks/other_words.py) of at most 0.3. cpu-small's
 # curves rise under any instruction (0.83-0.89 over 3 seeds, against its own 0.91-0.94; LIV, CLIP and
 # TCN+CLIP 0.1 stay within -0.17..0.07): text VOC alone rewards visual progress, not language.
+# Amended the same day, still before any search row had a result: "cpu-small + TCN 1" gave its place to
+# "LIV + TCN 0.3" (the LIV row's objective, which follows the words, with the frame-order term that fixed
+# drawer-close), run first: every other candidate starts from cpu-small, whose words-blindness they may
+# inherit.
 CPU_SMALL = {"objective": "liv+vipl", "num_negatives": 3, "temperature": "fixed", "temperature_value": 0.1}
 SEARCH_SEEDS: dict[str, int] = {}  # candidates within reach and their seed count
 SMOKE_SEARCH_ROWS = ("s-tcn0.3-aug", "s-lr3e-4")
@@ -96,16 +100,17 @@ SMOKE_SEARCH_ROWS = ("s-tcn0.3-aug", "s-lr3e-4")
 
 def search_rows() -> list[Row]:
     candidates = [
+        ("l-tcn0.3", "LIV + TCN 0.3 (no VIP-L)", {"tcn_weight": 0.3}),  # on the LIV row, not cpu-small
         ("s-tcn0.1", "cpu-small + TCN 0.1", {"tcn_weight": 0.1}),
         ("s-tcn0.3", "cpu-small + TCN 0.3", {"tcn_weight": 0.3}),
-        ("s-tcn1", "cpu-small + TCN 1", {"tcn_weight": 1.0}),
         ("s-neg7", "cpu-small with 7 VIP negatives", {"num_negatives": 7}),
         ("s-aug", "cpu-small + metaworld augmentation", {"augment": "metaworld"}),
         ("s-lr3e-4", "cpu-small, lr 3e-4", {"lr": 3e-4}),
         ("s-tcn0.3-lr3e-4", "cpu-small + TCN 0.3, lr 3e-4", {"tcn_weight": 0.3, "lr": 3e-4}),
         ("s-tcn0.3-aug", "cpu-small + TCN 0.3 + metaworld augmentation", {"tcn_weight": 0.3, "augment": "metaworld"}),
     ]
-    return [Row(name, label, {**CPU_SMALL, **changes}, SEARCH_SEEDS.get(name, 1)) for name, label, changes in candidates]
+    return [Row(name, label, {**({} if name.startswith("l-") else CPU_SMALL), **changes}, SEARCH_SEEDS.get(name, 1))
+            for name, label, changes in candidates]
 
 
 # Held-out sets besides the reported test split (which keeps its settings above): each run is scored on

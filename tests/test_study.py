@@ -76,6 +76,11 @@ def test_rows_cover_the_papers_comparison(study):
     assert rows["liv-episode"].overrides["sampling"] == "episode" and rows["liv-mask"].overrides["mask_duplicate_texts"]
     temps = {rows[n].overrides.get("temperature", "none") for n in ("vipl-1", "best", "vipl-1-learnable")}
     assert temps == {"none", "fixed", "learnable"}
+    search = [r for r in study.rows(3) if r.name.startswith(("s-", "l-"))]
+    assert len(search) <= 8  # the budget of candidates
+    assert rows["l-tcn0.3"].overrides == {"tcn_weight": 0.3}  # the LIV row's objective, not cpu-small's
+    cpu_small = {k: v for k, v in study.CPU_SMALL.items() if k != "num_negatives"}  # s-neg7 changes that one
+    assert all(r.overrides.items() >= cpu_small.items() for r in search if r.name.startswith("s-"))
 
 
 def test_ten_task_suite_and_a_data_folder_of_another_study(study, tmp_path, capsys):
