@@ -92,7 +92,10 @@ def rows(seeds: int, smoke: bool = False) -> list[Row]:
 # Amended the same day, still before any search row had a result: "cpu-small + TCN 1" gave its place to
 # "LIV + TCN 0.3" (the LIV row's objective, which follows the words, with the frame-order term that fixed
 # drawer-close), run first: every other candidate starts from cpu-small, whose words-blindness they may
-# inherit.
+# inherit. Amended at 09:30 UTC, the first search row (l-tcn0.3) still training: cpu-small fails the
+# other-words constraint, so "within reach" is measured from the best *eligible* of LIV and cpu-small
+# (mean - std over its seeds) and needs seed 0 to meet the constraints; means over seeds throughout.
+# `decide` applies the rule to the saved results (study.md's last table).
 CPU_SMALL = {"objective": "liv+vipl", "num_negatives": 3, "temperature": "fixed", "temperature_value": 0.1}
 SEARCH_SEEDS: dict[str, int] = {}  # candidates within reach and their seed count
 SMOKE_SEARCH_ROWS = ("s-tcn0.3-aug", "s-lr3e-4")
@@ -302,6 +305,79 @@ def sets_table(results: dict[str, list[dict]], study_rows: list[Row]) -> str:
     return "\n".join(lines)
 
 
+# The rows the decision ranks: the LIV recipe, cpu-small and the search's candidates (CLIP and TCN+CLIP are
+# the paper's baselines, shown beside them, never chosen).
+DECISION_REFERENCES = ("clip", "tcn-0.1")
+
+
+def decide(results: dict[str, list[dict]], study_rows: list[Row], other_words: dict | None = None) -> str:
+    """The decision rule fixed before the search, applied to the validation scores: mean text VOC over
+    3 seeds, subject to goal accuracy >= 0.97 and voc_other_text <= 0.3; a gap to the leader below the
+    larger of the two seed stds is a tie, and a tie keeps the LIV recipe. `other_words` fills
+    voc_other_text for runs saved before it was a metric (benchmarks/other_words.py's results)."""
+    other_words = other_words or {}
+
+    def scores(row: str) -> list[dict]:
+        out = []
+        for r in results.get(row, []):
+            v = r.get("sets", {}).get("validation")
+            if v is not None:
+                other = v.get("voc_other_text")
+                if other is None:
+                    other = other_words.get(f"{row}__seed{r['seed']}/validation", {}).get("voc_other_text")
+                out.append({"seed": r["seed"], "voc_text": v["voc_text"], "goal_accuracy": v["goal_accuracy"],
+                            "voc_other_text": other})
+        return out
+
+    names = ["liv", "best", *[r.name for r in search_rows()]]
+    labels = {r.name: r.label for r in study_rows}
+    stats = {}
+    for name in [*names, *DECISION_REFERENCES]:
+        runs = scores(name)
+        if not runs:
+            continue
+        voc = [r["voc_text"] for r in runs]
+        others = [r["voc_other_text"] for r in runs if r["voc_other_text"] is not None]
+        stats[name] = dict(seeds=len(runs), mean=float(np.mean(voc)), std=float(np.std(voc)),
+                           seed0=next((r["voc_text"] for r in runs if r["seed"] == 0), None),
+                           goal=float(np.mean([r["goal_accuracy"] for r in runs])),
+                           other=float(np.mean(others)) if others else None)
+    for st in stats.values():
+        st["eligible"] = st["goal"] >= 0.97 and st["other"] is not None and st["other"] <= 0.3
+    ranked = sorted((n for n in names if n in stats and stats[n]["eligible"] and stats[n]["seeds"] >= 3),
+                    key=lambda n: -stats[n]["mean"])
+    anchors = [stats[n]["mean"] - stats[n]["std"] for n in ("liv", "best") if n in stats and stats[n]["eligible"]
+               and stats[n]["seeds"] >= 2]
+    reach = max(anchors) if anchors else None
+    lines = ["", "Decision (validation set; rule fixed before the search, see `study_rewards.py`):", "",
+             "| row | seeds | VOC text | seed 0 | goal acc. | other-words VOC | meets the constraints |"
+             " within reach |", "|---|---|---|---|---|---|---|---|"]
+    for name, st in stats.items():
+        within = "-" if reach is None or st["seed0"] is None or name in ("liv", "best", *DECISION_REFERENCES) else (
+            "yes" if st["seed0"] >= reach and st["eligible"] else "no")  # seed 0's constraints, as it is all there is
+        other = "-" if st["other"] is None else f"{st['other']:.2f}"
+        ref = " (reference)" if name in DECISION_REFERENCES else ""
+        seed0 = "-" if st["seed0"] is None else f"{st['seed0']:.2f}"
+        lines.append(f"| {labels.get(name, name)}{ref} | {st['seeds']} | {st['mean']:.2f} ± {st['std']:.2f} | "
+                     f"{seed0} | {st['goal']:.2f} | {other} | {'yes' if st['eligible'] else 'no'} | {within} |")
+    if not ranked:
+        verdict = "no eligible row has 3 seeds yet: no decision"
+    else:
+        leader = ranked[0]
+        ties = [n for n in ranked[1:] if stats[leader]["mean"] - stats[n]["mean"]
+                < max(stats[leader]["std"], stats[n]["std"])]
+        if leader != "liv" and "liv" in ties:
+            verdict = f"{labels[leader]} ties the LIV recipe: the tie keeps LIV"
+        else:
+            verdict = f"winner: {labels.get(leader, leader)}" + (f" (ties: {', '.join(labels[n] for n in ties)})"
+                                                               if ties else "")
+    waiting = [n for n in names[2:] if n in stats and stats[n]["seeds"] < 3]
+    if waiting and reach is not None:
+        verdict += (f"; within-reach threshold {reach:.2f} (the best eligible of LIV and cpu-small: mean − std): "
+                    "candidates within it get seeds 1 and 2 before the decision is final")
+    return "\n".join(lines + ["", verdict + "."])
+
+
 def parse_args(argv: list[str] | None = None, parser_out: list | None = None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--suite", choices=("six", "ten"), default="six",
@@ -393,7 +469,9 @@ def main(argv: list[str] | None = None) -> int:
     for path in sorted(results_dir.glob("*__seed*.json")):
         r = json.loads(path.read_text())
         results.setdefault(r["row"], []).append(r)
-    text = table(results, study_rows) + sets_table(results, study_rows)
+    other_words = results_dir / "other_words.json"
+    text = table(results, study_rows) + sets_table(results, study_rows) + decide(
+        results, study_rows, json.loads(other_words.read_text()) if other_words.is_file() else None)
     (results_dir / "study.md").write_text(text + "\n")
     print(text)
     compared = {label: results[name] for name, label in (("liv", "LIV"), ("clip", "CLIP"), ("vip", "VIP-I"))

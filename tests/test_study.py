@@ -98,3 +98,29 @@ def test_ten_task_suite_and_a_data_folder_of_another_study(study, tmp_path, caps
         study.main(["--suite", "ten", "--out", str(work), "--results", str(tmp_path / "results")])
     err = capsys.readouterr().err
     assert f"{work} holds a study with other settings" in err and "pick another --out" in err
+
+
+def _runs(row, vocs, goal=1.0, other=0.0):
+    return [{"row": row, "seed": k, "sets": {"validation": {"voc_text": v, "goal_accuracy": goal, "voc_other_text": other}}}
+            for k, v in enumerate(vocs)]
+
+
+def test_decision_rule_ties_keep_liv_and_constraints_exclude(study):
+    rows = study.rows(3)
+    results = {"liv": _runs("liv", [0.69, 0.70, 0.71]),
+               "best": _runs("best", [0.95, 0.96, 0.97], other=0.9),  # rises under any instruction: excluded
+               "s-aug": _runs("s-aug", [0.70, 0.73, 0.76])}  # ahead by 0.03, above its std 0.024: a win
+    text = study.decide(results, rows)
+    assert "| no |" in text.splitlines()[6]  # cpu-small's row fails the other-words constraint
+    assert "winner: cpu-small + metaworld augmentation" in text
+    results["s-aug"] = _runs("s-aug", [0.66, 0.72, 0.78])  # mean 0.72, std 0.049: within the tie band
+    assert "ties the LIV recipe: the tie keeps LIV" in study.decide(results, rows)
+    results["s-aug"] = _runs("s-aug", [0.9, 0.9, 0.9], goal=0.9)  # goal accuracy below 0.97: excluded
+    assert "winner: LIV" in study.decide(results, rows)
+    results["s-aug"] = _runs("s-aug", [0.9])  # seed 0 alone, within reach of LIV's mean - std
+    text = study.decide(results, rows)
+    assert "winner: LIV" in text and "within-reach threshold 0.69" in text
+    assert text.splitlines()[-3].endswith("| yes | yes |")
+    other_words = {"liv__seed0/validation": {"voc_other_text": 0.5}}  # filled in for runs saved without it
+    results["liv"][0]["sets"]["validation"].pop("voc_other_text")
+    assert "| 0.50 |" not in study.decide(results, rows) and "| 0.17 |" in study.decide(results, rows, other_words)
