@@ -101,8 +101,8 @@ def test_ten_task_suite_and_a_data_folder_of_another_study(study, tmp_path, caps
 
 
 def _runs(row, vocs, goal=1.0, other=0.0):
-    return [{"row": row, "seed": k, "sets": {"validation": {"voc_text": v, "goal_accuracy": goal, "voc_other_text": other}}}
-            for k, v in enumerate(vocs)]
+    scores = [{"voc_text": v, "goal_accuracy": goal, "voc_other_text": other} for v in vocs]
+    return [{"row": row, "seed": k, "sets": {"validation": v}} for k, v in enumerate(scores)]
 
 
 def test_decision_rule_ties_keep_liv_and_constraints_exclude(study):
