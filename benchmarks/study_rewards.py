@@ -58,7 +58,7 @@ BASE = dict(objective="liv", num_negatives=0, temperature="none", sampling="subc
 
 def rows(seeds: int, smoke: bool = False) -> list[Row]:
     """The paper's comparison (Fig. 5/6 and the ablations), as rows of the study, then the recipe search
-    (with `smoke`, only the search rows that cover its kinds of change: TCN with augmentation, lr)."""
+    (with `smoke`, only the search rows that cover its kinds of change: a TCN term, the augmentation)."""
     return [
         Row("untrained", "untrained", trained=False, seeds=1),
         Row("liv", "LIV (InfoNCE + VIP-I), sub-clips", {}, seeds),
@@ -81,7 +81,7 @@ def rows(seeds: int, smoke: bool = False) -> list[Row]:
 
 
 # The recipe search (at most 8 candidates, the quickstart's budget: tiny-rn, 600 steps x 32), each a change
-# of cpu-small ("best"). The decision rule was fixed before these runs: rank by the mean text VOC over 3
+# of cpu-small ("best", rows s-...) or of the LIV row (l-...). The decision rule was fixed before these runs: rank by the mean text VOC over 3
 # seeds on the validation set, subject to validation goal accuracy >= 0.97; a gap smaller than the larger
 # seed std is a tie, and a tie keeps the pure LIV recipe. Seed 0 first; a candidate is within reach (gets
 # seeds 1 and 2) when its seed-0 validation text VOC is at least cpu-small's 3-seed mean minus its std.
@@ -95,10 +95,17 @@ def rows(seeds: int, smoke: bool = False) -> list[Row]:
 # inherit. Amended at 09:30 UTC, the first search row (l-tcn0.3) still training: cpu-small fails the
 # other-words constraint, so "within reach" is measured from the best *eligible* of LIV and cpu-small
 # (mean - std over its seeds) and needs seed 0 to meet the constraints; means over seeds throughout.
-# `decide` applies the rule to the saved results (study.md's last table).
+# `decide` applies the rule to the saved results (study.md's last table). Amended at 10:05 UTC, with
+# l-tcn0.3 and s-tcn0.1 scored and s-tcn0.3 training: s-tcn0.1 kept cpu-small's blindness to the words
+# (validation voc_other_text 0.90), so of the five candidates not yet started, four that change cpu-small
+# (s-aug, s-lr3e-4, s-tcn0.3-lr3e-4, s-tcn0.3-aug) gave their places to changes of the LIV row, which
+# follows the words: cpu-small's temperature and negatives without VIP-L (l-t0.1, also the test of
+# whether VIP-L causes the blindness), lr 3e-4 (l-lr3e-4, l-t0.1-lr3e-4) and the augmentation (l-aug).
+# s-neg7 (VIP-L with more negatives) stays. Choosing candidates on validation scores is what the
+# validation set is for; every candidate still reports its test split once.
 CPU_SMALL = {"objective": "liv+vipl", "num_negatives": 3, "temperature": "fixed", "temperature_value": 0.1}
 SEARCH_SEEDS: dict[str, int] = {}  # candidates within reach and their seed count
-SMOKE_SEARCH_ROWS = ("s-tcn0.3-aug", "s-lr3e-4")
+SMOKE_SEARCH_ROWS = ("s-tcn0.3", "l-aug")  # the kinds of change: a TCN term, the augmentation
 
 
 def search_rows() -> list[Row]:
@@ -106,11 +113,13 @@ def search_rows() -> list[Row]:
         ("l-tcn0.3", "LIV + TCN 0.3 (no VIP-L)", {"tcn_weight": 0.3}),  # on the LIV row, not cpu-small
         ("s-tcn0.1", "cpu-small + TCN 0.1", {"tcn_weight": 0.1}),
         ("s-tcn0.3", "cpu-small + TCN 0.3", {"tcn_weight": 0.3}),
+        ("l-t0.1", "LIV, 3 negatives, temperature 0.1 fixed (cpu-small without VIP-L)",
+         {"num_negatives": 3, "temperature": "fixed", "temperature_value": 0.1}),
+        ("l-lr3e-4", "LIV, lr 3e-4", {"lr": 3e-4}),
+        ("l-t0.1-lr3e-4", "LIV, 3 negatives, temperature 0.1, lr 3e-4",
+         {"num_negatives": 3, "temperature": "fixed", "temperature_value": 0.1, "lr": 3e-4}),
         ("s-neg7", "cpu-small with 7 VIP negatives", {"num_negatives": 7}),
-        ("s-aug", "cpu-small + metaworld augmentation", {"augment": "metaworld"}),
-        ("s-lr3e-4", "cpu-small, lr 3e-4", {"lr": 3e-4}),
-        ("s-tcn0.3-lr3e-4", "cpu-small + TCN 0.3, lr 3e-4", {"tcn_weight": 0.3, "lr": 3e-4}),
-        ("s-tcn0.3-aug", "cpu-small + TCN 0.3 + metaworld augmentation", {"tcn_weight": 0.3, "augment": "metaworld"}),
+        ("l-aug", "LIV + metaworld augmentation", {"augment": "metaworld"}),
     ]
     return [Row(name, label, {**({} if name.startswith("l-") else CPU_SMALL), **changes}, SEARCH_SEEDS.get(name, 1))
             for name, label, changes in candidates]

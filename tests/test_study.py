@@ -109,15 +109,15 @@ def test_decision_rule_ties_keep_liv_and_constraints_exclude(study):
     rows = study.rows(3)
     results = {"liv": _runs("liv", [0.69, 0.70, 0.71]),
                "best": _runs("best", [0.95, 0.96, 0.97], other=0.9),  # rises under any instruction: excluded
-               "s-aug": _runs("s-aug", [0.70, 0.73, 0.76])}  # ahead by 0.03, above its std 0.024: a win
+               "l-aug": _runs("l-aug", [0.70, 0.73, 0.76])}  # ahead by 0.03, above its std 0.024: a win
     text = study.decide(results, rows)
     assert "| no |" in text.splitlines()[6]  # cpu-small's row fails the other-words constraint
-    assert "winner: cpu-small + metaworld augmentation" in text
-    results["s-aug"] = _runs("s-aug", [0.66, 0.72, 0.78])  # mean 0.72, std 0.049: within the tie band
+    assert "winner: LIV + metaworld augmentation" in text
+    results["l-aug"] = _runs("l-aug", [0.66, 0.72, 0.78])  # mean 0.72, std 0.049: within the tie band
     assert "ties the LIV recipe: the tie keeps LIV" in study.decide(results, rows)
-    results["s-aug"] = _runs("s-aug", [0.9, 0.9, 0.9], goal=0.9)  # goal accuracy below 0.97: excluded
+    results["l-aug"] = _runs("l-aug", [0.9, 0.9, 0.9], goal=0.9)  # goal accuracy below 0.97: excluded
     assert "winner: LIV" in study.decide(results, rows)
-    results["s-aug"] = _runs("s-aug", [0.9])  # seed 0 alone, within reach of LIV's mean - std
+    results["l-aug"] = _runs("l-aug", [0.9])  # seed 0 alone, within reach of LIV's mean - std
     text = study.decide(results, rows)
     assert "winner: LIV" in text and "within-reach threshold 0.69" in text
     assert text.splitlines()[-3].endswith("| yes | yes |")
