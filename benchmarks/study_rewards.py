@@ -358,7 +358,7 @@ def decide(results: dict[str, list[dict]], study_rows: list[Row], other_words: d
     anchors = [stats[n]["mean"] - stats[n]["std"] for n in ("liv", "best") if n in stats and stats[n]["eligible"]
                and stats[n]["seeds"] >= 2]
     reach = max(anchors) if anchors else None
-    lines = ["", "Decision (validation set; rule fixed before the search, see `study_rewards.py`):", "",
+    lines = ["", "", "Decision (validation set; rule fixed before the search, see `study_rewards.py`):", "",
              "| row | seeds | VOC text | seed 0 | goal acc. | other-words VOC | meets the constraints |"
              " within reach |", "|---|---|---|---|---|---|---|---|"]
     for name, st in stats.items():

@@ -111,7 +111,7 @@ def test_decision_rule_ties_keep_liv_and_constraints_exclude(study):
                "best": _runs("best", [0.95, 0.96, 0.97], other=0.9),  # rises under any instruction: excluded
                "l-aug": _runs("l-aug", [0.70, 0.73, 0.76])}  # ahead by 0.03, above its std 0.024: a win
     text = study.decide(results, rows)
-    assert "| no |" in text.splitlines()[6]  # cpu-small's row fails the other-words constraint
+    assert "| no |" in text.splitlines()[7]  # cpu-small's row fails the other-words constraint
     assert "winner: LIV + metaworld augmentation" in text
     results["l-aug"] = _runs("l-aug", [0.66, 0.72, 0.78])  # mean 0.72, std 0.049: within the tie band
     assert "ties the LIV recipe: the tie keeps LIV" in study.decide(results, rows)
