@@ -104,7 +104,7 @@ def rows(seeds: int, smoke: bool = False) -> list[Row]:
 # s-neg7 (VIP-L with more negatives) stays. Choosing candidates on validation scores is what the
 # validation set is for; every candidate still reports its test split once.
 CPU_SMALL = {"objective": "liv+vipl", "num_negatives": 3, "temperature": "fixed", "temperature_value": 0.1}
-SEARCH_SEEDS: dict[str, int] = {}  # candidates within reach and their seed count
+SEARCH_SEEDS: dict[str, int] = {"l-t0.1": 3}  # candidates within reach and their seed count
 SMOKE_SEARCH_ROWS = ("s-tcn0.3", "l-aug")  # the kinds of change: a TCN term, the augmentation
 
 
