@@ -76,7 +76,9 @@ def rows(seeds: int, smoke: bool = False) -> list[Row]:
             {"objective": "liv+vipl", "num_negatives": 3, "temperature": "fixed", "temperature_value": 0.1}, seeds),
         Row("vipl-1-learnable", "LIV + VIP-L 1, 3 negatives, learnable temperature (from 0.1)",
             {"objective": "liv+vipl", "num_negatives": 3, "temperature": "learnable", "temperature_value": 0.1}),
-        *[r for r in search_rows() if not smoke or r.name in SMOKE_SEARCH_ROWS],
+        # --seeds caps a search row's seeds too (the ten-task suite runs a runner-up once)
+        *[dataclasses.replace(r, seeds=min(r.seeds, seeds)) for r in search_rows()
+          if not smoke or r.name in SMOKE_SEARCH_ROWS],
     ]
 
 
@@ -403,7 +405,8 @@ def parse_args(argv: list[str] | None = None, parser_out: list | None = None):
     parser.add_argument("--arch", default="tiny-rn")
     parser.add_argument("--steps", type=int, default=600)
     parser.add_argument("--batch-size", type=int, default=32)
-    parser.add_argument("--seeds", type=int, default=3, help="seeds of the LIV, CLIP, TCN+CLIP 0.1 and best-recipe rows")
+    parser.add_argument("--seeds", type=int, default=3,
+                        help="seeds of the LIV, CLIP, TCN+CLIP 0.1 and best-recipe rows (at most that many for a search row)")
     parser.add_argument("--rows", nargs="*", default=None, help="run only these rows (names)")
     parser.add_argument("--workers", type=int, default=0, help="simulator processes for the demos (0: one per core)")
     parser.add_argument("--smoke", action="store_true", help="2 tasks, 1 episode, 2 steps, batch 4, 32 px, 1 seed")

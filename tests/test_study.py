@@ -81,6 +81,8 @@ def test_rows_cover_the_papers_comparison(study):
     assert rows["l-tcn0.3"].overrides == {"tcn_weight": 0.3}  # the LIV row's objective, not cpu-small's
     cpu_small = {k: v for k, v in study.CPU_SMALL.items() if k != "num_negatives"}  # s-neg7 changes that one
     assert all(r.overrides.items() >= cpu_small.items() for r in search if r.name.startswith("s-"))
+    capped = {r.name: r.seeds for r in study.rows(1)}
+    assert capped["l-t0.1"] == 1 and {r.name: r.seeds for r in search}["l-t0.1"] == study.SEARCH_SEEDS["l-t0.1"] == 3
 
 
 def test_ten_task_suite_and_a_data_folder_of_another_study(study, tmp_path, capsys):
