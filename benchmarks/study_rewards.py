@@ -83,7 +83,8 @@ def rows(seeds: int, smoke: bool = False) -> list[Row]:
 
 
 # The recipe search (at most 8 candidates, the quickstart's budget: tiny-rn, 600 steps x 32), each a change
-# of cpu-small ("best", rows s-...) or of the LIV row (l-...). The decision rule was fixed before these runs: rank by the mean text VOC over 3
+# of cpu-small ("best", rows s-...) or of the LIV row (l-...). The decision rule was fixed before these runs:
+# rank by the mean text VOC over 3
 # seeds on the validation set, subject to validation goal accuracy >= 0.97; a gap smaller than the larger
 # seed std is a tie, and a tie keeps the pure LIV recipe. Seed 0 first; a candidate is within reach (gets
 # seeds 1 and 2) when its seed-0 validation text VOC is at least cpu-small's 3-seed mean minus its std.
@@ -406,7 +407,8 @@ def parse_args(argv: list[str] | None = None, parser_out: list | None = None):
     parser.add_argument("--steps", type=int, default=600)
     parser.add_argument("--batch-size", type=int, default=32)
     parser.add_argument("--seeds", type=int, default=3,
-                        help="seeds of the LIV, CLIP, TCN+CLIP 0.1 and best-recipe rows (at most that many for a search row)")
+                        help="seeds of the LIV, CLIP, TCN+CLIP 0.1 and best-recipe rows "
+                             "(at most that many for a search row)")
     parser.add_argument("--rows", nargs="*", default=None, help="run only these rows (names)")
     parser.add_argument("--workers", type=int, default=0, help="simulator processes for the demos (0: one per core)")
     parser.add_argument("--smoke", action="store_true", help="2 tasks, 1 episode, 2 steps, batch 4, 32 px, 1 seed")
@@ -427,7 +429,8 @@ def parse_args(argv: list[str] | None = None, parser_out: list | None = None):
     elif ten:
         parser.error("--suite ten runs every task of the task table; give --tasks or --suite, not both")
     if args.smoke:
-        args.tasks, args.episodes, args.heldout_episodes, args.heldout_failures = ["button-press", "drawer-close"], 1, 1, 1
+        args.tasks = ["button-press", "drawer-close"]
+        args.episodes, args.heldout_episodes, args.heldout_failures = 1, 1, 1
         args.size, args.steps, args.batch_size, args.seeds, args.workers = 32, 2, 4, 1, 1
     if parser_out is not None:
         parser_out.append(parser)
