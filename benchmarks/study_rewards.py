@@ -86,7 +86,8 @@ def rows(seeds: int, smoke: bool = False) -> list[Row]:
 # of cpu-small ("best", rows s-...) or of the LIV row (l-...). The decision rule was fixed before these runs:
 # rank by the mean text VOC over 3 seeds on the validation set, subject to validation goal accuracy
 # >= 0.97; a gap smaller than the larger seed std is a tie, and a tie keeps the pure LIV recipe. Seed 0
-# first; a candidate is within reach (gets seeds 1 and 2) when its seed-0 validation text VOC is at least cpu-small's 3-seed mean minus its std.
+# first; a candidate is within reach (gets seeds 1 and 2) when its seed-0 validation text VOC is at least
+# cpu-small's 3-seed mean minus its std.
 # Amended 2026-12-15, before any search row had a result: also subject to a validation voc_other_text
 # (text VOC under the other tasks' instructions, benchmarks/other_words.py) of at most 0.3. cpu-small's
 # curves rise under any instruction (0.83-0.89 over 3 seeds, against its own 0.91-0.94; LIV, CLIP and
