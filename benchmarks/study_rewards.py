@@ -58,7 +58,10 @@ BASE = dict(objective="liv", num_negatives=0, temperature="none", sampling="subc
 
 def rows(seeds: int, smoke: bool = False) -> list[Row]:
     """The paper's comparison (Fig. 5/6 and the ablations), as rows of the study, then the recipe search
-    (with `smoke`, only the search rows that cover its kinds of change: a TCN term, the augmentation)."""
+    (with `smoke`, one row per kind of change: SMOKE_SEARCH_ROWS of the search, none of SMOKE_SKIP)."""
+    if smoke:
+        return [r for r in rows(seeds) if r.name not in SMOKE_SKIP
+                and (not r.name.startswith(("l-", "s-")) or r.name in SMOKE_SEARCH_ROWS)]
     return [
         Row("untrained", "untrained", trained=False, seeds=1),
         Row("liv", "LIV (InfoNCE + VIP-I), sub-clips", {}, seeds),
@@ -77,8 +80,7 @@ def rows(seeds: int, smoke: bool = False) -> list[Row]:
         Row("vipl-1-learnable", "LIV + VIP-L 1, 3 negatives, learnable temperature (from 0.1)",
             {"objective": "liv+vipl", "num_negatives": 3, "temperature": "learnable", "temperature_value": 0.1}),
         # --seeds caps a search row's seeds too (the ten-task suite runs a runner-up once)
-        *[dataclasses.replace(r, seeds=min(r.seeds, seeds)) for r in search_rows()
-          if not smoke or r.name in SMOKE_SEARCH_ROWS],
+        *[dataclasses.replace(r, seeds=min(r.seeds, seeds)) for r in search_rows()],
     ]
 
 
@@ -109,6 +111,7 @@ def rows(seeds: int, smoke: bool = False) -> list[Row]:
 CPU_SMALL = {"objective": "liv+vipl", "num_negatives": 3, "temperature": "fixed", "temperature_value": 0.1}
 SEARCH_SEEDS: dict[str, int] = {"l-t0.1": 3}  # candidates within reach and their seed count
 SMOKE_SEARCH_ROWS = ("s-tcn0.3", "l-aug")  # the kinds of change: a TCN term, the augmentation
+SMOKE_SKIP = ("tcn-0.5", "vipl-0.1", "vipl-1")  # other weights of objectives that tcn-0.1 and best cover
 
 
 def search_rows() -> list[Row]:
