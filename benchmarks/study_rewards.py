@@ -51,9 +51,10 @@ class Row:
     trained: bool = True
 
 
-# The base of every row: the cpu-small recipe's data path and optimiser (sub-clips, Adam lr 1e-4,
-# batch 32), with the objective-specific settings set per row.
-BASE = dict(objective="liv", num_negatives=0, temperature="none", sampling="subclip", lang_weight=None)
+# The base of every row: the quickstart's data path and optimiser (sub-clips, Adam lr 1e-4, batch 32 and
+# 600 steps from the command line), the LIV objective, with the objective-specific settings set per row.
+# Fixed here, not taken from a preset, so a change of the presets never changes a row.
+BASE = dict(objective="liv", num_negatives=0, temperature="none", sampling="subclip", lang_weight=None, lr=1e-4)
 
 
 def rows(seeds: int, smoke: bool = False) -> list[Row]:
@@ -185,7 +186,7 @@ def train_row(row: Row, seed: int, train_data: Path, out: Path, args):
     import torch
 
     from open_liv.model import create_model
-    from open_liv.training import PRESETS, checkpoint_paths, resume_config, train
+    from open_liv.training import TrainConfig, checkpoint_paths, resume_config, train
 
     if not row.trained:
         torch.manual_seed(seed)  # the trained rows' initialisation
@@ -199,10 +200,10 @@ def train_row(row: Row, seed: int, train_data: Path, out: Path, args):
     else:
         if run.exists():
             shutil.rmtree(run)
-        config = dataclasses.replace(PRESETS["cpu-small"], **{**BASE, **row.overrides}, data=train_data, out=run,
-                                     arch=args.arch, steps=args.steps, batch_size=args.batch_size, seed=seed,
-                                     checkpoint_every=max(args.steps // 3, 1), keep_checkpoints=1, eval_data=None,
-                                     progress=not args.smoke, log_every=max(args.steps // 20, 1))
+        config = TrainConfig(**{**BASE, **row.overrides}, data=train_data, out=run, arch=args.arch,
+                             steps=args.steps, batch_size=args.batch_size, seed=seed,
+                             checkpoint_every=max(args.steps // 3, 1), keep_checkpoints=1, eval_data=None,
+                             progress=not args.smoke, log_every=max(args.steps // 20, 1))
     result = train(config)
     return create_model(result.final), result.step
 
