@@ -391,7 +391,23 @@ def decide(results: dict[str, list[dict]], study_rows: list[Row], other_words: d
     if waiting and reach is not None:
         verdict += (f"; within-reach threshold {reach:.2f} (the best eligible of LIV and cpu-small: mean − std): "
                     "candidates within it get seeds 1 and 2 before the decision is final")
+        pending = [n for n in waiting if stats[n]["eligible"] and stats[n]["seed0"] is not None
+                   and stats[n]["seed0"] >= reach]
+        if ranked and pending and not any(_could_win([r["voc_text"] for r in scores(n)], stats[ranked[0]])
+                                          for n in pending):
+            verdict += (f"; final all the same: no text VOC in [-1, 1] for the missing seeds of "
+                        f"{', '.join(labels[n] for n in pending)} would clear the tie band")
     return "\n".join(lines + ["", verdict + "."])
+
+
+def _could_win(vocs: list[float], leader: dict, seeds: int = 3) -> bool:
+    """Whether some text VOCs for the missing seeds (a grid over [-1, 1]) would put a candidate with
+    `vocs` ahead of `leader` (its mean and std) by more than the larger std: a win under the rule."""
+    grid = np.linspace(-1, 1, 201 if seeds - len(vocs) == 1 else 101)
+    missing = np.stack(np.meshgrid(*[grid] * (seeds - len(vocs))), -1).reshape(-1, seeds - len(vocs))
+    runs = np.concatenate([np.broadcast_to(vocs, (len(missing), len(vocs))), missing], 1)
+    gap = runs.mean(1) - leader["mean"]
+    return bool((gap > np.maximum(runs.std(1), leader["std"])).any())
 
 
 def parse_args(argv: list[str] | None = None, parser_out: list | None = None):

@@ -122,7 +122,10 @@ def test_decision_rule_ties_keep_liv_and_constraints_exclude(study):
     results["l-aug"] = _runs("l-aug", [0.9])  # seed 0 alone, within reach of LIV's mean - std
     text = study.decide(results, rows)
     assert "winner: LIV" in text and "within-reach threshold 0.69" in text
-    assert text.splitlines()[-3].endswith("| yes | yes |")
+    assert text.splitlines()[-3].endswith("| yes | yes |") and "final all the same" not in text
+    results["l-aug"] = _runs("l-aug", [0.70, 0.51])  # within reach at seed 0, then far below: no seed 2 can win
+    assert "final all the same: no text VOC" in study.decide(results, rows)
+    assert study._could_win([0.69, 0.75], {"mean": 0.70, "std": 0.01})  # a seed 2 of 0.9 would win
     other_words = {"liv__seed0/validation": {"voc_other_text": 0.5}}  # filled in for runs saved without it
     results["liv"][0]["sets"]["validation"].pop("voc_other_text")
     assert "| 0.50 |" not in study.decide(results, rows) and "| 0.17 |" in study.decide(results, rows, other_words)
