@@ -47,8 +47,8 @@ def test_quickstart_writes_every_file_and_prints_the_table(first_run):
         m = metrics[model]
         assert m["episodes"] == 4 and m["successful_episodes"] == 2  # 2 tasks x (1 expert + 1 failure)
         assert all(m[key] is not None for key in ("voc_text", "voc_image", "goal_accuracy", "success_auc"))
-    # 40 steps already order the frames: image-goal VOC rose by 0.08 to 0.45 over seeds 0-4 of this setting
-    # (0.23 at seed 0), on 2 held-out expert episodes
+    # 40 steps already order the frames: image-goal VOC rose by 0.16 to 0.58 over seeds 0-4 of this setting
+    # with the cpu-small recipe (0.58 at seed 0), on 2 held-out expert episodes
     assert metrics["trained"]["voc_image"] > metrics["untrained"]["voc_image"] + 0.05
     assert format_table(metrics).splitlines()[0].split() == ["metric", "trained", "untrained"]
     page = (out / "report.html").read_text()

@@ -222,7 +222,7 @@ def test_cli_train_help_and_preset(dataset, tmp_path, capsys):
     for flag in ("--data", "--arch", "--init", "--objective", "--steps", "--batch-size", "--lr", "--out",
                  "--resume", "--eval-data", "--freeze", "--num-negatives", "--temperature", "--mask-duplicate-texts"):
         assert flag in out, flag
-    code = main(["train", "--preset", "cpu-small", "--data", str(dataset), "--steps", "2", "--batch-size", "2",
+    code = main(["train", "--preset", "cpu-small-vipl", "--data", str(dataset), "--steps", "2", "--batch-size", "2",
                  "--out", str(tmp_path / "run"), "--no-progress", "--precision", "fp32"])
     assert code == 0 and "trained 2 steps" in capsys.readouterr().out
     saved = json.loads((tmp_path / "run" / "config.json").read_text())
@@ -347,7 +347,8 @@ def test_presets_start_from_released_weights_and_say_where_to_put_them_offline(d
     from open_liv.training import PRESETS
 
     assert PRESETS["finetune"].init == "liv" and PRESETS["pretrain"].init == "openai"
-    assert PRESETS["cpu-small"].init == "none"
+    assert PRESETS["cpu-small"].init == "none" and PRESETS["cpu-small"].objective == "liv"  # the study's decision
+    assert PRESETS["cpu-small-vipl"].objective == "liv+vipl" and PRESETS["cpu-small-vipl"].num_negatives == 3
     monkeypatch.setenv("OPEN_LIV_CACHE", str(tmp_path / "cache"))
     monkeypatch.setattr(weights, "LIV_URL", "http://127.0.0.1:9/model.pt")  # a closed port: as offline
     code = main(["train", "--preset", "finetune", "--data", str(dataset), "--out", str(tmp_path / "run"),

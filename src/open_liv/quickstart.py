@@ -19,9 +19,10 @@ from typing import Callable, Literal
 
 # The six tasks of ../shared/FINDINGS.md, so the quickstart's numbers compare with its best recipe.
 DEFAULT_TASKS = ["drawer-open", "drawer-close", "faucet-open", "faucet-close", "button-press", "door-open"]
-TABLE_METRICS = (("voc_text", "VOC (text goal)"), ("voc_image", "VOC (image goal)"),
-                 ("goal_accuracy", "goal accuracy"), ("correct_minus_random", "correct - random goal"),
-                 ("success_auc", "success AUC"), ("paraphrase_goal_accuracy", "goal accuracy, paraphrases"),
+TABLE_METRICS = (("voc_text", "VOC (text goal)"), ("voc_other_text", "VOC, other tasks' text"),
+                 ("voc_image", "VOC (image goal)"), ("goal_accuracy", "goal accuracy"),
+                 ("correct_minus_random", "correct - random goal"), ("success_auc", "success AUC"),
+                 ("paraphrase_goal_accuracy", "goal accuracy, paraphrases"),
                  ("paraphrase_voc_text", "VOC, paraphrases"))
 
 
@@ -175,8 +176,8 @@ def run_quickstart(config: QuickstartConfig, say: Callable[[str], None] = print)
           f"{config.heldout_failures} {config.failure_kind} failure) episodes, unseen placements",
           demos("heldout", config.heldout_episodes, config.heldout_failures))
     train_info: dict = {}
-    stage(3, "train", f"training {config.arch} from scratch (cpu-small recipe: LIV + VIP-L, sub-clips, "
-          f"temperature 0.1): {config.steps} steps or {config.minutes:g} min", lambda: train_info.update(
+    stage(3, "train", f"training {config.arch} from scratch (cpu-small recipe: LIV, sub-clips, Adam 1e-4): "
+          f"{config.steps} steps or {config.minutes:g} min", lambda: train_info.update(
               _train(config)))
     metrics: dict = {}
     stage(4, "evaluate", "reward metrics on the held-out split: trained vs untrained",

@@ -165,9 +165,14 @@ PRESETS: dict[str, TrainConfig] = {
     # OpenAI's CLIP.
     "pretrain": TrainConfig(arch="RN50", init="openai", objective="liv+vipl", num_negatives=3, batch_size=512,
                             steps=200_000, lr=1e-5, augment="rctraj"),
-    # FINDINGS.md's best CPU recipe from random init: sub-clips, VIP-L 1 with 3 negatives, InfoNCE at
-    # temperature 0.1, lr 1e-4, batch 32, about 600 steps in 10 minutes.
-    "cpu-small": TrainConfig(arch="tiny-rn", objective="liv+vipl", num_negatives=3, temperature="fixed",
-                             temperature_value=0.1, sampling="subclip", batch_size=32, steps=600, lr=1e-4,
-                             checkpoint_every=200, eval_every=100),
+    # The reward study's choice for a CPU from random init (benchmarks/RESULTS.md, "The decision"): LIV
+    # (1, 1, 0) on sub-clips, lr 1e-4, batch 32, about 600 steps in 10 minutes. Its value follows the
+    # instruction: under another task's words it does not rise.
+    "cpu-small": TrainConfig(arch="tiny-rn", objective="liv", sampling="subclip", batch_size=32, steps=600,
+                             lr=1e-4, checkpoint_every=200, eval_every=100),
+    # cpu-small until that decision (FINDINGS.md's best recipe): + VIP-L 1 with 3 negatives, InfoNCE at
+    # temperature 0.1. Higher text VOC, but its value rises along an episode under any instruction.
+    "cpu-small-vipl": TrainConfig(arch="tiny-rn", objective="liv+vipl", num_negatives=3, temperature="fixed",
+                                  temperature_value=0.1, sampling="subclip", batch_size=32, steps=600, lr=1e-4,
+                                  checkpoint_every=200, eval_every=100),
 }
