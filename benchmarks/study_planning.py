@@ -42,7 +42,7 @@ TASKS = ["drawer-close", "button-press", "faucet-open", "drawer-open", "door-ope
 K_CANDIDATES = (5, 10, 15, 20, 30)
 # reward name -> the reward study's row (None: MetaWorld's own reward)
 REWARDS = {"oracle": None, "cpu-small": "best", "liv": "liv", "clip": "clip", "untrained": "untrained"}
-LABELS = {"oracle": "oracle (MetaWorld reward)", "cpu-small": "cpu-small (chosen recipe)", "liv": "LIV",
+LABELS = {"oracle": "oracle (MetaWorld reward)", "cpu-small": "cpu-small-vipl (chosen until 2026-12-15)", "liv": "LIV",
           "clip": "CLIP (InfoNCE only)", "untrained": "untrained", "random": "random actions"}
 
 
