@@ -325,6 +325,7 @@ def test_ctrl_c_checkpoints_says_how_to_resume_and_exits_130(dataset, tmp_path, 
         return real(*args, **kwargs)
 
     monkeypatch.setattr(loop, "batch_loss", interrupted_at_step_2)
+    before = signal.getsignal(signal.SIGINT)  # default_int_handler in a terminal, SIG_IGN under `nohup ... &`
     run = tmp_path / "run"
     code = main(["train", "--data", str(dataset), "--out", str(run), "--steps", "6", "--batch-size", "4",
                  "--lr", "1e-4", "--precision", "fp32", "--sampling", "subclip", "--checkpoint-every", "100",
@@ -332,7 +333,7 @@ def test_ctrl_c_checkpoints_says_how_to_resume_and_exits_130(dataset, tmp_path, 
     assert code == 130
     assert f"liv train --resume {run}" in capsys.readouterr().err
     assert [p.name for p in checkpoint_paths(run)] == ["step_00000002.pt"] and not (run / "final").exists()
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler is restored
+    assert signal.getsignal(signal.SIGINT) is before  # the handler is restored
     monkeypatch.setattr(loop, "batch_loss", real)
     assert main(["train", "--resume", str(run), "--no-progress"]) == 0
     whole = train(config_for(dataset, tmp_path / "whole", steps=6, batch_size=4, checkpoint_every=100))
