@@ -205,6 +205,8 @@ def train_row(row: Row, seed: int, train_data: Path, out: Path, args):
                              checkpoint_every=max(args.steps // 3, 1), keep_checkpoints=1, eval_data=None,
                              progress=not args.smoke, log_every=max(args.steps // 20, 1))
     result = train(config)
+    if result.interrupted:  # Ctrl-C: train checkpointed the run; this run of the study ends here
+        raise SystemExit(f"interrupted at step {result.step}: {run} is checkpointed; the same command continues it")
     return create_model(result.final), result.step
 
 

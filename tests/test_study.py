@@ -129,3 +129,14 @@ def test_decision_rule_ties_keep_liv_and_constraints_exclude(study):
     other_words = {"liv__seed0/validation": {"voc_other_text": 0.5}}  # filled in for runs saved without it
     results["liv"][0]["sets"]["validation"].pop("voc_other_text")
     assert "| 0.50 |" not in study.decide(results, rows) and "| 0.17 |" in study.decide(results, rows, other_words)
+
+
+def test_an_interrupted_training_ends_the_study_with_how_to_continue(study, tmp_path, monkeypatch):
+    import open_liv.training as training
+
+    args = study.parse_args(["--smoke", "--out", str(tmp_path / "work"), "--results", str(tmp_path / "out")])
+    run = tmp_path / "work" / "runs" / "liv__seed0"
+    monkeypatch.setattr(training, "train", lambda config: training.TrainResult(run, 1, None, interrupted=True))
+    rows = {r.name: r for r in study.rows(1, smoke=True)}
+    with pytest.raises(SystemExit, match=f"interrupted at step 1: {run} is checkpointed; the same command"):
+        study.train_row(rows["liv"], 0, tmp_path / "data", tmp_path / "work", args)
