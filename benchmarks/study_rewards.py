@@ -507,8 +507,9 @@ def main(argv: list[str] | None = None) -> int:
         r = json.loads(path.read_text())
         results.setdefault(r["row"], []).append(r)
     other_words = results_dir / "other_words.json"
-    text = table(results, study_rows) + sets_table(results, study_rows) + decide(
-        results, study_rows, json.loads(other_words.read_text()) if other_words.is_file() else None)
+    text = table(results, study_rows) + sets_table(results, study_rows)
+    if args.suite == "six":  # the recipe is chosen on the six tasks; the ten-task suite reports it
+        text += decide(results, study_rows, json.loads(other_words.read_text()) if other_words.is_file() else None)
     (results_dir / "study.md").write_text(text + "\n")
     print(text)
     compared = {label: results[name] for name, label in (("liv", "LIV"), ("clip", "CLIP"), ("vip", "VIP-I"))
