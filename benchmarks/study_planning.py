@@ -12,10 +12,11 @@ Stages, each saved as it finishes (a rerun skips finished work; episodes are sav
      (CEM-1) in >= 80 % of the episodes (the scan stops at the first k where the oracle falls below 80 %;
      when no grid point meets the rule, the steps between the last two are tried); both rates are
      reported for every k tried.
-  2. CEM-1 for every reward: oracle, the reward study's chosen recipe (cpu-small), LIV, CLIP, untrained.
+  2. CEM-1 for every reward: oracle, cpu-small-vipl (LIV + VIP-L, the reward study's choice until its
+     decision made plain LIV the `cpu-small` preset on 2026-12-15), LIV, CLIP, untrained.
   3. The random-goal control: CEM-1 under another task's instruction (success on the intended task
      must fall).
-  4. MPPI with a receding horizon for the oracle and the chosen recipe.
+  4. MPPI with a receding horizon for the oracle and the best learned reward (cpu-small-vipl).
   5. CEM-3 for every reward (a stronger optimiser exploits weak rewards; the longest stage, last).
 The learned rewards are the reward study's rows (benchmarks/study_rewards.py), trained by this script
 into the reward study's OUT when their model is missing (about 12 min each), the same models the
@@ -41,8 +42,8 @@ HERE = Path(__file__).resolve().parent
 TASKS = ["drawer-close", "button-press", "faucet-open", "drawer-open", "door-open"]
 K_CANDIDATES = (5, 10, 15, 20, 30)
 # reward name -> the reward study's row (None: MetaWorld's own reward)
-REWARDS = {"oracle": None, "cpu-small": "best", "liv": "liv", "clip": "clip", "untrained": "untrained"}
-LABELS = {"oracle": "oracle (MetaWorld reward)", "cpu-small": "cpu-small-vipl (chosen until 2026-12-15)", "liv": "LIV",
+REWARDS = {"oracle": None, "cpu-small-vipl": "best", "liv": "liv", "clip": "clip", "untrained": "untrained"}
+LABELS = {"oracle": "oracle (MetaWorld reward)", "cpu-small-vipl": "cpu-small-vipl (LIV + VIP-L)", "liv": "LIV",
           "clip": "CLIP (InfoNCE only)", "untrained": "untrained", "random": "random actions"}
 
 
@@ -117,6 +118,8 @@ def cell(name: str, settings, args, model_dirs, reward: str) -> dict:
                                                          "episodes", "successes", "success_rate", "skipped",
                                                          "seconds_per_episode", "seconds_split")},
                "settings": summary["settings"], "wall_seconds": round(time.perf_counter() - start, 1)}
+    if reward not in ("oracle", "random"):
+        summary["value_gain"] = value_gain(args.out / "cells" / name / "episodes")
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(summary, indent=2) + "\n")
     print(f"   {name}: {summary['successes']}/{summary['episodes']} ({summary['wall_seconds']:.0f} s)", flush=True)
@@ -184,24 +187,25 @@ def rate(results: dict, name: str) -> str:
     return "–" if r is None or r["success_rate"] is None else f"{r['success_rate']:.0%}"
 
 
-def value_gains(args, suffix: str) -> list[str]:
-    """Mean value gain of the executed plan (its final value minus the start's) over solved and failed
-    episodes per task: does a learned value rank a solved plan above a failed one of the same task? Read
-    from the episodes under --out (absent there: no table)."""
+def value_gain(episodes_dir: Path) -> dict:
+    """Mean value gain of the executed plan (its final value minus the start's) over the solved and the
+    failed episodes of a cell, with their counts (saved in the cell, so the table needs no episode files)."""
+    episodes = [json.loads(p.read_text()) for p in sorted(episodes_dir.glob("*.json"))]
+    gains = {ok: [e["plan_scores"][0] - e["values"][0] for e in episodes if e["success"] is ok] for ok in (True, False)}
+    return {kind: {"mean": round(float(np.mean(g)), 6) if g else None, "episodes": len(g)}
+            for kind, g in zip(("solved", "failed"), gains.values())}
+
+
+def value_gains(results: dict, args, suffix: str) -> list[str]:
+    """The value-gain table: does a learned value rank a solved plan above a failed one of the same task?"""
     out = ["", f"Value gain of the executed plan ({suffix}), solved / failed episodes (count), learned rewards:", "",
            "| reward | " + " | ".join(args.tasks) + " |", "|---|" + "---|" * len(args.tasks)]
     for reward in [r for r in REWARDS if r != "oracle"]:
-        cells = []
-        for task in args.tasks:
-            episodes = [json.loads(p.read_text()) for p in
-                        sorted((args.out / "cells" / f"{task}__{reward}__{suffix}" / "episodes").glob("*.json"))]
-            if not episodes:
-                break
-            gains = {ok: [e["plan_scores"][0] - e["values"][0] for e in episodes if e["success"] is ok]
-                     for ok in (True, False)}
-            cells.append(" / ".join(f"{np.mean(g):.3f} ({len(g)})" if g else "– (0)" for g in gains.values()))
-        if len(cells) == len(args.tasks):
-            out.append(f"| {LABELS[reward]} | " + " | ".join(cells) + " |")
+        gains = [results.get(f"{task}__{reward}__{suffix}", {}).get("value_gain") for task in args.tasks]
+        if all(gains):
+            out.append(f"| {LABELS[reward]} | " + " | ".join(
+                " / ".join("– (0)" if g[kind]["mean"] is None else f"{g[kind]['mean']:.3f} ({g[kind]['episodes']})"
+                           for kind in ("solved", "failed")) for g in gains) + " |")
     return out if len(out) > 5 else []
 
 
@@ -240,8 +244,8 @@ def tables(args) -> str:
                   "cem1-othergoal", [r for r in REWARDS if r != "oracle"])
     lines += grid("MPPI, receding horizon (VIP's defaults: horizon 12, 32 sequences, kappa 5 on S / (1 - gamma)), "
                   "20 steps:",
-                  "mppi", ["oracle", "cpu-small"])
-    lines += value_gains(args, "cem3")
+                  "mppi", ["oracle", "cpu-small-vipl"])
+    lines += value_gains(results, args, "cem3")
     walls = sum(r["wall_seconds"] for r in results.values())
     lines += ["", f"Wall time of all cells: {walls / 3600:.2f} h ({args.workers} planning process"
               f"{'es' if args.workers > 1 else ''})."]
@@ -274,7 +278,7 @@ def parse_args(argv=None):
     if args.smoke:
         args.tasks, args.episodes, args.population, args.horizon = ["button-press"], 1, 16, 6
         args.size, args.workers, args.videos, args.k_candidates = 32, 1, 0, (5,)
-        args.rewards = ["oracle", "cpu-small", "untrained"]
+        args.rewards = ["oracle", "cpu-small-vipl", "untrained"]
     return args
 
 
@@ -294,7 +298,7 @@ def main(argv=None) -> int:
                       for task in args.tasks for reward in args.rewards if reward != "oracle"],
         "cem3": [(task, reward, "cem3", dict(iterations=3)) for task in args.tasks for reward in args.rewards],
         "mppi": [(task, reward, "mppi", dict(planner="mppi")) for task in args.tasks for reward in args.rewards
-                 if reward in ("oracle", "cpu-small")],
+                 if reward in ("oracle", "cpu-small-vipl")],
     }
     for stage in args.stages:
         for task, reward, suffix, options in stages[stage]:

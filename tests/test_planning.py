@@ -1,6 +1,7 @@
 """Planning: CEM and MPPI over the true simulator (real MuJoCo), scored by the final frame."""
 
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -249,13 +250,18 @@ def test_planning_study_smoke_runs_every_stage_and_resumes(tmp_path, capsys):
     assert k["k"] == 5 and {"random", "oracle"} <= set(k["tried"][0])
     cells = sorted(p.stem for p in (results / "cells").glob("*.json"))
     assert cells == sorted(f"button-press__{r}__{s}" for r, s in [
-        ("oracle", "cem1"), ("cpu-small", "cem1"), ("untrained", "cem1"), ("cpu-small", "cem1-othergoal"),
-        ("untrained", "cem1-othergoal"), ("oracle", "cem3"), ("cpu-small", "cem3"), ("untrained", "cem3"),
-        ("oracle", "mppi"), ("cpu-small", "mppi")])
-    other = json.loads((results / "cells" / "button-press__cpu-small__cem1-othergoal.json").read_text())
+        ("oracle", "cem1"), ("cpu-small-vipl", "cem1"), ("untrained", "cem1"), ("cpu-small-vipl", "cem1-othergoal"),
+        ("untrained", "cem1-othergoal"), ("oracle", "cem3"), ("cpu-small-vipl", "cem3"), ("untrained", "cem3"),
+        ("oracle", "mppi"), ("cpu-small-vipl", "mppi")])
+    other = json.loads((results / "cells" / "button-press__cpu-small-vipl__cem1-othergoal.json").read_text())
     assert other["text"] == "turn the faucet on"  # the next task's instruction, not the task's own
     table = (results / "study.md").read_text()
     assert "Random-goal control" in table and "| oracle (MetaWorld reward) |" in table
+    gain = json.loads((results / "cells" / "button-press__untrained__cem3.json").read_text())["value_gain"]
+    assert gain["solved"]["episodes"] + gain["failed"]["episodes"] == 1  # saved with the cell, not read from --out
+    shutil.rmtree(tmp_path / "out" / "cells")
+    assert study.main(["--table", "--smoke", "--results", str(results)]) == 0
+    assert "| untrained | " in (results / "study.md").read_text().split("Value gain")[1]
     capsys.readouterr()
     before = {p: p.stat().st_mtime_ns for p in results.rglob("*.json")}
     assert study.main(flags) == 0
