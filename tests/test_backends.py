@@ -128,3 +128,13 @@ def test_backend_errors_name_the_problem(monkeypatch):
         backends.resolve_backend("openvino", torch.device("cpu"))
     monkeypatch.delenv("OPEN_LIV_BACKEND")
     assert backends.resolve_backend("auto", torch.device("cpu")) == "torch"  # not installed: eager
+
+
+def test_auto_follows_the_benchmark_rule(monkeypatch):
+    monkeypatch.delenv("OPEN_LIV_BACKEND", raising=False)
+    monkeypatch.setattr(backends, "unavailable_reason", lambda name: None)  # as where OpenVINO is installed
+    assert backends.resolve_backend("auto", torch.device("cpu")) == "openvino"
+    assert backends.resolve_backend("auto", torch.device("cuda")) == "torch"  # the rule is for CPUs only
+    assert backends.resolve_backend("compile", torch.device("cpu")) == "compile"  # a named backend is kept
+    monkeypatch.setenv("OPEN_LIV_BACKEND", "torch")
+    assert backends.resolve_backend("auto", torch.device("cpu")) == "torch"  # the pin wins

@@ -88,6 +88,13 @@ def test_a_killed_run_resumes_to_the_same_file(tiny_rn, tmp_path, small_chunks, 
     assert sorted(p.name for p in parts.iterdir()) == ["manifest.json", "part-00000.parquet"]  # no partial file
     with pytest.raises(ValueError, match="unfinished relabelling with other settings"):
         relabel_dataset(tiny_rn, tmp_path / "data", tmp_path / "r.parquet", text="open", progress=False)
+    precision = tiny_rn.precision
+    tiny_rn.precision = "bf16" if precision == "fp32" else "fp32"
+    try:  # another numeric path would mix rewards of two precisions in one file
+        with pytest.raises(ValueError, match="unfinished relabelling with other settings"):
+            relabel_dataset(tiny_rn, tmp_path / "data", tmp_path / "r.parquet", text="push", progress=False)
+    finally:
+        tiny_rn.precision = precision
     calls["n"] = -100
     relabel_dataset(tiny_rn, tmp_path / "data", tmp_path / "r.parquet", text="push", progress=False)
     # the finished part was not computed again: of the 5 groups of chunks (part 0: 2, part 1: 2 (the

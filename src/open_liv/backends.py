@@ -151,6 +151,8 @@ class CompiledEngine(TorchEngine):
         if self.tower is None:  # fp32, or a transformer tower: compile the module itself, autocast inside
             tower = copy.deepcopy(model.clip.visual).eval().requires_grad_(False)
             self.tower = fold_batchnorm(tower) if _is_conv_tower(model) else tower
+        # inductor imports cpp_extension, which warns on every CPU-only machine that no CUDA runtime exists
+        logging.getLogger("torch.utils.cpp_extension").setLevel(logging.ERROR)
         self._compiled = torch.compile(self._forward, dynamic=False, options={"freezing": True})
         self.compile_seconds: dict[int, float] = {}
 

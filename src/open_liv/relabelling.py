@@ -192,6 +192,8 @@ def _fingerprint(model, source_path: Path, reader, texts: list[str], **settings)
     episodes = hashlib.sha256(json.dumps([[int(n) for n in reader.lengths], texts]).encode()).hexdigest()[:24]
     return {"source": str(source_path.resolve()), "source_size": stat.st_size if stat else None,
             "source_mtime": stat.st_mtime if stat else None, "episodes": episodes, "weights": weights_hash(model),
+            # parts of one file come from one numeric path: backends and precisions differ in the 3rd decimal
+            "precision": model.precision, "autocast": str(model.autocast_dtype()), "backend": model.resolved_backend(),
             "chunk_frames": CHUNK_FRAMES, "part_frames": PART_FRAMES, **settings}
 
 
