@@ -376,8 +376,10 @@ def decide(results: dict[str, list[dict]], study_rows: list[Row], other_words: d
         other = "-" if st["other"] is None else f"{st['other']:.2f}"
         ref = " (reference)" if name in DECISION_REFERENCES else ""
         seed0 = "-" if st["seed0"] is None else f"{st['seed0']:.2f}"
+        # 3 decimals where 2 would round across the constraint (0.969 is not >= 0.97)
+        goal = f"{st['goal']:.3f}" if (st["goal"] >= 0.97) != (round(st["goal"], 2) >= 0.97) else f"{st['goal']:.2f}"
         lines.append(f"| {labels.get(name, name)}{ref} | {st['seeds']} | {st['mean']:.2f} ± {st['std']:.2f} | "
-                     f"{seed0} | {st['goal']:.2f} | {other} | {'yes' if st['eligible'] else 'no'} | {within} |")
+                     f"{seed0} | {goal} | {other} | {'yes' if st['eligible'] else 'no'} | {within} |")
     if not ranked:
         verdict = "no eligible row has 3 seeds yet: no decision"
     else:

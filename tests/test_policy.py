@@ -56,6 +56,20 @@ def test_resumed_training_equals_uninterrupted(tmp_path, demos):
         train_bc(config(tmp_path / "a", demos))
 
 
+def test_resume_refuses_a_changed_encoder_for_text_codes_too(tmp_path, demos):
+    import open_liv
+    from open_liv.policy import resume_bc, train_bc
+
+    encoder = tmp_path / "encoder"
+    open_liv.create_model("tiny-rn", precision="fp32").save_pretrained(encoder)
+    train_bc(config(tmp_path, demos, steps=10, checkpoint_every=10, no_image=True, task_encoding="text",
+                    encoder={"model": str(encoder), "precision": "fp32"}))
+    torch.manual_seed(1)  # other weights in the same place: the instruction codes the policy saw change
+    open_liv.create_model("tiny-rn", precision="fp32").save_pretrained(encoder)
+    with pytest.raises(ValueError, match="the frozen embeddings differ"):
+        resume_bc(tmp_path / "run", steps=20, progress=False)
+
+
 def test_cached_embeddings_equal_fresh_ones_and_a_changed_model_is_a_new_entry(tmp_path, demos, tiny_rn):
     from open_liv.data import open_dataset
     from open_liv.policy import dataset_embeddings

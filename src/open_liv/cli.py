@@ -566,7 +566,7 @@ def bc_train(args: BCTrainArgs) -> int:
         preset = {k: v for k, v in PRESETS[args.preset].items() if getattr(args, k) == getattr(defaults, k)}
         w = args.weights
         encoder = {"model": w.model, "pretrained": w.pretrained, "allow_torchscript": w.allow_torchscript,
-                   "precision": w.precision, "backend": w.backend}
+                   "precision": w.precision, "backend": w.backend, "strict_text": w.strict_text}
         config = BCConfig(data=args.data, out=args.out, encoder=encoder, task_encoding=args.task_encoding,
                           proprio=args.proprio, no_image=args.no_image, hidden=list(args.hidden),
                           batchnorm=args.batchnorm, lr=args.lr, batch_size=args.batch_size, steps=args.steps or 20000,
@@ -596,8 +596,8 @@ class BCEvalArgs:
     """all, last, or comma-separated steps."""
     tasks: Optional[list[str]] = None
     """Tasks to roll out (default: the ones the policy was trained on)."""
-    workers: int = 1
-    """Processes (tasks are split between them)."""
+    workers: Optional[int] = None
+    """Processes, tasks split between them (default: one per core, at most one per task)."""
     videos: int = 1
     """Episodes per task recorded at the last checkpoint."""
 

@@ -45,7 +45,7 @@ def embedding_key(model, dataset) -> dict:
     dtype = model.autocast_dtype()
     return {"version": CACHE_VERSION, "arch": model.config.arch, "weights": weights_hash(model),
             "image_size": model.image_size, "precision": str(dtype or "float32"),
-            "backend": model.resolved_backend(), "dataset": dataset_signature(dataset)}
+            "backend": model.resolved_backend(), "device": model.device.type, "dataset": dataset_signature(dataset)}
 
 
 def dataset_embeddings(model, dataset, *, cache: str | os.PathLike | None = None, batch_size: int = 64,

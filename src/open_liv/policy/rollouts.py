@@ -159,7 +159,8 @@ def _evaluate_tasks(run: str, checkpoints: list[str], tasks: list[str], episodes
 
 
 def evaluate_run(run: str | Path, *, episodes_per_task: int = 10, max_steps: int = 150, checkpoints: str = "all",
-                 tasks: list[str] | None = None, workers: int = 1, videos: int = 1, progress: bool = True) -> dict:
+                 tasks: list[str] | None = None, workers: int | None = None, videos: int = 1,
+                 progress: bool = True) -> dict:
     """Roll out a run's checkpoints (`all`, `last`, or comma-separated steps) on held-out placements and
     write RUN/eval.json, success entries in RUN/metrics.jsonl, RUN/success.png and RUN/videos/."""
     import os
@@ -191,7 +192,7 @@ def evaluate_run(run: str | Path, *, episodes_per_task: int = 10, max_steps: int
             raise ValueError(f"{run}: instructions {unknown} are no MetaWorld task's; give --tasks to roll out")
         tasks = trained
     tasks = [get_task(t).name for t in tasks]
-    workers = max(1, min(workers, len(tasks)))
+    workers = max(1, min(workers or os.cpu_count() or 1, len(tasks)))  # default: one process per core
     shares = [tasks[i::workers] for i in range(workers)]
     jobs = [(str(run), [str(p) for p in paths], share, episodes_per_task, max_steps, videos,
              max(1, (os.cpu_count() or 1) // workers) if workers > 1 else None, progress, k)

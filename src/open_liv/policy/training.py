@@ -220,9 +220,11 @@ def make_encoder(spec: dict):
     """The frozen encoder from a run's encoder spec (create_model's arguments)."""
     from ..model import create_model
 
-    return create_model(spec.get("model", "tiny-rn"), pretrained=spec.get("pretrained"),
-                        allow_torchscript=spec.get("allow_torchscript", False),
-                        precision=spec.get("precision", "auto"), backend=spec.get("backend", "auto"))
+    model = create_model(spec.get("model", "tiny-rn"), pretrained=spec.get("pretrained"),
+                         allow_torchscript=spec.get("allow_torchscript", False),
+                         precision=spec.get("precision", "auto"), backend=spec.get("backend", "auto"))
+    model.strict_text = spec.get("strict_text", False)
+    return model
 
 
 def resume_bc(run: str | os.PathLike, *, steps: int | None = None, progress: bool = True) -> dict:
@@ -264,8 +266,9 @@ def train_bc(config: BCConfig, *, resume: bool = False) -> dict:
     x, y, layout, skipped = demo_arrays(dataset, config, model)
     embedding_key = skipped.pop("embedding_key", None)
     if resume and meta_file.is_file():
-        before = json.loads(meta_file.read_text()).get("embedding_key")
-        if before != embedding_key:
+        before = json.loads(meta_file.read_text())
+        weights = None if model is None else _weights(model)  # the text codes too, where no frame is embedded
+        if before.get("embedding_key") != embedding_key or before.get("encoder_weights") != weights:
             raise ValueError(f"--resume {run}: the frozen embeddings differ from the ones this run was trained on "
                              f"(the dataset or the encoder changed); start a new run")
     policy = BCPolicy(layout.dim, y.shape[1], config.hidden, config.batchnorm)
