@@ -190,7 +190,8 @@ def flags_given(argv: list[str], config_type) -> set[str]:
 
 
 def train_command(argv: list[str]) -> int:
-    """`liv train [--preset finetune|pretrain|cpu-small] --data D ...`, or `liv train --resume RUN [--steps N]`."""
+    """`liv train [--preset finetune|pretrain|cpu-small|cpu-small-vipl] --data D ...`, or
+    `liv train --resume RUN [--steps N]`."""
     import copy
 
     from .training import PRESETS, TrainConfig, resume_config, train
