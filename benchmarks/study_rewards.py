@@ -331,7 +331,8 @@ DECISION_REFERENCES = ("clip", "tcn-0.1")
 def decide(results: dict[str, list[dict]], study_rows: list[Row], other_words: dict | None = None) -> str:
     """The decision rule fixed before the search, applied to the validation scores: mean text VOC over
     3 seeds, subject to goal accuracy >= 0.97 and voc_other_text <= 0.3; a gap to the leader below the
-    larger of the two seed stds is a tie, and a tie keeps the LIV recipe. `other_words` fills
+    larger of the two seed stds is a tie, and a tie keeps the LIV recipe. A leader that does not also
+    beat LIV on the mt1 set by more than the larger std has not won (the issue's two-set rule). `other_words` fills
     voc_other_text for runs saved before it was a metric (benchmarks/other_words.py's results)."""
     other_words = other_words or {}
 
@@ -386,8 +387,14 @@ def decide(results: dict[str, list[dict]], study_rows: list[Row], other_words: d
         leader = ranked[0]
         ties = [n for n in ranked[1:] if stats[leader]["mean"] - stats[n]["mean"]
                 < max(stats[leader]["std"], stats[n]["std"])]
+        lead_mt1, liv_mt1 = _set_vocs(results, leader, "mt1"), _set_vocs(results, "liv", "mt1")
         if leader != "liv" and "liv" in ties:
             verdict = f"{labels[leader]} ties the LIV recipe: the tie keeps LIV"
+        elif leader != "liv" and lead_mt1 and liv_mt1 and (
+                np.mean(lead_mt1) - np.mean(liv_mt1) < max(np.std(lead_mt1), np.std(liv_mt1))):
+            verdict = (f"{labels[leader]} leads on validation but not on mt1 (text VOC {np.mean(lead_mt1):.2f} vs "
+                       f"LIV's {np.mean(liv_mt1):.2f}): a recipe that wins on one set and not the other has not won; "
+                       "LIV stays")
         else:
             verdict = f"winner: {labels.get(leader, leader)}" + (f" (ties: {', '.join(labels[n] for n in ties)})"
                                                                if ties else "")
@@ -402,6 +409,11 @@ def decide(results: dict[str, list[dict]], study_rows: list[Row], other_words: d
             verdict += (f"; final all the same: no text VOC in [-1, 1] for the missing seeds of "
                         f"{', '.join(labels[n] for n in pending)} would clear the tie band")
     return "\n".join(lines + ["", verdict + "."])
+
+
+def _set_vocs(results: dict[str, list[dict]], row: str, name: str) -> list[float]:
+    """A row's text VOC per seed on one of the extra held-out sets (validation, mt1)."""
+    return [r["sets"][name]["voc_text"] for r in results.get(row, []) if name in r.get("sets", {})]
 
 
 def _could_win(vocs: list[float], leader: dict, seeds: int = 3) -> bool:

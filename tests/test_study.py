@@ -102,9 +102,12 @@ def test_ten_task_suite_and_a_data_folder_of_another_study(study, tmp_path, caps
     assert f"{work} holds a study with other settings" in err and "pick another --out" in err
 
 
-def _runs(row, vocs, goal=1.0, other=0.0):
+def _runs(row, vocs, goal=1.0, other=0.0, mt1=None):
     scores = [{"voc_text": v, "goal_accuracy": goal, "voc_other_text": other} for v in vocs]
-    return [{"row": row, "seed": k, "sets": {"validation": v}} for k, v in enumerate(scores)]
+    runs = [{"row": row, "seed": k, "sets": {"validation": v}} for k, v in enumerate(scores)]
+    for run, v in zip(runs, mt1 or []):
+        run["sets"]["mt1"] = {"voc_text": v}
+    return runs
 
 
 def test_decision_rule_ties_keep_liv_and_constraints_exclude(study):
@@ -115,6 +118,11 @@ def test_decision_rule_ties_keep_liv_and_constraints_exclude(study):
     text = study.decide(results, rows)
     assert "| no |" in text.splitlines()[7]  # cpu-small's row fails the other-words constraint
     assert "winner: LIV + metaworld augmentation" in text
+    results["liv"] = _runs("liv", [0.69, 0.70, 0.71], mt1=[0.66, 0.67, 0.68])
+    results["l-aug"] = _runs("l-aug", [0.70, 0.73, 0.76], mt1=[0.66, 0.68, 0.70])  # ahead on validation only
+    assert "leads on validation but not on mt1 (text VOC 0.68 vs LIV's 0.67)" in study.decide(results, rows)
+    results["l-aug"] = _runs("l-aug", [0.70, 0.73, 0.76], mt1=[0.72, 0.74, 0.76])  # ahead on both
+    assert "winner: LIV + metaworld augmentation" in study.decide(results, rows)
     results["l-aug"] = _runs("l-aug", [0.66, 0.72, 0.78])  # mean 0.72, std 0.049: within the tie band
     assert "ties the LIV recipe: the tie keeps LIV" in study.decide(results, rows)
     results["l-aug"] = _runs("l-aug", [0.9, 0.9, 0.9], goal=0.9)  # goal accuracy below 0.97: excluded
