@@ -123,6 +123,24 @@ def test_the_policy_input_holds_no_object_state():
     assert policy_inputs(blind, None, task, state).shape == (3, 6)
 
 
+def test_the_rollout_actor_ignores_object_and_goal_state():
+    """What the policy acts on in MetaWorld: its 39-dim observation past the hand (objects, the previous
+    frame's half, the goal) must not change the action."""
+    from open_liv.policy import BCPolicy
+    from open_liv.policy.rollouts import PolicyActor
+    from open_liv.policy.training import InputLayout
+
+    rng = np.random.default_rng(0)
+    layout = InputLayout(0, "onehot", ["a", "b"], 2, "hand")
+    actor = PolicyActor(BCPolicy(layout.dim, 4, [16], False).eval(), layout, None)
+    obs = rng.normal(size=(3, 39)).astype(np.float32)
+    moved = obs.copy()
+    moved[:, 4:] = rng.normal(size=(3, 35))
+    np.testing.assert_array_equal(actor(None, obs, "a"), actor(None, moved, "a"))
+    moved[:, 0] += 0.5
+    assert not np.array_equal(actor(None, obs, "a"), actor(None, moved, "a"))
+
+
 def test_replaying_the_experts_actions_from_its_placement_scores_as_the_expert():
     """A check of the rollout harness: same placement + the expert's actions = the expert's success, at
     the same step; doing nothing from there fails."""
