@@ -10,6 +10,10 @@ the whole exactly: decoding runs on the same two cores as encoding.
     python benchmarks/relabel.py --data runs/study/data/train --backends openvino
     liv demos metaworld --out runs/lerobot224 --tasks button-press drawer-open --episodes 10 --size 224
     python benchmarks/relabel.py --data runs/lerobot224 --arch RN50 --backends openvino    # RN50, 224 px
+    python benchmarks/relabel.py --data runs/study/data/train --memory [--max-frames 1800]  # peak memory
+
+`--memory` runs the relabelling alone and samples resident anonymous memory every 50 ms: its peak above the
+level once the model is built should not grow with the dataset (frames stream in chunks).
 """
 
 from __future__ import annotations
@@ -34,7 +38,10 @@ def main() -> None:
     parser.add_argument("--arch", default="tiny-rn")
     parser.add_argument("--backends", nargs="+", default=["openvino"])
     parser.add_argument("--max-frames", type=int, default=None, help="use the first episodes up to this many frames")
+    parser.add_argument("--memory", action="store_true", help="only the relabelling, with its peak resident memory")
     args = parser.parse_args()
+    if args.memory and args.data.suffix == ".npz":
+        return peak_memory(args.data, args)
     dataset = open_dataset(args.data)
     if args.max_frames:
         total, keep = 0, []
@@ -48,6 +55,8 @@ def main() -> None:
     first = dataset.read_frames(dataset.episodes[0].index, [0])[0]
     print(f"# relabel benchmark: {args.data} ({len(dataset)} episodes, {frames_total} frames, {first.shape[1]}x"
           f"{first.shape[0]}), {args.arch}, {torch.get_num_threads()} threads")
+    if args.memory:
+        return peak_memory(dataset, args)
     source = _DatasetSource(dataset)
     groups = [g for part in _parts(plan(source.lengths)) for g in _groups(part)]
     start = time.perf_counter()
@@ -74,6 +83,37 @@ def main() -> None:
               f"{read / encode_s:6.0f} frames/s ({encode_s:.1f} s); engine built in {build_s:.1f} s; decode "
               f"{decode_s / whole:.0%} and encode {encode_s / whole:.0%} of the end-to-end time")
         del model
+
+
+def anon_mib() -> float:
+    """Resident anonymous memory: a memory-mapped buffer's file pages are page cache, not the process's."""
+    with open("/proc/self/status") as f:
+        return next(int(line.split()[1]) for line in f if line.startswith("RssAnon:")) / 1024
+
+
+def peak_memory(source, args) -> None:
+    """The relabelling alone (`source`: a dataset or a replay-buffer .npz) and its peak anonymous memory."""
+    import threading
+
+    model = open_liv.create_model(args.arch, backend=args.backends[0])
+    with torch.inference_mode():  # build the engine before the baseline
+        model.encode_image(torch.zeros((8, 3, model.image_size, model.image_size), dtype=torch.uint8))
+    rss_mib = anon_mib
+    base, peak, done = rss_mib(), [0.0], threading.Event()
+
+    def sample():
+        while not done.wait(0.05):
+            peak[0] = max(peak[0], rss_mib())
+
+    thread = threading.Thread(target=sample)
+    thread.start()
+    with tempfile.TemporaryDirectory() as tmp:
+        result = relabel_dataset(model, source, Path(tmp) / "r.parquet", text_from_task=True, progress=False)
+    done.set()
+    thread.join()
+    print(f"{args.backends[0]}: {result['frames']} frames in {result['seconds']:.1f} s; resident memory {base:.0f} MiB "
+          f"with the model built, peak {peak[0]:.0f} MiB during the relabelling ({peak[0] - base:+.0f} MiB; "
+          "anonymous memory)")
 
 
 if __name__ == "__main__":
