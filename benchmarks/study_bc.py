@@ -150,7 +150,7 @@ def table(args, results: dict[str, list[dict]], ceiling: dict) -> str:
 
     lines = [f"LCBC study: {len(args.tasks)} tasks, {args.demos} demos per task, {args.steps} steps, "
              f"{args.episodes} rollouts per task and checkpoint (half-way and final), mean success over tasks, "
-             "mean ± std over policy seeds.", "",
+             "mean ± population std over policy seeds.", "",
              "| encoder | task encoding | seeds | last | best of 2 | " + " | ".join(args.tasks) + " (last) |",
              "|---|---|---|---|---|" + "---|" * len(args.tasks)]
     for config in configs(args):
