@@ -400,14 +400,16 @@ def decide(results: dict[str, list[dict]], study_rows: list[Row], other_words: d
                                                                if ties else "")
     waiting = [n for n in names[2:] if n in stats and stats[n]["seeds"] < 3]
     if waiting and reach is not None:
-        verdict += (f"; within-reach threshold {reach:.2f} (the best eligible of LIV and cpu-small: mean − std): "
-                    "candidates within it get seeds 1 and 2 before the decision is final")
         pending = [n for n in waiting if stats[n]["eligible"] and stats[n]["seed0"] is not None
                    and stats[n]["seed0"] >= reach]
-        if ranked and pending and not any(_could_win([r["voc_text"] for r in scores(n)], stats[ranked[0]])
-                                          for n in pending):
-            verdict += (f"; final all the same: no text VOC in [-1, 1] for the missing seeds of "
+        verdict += f"; within-reach threshold {reach:.2f} (the best eligible of LIV and cpu-small: mean − std)"
+        if not pending:
+            verdict += ": every candidate within it has its 3 seeds, so the decision is final"
+        elif ranked and not any(_could_win([r["voc_text"] for r in scores(n)], stats[ranked[0]]) for n in pending):
+            verdict += (f": final all the same, since no text VOC in [-1, 1] for the missing seeds of "
                         f"{', '.join(labels[n] for n in pending)} would clear the tie band")
+        else:
+            verdict += ": candidates within it get seeds 1 and 2 before the decision is final"
     return "\n".join(lines + ["", verdict + "."])
 
 

@@ -131,8 +131,12 @@ def test_decision_rule_ties_keep_liv_and_constraints_exclude(study):
     text = study.decide(results, rows)
     assert "winner: LIV" in text and "within-reach threshold 0.69" in text
     assert text.splitlines()[-3].endswith("| yes | yes |") and "final all the same" not in text
+    assert "get seeds 1 and 2 before the decision is final" in text
     results["l-aug"] = _runs("l-aug", [0.70, 0.51])  # within reach at seed 0, then far below: no seed 2 can win
-    assert "final all the same: no text VOC" in study.decide(results, rows)
+    assert "final all the same, since no text VOC" in study.decide(results, rows)
+    results["l-aug"] = _runs("l-aug", [0.70, 0.51, 0.60])  # its third seed: nothing is pending
+    results["l-lr3e-4"] = _runs("l-lr3e-4", [0.30])  # seed 0 alone, out of reach: needs no more seeds
+    assert "every candidate within it has its 3 seeds, so the decision is final" in study.decide(results, rows)
     assert study._could_win([0.69, 0.75], {"mean": 0.70, "std": 0.01})  # a seed 2 of 0.9 would win
     other_words = {"liv__seed0/validation": {"voc_other_text": 0.5}}  # filled in for runs saved without it
     results["liv"][0]["sets"]["validation"].pop("voc_other_text")
