@@ -4,7 +4,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.open-liv-installed
 
-.PHONY: test demo bench venv clean
+.PHONY: test test-avx2 demo bench venv clean
 
 venv: $(STAMP)
 
@@ -17,6 +17,16 @@ $(STAMP): pyproject.toml
 
 test: $(STAMP)
 	$(PY) -m pytest --durations=15 tests
+
+# The numerics tests on the AVX2 kernels (fp32 only, no native bf16), run on a CPU that has more by
+# capping ATen's and oneDNN's kernels; on an AVX2-only CPU `make test` already ran them so.
+NUMERICS_TESTS := tests/test_backends.py tests/test_model.py tests/test_objectives.py tests/test_reward.py
+test-avx2: $(STAMP)
+	@if [ "$$($(PY) -c 'from open_liv.model import cpu_isa; print(cpu_isa())')" = AVX2 ]; then \
+	    echo "test-avx2: this CPU is AVX2 already; make test ran these kernels"; \
+	else \
+	    ONEDNN_MAX_CPU_ISA=AVX2 ATEN_CPU_CAPABILITY=avx2 $(PY) -m pytest -q $(NUMERICS_TESTS); \
+	fi
 
 # The main job on a CPU: MetaWorld demos -> tiny LIV trained from scratch -> rewards vs untrained
 # (about 14 min on 2 cores). Run again to continue an interrupted quickstart; `rm -rf runs/quickstart`

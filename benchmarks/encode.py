@@ -16,6 +16,10 @@ Error: values S(frame, text) and rewards S(t+1) - S(t) of each path against fp32
 EPIC clip, with models whose values rise along it: tiny-rn fitted end to end (`tests/factories.py`
 fit_to_video), RN50 with its attention-pool head and text tower fitted on frozen random features.
 
+Every row also gives GFLOP/s (frames/s x the tower's GFLOP per frame, counted by torch's flop counter)
+and its fraction of the machine's peak for the numerics that path ran (fp32, or bf16 where the CPU runs it
+natively); `benchmarks/machine.py` says how the peak is computed.
+
     python benchmarks/encode.py                                  # the table in RESULTS.md
     python benchmarks/encode.py --arch tiny-rn --batch 16 --seconds 2 --paths fp32 openvino
 """
@@ -25,7 +29,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import shutil
 import statistics
 import sys
@@ -39,7 +42,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests.factories
 
 import open_liv  # noqa: E402
-from open_liv.model import fast_dtype  # noqa: E402
+from machine import count_gflop, describe, machine_fraction  # noqa: E402
 
 SHARED_FRAMES = Path(__file__).resolve().parents[2] / "shared" / "data" / "epic_open_microwave"
 PATHS = {"fp32": ("fp32", "torch"), "torch": ("auto", "torch"), "compile": ("auto", "compile"),
@@ -65,8 +68,11 @@ def measure(arch: str, batch: int, path: str, seconds: float) -> dict:
         model.encode_image(frames)
         first = time.perf_counter() - start
         model.encode_image(frames)  # warm-up
-        return {"first_call_s": round(first, 2), "frames_per_s": timed(model, frames, seconds),
-                "image_size": model.image_size}
+        dtype = "bf16" if getattr(model.inference_engine(), "dtype", None) == torch.bfloat16 else "fp32"
+        fps = timed(model, frames, seconds)
+    gflop = count_gflop(model.clip.visual, model.preprocess(frames[:1]).requires_grad_(False))
+    return {"first_call_s": round(first, 2), "frames_per_s": fps, "image_size": model.image_size,
+            "gflop_per_frame": gflop, "dtype": dtype}
 
 
 def bench(arch: str, batches: list[int], paths: list[str], seconds: float, rounds: int) -> list[dict]:
@@ -85,9 +91,11 @@ def bench(arch: str, batches: list[int], paths: list[str], seconds: float, round
         fp32 = statistics.median(r["frames_per_s"] for r in runs["fp32"]) if "fp32" in runs else None
         for path in paths:
             fps = statistics.median(r["frames_per_s"] for r in runs[path])
+            gflops = fps * runs[path][0]["gflop_per_frame"]
             rows.append({"arch": arch, "image_size": runs[path][0]["image_size"], "batch": batch, "path": path,
                          "frames_per_s": round(fps, 1), "vs_fp32": round(fps / fp32, 2) if fp32 else None,
-                         "first_call_s": runs[path][0]["first_call_s"]})
+                         "first_call_s": runs[path][0]["first_call_s"], "dtype": runs[path][0]["dtype"],
+                         "gflops": round(gflops, 1), "of_peak": machine_fraction(gflops, runs[path][0]["dtype"])})
             print(json.dumps(rows[-1]), flush=True)
     return rows
 
@@ -171,8 +179,7 @@ def main() -> None:
         arch, batch, path, seconds = args.worker
         print(json.dumps(measure(arch, int(batch), path, float(seconds))))
         return
-    machine = (f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, torch "
-               f"{torch.__version__}, fast dtype {fast_dtype(torch.device('cpu'))}")
+    machine = describe()
     print(f"# encode benchmark on {machine}")
     cache = tempfile.mkdtemp(prefix="open-liv-bench-cache.")
     os.environ["OPEN_LIV_CACHE"] = cache  # OpenVINO conversions start cold and never touch the user's cache
@@ -194,6 +201,13 @@ def main() -> None:
             print(f"| {arch} | {size} | {batch} | " + " | ".join(
                 f"{cells[p]['frames_per_s']}" + (f" ({cells[p]['vs_fp32']}x)" if cells[p]["vs_fp32"] else "")
                 for p in args.paths) + " |")
+    print("\nGFLOP/s and fraction of the peak of the numerics each path ran:")
+    print(f"| arch | batch | {' | '.join(args.paths)} |\n|---|---|" + "---|" * len(args.paths))
+    for arch in args.arch:
+        for batch in args.batch:
+            cells = {r["path"]: r for r in throughput if r["arch"] == arch and r["batch"] == batch}
+            print(f"| {arch} | {batch} | " + " | ".join(
+                f"{cells[p]['gflops']} ({cells[p]['dtype']}, {cells[p]['of_peak']})" for p in args.paths) + " |")
     print("\nfirst call (s): " + "; ".join(f"{r['arch']} b{r['batch']} {r['path']} {r['first_call_s']}"
                                            for r in throughput if r["path"] != "fp32"))
     if errors:

@@ -59,7 +59,7 @@ BASE = dict(objective="liv", num_negatives=0, temperature="none", sampling="subc
 
 def rows(seeds: int, smoke: bool = False) -> list[Row]:
     """The paper's comparison (Fig. 5/6 and the ablations), as rows of the study, then the recipe search
-    (with `smoke`, one row per kind of change: SMOKE_SEARCH_ROWS of the search, none of SMOKE_SKIP)."""
+    (with `smoke`, SMOKE_SEARCH_ROWS of the search and none of SMOKE_SKIP)."""
     if smoke:
         return [r for r in rows(seeds) if r.name not in SMOKE_SKIP
                 and (not r.name.startswith(("l-", "s-")) or r.name in SMOKE_SEARCH_ROWS)]
@@ -111,8 +111,11 @@ def rows(seeds: int, smoke: bool = False) -> list[Row]:
 # validation set is for; every candidate still reports its test split once.
 CPU_SMALL = {"objective": "liv+vipl", "num_negatives": 3, "temperature": "fixed", "temperature_value": 0.1}
 SEARCH_SEEDS: dict[str, int] = {"l-t0.1": 3}  # candidates within reach and their seed count
-SMOKE_SEARCH_ROWS = ("s-tcn0.3", "l-aug")  # the kinds of change: a TCN term, the augmentation
-SMOKE_SKIP = ("tcn-0.5", "vipl-0.1", "vipl-1")  # other weights of objectives that tcn-0.1 and best cover
+# The smoke run (tests/test_study.py) keeps one row per objective and the search's augmentation; the
+# other rows change a TrainConfig field that tests/test_train.py trains with already (duplicate-text
+# masking, whole-episode sampling, a learnable temperature, a TCN weight) or an objective's weights.
+SMOKE_SEARCH_ROWS = ("l-aug",)
+SMOKE_SKIP = ("tcn-0.5", "vipl-0.1", "vipl-1", "liv-mask", "liv-episode", "vipl-1-learnable")
 
 
 def search_rows() -> list[Row]:

@@ -5,7 +5,10 @@ text goal, 3 negatives), backward, Adam step: what `liv train` does per step, mi
 (measured separately by benchmarks/data.py). Both paths run in this process on the same weights,
 alternating; the peak resident memory of each path is sampled while it runs. A third path, "flash",
 is the default path with PyTorch's own choice of attention kernel (flash attention on CPU), which
-`LIVModel` replaces by the math kernel under autograd on CPU.
+`LIVModel` replaces by the math kernel under autograd on CPU. The fp32 baseline is the original's eager
+path in NCHW; the default's fp32 (on a CPU without native bf16) runs the conv tower channels_last. Each
+row also gives GFLOP/s (the step's FLOPs counted by torch's flop counter) and their share of the
+machine's peak for the numerics that ran (`benchmarks/machine.py`).
 
     python benchmarks/train.py                       # RN50 @224 (batch 4) and tiny-rn @112 (batch 16)
     python benchmarks/train.py --arch tiny-rn --batch 32 --steps 10
@@ -15,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import statistics
 import threading
 import time
@@ -23,6 +25,7 @@ import time
 import torch
 
 import open_liv
+from machine import count_gflop, describe, machine_fraction
 from open_liv import objectives
 
 TEXTS = ["open the drawer", "close the drawer", "push the button", "open the window"]
@@ -70,10 +73,13 @@ def bench(arch: str, batch: int, steps: int, rounds: int) -> dict:
     generator = torch.Generator().manual_seed(0)
     speeds = {"fp32": [], "auto": [], "flash": []}
     peaks = {"fp32": 0.0, "auto": 0.0, "flash": 0.0}
-    ours = model._tower_context
+    ours, channels_last = model._tower_context, model._uses_channels_last
 
     def use(path: str) -> None:
         model.precision = "fp32" if path == "fp32" else "auto"
+        # fp32: the original's eager path, NCHW (the default's fp32 on a CPU is channels_last)
+        model._uses_channels_last = (lambda: False) if path == "fp32" else channels_last
+        model._apply_memory_format()
         model._tower_context = model.autocast if path == "flash" else ours  # flash: autocast only
 
     for path in speeds:  # warm-up
@@ -89,8 +95,12 @@ def bench(arch: str, batch: int, steps: int, rounds: int) -> dict:
                 speeds[precision].append(steps * batch / (time.perf_counter() - start))
             peaks[precision] = max(peaks[precision], rss.peak)
     fp32, fast = statistics.median(speeds["fp32"]), statistics.median(speeds["auto"])
+    use("auto")
+    gflop = count_gflop(step, model, optimizer, frames, texts, generator)  # forward and backward of one step
+    dtype = "bf16" if model.autocast_dtype() == torch.bfloat16 else "fp32"
     return {"arch": arch, "px": size, "batch": batch, "fp32": fp32, "fast": fast, "ratio": fast / fp32,
-            "flash": statistics.median(speeds["flash"]),
+            "flash": statistics.median(speeds["flash"]), "gflop_per_step": gflop,
+            "gflops_fp32": fp32 / batch * gflop, "gflops_fast": fast / batch * gflop, "dtype": dtype,
             "rss_fp32": peaks["fp32"], "rss_fast": peaks["auto"], "path": str(model.autocast_dtype())}
 
 
@@ -102,13 +112,16 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=2)
     args = parser.parse_args()
     batches = args.batch or [4 if a == "RN50" else 16 for a in args.arch]
-    print(f"# train benchmark on {platform.machine()}, {torch.get_num_threads()} threads, torch {torch.__version__}")
+    print(f"# train benchmark on {describe()}")
     print(f"{'arch':<8} {'px':>4} {'batch':>5} {'fp32 samples/s':>15} {'default samples/s':>18} {'ratio':>6} "
-          f"{'peak RSS fp32':>14} {'peak RSS default':>17} {'default, flash attn':>20}")
+          f"{'peak RSS fp32':>14} {'peak RSS default':>17} {'default, flash attn':>20}  GFLOP/s (share of peak)")
     for arch, batch in zip(args.arch, batches):
         r = bench(arch, batch, args.steps, args.rounds)
         print(f"{r['arch']:<8} {r['px']:>4} {r['batch']:>5} {r['fp32']:>15.2f} {r['fast']:>18.2f} {r['ratio']:>5.2f}x "
-              f"{r['rss_fp32']:>11.0f} MiB {r['rss_fast']:>14.0f} MiB {r['flash']:>20.2f}")
+              f"{r['rss_fp32']:>11.0f} MiB {r['rss_fast']:>14.0f} MiB {r['flash']:>20.2f}  "
+              f"fp32 {r['gflops_fp32']:.0f} ({machine_fraction(r['gflops_fp32'], 'fp32')}), default "
+              f"{r['gflops_fast']:.0f} ({r['dtype']}, {machine_fraction(r['gflops_fast'], r['dtype'])}); "
+              f"{r['gflop_per_step']:.1f} GFLOP per step")
 
 
 if __name__ == "__main__":

@@ -28,6 +28,26 @@ def video_frames(n: int, h: int = 48, w: int = 64, seed: int = 0) -> np.ndarray:
     return frames
 
 
+def textured_video(n: int, h: int = 128, w: int = 224, seed: int = 0) -> np.ndarray:
+    """Frames with natural-image statistics, a stand-in for a real clip: a smooth random scene that the
+    camera pans across, with an object sliding over it (no flat areas, unlike `video_frames`)."""
+    rng = np.random.default_rng(seed)
+    scene = np.zeros((h + 16, w + n + 16, 3))
+    for scale in (4, 8, 16, 32):  # octaves of smooth noise, strongest at coarse scales
+        coarse = rng.normal(size=(scene.shape[0] // scale + 2, scene.shape[1] // scale + 2, 3)).astype(np.float32)
+        smooth = [np.asarray(Image.fromarray(c).resize((c.shape[1] * scale, c.shape[0] * scale), Image.BILINEAR))
+                  for c in coarse.transpose(2, 0, 1)]
+        scene += np.stack(smooth, axis=-1)[:scene.shape[0], :scene.shape[1]] * scale
+    scene = 255 * (scene - scene.min()) / (scene.max() - scene.min())
+    frames = np.empty((n, h, w, 3), dtype=np.uint8)
+    for i in range(n):
+        frame = scene[8:8 + h, i:i + w].copy()
+        x = int(i * (w - 24) / max(n - 1, 1))
+        frame[h // 3: h // 3 + 24, x:x + 24] = (230, 60, 40)
+        frames[i] = frame.clip(0, 255)
+    return frames
+
+
 def nearest_frame(frame: np.ndarray, candidates: np.ndarray) -> int:
     """Which candidate a decoded frame is (mean absolute difference)."""
     return int(np.argmin(np.abs(candidates.astype(np.int16) - frame.astype(np.int16)).mean(axis=(1, 2, 3))))

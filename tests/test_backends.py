@@ -8,10 +8,11 @@ import torch
 
 import open_liv
 from open_liv import backends
+from open_liv import model as model_module
 from open_liv.reward import RewardModel
 
 from .conftest import EPIC_FRAMES
-from .factories import fit_to_video, video_frames
+from .factories import fit_to_video, textured_video
 
 TEXT = "open microwave"
 needs_openvino = pytest.mark.skipif(backends.unavailable_reason("openvino") is not None,
@@ -29,14 +30,15 @@ def ov_cache(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def fitted(ov_cache):
-    """(model, frames, fp32 eager values): a tiny-rn fitted to the EPIC clip (a generated video when
-    ../shared is absent) so that its values rise along the video."""
+    """(model, frames, fp32 eager values): a tiny-rn fitted to the EPIC clip (when ../shared is absent, a
+    generated video with a natural image's texture: on a flat-colour one bf16 misses the tolerance on
+    any CPU, see "bf16 on flat video" in benchmarks/RESULTS.md) so that its values rise along the video."""
     if EPIC_FRAMES.is_dir():
         from PIL import Image
 
         frames = np.stack([np.asarray(Image.open(p).convert("RGB")) for p in sorted(EPIC_FRAMES.glob("*.jpg"))])
     else:
-        frames = video_frames(57, 128, 224)
+        frames = textured_video(57, 128, 224)
     model = fit_to_video(frames, TEXT)
     model.precision, model.backend = "fp32", "torch"
     reference = RewardModel(model, text=TEXT).values(frames)
@@ -59,11 +61,17 @@ def _check_tolerance(values: np.ndarray, reference: np.ndarray) -> None:
     pytest.param("openvino", "fp32", marks=needs_openvino),
     pytest.param("openvino", "bf16", marks=needs_openvino),
 ])
-def test_backend_keeps_the_tolerance_against_fp32_eager(fitted, backend, precision):
+def test_backend_keeps_the_tolerance_against_fp32_eager(fitted, backend, precision, caplog):
+    """Where the CPU runs bf16 natively, forced bf16 keeps the tolerance; elsewhere (AVX2) it is what a user
+    who forces it gets: a warning once, then emulated bf16 within the same tolerance (torch) or fp32
+    (compile, OpenVINO)."""
     model, frames, reference = fitted
+    model_module._said.clear()  # as in a new process
     model.precision, model.backend = precision, backend
+    native = model_module.native_bf16_cpu()
     try:
-        values = RewardModel(model, text=TEXT, batch_size=len(frames)).values(frames)  # one shape for compile
+        with caplog.at_level(logging.INFO, logger="open_liv"):
+            values = RewardModel(model, text=TEXT, batch_size=len(frames)).values(frames)  # one shape for compile
         assert model.inference_engine() is None  # outside inference mode: the modules themselves
         with torch.inference_mode():
             engine = model.inference_engine()
@@ -72,9 +80,54 @@ def test_backend_keeps_the_tolerance_against_fp32_eager(fitted, backend, precisi
             assert list(engine.compile_seconds) == [64]
     finally:
         model.precision, model.backend = "fp32", "torch"
+    emulated = [r.getMessage() for r in caplog.records if "is emulated" in r.getMessage()]
+    assert len(emulated) == (precision == "bf16" and not native), emulated
+    ran = "bf16" if precision == "bf16" and (native or backend == "torch") else "fp32"
+    assert f"inference: {backend} backend, {model_module.cpu_isa()} {ran}" in caplog.text
     _check_tolerance(values, reference)
-    if precision == "fp32":  # the same numerics, another runtime
+    if ran == "fp32":  # the same numerics, another runtime
         np.testing.assert_allclose(values, reference, atol=1e-4)
+
+
+def test_auto_precision_is_what_the_cpu_runs_natively(fitted, monkeypatch):
+    """"auto" runs bf16 only on a CPU with bf16 instructions; on one without (AVX2), plain fp32: the same
+    values as the fp32 reference, bit for bit."""
+    model, frames, reference = fitted
+    monkeypatch.setattr(model_module, "native_bf16_cpu", lambda: False)  # as on an AVX2-only CPU
+    model.precision = "auto"
+    try:
+        assert model.autocast_dtype() is None
+        np.testing.assert_array_equal(RewardModel(model, text=TEXT).values(frames), reference)
+        monkeypatch.setattr(model_module, "native_bf16_cpu", lambda: True)
+        assert model.autocast_dtype() == torch.bfloat16
+    finally:
+        model.precision = "fp32"
+
+
+@pytest.mark.parametrize("hardware, aten, onednn, isa", [
+    ({"amx_tile", "avx512_bf16", "avx512", "avx2"}, "AVX512", None, "AMX-BF16"),
+    ({"amx_tile", "avx512_bf16", "avx512", "avx2"}, "AVX512", "AVX2", "AVX2"),
+    ({"amx_tile", "avx512_bf16", "avx512", "avx2"}, "AVX2", None, "AVX2"),
+    ({"amx_tile", "avx512_bf16", "avx512", "avx2"}, "AVX512", "avx512_core_bf16", "AVX512-BF16"),
+    ({"amx_tile", "avx512_bf16", "avx512", "avx2"}, "AVX512", "AVX512_CORE_VNNI", "AVX512"),
+    ({"avx512", "avx2"}, "AVX512", None, "AVX512"),
+    ({"avx2"}, "AVX2", None, "AVX2"),  # the AMD EPYCs of this project
+    ({"avx2"}, "AVX2", "AVX512_CORE_AMX", "AVX2"),  # a cap above the CPU changes nothing
+    (set(), "DEFAULT", None, "other"),
+])
+def test_cpu_isa_is_the_hardware_capped_by_the_kernel_variables(monkeypatch, hardware, aten, onednn, isa):
+    for name in ("amx_tile", "avx512_bf16", "avx512", "avx2"):
+        monkeypatch.setattr(torch.cpu, f"_is_{name}_supported", lambda name=name: name in hardware)
+    monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda: aten)
+    monkeypatch.delenv("DNNL_MAX_CPU_ISA", raising=False)
+    if onednn is None:
+        monkeypatch.delenv("ONEDNN_MAX_CPU_ISA", raising=False)
+    else:
+        monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", onednn)
+    assert model_module.cpu_isa() == isa
+    native = isa in ("AMX-BF16", "AVX512-BF16")
+    assert model_module.fast_dtype(torch.device("cpu")) == (torch.bfloat16 if native else None)
+    assert model_module.numerics_path(torch.device("cpu"), None) == f"{isa} fp32"
 
 
 @needs_openvino

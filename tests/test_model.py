@@ -131,8 +131,9 @@ def test_default_fast_path_is_close_to_fp32():
     assert image.dtype == torch.float32
     assert torch.nn.functional.cosine_similarity(image, ref_image).min() > 0.99
     assert torch.nn.functional.cosine_similarity(text, ref_text).min() > 0.99
-    model.precision = "fp32"
-    assert model.clip.visual.conv1.weight.is_contiguous()
+    model.precision = "fp32"  # on a CPU fp32 keeps channels_last (faster oneDNN convolutions); elsewhere NCHW
+    assert model.clip.visual.conv1.weight.is_contiguous(memory_format=torch.channels_last)
+    assert model._uses_channels_last() == (model.device.type == "cpu")
     with pytest.raises(ValueError, match="precision"):
         model.precision = "fp16-please"
 

@@ -18,6 +18,7 @@ numerics (fp32, or bf16 where the CPU runs it fast), backend picks who runs them
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import hashlib
 import importlib.util
@@ -34,6 +35,8 @@ from typing import Any
 import numpy as np
 import torch
 from torch import nn
+
+from .cpu import native_bf16_cpu
 
 log = logging.getLogger(__name__)
 
@@ -123,20 +126,28 @@ class TorchEngine:
 
     def __init__(self, model):
         self.model = model
-        self.dtype = model.autocast_dtype()
+        self.dtype = self.engine_dtype(model)
         self.tower = None
         if self.dtype is not None and _is_conv_tower(model):
             tower = fold_batchnorm(copy.deepcopy(model.clip.visual).eval())
             self.tower = tower.to(dtype=self.dtype, memory_format=torch.channels_last).requires_grad_(False)
 
+    @staticmethod
+    def engine_dtype(model) -> torch.dtype | None:
+        """The dtype this engine computes in for `model`'s precision (None: fp32)."""
+        return model.autocast_dtype()
+
     def encode_image(self, x: torch.Tensor) -> torch.Tensor:
         if self.tower is not None:
             return self.tower(x.to(self.dtype).contiguous(memory_format=torch.channels_last)).float()
+        if self.model._uses_channels_last():
+            x = x.contiguous(memory_format=torch.channels_last)
         with self.model.autocast():
             return self.model.clip.encode_image(x).float()
 
     def encode_text(self, tokens: torch.Tensor) -> torch.Tensor:
-        with self.model.autocast():
+        cast = contextlib.nullcontext() if self.dtype is None else torch.autocast(tokens.device.type, self.dtype)
+        with cast:
             return self.model.clip.encode_text(tokens).float()
 
 
@@ -145,6 +156,14 @@ class CompiledEngine(TorchEngine):
     batch bucket; the first call of a bucket compiles (logged with its time)."""
 
     name = "compile"
+
+    @staticmethod
+    def engine_dtype(model) -> torch.dtype | None:
+        # without bf16 instructions inductor's bf16 graph is slower than fp32 and, with the kernels capped to
+        # AVX2 on a newer CPU, gave NaN: compile the fp32 tower there (the log line says which ran)
+        if model.device.type == "cpu" and not native_bf16_cpu():
+            return None
+        return model.autocast_dtype()
 
     def __init__(self, model):
         super().__init__(model)
@@ -222,7 +241,9 @@ class OpenVINOEngine:
         import openvino as ov
 
         self.model = model
-        self.dtype = model.autocast_dtype()
+        # OpenVINO runs bf16 only on CPUs with bf16 instructions (elsewhere it would compute in f32 anyway,
+        # or, with oneDNN capped by ONEDNN_MAX_CPU_ISA on a newer CPU, find no kernel): ask for what runs
+        self.dtype = model.autocast_dtype() if native_bf16_cpu() else None
         version = ov.__version__.split("-")[0]
         self.folder = folder = openvino_dir() / f"{model.config.arch}-{weights_hash(model)}-ov{version}"
         start = time.perf_counter()

@@ -11,6 +11,7 @@ import copy
 import json
 import logging
 import os
+import threading
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
@@ -23,6 +24,7 @@ from open_clip.tokenizer import SimpleTokenizer
 from torch import nn
 
 from . import backends, weights
+from .cpu import cpu_isa, native_bf16_cpu  # noqa: F401  (public here, with fast_dtype)
 from .backends import fold_batchnorm  # noqa: F401  (public here since the first release)
 from .transforms import preprocess_frames
 
@@ -112,18 +114,43 @@ class ModelConfig:
 
 
 def fast_dtype(device: torch.device) -> torch.dtype | None:
-    """The autocast dtype that is fast and safe on `device`, or None for plain fp32."""
+    """The autocast dtype that is fast and safe on `device`, or None for plain fp32.
+
+    On a CPU, bf16 only where it runs natively: elsewhere (AVX2) it is emulated, slower than fp32.
+    """
     if device.type == "cuda":
         return torch.bfloat16 if torch.cuda.is_bf16_supported() else None
     if device.type == "cpu":
-        cpu = getattr(torch, "cpu", None)
-        has_bf16 = any(getattr(cpu, name, lambda: False)()
-                       for name in ("_is_amx_tile_supported", "_is_avx512_bf16_supported"))
-        return torch.bfloat16 if has_bf16 else None
+        return torch.bfloat16 if native_bf16_cpu() else None
     return None
 
 
+def numerics_path(device: torch.device, dtype: torch.dtype | None) -> str:
+    """How a timing or a result was computed, e.g. "AMX-BF16 bf16" or "AVX2 fp32" (the CPU's ISA as
+    `cpu_isa` sees it, then the tower dtype); on a GPU, its name."""
+    where = torch.cuda.get_device_name(device) if device.type == "cuda" else cpu_isa()
+    return f"{where} {'bf16' if dtype == torch.bfloat16 else 'fp32'}"
+
+
 PRECISIONS = ("auto", "bf16", "fp32")
+
+# what forced bf16 costs where the CPU has no bf16 instructions (benchmarks/RESULTS.md, "bf16 without
+# native bf16")
+EMULATED_BF16 = ("precision bf16 on this CPU ({isa}: no native bf16) is emulated: {cost}; --precision auto "
+                 "(or fp32) runs fp32 here")
+EMULATED_BF16_COST = ("about 5x slower than fp32 (image encoding on the AVX2 kernels: tiny-rn 54 vs 284 frames/s, "
+                      "RN50 2.1 vs 11.6), with the same rounding error as on a bf16 CPU")
+_said: set[str] = set()
+_said_lock = threading.Lock()
+
+
+def say_once(level: int, message: str) -> None:
+    """Log `message` once per process: which numerics and engine a run resolved, what a forced choice costs."""
+    with _said_lock:  # RewardModel encodes from a thread of its own while the caller's thread may too
+        if message in _said:
+            return
+        _said.add(message)
+    log.log(level, "%s", message)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -199,6 +226,8 @@ class LIVModel(nn.Module):
         if self._precision == "fp32":
             return None
         if self._precision == "bf16":
+            if self.device.type == "cpu" and not native_bf16_cpu():
+                say_once(logging.WARNING, EMULATED_BF16.format(isa=cpu_isa(), cost=EMULATED_BF16_COST))
             return torch.bfloat16
         return fast_dtype(self.device)
 
@@ -221,7 +250,9 @@ class LIVModel(nn.Module):
         return stack
 
     def _uses_channels_last(self) -> bool:
-        return self.autocast_dtype() is not None and hasattr(self.clip.visual, "layer1")
+        """A conv tower runs channels_last in bf16, and in fp32 on a CPU too (oneDNN's fp32 convolutions:
+        training steps 1.2-1.3x faster on AVX2 and AVX-512, benchmarks/RESULTS.md)."""
+        return hasattr(self.clip.visual, "layer1") and (self.autocast_dtype() is not None or self.device.type == "cpu")
 
     def _apply_memory_format(self) -> None:
         fmt = torch.channels_last if self._uses_channels_last() else torch.contiguous_format
@@ -299,6 +330,7 @@ class LIVModel(nn.Module):
                             backend, self.config.arch, type(e).__name__, e)
                 engine = backends.ENGINES["torch"](self)
             self._engine = (key, engine)
+            say_once(logging.INFO, f"inference: {engine.name} backend, {numerics_path(self.device, engine.dtype)}")
         return self._engine[1]
 
     def encode_text(self, texts: str | Sequence[str] | torch.Tensor) -> torch.Tensor:

@@ -7,6 +7,7 @@ step, so a resumed run continues exactly where it stopped.
 from __future__ import annotations
 
 import json
+import logging
 import math
 import os
 import shutil
@@ -24,13 +25,15 @@ from torch import nn
 from .. import objectives
 from ..data import LIVSampler, SamplerConfig, frame_roles, open_dataset
 from ..evaluation import evaluate_dataset
-from ..model import LIVModel, create_model, is_model_directory
+from ..model import LIVModel, create_model, is_model_directory, numerics_path
 from ..outputs import writable_dir
 from ..reward import encode_frames, inference
 from ..weights import CheckpointError
 from .checkpoints import checkpoint_paths, load_checkpoint, save_checkpoint
 from .config import TrainConfig
 from .distributed import Dist, any_rank, gather, setup_distributed
+
+log = logging.getLogger(__name__)
 
 
 def text_ids(texts: list[str], device: torch.device) -> torch.Tensor:
@@ -307,6 +310,8 @@ def train(config: TrainConfig) -> TrainResult:
         writable_dir(run)
     device = torch.device(f"cuda:{d.local_rank}" if torch.cuda.is_available() else "cpu")
     model = build_model(config, device, load_init=state is None)
+    if d.main:  # one line, so that two machines' runs can be told apart
+        log.info("training: %s, %d threads", numerics_path(device, model.autocast_dtype()), torch.get_num_threads())
     if state is not None:
         model.clip.load_state_dict(state["model"])
     optimizer = build_optimizer(model, config)
