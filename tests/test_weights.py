@@ -16,8 +16,9 @@ from open_liv.weights import CheckpointError
 
 
 def tiny_state(arch="tiny-rn", seed=0):
+    """A state dict as open_clip writes it (contiguous: a CPU model's conv weights are channels_last)."""
     torch.manual_seed(seed)
-    return open_liv.create_model(arch, precision="fp32").clip.state_dict()
+    return {k: v.contiguous() for k, v in open_liv.create_model(arch, precision="fp32").clip.state_dict().items()}
 
 
 def frames(n=2, size=112, seed=0):
