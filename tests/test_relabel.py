@@ -106,9 +106,9 @@ def test_a_killed_run_resumes_to_the_same_file(tiny_rn, tmp_path, small_chunks, 
 def test_bad_input_gets_clear_errors(tiny_rn, tmp_path):
     write_manifest(tmp_path / "data", [3], ["push"])
     out = tmp_path / "r.parquet"
-    with pytest.raises(ValueError, match="either text_from_task"):
+    with pytest.raises(ValueError, match="give one goal: text_from_task"):
         relabel_dataset(tiny_rn, tmp_path / "data", out)
-    with pytest.raises(ValueError, match="either text_from_task"):
+    with pytest.raises(ValueError, match="give one goal: text_from_task"):
         relabel_dataset(tiny_rn, tmp_path / "data", out, text="push", text_from_task=True)
     with pytest.raises(ValueError, match="empty"):
         relabel_dataset(tiny_rn, tmp_path / "data", out, text=" ")
@@ -146,3 +146,112 @@ def test_cli_relabel(tmp_path, capsys):
     assert main(["relabel", "--data", str(tmp_path / "b.npz"), "--text", "push", "--frame-offset", "1",
                  "--out", str(out)]) == 1
     assert "--camera and --frame-offset apply to datasets" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("version", ["v3.0", "v2.1"])
+def test_liv_reward_and_liv_relabel_give_the_same_rows_on_a_lerobot_episode(tiny_rn, tmp_path, capsys, version):
+    """One reward convention: values.csv's next.reward at row t and the relabelled dataset's next.reward
+    at frame_index t are both S(t+1) - S(t), the last frame has none in both, and the relabelled file
+    joins on the dataset's own `index` with pyarrow alone."""
+    import csv
+    import json
+
+    import pyarrow as pa
+
+    from open_liv.relabelling import reward_metadata
+
+    from .factories import write_lerobot_v21, write_lerobot_v3
+
+    lengths, tasks = [6, 9, 7], ["open the drawer", "press the button", "open the drawer"]
+    (write_lerobot_v3 if version == "v3.0" else write_lerobot_v21)(tmp_path / "ds", lengths, tasks)
+    tiny_rn.save_pretrained(tmp_path / "model")
+    model = ["--model", str(tmp_path / "model"), "--precision", "fp32"]
+    assert main(["relabel", "--data", str(tmp_path / "ds"), "--text-from-task", "--units", "value",
+                 "--out", str(tmp_path / "r.parquet"), *model]) == 0
+    assert main(["reward", "--data", str(tmp_path / "ds"), "--episode", "1", "--units", "value",
+                 "--out", str(tmp_path / "one"), *model]) == 0
+    assert 'goal: the episode\'s own instruction "press the button"' in capsys.readouterr().out
+    with open(tmp_path / "one" / "values.csv") as f:
+        rows = list(csv.DictReader(f))
+    relabelled = pq.read_table(tmp_path / "r.parquet")
+    assert relabelled.column_names == ["index", "episode_index", "frame_index", "next.reward", "text"]
+    mine = relabelled.filter(pa.compute.equal(relabelled["episode_index"], 1)).to_pydict()
+    assert mine["frame_index"] == list(range(9)) == [int(r["frame"]) for r in rows]
+    assert mine["next.reward"][-1] is None and rows[-1]["next.reward_text"] == ""
+    np.testing.assert_allclose([float(r["next.reward_text"]) for r in rows[:-1]], mine["next.reward"][:-1],
+                               atol=2e-5)
+    # dataset-native: joins the dataset's data files on `index`, with pyarrow alone
+    data = pa.concat_tables([pq.read_table(p) for p in sorted((tmp_path / "ds" / "data").rglob("*.parquet"))])
+    keys = ["index", "episode_index", "frame_index"]
+    joined = data.select([*keys, "timestamp"]).join(relabelled.select(["index", "next.reward"]), "index")
+    assert joined.num_rows == sum(lengths)
+    joined = joined.sort_by("index").to_pydict()
+    expected = relabelled.sort_by("index").to_pydict()
+    assert [joined[k] for k in keys] == [expected[k] for k in keys]
+    assert joined["next.reward"] == expected["next.reward"]
+    meta = reward_metadata(tmp_path / "r.parquet")
+    assert meta["reward_convention"] == json.loads((tmp_path / "one" / "values.json").read_text())["reward_convention"]
+    assert meta["units"] == "value" and meta["gamma"] == pytest.approx(0.98) and meta["reward_column"] == "next.reward"
+    assert meta["goal"]["kind"] == "episode instruction" and meta["model"]["arch"] == "tiny-rn"
+    assert len(meta["model"]["weights_sha256"]) == 24 and meta["source"]["format"] == f"lerobot-{version}"
+
+
+@pytest.mark.parametrize("version", ["v3.0", "v2.1"])
+def test_relabel_into_a_new_lerobot_dataset(tiny_rn, tmp_path, version):
+    """--into: a dataset of the same version with next.reward as a feature, videos linked, read back by
+    open-liv's reader, the rewards equal to the side file's, nothing written into the source."""
+    import json
+    import os
+
+    from open_liv.data import open_dataset
+    from open_liv.relabelling import reward_metadata
+
+    from .factories import write_lerobot_v21, write_lerobot_v3
+
+    lengths, tasks = [6, 9, 7], ["open the drawer", "press the button", "open the drawer"]
+    (write_lerobot_v3 if version == "v3.0" else write_lerobot_v21)(tmp_path / "ds", lengths, tasks)
+    (tmp_path / "ds" / "meta" / "stats.json").write_text(json.dumps({"action": {"min": [0.0], "max": [2.0]}}))
+    before = sorted(str(p.relative_to(tmp_path / "ds")) for p in (tmp_path / "ds").rglob("*"))
+    relabel_dataset(tiny_rn, tmp_path / "ds", tmp_path / "r.parquet", into=tmp_path / "new", text="open the drawer",
+                    progress=False)
+    assert sorted(str(p.relative_to(tmp_path / "ds")) for p in (tmp_path / "ds").rglob("*")) == before
+    assert not list(tmp_path.glob(".*tmp")) and not list(tmp_path.glob("*.parts"))
+    info = json.loads((tmp_path / "new" / "meta" / "info.json").read_text())
+    assert info["codebase_version"] == version
+    assert info["features"]["next.reward"] == {"dtype": "float32", "shape": [1], "names": None}
+    stats = json.loads((tmp_path / "new" / "meta" / "stats.json").read_text())
+    assert stats["action"] == {"min": [0.0], "max": [2.0]} and stats["next.reward"]["count"] == [sum(lengths) - 3]
+    source, new = open_dataset(tmp_path / "ds"), open_dataset(tmp_path / "new")
+    assert not new.problems and [e.length for e in new.episodes] == lengths
+    side = pq.read_table(tmp_path / "r.parquet").to_pydict()
+    for k, ep in enumerate(new.episodes):
+        rewards = ep.fields["reward"]
+        assert np.isnan(rewards[-1])
+        expected = [r for e, r in zip(side["episode_index"], side["next.reward"]) if e == k]
+        np.testing.assert_array_equal(rewards[:-1], np.array(expected[:-1], np.float32))
+        np.testing.assert_array_equal(new.read_frames(k, range(ep.length)), source.read_frames(k, range(ep.length)))
+    for video in (tmp_path / "ds" / "videos").rglob("*.mp4"):
+        copy = tmp_path / "new" / video.relative_to(tmp_path / "ds")
+        assert copy.is_symlink() or os.stat(copy).st_ino == os.stat(video).st_ino  # linked, not copied
+    data_file = next((tmp_path / "new" / "data").rglob("*.parquet"))
+    assert reward_metadata(data_file)["goal"] == {"kind": "text", "text": "open the drawer", "image": None,
+                                                  "image_sha256": None}
+    with pytest.raises(ValueError, match="already exists"):
+        relabel_dataset(tiny_rn, tmp_path / "ds", into=tmp_path / "new", text="x", progress=False)
+    with pytest.raises(ValueError, match="lies inside the dataset it relabels"):
+        relabel_dataset(tiny_rn, tmp_path / "ds", tmp_path / "ds" / "data" / "chunk-000" / "r.parquet", text="x",
+                        progress=False)
+
+
+def test_relabel_with_an_image_goal_and_into_refused_for_other_formats(tiny_rn, tmp_path):
+    videos = write_manifest(tmp_path / "data", [5, 4], ["push", "pull"])
+    goal = videos[0][-1]
+    relabel_dataset(tiny_rn, tmp_path / "data", tmp_path / "r.parquet", goal_image=goal, progress=False)
+    got = pq.read_table(tmp_path / "r.parquet").to_pydict()
+    assert got["reward"][:4] == pytest.approx(list(RewardModel(tiny_rn, image=goal).rewards(videos[0])), abs=1e-5)
+    assert got["episode"][:5] == [0] * 5 and got["reward"][4] is None
+    from open_liv.relabelling import reward_metadata
+
+    assert reward_metadata(tmp_path / "r.parquet")["goal"]["kind"] == "image"
+    with pytest.raises(ValueError, match="--into writes a LeRobot dataset.*liv-manifest"):
+        relabel_dataset(tiny_rn, tmp_path / "data", into=tmp_path / "new", text="push", progress=False)

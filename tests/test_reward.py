@@ -110,9 +110,15 @@ def test_cli_reward_writes_everything(tmp_path, capsys):
     names = sorted(p.name for p in (tmp_path / "out").iterdir())
     assert names == ["reward_curve.gif", "reward_curve.png", "values.csv", "values.json"]
     rows = (tmp_path / "out" / "values.csv").read_text().splitlines()
-    assert rows[0] == "frame,time_s,value_text,value_image,reward_text,reward_image" and len(rows) == 21
+    assert rows[0] == "frame,time_s,value_text,value_image,next.reward_text,next.reward_image" and len(rows) == 21
     data = json.loads((tmp_path / "out" / "values.json").read_text())
     assert len(data["values"]["text"]) == 20 and len(data["rewards"]["image"]) == 19
+    # RL's convention: row t holds the reward of the step t -> t+1; the last frame has none
+    cells = [row.split(",") for row in rows[1:]]
+    for t in range(19):
+        assert float(cells[t][4]) == pytest.approx(data["values"]["text"][t + 1] - data["values"]["text"][t], abs=2e-6)
+    assert cells[-1][4:] == ["", ""]
+    assert data["reward_convention"].startswith("reward[t] = value[t+1] - value[t]")
     assert data["values"]["image"][-1] > 0.99  # the last frame is its own image goal
     assert "summed reward" in capsys.readouterr().out
 

@@ -6,13 +6,42 @@ import argparse
 import dataclasses
 import json
 import sys
+import types
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Literal, Optional
+from typing import Annotated, Literal, Optional, Union
 
 import tyro
 
+_METAVARS = {Path: "PATH", str: "STR", int: "INT", float: "FLOAT"}
 
+
+def optional_flags(cls):
+    """`cls` with its `Optional[X] = None` flags shown as `--flag X ... (optional)` in --help, not tyro's
+    `--flag {None}|X ... (default: None)`, which reads as if None were a value to type."""
+    hints = typing.get_type_hints(cls, include_extras=True)
+    annotations = {}
+    for f in dataclasses.fields(cls):
+        kind = hints[f.name]
+        if f.default is not None or typing.get_origin(kind) not in (Union, types.UnionType):
+            continue
+        inner = [a for a in typing.get_args(kind) if a is not type(None)]
+        if len(inner) != 1:
+            continue
+        if typing.get_origin(inner[0]) is Literal:
+            metavar = "{" + ",".join(map(str, typing.get_args(inner[0]))) + "}"
+        else:
+            metavar = _METAVARS.get(inner[0], getattr(inner[0], "__name__", "VALUE").upper())
+        annotations[f.name] = Annotated[kind, tyro.conf.arg(metavar=metavar, help_behavior_hint="(optional)")]
+    if not annotations:
+        return cls
+    namespace = {"__annotations__": annotations, **dict.fromkeys(annotations), "__doc__": cls.__doc__,
+                 "__module__": cls.__module__, "__qualname__": cls.__qualname__}
+    return dataclass(type(cls.__name__, (cls,), namespace))
+
+
+@optional_flags
 @dataclass
 class ModelArgs:
     """The model: an architecture at random init, the same with a weights file, or a model directory."""
@@ -44,6 +73,7 @@ class ModelArgs:
 Model = tyro.conf.OmitArgPrefixes[ModelArgs]  # flags --model, --pretrained, ... in every command that encodes
 
 
+@optional_flags
 @dataclass
 class ModelsArgs:
     """List the model architectures with their input size, embedding width and size."""
@@ -76,6 +106,7 @@ def models(args: ModelsArgs) -> int:
     return 0
 
 
+@optional_flags
 @dataclass
 class ConvertArgs:
     """Convert foreign weights (released LIV model.pt, OpenAI CLIP .pt, open_clip files) into a model
@@ -102,6 +133,7 @@ def convert(args: ConvertArgs) -> int:
     return 0
 
 
+@optional_flags
 @dataclass
 class SimilarityArgs:
     """Cosine similarity between image files and text goals (a quick check of a model)."""
@@ -134,6 +166,7 @@ def similarity(args: SimilarityArgs) -> int:
     return 0
 
 
+@optional_flags
 @dataclass
 class DataCheckArgs:
     """Validate a dataset (LeRobot v3.0/v2.1, LIV manifest, EPIC-KITCHENS CSV, videos + annotations.jsonl):
@@ -207,7 +240,8 @@ def train_command(argv: list[str]) -> int:
         f" Presets (--preset NAME, before or after other flags): {', '.join(PRESETS)}."
         f" --resume RUN continues a run; it may change only --{', --'.join(f.replace('_', '-') for f in RESUME_FLAGS[:-1])}"
         " (--steps N extends it to N total steps).")
-    config = tyro.cli(TrainConfig, default=default, args=argv, prog="liv train", description=description)
+    config = tyro.cli(optional_flags(TrainConfig), default=default, args=argv, prog="liv train",
+                      description=description)
     if config.resume is not None:
         given = flags_given(argv, TrainConfig)
         refused = sorted(given - set(RESUME_FLAGS)) + (["preset"] if known.preset else [])
@@ -231,18 +265,29 @@ def train_command(argv: list[str]) -> int:
     return 0
 
 
+@optional_flags
 @dataclass
 class RewardArgs:
-    """Values and rewards of a video against a text and/or image goal: values.csv, values.json,
-    reward_curve.png (embedding distance -S over frames, as the paper's figures), optionally a GIF."""
+    """Values and rewards of a video, or of one episode of a dataset, against a text and/or image goal:
+    values.csv, values.json, reward_curve.png (embedding distance -S over frames, as the paper's figures),
+    optionally a GIF. Row t's next.reward is S(t+1) - S(t), the reward of the step from frame t to t+1
+    (empty on the last frame), as in `liv relabel` and the gym wrappers."""
 
-    video: Path
-    """An mp4/webm file or a folder of frames (in natural order: 2.png before 10.png)."""
     out: Path
     """Output folder."""
+    video: Optional[Path] = None
+    """An mp4/webm file or a folder of frames (in natural order: 2.png before 10.png)."""
+    data: Optional[Path] = None
+    """A dataset (any format `liv data check` reads), with --episode N: score that episode."""
+    episode: Optional[int] = None
+    """With --data: the episode to score (0-based)."""
+    camera: Optional[str] = None
+    """With --data: the LeRobot camera key (default: the first)."""
+    frame_offset: int = 0
+    """With --data, EPIC-KITCHENS only: 1 reads every frame one index late, as the original release did."""
     weights: Model = field(default_factory=ModelArgs)
     text: Optional[str] = None
-    """The text goal."""
+    """The text goal (with --data and no goal given: the episode's own instruction)."""
     goal_image: Optional[Path] = None
     """The image goal (a PNG/JPEG)."""
     units: Literal["similarity", "value"] = "similarity"
@@ -250,22 +295,39 @@ class RewardArgs:
     animate: bool = False
     """Also write reward_curve.gif: the video beside the growing curves."""
     fps: float = 30.0
-    """Frame rate for the time column of frame folders (videos use their own)."""
+    """Frame rate for the time column of frame folders (videos and datasets use their own)."""
+
+
+def _clip_and_goal(args, command: str):
+    """The frames `--video` or `--data/--episode` name, and the goal: (clip, text, goal image)."""
+    from .data import read_clip
+    from .data.base import read_image
+
+    if args.text is not None and not args.text.strip():
+        raise ValueError("--text is empty; the goal needs words")
+    if args.text is None and args.goal_image is None and args.data is None:
+        raise ValueError(f"liv {command}: give a goal: --text \"...\", --goal-image IMG, or both")
+    clip = read_clip(args.video, data=args.data, episode=args.episode, camera=args.camera,
+                     frame_offset=args.frame_offset)
+    text = args.text
+    if text is None and args.goal_image is None:
+        if not (clip.text or "").strip():
+            raise ValueError(f"{clip.name} has no instruction; give --text or --goal-image")
+        text = clip.text
+        print(f"goal: the episode's own instruction \"{text}\"")
+    goal = None if args.goal_image is None else read_image(args.goal_image)
+    return clip, text, goal
 
 
 def reward(args: RewardArgs) -> int:
-    from .data.base import read_image
     from .evaluation import score_video
     from .outputs import writable_dir
 
-    if args.text is None and args.goal_image is None:
-        raise ValueError("give a goal: --text \"...\", --goal-image IMG, or both")
     writable_dir(args.out)
-    goal = None if args.goal_image is None else read_image(args.goal_image)
+    clip, text, goal = _clip_and_goal(args, "reward")
     model = args.weights.load()
-    summary = score_video(model, args.video, args.out, text=args.text, goal_image=goal,
-                          goal_image_path=args.goal_image, units=args.units, fps=args.fps, animate=args.animate,
-                          model_name=args.weights.model)
+    summary = score_video(model, clip, args.out, text=text, goal_image=goal, goal_image_path=args.goal_image,
+                          units=args.units, fps=args.fps, animate=args.animate, model_name=args.weights.model)
     for n, v in summary["values"].items():
         print(f"{n:>5} goal: value {v[0]:+.4f} -> {v[-1]:+.4f} over {len(v)} frames, "
               f"summed reward {sum(summary['rewards'][n]):+.4f}")
@@ -273,6 +335,7 @@ def reward(args: RewardArgs) -> int:
     return 0
 
 
+@optional_flags
 @dataclass
 class EvalRewardArgs:
     """Reward-quality metrics of a model on a dataset: VOC, goal confusion, success-vs-failure AUC."""
@@ -313,6 +376,7 @@ def eval_reward(args: EvalRewardArgs) -> int:
     return 0
 
 
+@optional_flags
 @dataclass
 class EmbedArgs:
     """Per-frame image embeddings and per-episode text embeddings of a dataset, as parquet (a frozen
@@ -345,21 +409,30 @@ def embed(args: EmbedArgs) -> int:
     return 0
 
 
+@optional_flags
 @dataclass
 class RelabelArgs:
     """Per-transition rewards S(t+1, goal) - S(t, goal) of every frame of a dataset or a replay-buffer
-    .npz (obs, episode, task), streamed in chunks and written as parquet (episode, frame, [row,] reward,
-    text; the reward is null on each episode's last frame). A killed run continues where it stopped."""
+    .npz (obs, episode, task), streamed in chunks. --out writes them as parquet: for a LeRobot dataset
+    under its own keys (index, episode_index, frame_index) and LeRobot's `next.reward`, else episode,
+    frame, [row,] reward; the reward is null on each episode's last frame, and the settings (convention,
+    units, gamma, goal, model) are in the schema metadata. --into writes a LeRobot dataset as a new
+    dataset with next.reward as a feature, videos linked. A killed run continues where it stopped."""
 
     data: Path
     """A dataset (any format `liv data check` reads) or a replay-buffer .npz."""
-    out: Path
+    out: Optional[Path] = None
     """The .parquet file to write (unfinished work waits in OUT.parts/)."""
+    into: Optional[Path] = None
+    """LeRobot datasets: a new dataset folder, a copy of --data (same version) with the reward as the
+    feature next.reward (NaN on each episode's last frame); videos are linked, not copied."""
     weights: Model = field(default_factory=ModelArgs)
     text_from_task: bool = False
     """The goal of each episode is its own instruction (the dataset's text, the buffer's task)."""
     text: Optional[str] = None
     """One text goal for every episode instead."""
+    goal_image: Optional[Path] = None
+    """One image goal (a PNG/JPEG) for every episode instead."""
     units: Literal["similarity", "value"] = "similarity"
     """similarity: S(t+1) - S(t); value: the same divided by 1 - gamma (the paper's eq. 2)."""
     camera: Optional[str] = None
@@ -371,21 +444,30 @@ class RelabelArgs:
 
 
 def relabel(args: RelabelArgs) -> int:
+    from .data.base import read_image
     from .outputs import writable_dir
     from .relabelling import relabel_dataset
 
     if args.data.suffix == ".npz" and (args.camera is not None or args.frame_offset):
         raise ValueError("--camera and --frame-offset apply to datasets, not to a replay-buffer .npz")
-    writable_dir(args.out.parent)
+    if args.out is None and args.into is None:
+        raise ValueError("give where to write: --out FILE.parquet, --into NEW_DATASET, or both")
+    for target in (args.out, args.into):
+        if target is not None:
+            writable_dir(target.parent, "--out" if target == args.out else "--into")
+    goal = None if args.goal_image is None else read_image(args.goal_image)
     model = args.weights.load()
-    result = relabel_dataset(model, args.data, args.out, text=args.text, text_from_task=args.text_from_task,
+    result = relabel_dataset(model, args.data, args.out, into=args.into, text=args.text,
+                             text_from_task=args.text_from_task, goal_image=goal, goal_image_path=args.goal_image,
                              units=args.units, batch_size=args.batch_size, camera=args.camera,
                              frame_offset=args.frame_offset)
-    print(f"wrote {result['file']}: {result['transitions']} transitions of {result['episodes']} episodes "
+    wrote = " and ".join(str(p) for p in (result["file"], result["dataset"]) if p is not None)
+    print(f"wrote {wrote}: {result['transitions']} transitions of {result['episodes']} episodes "
           f"({result['frames']} frames, {result['frames'] / max(result['seconds'], 1e-9):.0f} frames/s this run)")
     return 0
 
 
+@optional_flags
 @dataclass
 class PlanArgs:
     """Plan with a reward in MetaWorld: each episode starts from the scripted expert's state some steps
@@ -514,6 +596,7 @@ def plan(args: PlanArgs) -> int:
     return 0
 
 
+@optional_flags
 @dataclass
 class BCTrainArgs:
     """Behaviour cloning on frozen embeddings (the paper's LCBC): every frame of the demo dataset's
@@ -580,6 +663,7 @@ def bc_train(args: BCTrainArgs) -> int:
     return 0
 
 
+@optional_flags
 @dataclass
 class BCEvalArgs:
     """Roll out a `liv bc train` run's checkpoints in MetaWorld on held-out placements (never the demos'),
@@ -623,49 +707,65 @@ def bc_eval(args: BCEvalArgs) -> int:
     return 0
 
 
+@optional_flags
 @dataclass
 class ReportArgs:
     """A self-contained HTML reward report (open it from disk, offline): the metrics, the goal confusion
     and every episode with a player (frames beside their value curves). Either --eval DIR (an
-    eval-reward output, or a quickstart folder: trained vs untrained) or --video V with a goal."""
+    eval-reward output, or a quickstart folder: trained vs untrained), or --video V, or --data DS
+    --episode N, with a goal."""
 
     eval: Optional[Path] = None
     """An `liv eval-reward` output folder or a `liv quickstart` folder."""
     data: Optional[Path] = None
-    """With --eval: the dataset, when it is no longer where the evaluation recorded it."""
+    """With --episode: the dataset whose episode to score. With --eval: the dataset, when it is no longer
+    where the evaluation recorded it."""
+    episode: Optional[int] = None
+    """With --data: the episode to score (0-based)."""
+    camera: Optional[str] = None
+    """With --data --episode: the LeRobot camera key (default: the first)."""
+    frame_offset: int = 0
+    """With --data --episode, EPIC-KITCHENS only: 1 reads every frame one index late."""
     video: Optional[Path] = None
     """An mp4/webm file or a frame folder, scored against --text and/or --goal-image."""
     weights: Model = field(default_factory=ModelArgs)
     text: Optional[str] = None
-    """With --video: the text goal."""
+    """With --video or --episode: the text goal (with --episode and no goal: the episode's instruction)."""
     goal_image: Optional[Path] = None
-    """With --video: the image goal (a PNG/JPEG)."""
+    """With --video or --episode: the image goal (a PNG/JPEG)."""
     out: Optional[Path] = None
-    """The .html file to write (default: DIR/report.html with --eval, report.html beside --video)."""
+    """The .html file to write (default: DIR/report.html with --eval, V_report.html beside --video,
+    report_episode_N.html in the working folder with --episode)."""
 
 
 def report(args: ReportArgs) -> int:
     from .outputs import writable_dir
     from .report import report_from_evaluation, report_from_video
 
-    if args.out is not None and not args.out.is_dir():
+    if args.out is not None and args.out.is_dir():
+        raise ValueError(f"--out {args.out} is a folder; give the .html file to write")
+    if args.out is not None:
         writable_dir(args.out.parent)
-    if (args.eval is None) == (args.video is None):
-        raise ValueError("give either --eval DIR (an evaluation) or --video V (with --text and/or --goal-image)")
+    sources = [name for name, given in (("--eval", args.eval), ("--video", args.video),
+                                        ("--episode", args.episode)) if given is not None]
+    if len(sources) != 1:
+        raise ValueError("give one of --eval DIR (an evaluation), --video V or --data DS --episode N (with a goal)"
+                         + (f"; got {' and '.join(sources)}" if sources else ""))
     if args.eval is not None:
         if args.text is not None or args.goal_image is not None:
-            raise ValueError("--text and --goal-image go with --video; an evaluation has its own goals")
-        if args.out is not None and args.out.is_dir():
-            raise ValueError(f"--out {args.out} is a folder; give the .html file to write")
+            raise ValueError("--text and --goal-image go with --video or --episode; an evaluation has its own goals")
+        if args.camera is not None or args.frame_offset:
+            raise ValueError("--camera and --frame-offset go with --data --episode; an evaluation records its own")
         path = report_from_evaluation(args.eval, args.out, data=args.data)
     else:
-        from .data.base import read_image
-
-        if args.text is None and args.goal_image is None:
-            raise ValueError("give a goal: --text \"...\", --goal-image IMG, or both")
-        out = args.out or args.video.with_name(f"{args.video.stem}_report.html")
-        goal = None if args.goal_image is None else read_image(args.goal_image)
-        path = report_from_video(args.weights.load(), args.video, out, text=args.text, goal_image=goal)
+        clip, text, goal = _clip_and_goal(args, "report")
+        if args.out is not None:
+            out = args.out
+        elif args.video is not None:
+            out = args.video.with_name(f"{args.video.stem}_report.html")
+        else:
+            out = Path(f"report_episode_{args.episode}.html")
+        path = report_from_video(args.weights.load(), clip, out, text=text, goal_image=goal)
     print(f"wrote {path} ({path.stat().st_size / 2**20:.1f} MB; open it in a browser, no server needed)")
     return 0
 

@@ -64,11 +64,13 @@ def evaluate_dataset(model, dataset, *, paraphrases: dict[str, Sequence[str]] | 
             to_texts = model.similarity(z[:, None], text_emb[None]).cpu().numpy()  # (T, goals)
             to_last = model.similarity(z, z[-1:]).cpu().numpy()
             to_para = None if para_emb is None else model.similarity(z[:, None], para_emb[None]).cpu().numpy()
+        success = True if ep.success is None else ep.success
         rows.append({"episode": ep.index, "text": ep.text, "goal": texts.index(ep.text),
-                     "labelled": ep.success is not None, "success": True if ep.success is None else ep.success,
-                     "kind": ep.kind,
-                     "values": to_texts, "image": to_last,
-                     "paraphrase_values": to_para})
+                     "labelled": ep.success is not None, "success": success, "kind": ep.kind,
+                     "values": to_texts, "image": to_last, "image_goal": None if success else "own last frame",
+                     "paraphrase_values": to_para, "embeddings": None if success else z,
+                     "last_embedding": z[-1:] if success else None})
+    _image_goals_of_failures(model, rows)
     labelled = sum(r["labelled"] for r in rows)
     if rows and not labelled:
         notes.append("no success labels: every episode is scored as a demonstration; success AUC needs "
@@ -131,9 +133,32 @@ def evaluate_dataset(model, dataset, *, paraphrases: dict[str, Sequence[str]] | 
         result["paraphrase_voc_text"] = _mean(vocs)
     result["notes"] = notes
     result["curves"] = [{"episode": r["episode"], "text": r["text"], "success": r["success"],
-                         "value_text": r["values"][:, r["goal"]].tolist(), "value_image": r["image"].tolist()}
+                         "value_text": r["values"][:, r["goal"]].tolist(),
+                         "value_image": None if r["image"] is None else r["image"].tolist(),
+                         "image_goal": r["image_goal"]}
                         for r in rows]
     return result
+
+
+def _image_goals_of_failures(model, rows: list[dict]) -> None:
+    """A failed episode's own last frame is no goal (its image curve would rise to 1 and read like a
+    success): score it against the last frame of its task's first successful episode instead, or give
+    it no image curve when its task has none."""
+    goals: dict[str, tuple[int, torch.Tensor]] = {}
+    for r in rows:
+        if r["success"] and r["text"] not in goals:
+            goals[r["text"]] = (r["episode"], r.get("last_embedding"))
+    for r in rows:
+        z = r.pop("embeddings")
+        if r["success"]:
+            continue
+        if r["text"] not in goals:
+            r["image"], r["image_goal"] = None, None
+            continue
+        episode, goal = goals[r["text"]]
+        with torch.inference_mode():
+            r["image"] = model.similarity(z, goal).cpu().numpy()
+        r["image_goal"] = f"last frame of episode {episode} (a success of this task)"
 
 
 def _failure_auc(rows: list[dict], texts: list[str], kind: str) -> float | None:
@@ -193,38 +218,45 @@ def save_evaluation(result: dict, dataset, out, *, source: dict | None = None) -
     return paths
 
 
-def score_video(model, video: str | Path, out: str | Path, *, text: str | None = None, goal_image: Any = None,
+def score_video(model, clip, out: str | Path, *, text: str | None = None, goal_image: Any = None,
                 goal_image_path: str | Path | None = None, units: str = "similarity", fps: float = 30.0,
                 animate: bool = False, model_name: str = "") -> dict:
-    """`liv reward`: values and rewards of one video (file or frame folder) against a text and/or image
-    goal, written to OUT as values.csv, values.json, reward_curve.png (and reward_curve.gif with
-    `animate`). Returns the values.json content."""
-    from .data import read_video
-    from .data.video import probe
+    """`liv reward`: values and rewards of one clip (a `data.Clip`, or a video file / frame folder path)
+    against a text and/or image goal, written to OUT as values.csv, values.json, reward_curve.png (and
+    reward_curve.gif with `animate`). Rewards follow `reward.REWARD_CONVENTION`: row t of values.csv
+    holds next.reward = S(t+1) − S(t), empty on the last frame. `fps` is used when the clip has none.
+    Returns the values.json content."""
+    from .data import Clip, read_clip
     from .plots import reward_animation, reward_curve
+    from .reward import REWARD_CONVENTION, potential_rewards
 
-    video, out = Path(video), Path(out)
-    frames = np.stack(list(read_video(video)))
+    if not isinstance(clip, Clip):
+        clip = read_clip(clip)
+    out, frames = Path(out), clip.frames
     values = RewardModel(model, text=text, image=goal_image, units=units).values_all(frames)
-    rewards = {n: np.diff(v) for n, v in values.items()}  # r_t = V(t+1) − V(t), t = 0..T−2
-    if video.is_file():
-        fps = probe(video).fps or fps
+    rewards = {n: potential_rewards(v) for n, v in values.items()}
+    fps = clip.fps or fps
     out.mkdir(parents=True, exist_ok=True)
     names = list(values)
-    with open(out / "values.csv", "w", newline="") as f:
+    tmp = out / ".values.csv.tmp"
+    with open(tmp, "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["frame", "time_s"] + [f"value_{n}" for n in names] + [f"reward_{n}" for n in names])
-        for t in range(len(frames)):  # the reward of frame t is the step into it (0 at the first frame)
+        w.writerow(["frame", "time_s"] + [f"value_{n}" for n in names] + [f"next.reward_{n}" for n in names])
+        for t in range(len(frames)):
+            last = t == len(frames) - 1  # no transition starts at the last frame
             w.writerow([t, round(t / fps, 4)] + [f"{values[n][t]:.6f}" for n in names]
-                       + [f"{rewards[n][t - 1] if t else 0.0:.6f}" for n in names])
-    summary = {"video": str(video), "model": model_name, "units": units, "fps": fps, "text": text,
+                       + ["" if last else f"{rewards[n][t]:.6f}" for n in names])
+    os.replace(tmp, out / "values.csv")
+    summary = {**clip.source, "name": clip.name, "model": model_name, "units": units,
+               "gamma": float(model.gamma), "fps": fps, "text": text,
                "goal_image": None if goal_image_path is None else str(goal_image_path),
+               "reward_convention": REWARD_CONVENTION,
                "values": {n: v.tolist() for n, v in values.items()},
                "rewards": {n: r.tolist() for n, r in rewards.items()}}
     (out / "values.json").write_text(json.dumps(summary, indent=1) + "\n")
     thumbs = [frames[i] for i in np.linspace(0, len(frames) - 1, min(6, len(frames))).astype(int)]
     labels = {"text": f'text goal: "{text}"', "image": "image goal"}
-    reward_curve(values, thumbs, out / "reward_curve.png", labels=labels, title=video.name)
+    reward_curve(values, thumbs, out / "reward_curve.png", labels=labels, title=clip.name)
     if animate:
         reward_animation(values, frames, out / "reward_curve.gif", fps=int(min(fps, 15)))
     return summary

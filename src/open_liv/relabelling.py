@@ -1,8 +1,9 @@
 """Relabelling: per-transition LIV rewards for a whole dataset or replay buffer, streamed to parquet.
 
 A transition is frame t -> t+1 of one episode; its reward is S(t+1, goal) - S(t, goal) (in value units,
-divided by 1 - gamma), null on each episode's last frame, whose next frame belongs to no transition.
-The goal is each episode's own instruction (`text_from_task`) or one text for everything.
+divided by 1 - gamma; `reward.REWARD_CONVENTION`), null on each episode's last frame, whose next frame
+belongs to no transition. The goal is each episode's own instruction (`text_from_task`), one text, or
+one goal image for everything.
 
 Sources: anything `open_dataset` reads, or a replay buffer `.npz` with
 - `obs`: (N,H,W,3) or (N,3,H,W) uint8 frames, the rows of each episode contiguous and in time order;
@@ -13,7 +14,12 @@ a compressed one (`np.savez_compressed`) is read into memory whole.
 
 Work runs in chunks of frames, written as parquet parts under OUT.parts/ as each finishes, so a
 killed run resumes where it stopped; the parts are joined into OUT at the end. Memory stays bounded
-by a chunk of frames. Columns: episode, frame (index in the episode), row (npz only), reward, text.
+by a chunk of frames. Columns: a LeRobot dataset's own keys (index, episode_index, frame_index) and
+LeRobot's reward name `next.reward`, so the file joins on `index`; other sources episode, frame,
+row (npz only) and reward. Every file carries a `text` column (the goal text of each row) and its
+settings as JSON under the schema metadata key `open_liv` (`reward_metadata` reads it): the
+convention, units, gamma, goal, model fingerprint and source. With `into`, a LeRobot source is also
+written as a new dataset of its own version with `next.reward` as a feature (`write_rewarded_dataset`).
 """
 
 from __future__ import annotations
@@ -36,6 +42,19 @@ from .reward import DEFAULT_BATCH, encode_frames, inference
 CHUNK_FRAMES = 1024  # frames of one episode per chunk, and of consecutive chunks encoded together
 PART_FRAMES = 16384  # frames per parquet part (the unit of resumption)
 _MANIFEST = "manifest.json"
+METADATA_KEY = b"open_liv"
+IMAGE_GOAL = "\x00image"  # the goal key of an image goal (no text is this)
+
+
+def reward_metadata(path: str | os.PathLike) -> dict:
+    """The settings a relabelled parquet (or a rewarded dataset's data file) records: convention,
+    units, gamma, goal, model, source."""
+    import pyarrow.parquet as pq
+
+    meta = pq.read_schema(path).metadata or {}
+    if METADATA_KEY not in meta:
+        raise ValueError(f"{path}: no open-liv reward metadata (not written by liv relabel)")
+    return json.loads(meta[METADATA_KEY])
 
 
 @dataclass(frozen=True)
@@ -123,6 +142,11 @@ class _DatasetSource:
         self.lengths = [ep.length for ep in dataset.episodes]
         self.ids = [ep.index for ep in dataset.episodes]
         self.starts = None
+        self.lerobot = str(getattr(dataset, "format", "")).startswith("lerobot")
+        offsets = np.r_[0, np.cumsum(self.lengths)]
+        # the dataset's own global frame index where it has one (LeRobot's `index`), else the running count
+        self.index = [np.asarray(ep.fields["index"], np.int64) if "index" in ep.fields
+                      else np.arange(offsets[k], offsets[k + 1]) for k, ep in enumerate(dataset.episodes)]
 
     def text(self, episode: int) -> str:
         return self.dataset.episodes[episode].text
@@ -172,7 +196,7 @@ def _groups(chunks: list[Chunk]) -> Iterator[list[Chunk]]:
         yield group
 
 
-def _values(model, reader, group: list[Chunk], goals: dict, texts: list[str], batch_size: int) -> list[np.ndarray]:
+def _values(model, reader, group: list[Chunk], goals: dict, keys: list[str], batch_size: int) -> list[np.ndarray]:
     """S(frame, goal) of every frame of each chunk of `group`, encoded as one stream of batches
     (chunks of another frame size are encoded on their own)."""
     frames = [reader.frames(c.episode, c.start, c.stop) for c in group]
@@ -181,7 +205,7 @@ def _values(model, reader, group: list[Chunk], goals: dict, texts: list[str], ba
             embeddings = encode_frames(model, np.concatenate(frames), batch_size).split([len(f) for f in frames])
         else:
             embeddings = [encode_frames(model, f, batch_size) for f in frames]
-        return [model.similarity(z, goals[texts[c.episode]]).cpu().numpy() for c, z in zip(group, embeddings)]
+        return [model.similarity(z, goals[keys[c.episode]]).cpu().numpy() for c, z in zip(group, embeddings)]
 
 
 def _fingerprint(model, source_path: Path, reader, texts: list[str], **settings) -> dict:
@@ -197,31 +221,44 @@ def _fingerprint(model, source_path: Path, reader, texts: list[str], **settings)
             "chunk_frames": CHUNK_FRAMES, "part_frames": PART_FRAMES, **settings}
 
 
-def relabel_dataset(model, source: str | os.PathLike | Any, out: str | os.PathLike, *, text: str | None = None,
-                    text_from_task: bool = False, units: str = "similarity", batch_size: int = DEFAULT_BATCH,
-                    progress: bool = True, camera: str | None = None, frame_offset: int = 0) -> dict:
+def _inside(path: Path, folder: Path) -> bool:
+    path, folder = path.resolve(), folder.resolve()
+    return path == folder or folder in path.parents
+
+
+def relabel_dataset(model, source: str | os.PathLike | Any, out: str | os.PathLike | None = None, *,
+                    into: str | os.PathLike | None = None, text: str | None = None, text_from_task: bool = False,
+                    goal_image: Any = None, goal_image_path: str | os.PathLike | None = None,
+                    units: str = "similarity", batch_size: int = DEFAULT_BATCH, progress: bool = True,
+                    camera: str | None = None, frame_offset: int = 0) -> dict:
     """Per-transition rewards of every episode of `source` (a dataset path or object, or a replay-buffer
-    .npz) toward its own instruction (`text_from_task`) or `text`, written to the parquet file `out`.
+    .npz) toward its own instruction (`text_from_task`), one `text` or one `goal_image` (uint8 H,W,3),
+    written to the parquet file `out` and/or, for a LeRobot source, as a new dataset `into`.
 
     Resumes a killed run of the same settings; refuses to mix parts of other settings.
-    Returns {"frames", "transitions", "episodes", "seconds", "file"}.
+    Returns {"frames", "transitions", "episodes", "seconds", "file", "dataset"}.
     """
     import pyarrow as pa
     import pyarrow.parquet as pq
     from tqdm.auto import tqdm
 
-    if text_from_task == (text is not None):
-        raise ValueError("give the goal: either text_from_task=True (each episode's instruction; --text-from-task) "
-                         "or one text for every episode (--text)")
+    from .reward import REWARD_CONVENTION
+
+    if sum([text_from_task, text is not None, goal_image is not None]) != 1:
+        raise ValueError("give one goal: text_from_task=True (each episode's instruction; --text-from-task), one "
+                         "text for every episode (--text) or one goal image (--goal-image)")
     if text is not None and not text.strip():
         raise ValueError("--text is empty; the goal needs words")
     if units not in ("similarity", "value"):
         raise ValueError(f"units must be 'similarity' or 'value'; got {units!r}")
-    out = Path(out)
-    if out.suffix != ".parquet":
-        raise ValueError(f"--out {out}: give a .parquet file to write")
-    if out.is_dir():
-        raise ValueError(f"--out {out} is a folder; give the .parquet file to write")
+    if out is None and into is None:
+        raise ValueError("give where to write: --out FILE.parquet, --into NEW_DATASET, or both")
+    if out is not None:
+        out = Path(out)
+        if out.suffix != ".parquet":
+            raise ValueError(f"--out {out}: give a .parquet file to write")
+        if out.is_dir():
+            raise ValueError(f"--out {out} is a folder; give the .parquet file to write")
     if isinstance(source, (str, os.PathLike)) and Path(source).suffix == ".npz":
         reader, source_path, is_buffer = ReplayBuffer(source), Path(source), True
     else:
@@ -230,13 +267,38 @@ def relabel_dataset(model, source: str | os.PathLike | Any, out: str | os.PathLi
         dataset = open_dataset(source, camera=camera, frame_offset=frame_offset) if isinstance(
             source, (str, os.PathLike)) else source
         reader, source_path, is_buffer = _DatasetSource(dataset), Path(dataset.root), False
+    native = not is_buffer and reader.lerobot
+    source_root = source_path if source_path.is_dir() else source_path.parent
+    for flag, target in (("--out", out), ("--into", into)):
+        if target is not None and not is_buffer and _inside(Path(target), source_root):
+            raise ValueError(f"{flag} {target} lies inside the dataset it relabels ({source_root}); write it "
+                             f"elsewhere: no command writes into a dataset it reads")
+    if out is not None and out.exists() and out.resolve() == source_path.resolve():
+        raise ValueError(f"--out {out} is the replay buffer it relabels; pick another file")
+    if into is not None:
+        into = Path(into)
+        if not native:
+            raise ValueError(f"--into writes a LeRobot dataset with the reward as a feature; {source_path} is "
+                             f"{'a replay buffer' if is_buffer else 'a ' + reader.dataset.format + ' dataset'}: "
+                             f"use --out FILE.parquet")
+        if into.exists() and (not into.is_dir() or any(into.iterdir())):
+            raise ValueError(f"--into {into} already exists; give a new folder for the rewarded dataset")
     if len(reader.lengths) == 0:
         raise ValueError(f"{source_path}: no episodes to relabel")
-    texts = [text] * len(reader.lengths) if text is not None else [reader.text(e) for e in range(len(reader.lengths))]
+    if goal_image is not None:
+        keys, goal_text = [IMAGE_GOAL] * len(reader.lengths), None
+    else:
+        keys = [text] * len(reader.lengths) if text is not None else [reader.text(e) for e in range(len(reader.lengths))]
+        goal_text = text
+    image_sha = None
+    if goal_image is not None:
+        goal_image = np.ascontiguousarray(np.asarray(goal_image, dtype=np.uint8))
+        image_sha = hashlib.sha256(goal_image.tobytes() + str(goal_image.shape).encode()).hexdigest()[:24]
 
-    parts_dir = out.with_name(out.name + ".parts")
-    fingerprint = _fingerprint(model, source_path, reader, texts, text=text, units=units, camera=camera,
-                               frame_offset=frame_offset)
+    target = out if out is not None else into.with_name(into.name + ".rewards.parquet")
+    parts_dir = target.with_name(target.name + ".parts")
+    fingerprint = _fingerprint(model, source_path, reader, keys, text=text, image=image_sha, units=units,
+                               camera=camera, frame_offset=frame_offset)
     manifest = parts_dir / _MANIFEST
     if parts_dir.exists():
         found = json.loads(manifest.read_text()) if manifest.is_file() else None
@@ -251,11 +313,33 @@ def relabel_dataset(model, source: str | os.PathLike | Any, out: str | os.PathLi
 
     scale = 1.0 / (1.0 - model.gamma) if units == "value" else 1.0
     with inference(model):
-        distinct = sorted(set(texts))
-        goals = dict(zip(distinct, model.encode_text(distinct)))
-    schema = pa.schema([("episode", pa.int64()), ("frame", pa.int64())]
-                       + ([("row", pa.int64())] if is_buffer else [])
-                       + [("reward", pa.float32()), ("text", pa.dictionary(pa.int32(), pa.string()))])
+        if goal_image is not None:
+            goals = {IMAGE_GOAL: model.encode_image(goal_image[None])[0]}
+        else:
+            distinct = sorted(set(keys))
+            goals = dict(zip(distinct, model.encode_text(distinct)))
+    if native:
+        keys_schema = [("index", pa.int64()), ("episode_index", pa.int64()), ("frame_index", pa.int64())]
+        reward_name = "next.reward"
+    else:
+        keys_schema = [("episode", pa.int64()), ("frame", pa.int64())] + ([("row", pa.int64())] if is_buffer else [])
+        reward_name = "reward"
+    metadata = {
+        "reward_convention": REWARD_CONVENTION, "reward_column": reward_name, "units": units,
+        "gamma": float(model.gamma), "scale": scale,
+        "goal": {"kind": "image" if goal_image is not None else "text" if text is not None else "episode instruction",
+                 "text": goal_text, "image": None if goal_image_path is None else str(goal_image_path),
+                 "image_sha256": image_sha},
+        "model": {"arch": model.config.arch, "weights_sha256": fingerprint["weights"], "precision": model.precision,
+                  "autocast": fingerprint["autocast"], "backend": fingerprint["backend"],
+                  "image_size": model.image_size},
+        "source": {"path": str(source_path.resolve()), "format": "replay-buffer" if is_buffer else reader.dataset.format,
+                   "camera": None if is_buffer else getattr(reader.dataset, "camera", None),
+                   "frame_offset": frame_offset},
+    }
+    schema = pa.schema(keys_schema + [(reward_name, pa.float32()), ("text", pa.dictionary(pa.int32(), pa.string()))],
+                       metadata={METADATA_KEY: json.dumps(metadata).encode()})
+    int_columns = [name for name, _ in keys_schema]
     parts = _parts(plan(reader.lengths))
     total = sum(int(n) for n in reader.lengths)
     todo = [k for k in range(len(parts)) if not (parts_dir / f"part-{k:05d}.parquet").is_file()]
@@ -265,19 +349,26 @@ def relabel_dataset(model, source: str | os.PathLike | Any, out: str | os.PathLi
     for k in todo:
         columns: dict[str, list] = {name: [] for name in schema.names}
         for group in _groups(parts[k]):
-            for chunk, values in zip(group, _values(model, reader, group, goals, texts, batch_size)):
+            for chunk, values in zip(group, _values(model, reader, group, goals, keys, batch_size)):
                 values = values * scale
                 last = chunk.stop == chunk.length  # this chunk holds the episode's last frame
                 rewards = np.diff(values).tolist() + ([None] if last else [])
                 frame_ids = np.arange(chunk.start, chunk.start + len(rewards))
-                columns["episode"].append(np.full(len(rewards), reader.ids[chunk.episode]))
-                columns["frame"].append(frame_ids)
-                if is_buffer:
-                    columns["row"].append(reader.starts[chunk.episode] + frame_ids)
-                columns["reward"].extend(rewards)
-                columns["text"].extend([texts[chunk.episode]] * len(rewards))
+                episode_ids = np.full(len(rewards), reader.ids[chunk.episode])
+                if native:
+                    columns["index"].append(reader.index[chunk.episode][frame_ids])
+                    columns["episode_index"].append(episode_ids)
+                    columns["frame_index"].append(frame_ids)
+                else:
+                    columns["episode"].append(episode_ids)
+                    columns["frame"].append(frame_ids)
+                    if is_buffer:
+                        columns["row"].append(reader.starts[chunk.episode] + frame_ids)
+                columns[reward_name].extend(rewards)
+                goal_of_row = "" if goal_image is not None else keys[chunk.episode]
+                columns["text"].extend([goal_of_row] * len(rewards))
                 bar.update(len(rewards))
-        table = pa.table({name: (pa.array(np.concatenate(v), pa.int64()) if name in ("episode", "frame", "row")
+        table = pa.table({name: (pa.array(np.concatenate(v), pa.int64()) if name in int_columns
                                  else pa.array(v, schema.field(name).type)) for name, v in columns.items()},
                          schema=schema)
         fd, tmp = tempfile.mkstemp(dir=parts_dir, prefix=".part.", suffix=".tmp")
@@ -288,15 +379,118 @@ def relabel_dataset(model, source: str | os.PathLike | Any, out: str | os.PathLi
         finally:
             Path(tmp).unlink(missing_ok=True)
     bar.close()
-    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        with pq.ParquetWriter(tmp, schema) as writer:
-            for k in range(len(parts)):
-                writer.write_table(pq.read_table(parts_dir / f"part-{k:05d}.parquet", schema=schema))
-        os.replace(tmp, out)
-    finally:
-        Path(tmp).unlink(missing_ok=True)
+    rewards_table = pa.concat_tables([pq.read_table(parts_dir / f"part-{k:05d}.parquet", schema=schema)
+                                      for k in range(len(parts))])
+    if out is not None:
+        fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp")
+        os.close(fd)
+        try:
+            pq.write_table(rewards_table, tmp)
+            os.replace(tmp, out)
+        finally:
+            Path(tmp).unlink(missing_ok=True)
+    if into is not None:
+        write_rewarded_dataset(reader.dataset, rewards_table, into, metadata)
     shutil.rmtree(parts_dir)
     return {"frames": total, "transitions": total - len(reader.lengths), "episodes": len(reader.lengths),
-            "seconds": time.perf_counter() - start_time, "file": out}
+            "seconds": time.perf_counter() - start_time, "file": out, "dataset": into}
+
+
+def _link(src: Path, dst: Path) -> None:
+    """A hard link where the file system allows it, else a symbolic link: videos are never copied."""
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        os.link(src, dst)
+    except OSError:
+        os.symlink(src.resolve(), dst)
+
+
+def _stats(values: np.ndarray) -> dict:
+    """LeRobot's per-feature statistics of a 1-d feature, over its finite values."""
+    finite = values[np.isfinite(values)].astype(np.float64)
+    if not len(finite):
+        return {"min": [0.0], "max": [0.0], "mean": [0.0], "std": [0.0], "count": [0]}
+    return {"min": [float(finite.min())], "max": [float(finite.max())], "mean": [float(finite.mean())],
+            "std": [float(finite.std())], "count": [int(len(finite))]}
+
+
+def write_rewarded_dataset(dataset, rewards, into: str | os.PathLike, metadata: dict) -> Path:
+    """A copy of LeRobot dataset `dataset` at `into`, of its own version, with the per-frame feature
+    `next.reward` (float32; NaN on each episode's last frame, which starts no transition): data files
+    gain the column (and `metadata` in their schema), meta/info.json the feature, stats files its
+    statistics where the source has them; videos are linked, not copied. Written under a temporary
+    name and renamed when complete."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    root, into = Path(dataset.root), Path(into)
+    index = rewards.column("index").to_numpy()
+    values = rewards.column("next.reward").to_numpy(zero_copy_only=False).astype(np.float32)  # null -> NaN
+    by_index = dict(zip(index.tolist(), values.tolist()))
+    episode_of = rewards.column("episode_index").to_numpy()
+    tmp = into.with_name(f".{into.name}.tmp")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    try:
+        for path in sorted(root.rglob("*")):
+            rel = path.relative_to(root)
+            dst = tmp / rel
+            if path.is_dir():
+                continue
+            if rel.parts[0] == "videos":
+                _link(path, dst)
+            elif rel.parts[0] == "data" and path.suffix == ".parquet":
+                table = pq.read_table(path)
+                if "next.reward" in table.column_names:
+                    raise ValueError(f"{path}: the dataset already has a next.reward column; relabel a dataset "
+                                     f"without one")
+                rows = table.column("index").to_numpy()
+                missing = [int(i) for i in rows if int(i) not in by_index]
+                if missing:
+                    raise ValueError(f"{path}: row index {missing[0]} has no reward (the dataset changed while "
+                                     f"it was relabelled?)")
+                column = pa.array(np.array([by_index[int(i)] for i in rows], np.float32), pa.float32())
+                table = table.append_column("next.reward", column)
+                meta = dict(table.schema.metadata or {})
+                meta[METADATA_KEY] = json.dumps(metadata).encode()
+                dst.parent.mkdir(parents=True, exist_ok=True)
+                pq.write_table(table.replace_schema_metadata(meta), dst)
+            else:
+                dst.parent.mkdir(parents=True, exist_ok=True)
+                shutil.copy2(path, dst)
+        info_path = tmp / "meta" / "info.json"
+        info = json.loads(info_path.read_text())
+        info["features"]["next.reward"] = {"dtype": "float32", "shape": [1], "names": None}
+        info_path.write_text(json.dumps(info, indent=4) + "\n")
+        stats_path = tmp / "meta" / "stats.json"
+        if stats_path.is_file():
+            stats = json.loads(stats_path.read_text())
+            stats["next.reward"] = _stats(values)
+            stats_path.write_text(json.dumps(stats, indent=4) + "\n")
+        episode_stats = tmp / "meta" / "episodes_stats.jsonl"  # v2.1
+        if episode_stats.is_file():
+            lines = []
+            for line in episode_stats.read_text().splitlines():
+                if line.strip():
+                    row = json.loads(line)
+                    row.setdefault("stats", {})["next.reward"] = _stats(values[episode_of == row["episode_index"]])
+                    lines.append(json.dumps(row))
+            episode_stats.write_text("\n".join(lines) + "\n")
+        for path in sorted((tmp / "meta" / "episodes").glob("*/*.parquet")):  # v3.0: per-episode stats columns
+            table = pq.read_table(path)
+            if not any(name.startswith("stats/") for name in table.column_names):
+                continue
+            per_episode = [_stats(values[episode_of == e]) for e in table.column("episode_index").to_pylist()]
+            for key in ("min", "max", "mean", "std", "count"):
+                kind = pa.int64() if key == "count" else pa.float64()
+                table = table.append_column(f"stats/next.reward/{key}",
+                                            pa.array([s[key] for s in per_episode], pa.list_(kind)))
+            pq.write_table(table, path)
+        if into.exists():  # an empty folder the user made
+            into.rmdir()
+        os.replace(tmp, into)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return into

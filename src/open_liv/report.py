@@ -26,6 +26,7 @@ import numpy as np
 MAX_FRAMES = 64
 """Frames kept per episode; the quickstart's 60 episodes of 112 px frames make a page of 17 MB."""
 JPEG_QUALITY = 85
+REWARD_NOTE = "the reward at frame t is S(t+1) − S(t), the step to the next frame; the last frame has none"
 COLOURS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b")
 
 
@@ -53,7 +54,7 @@ class EpisodeView:
     voc: dict[str, float | None] = field(default_factory=dict)
     """VOC with the text goal, per model."""
     reward: Series | None = None
-    """Per-step reward r_t = V(t+1) − V(t) (length − 1 values)."""
+    """Per-step reward r_t = V(t+1) − V(t) (length − 1 values, `reward.REWARD_CONVENTION`)."""
 
 
 def kept_frames(length: int, limit: int = MAX_FRAMES) -> list[int]:
@@ -96,6 +97,11 @@ def _metrics_table(metrics: dict[str, dict]) -> str:
     for key in SCALARS:
         if any(key in metrics[m] for m in models):
             rows.append(f"<tr><td>{key}</td>{''.join(f'<td>{_cell(metrics[m].get(key))}</td>' for m in models)}</tr>")
+    for group, label in (("voc_per_task", "voc_text: {}"), ("success_auc_by_failure_kind", "success_auc vs {} failures")):
+        keys = sorted({k for m in models for k in (metrics[m].get(group) or {})})
+        for key in keys:
+            cells = "".join(f"<td>{_cell((metrics[m].get(group) or {}).get(key))}</td>" for m in models)
+            rows.append(f"<tr class='{group}'><td class='sub'>{html.escape(label.format(key))}</td>{cells}</tr>")
     notes = [f"<li><b>{html.escape(m)}</b>: {html.escape(n)}</li>" for m in models for n in metrics[m].get("notes", [])]
     return (f"<table class='metrics'>{''.join(rows)}</table>"
             + (f"<ul class='notes'>{''.join(notes)}</ul>" if notes else ""))
@@ -204,6 +210,7 @@ def report_from_evaluation(folder: str | Path, out: str | Path | None = None, *,
     from tqdm.auto import tqdm
 
     from .data import DatasetError, open_dataset
+    from .reward import potential_rewards
 
     folder = Path(folder)
     evaluations = _evaluations(folder)
@@ -237,13 +244,16 @@ def report_from_evaluation(folder: str | Path, out: str | Path | None = None, *,
             mine = by_episode[name][index]
             label = f"{name}: " if len(names) > 1 else ""
             series.append(Series(f"{label}text goal", mine["value_text"], COLOURS[(2 * k) % len(COLOURS)]))
-            series.append(Series(f"{label}image goal", mine["value_image"],
-                                 COLOURS[(2 * k + 1) % len(COLOURS)]))
+            image_goal = mine.get("image_goal", None if mine["success"] else "own last frame")
+            if mine.get("value_image") is not None and image_goal != "own last frame":
+                # a failure's own last frame is no goal: older evaluations scored it so, and are not shown
+                series.append(Series(f"{label}image goal" + (f": {image_goal}" if image_goal else ""),
+                                     mine["value_image"], COLOURS[(2 * k + 1) % len(COLOURS)]))
             from .metrics import voc
 
             vocs[name] = voc(mine["value_text"])
         reward = Series(f"{names[0] + ': ' if len(names) > 1 else ''}reward, text goal",
-                        np.diff(c["value_text"]), "#444444")
+                        potential_rewards(c["value_text"]), "#444444")
         episodes.append(EpisodeView(name=f"episode {index}", task=c["text"], length=length,
                                     frames=list(dataset.read_frames(index, kept)), kept=kept, series=series,
                                     success=c["success"], voc=vocs, reward=reward))
@@ -258,27 +268,28 @@ def report_from_evaluation(folder: str | Path, out: str | Path | None = None, *,
                         confusion=confusion, image_size=source.get("image_size"), subtitle=subtitle)
 
 
-def report_from_video(model, video: str | Path, out: str | Path, *, text: str | None = None,
+def report_from_video(model, clip, out: str | Path, *, text: str | None = None,
                       goal_image=None, units: str = "similarity") -> Path:
-    """The report of one video (a file or a frame folder) against a text and/or image goal, as `liv reward`."""
-    from .data import read_video
-    from .reward import RewardModel
+    """The report of one clip (a `data.Clip`, or a video file / frame folder path) against a text and/or
+    image goal, as `liv reward`."""
+    from .data import Clip, read_clip
+    from .metrics import voc
+    from .reward import RewardModel, potential_rewards
 
-    video = Path(video)
-    frames = np.stack(list(read_video(video)))
+    if not isinstance(clip, Clip):
+        clip = read_clip(clip)
+    frames = clip.frames
     values = RewardModel(model, text=text, image=goal_image, units=units).values_all(frames)
     labels = {"text": f"text goal: {text}", "image": "image goal"}
     series = [Series(labels[n], v, COLOURS[k]) for k, (n, v) in enumerate(values.items())]
     primary = "text" if "text" in values else "image"
     kept = kept_frames(len(frames))
-    from .metrics import voc
-
-    episode = EpisodeView(name=video.name, task=text or "(image goal)", length=len(frames),
+    episode = EpisodeView(name=clip.name, task=text or "(image goal)", length=len(frames),
                           frames=[frames[i] for i in kept], kept=kept, series=series,
                           voc={"model": voc(values[primary])},
-                          reward=Series(f"reward, {primary} goal", np.diff(values[primary]), "#444444"))
-    return write_report(out, [episode], title=f"reward report: {video.name}", image_size=model.image_size,
-                        subtitle=f"{len(frames)} frames; units: {units}")
+                          reward=Series(f"reward, {primary} goal", potential_rewards(values[primary]), "#444444"))
+    return write_report(out, [episode], title=f"reward report: {clip.name}", image_size=model.image_size,
+                        subtitle=f"{len(frames)} frames; units: {units}; {REWARD_NOTE}")
 
 
 _CSS = """
@@ -289,7 +300,7 @@ table{border-collapse:collapse;font-size:12px} td,th{padding:3px 8px;border-bott
 th:first-child,td:first-child{text-align:left} .notes{font-size:12px;color:#a15c00;max-width:520px}
 .confusion td{text-align:center;min-width:44px} .confusion th.goal{writing-mode:vertical-rl;transform:rotate(180deg)}
 tr.episode{cursor:pointer} tr.episode:hover{background:#f2f6fb} tr.episode.selected{background:#dbe8f7}
-.flag{text-align:center} .player{display:flex;gap:16px;align-items:flex-start;flex-wrap:wrap}
+.flag{text-align:center} td.sub{padding-left:20px;color:#444} .player{display:flex;gap:16px;align-items:flex-start;flex-wrap:wrap}
 .charts{display:flex;flex-direction:column;gap:4px}
 .stage img{width:224px;height:224px;image-rendering:pixelated;border:1px solid #ccc;background:#000}
 #frame-label{font-size:12px;color:#555;margin-top:4px} .controls{display:flex;gap:12px;align-items:center;margin:8px 0}
@@ -369,12 +380,16 @@ _JS = r"""
     const k = nearestKept(ep, frame), shown = ep.kept[k];
     img.src = ep.frames[k];
     img.dataset.frame = shown;
-    label.textContent = 'frame ' + frame + ' of ' + (ep.length - 1) + (shown !== frame ? ' (showing kept frame ' + shown + ')' : '');
+    label.textContent = 'frame ' + frame + ' of 0–' + (ep.length - 1) + ' (' + ep.length + ' frames)'
+      + (shown !== frame ? '; showing kept frame ' + shown : '');
     let n = 0;
     for (const panel of current.panels) {
       panel.cursor.setAttribute('x1', panel.s.x(shown)); panel.cursor.setAttribute('x2', panel.s.x(shown));
       for (const m of panel.markers) {
-        const i = Math.min(shown, m.c.values.length - 1), v = m.c.values[i];
+        // a reward series has no value at the last frame: no transition starts there
+        const i = shown, v = m.c.values[i], has = i < m.c.values.length;
+        m.dot.style.display = has ? '' : 'none';
+        if (!has) continue;
         m.dot.setAttribute('cx', panel.s.x(i)); m.dot.setAttribute('cy', panel.s.y(v));
         m.dot.setAttribute('data-frame', i); m.dot.setAttribute('data-value', v);
         m.dot.setAttribute('id', 'marker-' + (n++));

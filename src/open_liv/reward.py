@@ -14,6 +14,20 @@ from .transforms import frames_to_tensor
 DEFAULT_BATCH = 64
 _TRIM_EVERY = 32  # batches
 
+REWARD_CONVENTION = ("reward[t] = value[t+1] - value[t]: the reward of the transition from frame t to frame t+1 "
+                     "(potential-shaped, RL's convention); the last frame of an episode starts no transition "
+                     "and has no reward")
+"""The one reward convention of open-liv, written into every file that holds rewards."""
+
+
+def potential_rewards(values: Any) -> np.ndarray:
+    """Per-transition rewards of per-frame values, in `REWARD_CONVENTION`: (T,) values -> (T-1,) rewards,
+    entry t = values[t+1] - values[t]."""
+    values = np.asarray(values)
+    if values.ndim != 1:
+        raise ValueError(f"values must be one per frame, shape (T,); got {values.shape}")
+    return values[1:] - values[:-1]
+
 
 def _release_freed_memory() -> None:
     """Hand freed heap pages back to the OS. glibc keeps one arena per thread, and the decoder's and
@@ -83,7 +97,8 @@ def encode_frames(model: LIVModel, frames: Any, batch_size: int = DEFAULT_BATCH)
 
 
 class RewardModel:
-    """Values S(frame, goal) and rewards S(t+1) − S(t) of a LIV model for one text and/or image goal.
+    """Values S(frame, goal) and rewards S(t+1) − S(t) (`REWARD_CONVENTION`) of a LIV model for one text
+    and/or image goal.
 
     The model runs in eval mode on its fast inference path; goal embeddings are computed once.
     `units="value"` scales by 1/(1 − γ) (the paper's eq. 2).
@@ -127,8 +142,8 @@ class RewardModel:
         return self.values_all(frames)[self.primary]
 
     def rewards(self, frames: Any) -> np.ndarray:
-        """(T−1,) potential-based rewards: value(t+1) − value(t)."""
-        return np.diff(self.values(frames))
+        """(T−1,) potential-based rewards in `REWARD_CONVENTION`: entry t = value(t+1) − value(t)."""
+        return potential_rewards(self.values(frames))
 
 
 def relabel(model: LIVModel, frames: Any, next_frames: Any, texts: Sequence[str], *,

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 from pathlib import Path
+
+import numpy as np
 
 from .base import DatasetError, Episode, Problem, VideoDataset
 from .folders import EpicKitchensDataset, ManifestDataset, PlainVideoDataset, frame_files, is_epic_csv, read_video
@@ -13,7 +16,7 @@ FORMATS = ("lerobot", "liv-manifest", "epic-kitchens", "videos")
 
 __all__ = ["DatasetError", "Episode", "Problem", "VideoDataset", "LeRobotDataset", "ManifestDataset",
            "EpicKitchensDataset", "PlainVideoDataset", "LIVSampler", "SamplerConfig", "draw_indices",
-           "draw_tcn_indices", "frame_roles", "open_dataset", "detect_format", "FORMATS", "frame_files", "read_video"]
+           "draw_tcn_indices", "frame_roles", "open_dataset", "detect_format", "Clip", "read_clip", "FORMATS", "frame_files", "read_video"]
 
 
 def detect_format(path: str | Path) -> str:
@@ -67,3 +70,49 @@ def open_dataset(path: str | Path, *, format: str | None = None, camera: str | N
     if p.is_dir():
         p = next(c for c in sorted(p.glob("*.csv")) if is_epic_csv(c))
     return EpicKitchensDataset(p, root=root, frame_offset=frame_offset)
+
+
+@dataclass
+class Clip:
+    """The frames of one video or of one dataset episode, with where they came from."""
+
+    frames: np.ndarray
+    """uint8 (T,H,W,3)."""
+    name: str
+    fps: float | None = None
+    text: str | None = None
+    """The episode's own instruction (dataset episodes only)."""
+    source: dict = field(default_factory=dict)
+    """{"video": path} or {"data": path, "episode": N, "camera": key, "frame_offset": k}."""
+
+
+def read_clip(video: str | Path | None = None, *, data: str | Path | None = None, episode: int | None = None,
+              camera: str | None = None, frame_offset: int = 0) -> Clip:
+    """Every frame of a video (an mp4/webm file or a frame folder) or of episode `episode` of a dataset
+    (any format `open_dataset` reads; `camera` and `frame_offset` as there)."""
+    from .video import probe
+
+    if (video is None) == (data is None):
+        raise ValueError("give either a video (--video V) or a dataset episode (--data DS --episode N)")
+    if video is not None:
+        if episode is not None or camera is not None or frame_offset:
+            raise ValueError("--episode, --camera and --frame-offset pick an episode of --data; a --video has one")
+        video = Path(video)
+        frames = list(read_video(video))
+        if not frames:
+            raise DatasetError(f"{video}: no frames")
+        fps = probe(video).fps if video.is_file() else None
+        return Clip(np.stack(frames), video.name, fps, None, {"video": str(video)})
+    if episode is None:
+        raise ValueError(f"--data {data}: give --episode N, the episode to score")
+    dataset = open_dataset(data, camera=camera, frame_offset=frame_offset)
+    if not 0 <= episode < len(dataset):
+        raise ValueError(f"--episode {episode}: {data} has {len(dataset)} episodes (0..{len(dataset) - 1})")
+    ep = dataset.episodes[episode]
+    if ep.length == 0:
+        raise DatasetError(f"{data}: episode {episode} has no frames")
+    frames = dataset.read_frames(episode, range(ep.length))
+    camera_name = getattr(dataset, "camera", None)
+    name = f"{Path(data).name} episode {episode}" + (f" ({camera_name})" if camera is not None else "")
+    return Clip(frames, name, dataset.fps, ep.text, {"data": str(Path(data).resolve()), "episode": episode,
+                                                    "camera": camera_name, "frame_offset": frame_offset})

@@ -19,7 +19,8 @@ from .video import decode_at_times
 
 TOLERANCE_S = 1e-4
 # Per-frame columns kept as episode fields, by the name the rest of open-liv uses.
-FIELD_COLUMNS = {"action": "action", "observation.state": "state", "next.success": "success"}
+FIELD_COLUMNS = {"action": "action", "observation.state": "state", "next.success": "success", "index": "index",
+                 "next.reward": "reward"}
 
 
 def _read_json(path: Path) -> Any:
