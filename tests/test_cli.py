@@ -187,3 +187,34 @@ def test_model_arguments_are_one_group_in_every_command_that_encodes(capsys):
         out = capsys.readouterr().out
         for flag in ("--model", "--pretrained", "--allow-torchscript", "--precision", "--backend", "--strict-text"):
             assert flag in out, (command, flag)
+
+
+def _all_commands():
+    from open_liv.cli import _COMMANDS
+
+    names = []
+    for name, entry in _COMMANDS.items():
+        names += [[name, sub] for sub in entry] if isinstance(entry, dict) else [[name]]
+    return names + [["train"]]
+
+
+def test_every_help_shows_required_flags_as_required_and_no_none(capsys):
+    """tyro writes an `Optional[X] = None` flag as `--flag {None}|X ... (default: None)`, which reads as if
+    None were a value to type; a required flag (bc train --data) then looks optional."""
+    import re
+
+    import pytest
+
+    commands = _all_commands()
+    assert ["bc", "train"] in commands and ["plan"] in commands and len(commands) >= 15
+    for command in commands:
+        with pytest.raises(SystemExit):
+            main([*command, "--help"])
+        out = capsys.readouterr().out
+        text = re.sub(r"[│╭╮╰╯─]", " ", out)
+        assert "{None}|" not in out and "(default: None)" not in " ".join(text.split()), (command, out)
+        assert "usage:" in out
+    with pytest.raises(SystemExit):
+        main(["bc", "train", "--help"])
+    out = " ".join(re.sub(r"[│╭╮╰╯─]", " ", capsys.readouterr().out).split())
+    assert "--data PATH Demo dataset" in out and "Required unless --resume" in out

@@ -267,3 +267,39 @@ def test_planning_study_smoke_runs_every_stage_and_resumes(tmp_path, capsys):
     assert study.main(flags) == 0
     assert "== " not in capsys.readouterr().out
     assert {p: p.stat().st_mtime_ns for p in results.rglob("*.json")} == before
+
+
+def test_the_default_warm_start_is_the_planning_studys_k_per_task():
+    from pathlib import Path
+
+    from open_liv.planning import ORACLE_SUCCESS, WARM_STARTS, PlanSettings, oracle_ceiling
+
+    results = Path(__file__).resolve().parents[1] / "benchmarks" / "study_planning" / "k"
+    for path in sorted(results.glob("*.json")):  # the library's table is the study's committed result
+        found = json.loads(path.read_text())
+        assert WARM_STARTS[found["task"]] == found["k"]
+        assert ORACLE_SUCCESS[found["task"]] == {t["k"]: t["oracle"] for t in found["tried"]}
+    assert PlanSettings(task="drawer-close").steps_before_success == 20
+    assert PlanSettings(task="drawer-open").steps_before_success == 10
+    assert PlanSettings(task="window-open").steps_before_success == 10  # not measured: the old default
+    assert PlanSettings(task="drawer-open", steps_before_success=5).steps_before_success == 5
+    assert oracle_ceiling("drawer-open", 15) == (15, 0.0)
+    assert oracle_ceiling("drawer-open", 20) == (15, 0.0)  # at least as hard as 15, where it solved nothing
+    assert oracle_ceiling("drawer-open", 12) is None and oracle_ceiling("window-open", 30) is None
+
+
+@requires_sim
+def test_liv_plan_says_when_the_warm_start_is_out_of_the_oracles_reach(tmp_path, capsys):
+    from open_liv.cli import main
+
+    flags = ["plan", "--task", "drawer-open", "--planner", "random", "--episodes", "1", "--steps", "2",
+             "--size", "32", "--videos", "0"]
+    assert main([*flags, "--out", str(tmp_path / "a"), "--steps-before-success", "20"]) == 0
+    out = capsys.readouterr().out
+    assert "with random actions (no reward)" in out and "none reward" not in out
+    assert "the oracle (MetaWorld's own reward" in out and "solved 0% of 20 drawer-open episodes already from 15" in out
+    summary = json.loads((tmp_path / "a" / "summary.json").read_text())
+    assert summary["oracle_ceiling"] == {"steps_before_success": 15, "success_rate": 0.0, "episodes": 20}
+    assert main([*flags, "--out", str(tmp_path / "b")]) == 0
+    out = capsys.readouterr().out
+    assert "warm start: 10 expert steps before success (the planning study's k" in out and "note:" not in out

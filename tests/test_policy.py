@@ -172,8 +172,19 @@ def test_replaying_the_experts_actions_from_its_placement_scores_as_the_expert()
         env.close()
 
 
+def test_choose_videos_films_a_success_and_a_failure():
+    from open_liv.policy.rollouts import choose_videos
+
+    assert choose_videos([False, False, True, True, False], None) == [0, 2]
+    assert choose_videos([True, True], None) == [0] and choose_videos([False], None) == [0]
+    assert choose_videos([False, False, True, True, False], 3) == [0, 2, 3]  # success, failure, success
+    assert choose_videos([True, False, False, False], 3) == [0, 1, 2]
+    assert choose_videos([True, False], 5) == [0, 1] and choose_videos([True, False], 0) == []
+
+
 def test_liv_bc_train_and_eval_end_to_end(tmp_path, demos, capsys):
     from open_liv.cli import main
+    from open_liv.policy.rollouts import choose_videos
 
     run = tmp_path / "run"
     assert main(["bc", "train", "--out", str(run), "--data", str(demos), "--model", "tiny-rn", "--steps", "20",
@@ -187,7 +198,12 @@ def test_liv_bc_train_and_eval_end_to_end(tmp_path, demos, capsys):
     assert summary["checkpoints"]["20"]["per_task"]["button-press"]["episodes"] == 2
     assert 0.9 < summary["h264_cosine"] <= 1.0 + 1e-6
     assert "best step" in printed and (run / "success.png").stat().st_size > 1000
-    assert (run / "videos" / "button-press_0.gif").stat().st_size > 1000
+    firsts = summary["checkpoints"]["20"]["per_task"]["button-press"]["first_success"]
+    expected = choose_videos([f is not None for f in firsts], None)  # the first success and the first failure
+    assert summary["videos"] == [f"button-press_ep{i:02d}_{'failure' if firsts[i] is None else 'success'}.mp4"
+                                 for i in expected]
+    assert all((run / "videos" / name).with_suffix(".gif").stat().st_size > 1000 for name in summary["videos"])
+    assert f"videos/ ({len(expected)} episodes" in printed
     logged = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert [e["step"] for e in logged if "success/mean" in e] == [10, 20]
     assert main(["bc", "train", "--out", str(run), "--resume", "--lr", "0.1"]) == 1

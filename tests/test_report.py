@@ -174,3 +174,59 @@ def test_the_page_in_a_real_browser(evaluation, browser, tmp_path):
                                    "window.report.data.episodes[0].length * 0.6))")
             browser.save_screenshot(str(shot))
         shutil.copyfile(shot, Path(os.environ["OPEN_LIV_SCREENSHOT"]))
+
+
+def test_failed_episodes_image_goal_is_a_success_of_their_task(evaluation):
+    """A failure's own last frame is no goal (its curve would rise to 1 and read like a success): its
+    image curve is measured against the last frame of its task's first successful episode."""
+    curves = json.loads((evaluation / "eval" / "curves.json").read_text())
+    assert [c["image_goal"] for c in curves] == [None, None, None, "last frame of episode 1 (a success of this task)"]
+    assert abs(curves[3]["value_image"][-1] - 1.0) > 1e-4  # not its own last frame (1 to 1e-6 in fp32)
+    assert curves[1]["value_image"][-1] == pytest.approx(1.0, abs=1e-4)
+    page = (evaluation / "eval" / "report.html").read_text()
+    data = json.loads(page.split("<script id='report-data' type='application/json'>")[1].split("</script>")[0])
+    labels = [s["label"] for s in data["episodes"][3]["series"]]
+    assert labels == ["text goal", "image goal: last frame of episode 1 (a success of this task)"]
+    metrics = json.loads((evaluation / "eval" / "metrics.json").read_text())
+    for task, value in metrics["voc_per_task"].items():  # the per-task rows of the HTML table
+        assert f"<td class='sub'>voc_text: {task}</td><td>{value:.3f}</td>" in page
+
+
+def test_a_failure_without_a_successful_episode_of_its_task_has_no_image_curve(tmp_path):
+    write_lerobot_v3(tmp_path / "d", [6, 7], ["open the drawer", "press the button"], success=[True, False],
+                     kinds=["expert", "random"])
+    assert main(["eval-reward", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "e"), "--precision",
+                 "fp32"]) == 0
+    assert main(["report", "--eval", str(tmp_path / "e")]) == 0
+    page = (tmp_path / "e" / "report.html").read_text()
+    data = json.loads(page.split("<script id='report-data' type='application/json'>")[1].split("</script>")[0])
+    assert [s["label"] for s in data["episodes"][1]["series"]] == ["text goal"]
+    assert "success_auc vs random failures" in page
+
+
+def test_report_of_a_dataset_episode_in_a_real_browser(browser, tmp_path, capsys):
+    from selenium.webdriver.common.by import By
+
+    write_lerobot_v3(tmp_path / "d", [6, 9, 7], ["open the drawer", "press the button", "open the drawer"])
+    assert main(["report", "--data", str(tmp_path / "d"), "--episode", "7", "--out", str(tmp_path / "r.html")]) == 1
+    err = capsys.readouterr().err
+    assert "--episode 7: " in err and "has 3 episodes (0..2)" in err
+    assert main(["report", "--data", str(tmp_path / "d"), "--episode", "1", "--out", str(tmp_path / "r.html"),
+                 "--precision", "fp32"]) == 0
+    browser.get((tmp_path / "r.html").as_uri())
+    assert not [e for e in browser.get_log("browser") if e["level"] in ("SEVERE", "ERROR")]
+    data = browser.execute_script("return window.report.data")
+    (episode,) = data["episodes"]
+    assert episode["length"] == 9 and episode["task"] == "press the button" and len(episode["reward"]["values"]) == 8
+    assert browser.find_element(By.ID, "frame-label").text == "frame 0 of 0–8 (9 frames)"
+    browser.execute_script("window.report.show(8)")
+    assert browser.find_element(By.ID, "frame-label").text == "frame 8 of 0–8 (9 frames)"
+    reward_dot = browser.find_element(By.ID, f"marker-{len(episode['series'])}")
+    assert not reward_dot.is_displayed()  # the last frame starts no transition: no reward there
+    browser.execute_script("window.report.show(7)")
+    assert reward_dot.is_displayed() and float(reward_dot.get_attribute("data-value")) == pytest.approx(
+        episode["reward"]["values"][7])
+    browser.save_screenshot(str(tmp_path / "episode.png"))
+    if os.environ.get("OPEN_LIV_EPISODE_SCREENSHOT"):
+        shutil.copyfile(tmp_path / "episode.png", os.environ["OPEN_LIV_EPISODE_SCREENSHOT"])
+    assert not [e for e in browser.get_log("browser") if e["level"] in ("SEVERE", "ERROR")]

@@ -492,8 +492,10 @@ class PlanArgs:
     """cem, mppi, or random actions (the baseline; no reward)."""
     episodes: int = 20
     """Episodes (held-out placements 0..N-1)."""
-    steps_before_success: int = 10
-    """The warm start: this many expert steps before its first success."""
+    steps_before_success: Optional[int] = None
+    """The warm start: this many expert steps before its first success (default: the planning study's k
+    for the task: drawer-close 20, button-press 9, faucet-open, drawer-open and door-open 10; 10 for
+    tasks it did not measure)."""
     iterations: int = 1
     """CEM iterations (1 or 3 in the paper) or MPPI iterations per step."""
     population: int = 200
@@ -580,16 +582,36 @@ def plan(args: PlanArgs) -> int:
         if goal is not None and "goal image" in str(e):
             raise ValueError(f"{args.goal_image}: {e}") from None
         raise
+    from .planning import WARM_STARTS
+
+    if args.steps_before_success is None:
+        measured = get_task(args.task).name in WARM_STARTS
+        print(f"warm start: {settings.steps_before_success} expert steps before success ("
+              + ("the planning study's k for this task" if measured else "the planning study did not measure this "
+                 "task; the default") + "; --steps-before-success changes it)")
     summary = plan_to_folder(settings, args.episodes, args.out, model_id=model_id, workers=args.workers,
                              videos=args.videos)
     split = summary["seconds_split"]
     if not summary["episodes"]:
         raise RuntimeError(f"the scripted expert never succeeded from the {summary['skipped']} placements, so no "
                            f"episode could start; nothing was planned")
+    scored_by = ("random actions (no reward)" if summary["planner"] == "random"
+                 else f"{summary['planner']} on the {summary['reward']} reward")
     print(f"{summary['task']}: {summary['successes']}/{summary['episodes']} episodes solved "
-          f"({summary['success_rate']:.0%}) with {summary['planner']} on the {summary['reward']} reward"
+          f"({summary['success_rate']:.0%}) with {scored_by}"
           + (f" toward \"{summary['text']}\"" if summary["text"] else "")
           + (f"; {summary['skipped']} placements skipped (the expert never succeeded)" if summary["skipped"] else ""))
+    ceiling = summary.get("oracle_ceiling")
+    k = summary["steps_before_success"]
+    if ceiling is not None and ceiling["success_rate"] < 0.5:
+        from .planning import warm_start_steps
+
+        at = "from this warm start" if ceiling["steps_before_success"] == k else (
+            f"already from {ceiling['steps_before_success']} steps before success")
+        print(f"note: in the planning study the oracle (MetaWorld's own reward, one CEM plan of 200 x 20) solved "
+              f"{ceiling['success_rate']:.0%} of {ceiling['episodes']} {summary['task']} episodes {at}: "
+              f"{k} steps before success is out of reach for any reward here; the study's warm start for "
+              f"{summary['task']} is {warm_start_steps(summary['task'])} (the default)")
     print(f"{summary['seconds_per_episode']:.1f} s per episode (physics {split['physics']:.1f} s, rendering "
           f"{split['render']:.1f} s, reward {split['score']:.1f} s)")
     print(f"wrote {args.out}/summary.json, values.png, episodes/" + (", videos/" if args.videos else ""))
@@ -607,7 +629,8 @@ class BCTrainArgs:
     out: Path
     """Run folder."""
     data: Optional[Path] = None
-    """Demo dataset with actions and states (`liv demos metaworld`); failure episodes are skipped."""
+    """Demo dataset with actions and states (`liv demos metaworld`); failure episodes are skipped.
+    Required unless --resume."""
     weights: Model = field(default_factory=ModelArgs)
     task_encoding: Literal["text", "onehot"] = "text"
     """text: the encoder's embedding of the instruction; onehot: one code per task."""
@@ -646,6 +669,8 @@ def bc_train(args: BCTrainArgs) -> int:
                              + ", ".join("--" + c.replace("_", "-") for c in changed))
         result = resume_bc(args.out, steps=args.steps)
     else:
+        if args.data is None:
+            raise ValueError("give the demo dataset: --data DS (or --resume to continue the run in --out)")
         writable_dir(args.out)
         preset = {k: v for k, v in PRESETS[args.preset].items() if getattr(args, k) == getattr(defaults, k)}
         w = args.weights
@@ -683,8 +708,9 @@ class BCEvalArgs:
     """Tasks to roll out (default: the ones the policy was trained on)."""
     workers: Optional[int] = None
     """Processes, tasks split between them (default: one per core, at most one per task)."""
-    videos: int = 1
-    """Episodes per task recorded at the last checkpoint."""
+    videos: Optional[int] = None
+    """Episodes per task filmed at the last checkpoint, successes and failures in turn (default: the first
+    success and the first failure of each task, where there are both; 0: none)."""
 
 
 def bc_eval(args: BCEvalArgs) -> int:
@@ -703,7 +729,9 @@ def bc_eval(args: BCEvalArgs) -> int:
           f"checkpoints, an optimistic pick), last step {summary['last']} ({summary['last_mean_success']:.0%})"
           + (f"; rendered vs h264 frame embeddings: mean cosine {summary['h264_cosine']:.4f}"
              if summary["h264_cosine"] is not None else ""))
-    print(f"wrote {args.run}/eval.json, success.png" + (", videos/" if args.videos else ""))
+    filmed = summary.get("videos", [])
+    print(f"wrote {args.run}/eval.json, success.png" + (f", videos/ ({len(filmed)} episodes: "
+                                                        f"{', '.join(filmed)})" if filmed else ""))
     return 0
 
 

@@ -357,6 +357,41 @@ def warm_start(env, seed: int, steps_before_success: int, *, max_steps: int = 30
     return None
 
 
+# The planning study's warm starts (benchmarks/study_planning/k/*.json, 20 episodes per point): per task,
+# the oracle's success (MetaWorld's shaped reward, one CEM plan of 200 x 20 actions) from k expert steps
+# before success, and the k its rule chose (the largest with random actions <= 10 % and the oracle >= 80 %).
+ORACLE_SUCCESS: dict[str, dict[int, float]] = {
+    "drawer-close": {5: 1.0, 10: 1.0, 15: 0.85, 20: 0.95, 30: 0.0},
+    "button-press": {5: 1.0, 6: 1.0, 7: 1.0, 8: 1.0, 9: 1.0, 10: 0.6},
+    "faucet-open": {5: 1.0, 10: 0.9, 15: 0.0},
+    "drawer-open": {5: 1.0, 10: 1.0, 15: 0.0},
+    "door-open": {5: 1.0, 10: 0.95, 15: 0.0},
+}
+WARM_STARTS = {"drawer-close": 20, "button-press": 9, "faucet-open": 10, "drawer-open": 10, "door-open": 10}
+DEFAULT_WARM_START = 10
+"""Tasks the planning study did not measure."""
+
+
+def warm_start_steps(task: str) -> int:
+    """The default warm start of a task: the planning study's k, else DEFAULT_WARM_START."""
+    from .tasks import get_task
+
+    return WARM_STARTS.get(get_task(task).name, DEFAULT_WARM_START)
+
+
+def oracle_ceiling(task: str, steps_before_success: int) -> tuple[int, float] | None:
+    """What the oracle reached in the planning study from this warm start: (k, success rate) at this k,
+    or at a smaller measured k where it already solved nothing (so this one is at least as hard); None
+    when the study did not measure it."""
+    from .tasks import get_task
+
+    measured = ORACLE_SUCCESS.get(get_task(task).name, {})
+    if steps_before_success in measured:
+        return steps_before_success, measured[steps_before_success]
+    hopeless = [k for k, rate in measured.items() if k < steps_before_success and rate == 0.0]
+    return (max(hopeless), 0.0) if hopeless else None
+
+
 # Episode i of a task plans from placement PLACEMENT_SEED + i: seeds no demo split uses (train 0..,
 # heldout 1_000_003..), so planning never starts from a training placement.
 PLACEMENT_SEED = 3_000_017
@@ -375,7 +410,8 @@ class PlanSettings:
     """The goal text (default: the task's instruction)."""
     goal_image: np.ndarray | None = None
     """An image goal (H,W,3) instead of the text."""
-    steps_before_success: int = 10
+    steps_before_success: int | None = None
+    """The warm start (default: `warm_start_steps(task)`, the planning study's k for the task)."""
     size: int = 112
     camera: str = "corner"
     cem: CEMConfig = field(default_factory=CEMConfig)
@@ -386,6 +422,10 @@ class PlanSettings:
     """Placements are PLACEMENT_SEED + 10 000 x seed + episode; the planner's noise is seeded per episode too."""
     record_episodes: int = 0
     """Keep the frames of the first this many episodes (for videos)."""
+
+    def __post_init__(self) -> None:
+        if self.steps_before_success is None:
+            self.steps_before_success = warm_start_steps(self.task)
 
     def validate(self) -> None:
         from .tasks import get_task
@@ -585,6 +625,9 @@ def plan_to_folder(settings: PlanSettings, episodes: int, out, *, model_id: str 
                "seconds_split": {k: float(np.mean([r["seconds"].get(k, 0.0) for r in played]))
                                  for k in ("physics", "render", "score", "execute")} if played else {},
                "settings": record}
+    ceiling = oracle_ceiling(settings.task, settings.steps_before_success)
+    summary["oracle_ceiling"] = None if ceiling is None else {"steps_before_success": ceiling[0],
+                                                              "success_rate": ceiling[1], "episodes": 20}
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     curves = [{"values": r["values"] if r["values"] is not None else r["env_rewards"], "success": r["success"],
                "first_success": r["first_success"] if r["values"] is not None else

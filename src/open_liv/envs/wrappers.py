@@ -7,13 +7,14 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from ..reward import RewardModel
+from ..reward import RewardModel, potential_rewards
 
 
 class LIVRewardWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Renders every step and returns the LIV reward for `text` (and/or a goal `image`).
 
-    `kind="potential"` (default) gives value(t+1) − value(t); `kind="value"` the value itself. The
+    `kind="potential"` (default) gives value(t+1) − value(t) for the step t -> t+1 (`reward.REWARD_CONVENTION`,
+    as `liv reward` and `liv relabel` write it); `kind="value"` the value of the new frame. The
     env's own reward is kept in `info["env_reward"]` and the value in `info["liv_value"]`. Works on any
     env whose `render()` returns an RGB frame (`render_mode="rgb_array"`).
     """
@@ -47,7 +48,10 @@ class LIVRewardWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         value = self._value()
         if self._last_value is None:
             raise RuntimeError("call reset() before step()")
-        reward = value - self._last_value if self.kind == "potential" else value
+        if self.kind == "potential":
+            reward = float(potential_rewards(np.array([self._last_value, value]))[0])
+        else:
+            reward = value
         self._last_value = value
         info = {**info, "env_reward": env_reward, "liv_value": value}
         return obs, reward, terminated, truncated, info

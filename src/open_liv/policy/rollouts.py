@@ -108,8 +108,23 @@ def h264_cosine(encoder, frames: np.ndarray, *, fps: int = 80) -> float:
     return float(torch.nn.functional.cosine_similarity(a, b, dim=-1).mean())
 
 
+def choose_videos(success: list[bool], videos: int | None) -> list[int]:
+    """The episodes to film: `videos=None` the first success and the first failure (where there are
+    both); N the first N, successes and failures taken in turn while both last."""
+    wins = [i for i, ok in enumerate(success) if ok]
+    losses = [i for i, ok in enumerate(success) if not ok]
+    if videos is None:
+        return sorted(wins[:1] + losses[:1])
+    chosen: list[int] = []
+    while len(chosen) < min(videos, len(success)):
+        for pool in (wins, losses):
+            if pool and len(chosen) < videos:
+                chosen.append(pool.pop(0))
+    return sorted(chosen)
+
+
 def _evaluate_tasks(run: str, checkpoints: list[str], tasks: list[str], episodes: int, max_steps: int,
-                    record: int, threads: int | None, progress: bool = True, position: int = 0) -> dict:
+                    videos: int | None, threads: int | None, progress: bool = True, position: int = 0) -> dict:
     """One process's share: every checkpoint on its tasks (the encoder and envs built once)."""
     from tqdm.auto import tqdm
 
@@ -139,16 +154,18 @@ def _evaluate_tasks(run: str, checkpoints: list[str], tasks: list[str], episodes
                 policy, _, step = load_policy(Path(run), Path(checkpoint))
                 actor = PolicyActor(policy, layout, encoder)
                 last = k == len(checkpoints) - 1
+                record = episodes if last and videos != 0 else 0  # chosen once their outcomes are known
                 result = rollout_task(envs, placement_seeds(task, episodes),
                                       lambda f, o: actor(f, o, text), max_steps=max_steps,
-                                      record=record if last else (1 if k == 0 and layout.image_dim else 0))
+                                      record=max(record, 1 if k == 0 and layout.image_dim else 0))
                 out["per_checkpoint"].setdefault(str(step), {})[task] = {
                     "success": result.rate, "episodes": len(result.success), "successes": int(sum(result.success)),
                     "first_success": result.first_success}
                 if k == 0 and layout.image_dim and result.frames:
                     out["h264_cosine"][task] = h264_cosine(encoder, result.frames[0])
-                if last:
-                    out["videos"][task] = [(f, s) for f, s in zip(result.frames, result.first_success)]
+                if last and videos != 0:
+                    out["videos"][task] = [(i, result.frames[i], result.first_success[i])
+                                           for i in choose_videos(result.success, videos)]
                 bar.update(episodes)
                 bar.set_postfix(step=step, success=f"{result.rate:.0%}")
         finally:
@@ -159,10 +176,12 @@ def _evaluate_tasks(run: str, checkpoints: list[str], tasks: list[str], episodes
 
 
 def evaluate_run(run: str | Path, *, episodes_per_task: int = 10, max_steps: int = 150, checkpoints: str = "all",
-                 tasks: list[str] | None = None, workers: int | None = None, videos: int = 1,
+                 tasks: list[str] | None = None, workers: int | None = None, videos: int | None = None,
                  progress: bool = True) -> dict:
     """Roll out a run's checkpoints (`all`, `last`, or comma-separated steps) on held-out placements and
-    write RUN/eval.json, success entries in RUN/metrics.jsonl, RUN/success.png and RUN/videos/."""
+    write RUN/eval.json, success entries in RUN/metrics.jsonl, RUN/success.png and RUN/videos/: at the
+    last checkpoint, per task, the first success and the first failure (`videos=None`), or N episodes
+    (`choose_videos`), named TASK_epNN_success|failure.mp4/.gif."""
     import os
 
     from ..data.video import write_video
@@ -182,6 +201,8 @@ def evaluate_run(run: str | Path, *, episodes_per_task: int = 10, max_steps: int
         if missing:
             raise ValueError(f"{run}: no checkpoint at steps {sorted(missing)}; it has "
                              f"{[int(p.stem.split('_')[1]) for p in _checkpoint_paths(run)]}")
+    if videos is not None and videos < 0:
+        raise ValueError(f"--videos must be >= 0 (0: none); got {videos}")
     if episodes_per_task < 1 or max_steps < 1:
         raise ValueError(f"--episodes-per-task and --max-steps must be >= 1; got {episodes_per_task}, {max_steps}")
     names_by_text = {t.instruction: t.name for t in TASKS.values()}
@@ -226,14 +247,18 @@ def evaluate_run(run: str | Path, *, episodes_per_task: int = 10, max_steps: int
                    h264_cosine=float(np.mean(list(cosines.values()))) if cosines else None,
                    h264_cosine_per_task=cosines)
     (run / "eval.json").write_text(json.dumps(summary, indent=2) + "\n")
-    if videos_out:
+    if any(videos_out.values()):
         (run / "videos").mkdir(exist_ok=True)
+        summary["videos"] = []
         for task, episodes in videos_out.items():
-            for k, (frames, first) in enumerate(episodes):
+            for i, frames, first in episodes:
                 flags = ["success" if first is not None and t > first else "" for t in range(len(frames))]
                 shown = captioned(frames, get_task(task).instruction, flags=flags)
-                write_video(run / "videos" / f"{task}_{k}.mp4", shown, fps=20)
-                write_gif(shown[::2], run / "videos" / f"{task}_{k}.gif", fps=10)
+                stem = f"{task}_ep{i:02d}_{'failure' if first is None else 'success'}"
+                write_video(run / "videos" / f"{stem}.mp4", shown, fps=20)
+                write_gif(shown[::2], run / "videos" / f"{stem}.gif", fps=10)
+                summary["videos"].append(f"{stem}.mp4")
+        (run / "eval.json").write_text(json.dumps(summary, indent=2) + "\n")
     from ..plots import success_curves
 
     success_curves({t: [(int(s), summary["checkpoints"][s]["per_task"][t]["success"]) for s in steps] for t in tasks},
