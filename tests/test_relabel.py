@@ -223,6 +223,9 @@ def test_relabel_into_a_new_lerobot_dataset(tiny_rn, tmp_path, version):
     assert stats["action"] == {"min": [0.0], "max": [2.0]} and stats["next.reward"]["count"] == [sum(lengths) - 3]
     source, new = open_dataset(tmp_path / "ds"), open_dataset(tmp_path / "new")
     assert not new.problems and [e.length for e in new.episodes] == lengths
+    from open_liv.data.check import check_dataset
+
+    assert check_dataset(tmp_path / "new", samples=0, progress=False).ok
     side = pq.read_table(tmp_path / "r.parquet").to_pydict()
     for k, ep in enumerate(new.episodes):
         rewards = ep.fields["reward"]
