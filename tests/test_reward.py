@@ -108,7 +108,8 @@ def test_cli_reward_writes_everything(tmp_path, capsys):
                  "--goal-image", str(tmp_path / "goal.png"), "--out", str(tmp_path / "out"), "--animate"])
     assert code == 0
     names = sorted(p.name for p in (tmp_path / "out").iterdir())
-    assert names == ["reward_curve.gif", "reward_curve.png", "values.csv", "values.json"]
+    assert names == [".open_liv_job", "reward_curve.gif", "reward_curve.png", "values.csv", "values.json"]
+    assert (tmp_path / "out" / ".open_liv_job").read_text() == "reward\n"  # the folder says who made it
     rows = (tmp_path / "out" / "values.csv").read_text().splitlines()
     assert rows[0] == "frame,time_s,value_text,value_image,next.reward_text,next.reward_image" and len(rows) == 21
     data = json.loads((tmp_path / "out" / "values.json").read_text())
@@ -285,7 +286,7 @@ def test_embed_leaves_no_partial_file_on_error(tmp_path, capsys):
     (tmp_path / "m" / "video_2" / "3.png").write_bytes(b"broken")
     assert main(["embed", "--data", str(tmp_path / "m"), "--out", str(tmp_path / "emb")]) == 1
     assert "video_2/3.png: corrupt image" in capsys.readouterr().err
-    assert list((tmp_path / "emb").iterdir()) == []
+    assert [p.name for p in (tmp_path / "emb").iterdir()] == [".open_liv_job"]  # no partial parquet
 
 
 def test_reward_functions_restore_the_callers_mode(model, tmp_path):

@@ -194,6 +194,8 @@ def data_check(args: DataCheckArgs) -> int:
 
     if args.sample is not None and args.sample < 0:
         raise ValueError(f"--sample must be >= 0; got {args.sample}")
+    if args.samples < 0:
+        raise ValueError(f"--samples must be >= 0 (0: skip the sampler's speed); got {args.samples}")
     report = check_dataset(args.path, format=args.format, camera=args.camera, frame_offset=args.frame_offset,
                            samples=args.samples, sample=args.sample, progress=not args.json)
     print(json.dumps(report.to_dict(), indent=2) if args.json else "\n".join(report.lines()))
@@ -321,9 +323,11 @@ def _clip_and_goal(args, command: str):
 
 def reward(args: RewardArgs) -> int:
     from .evaluation import score_video
-    from .outputs import writable_dir
+    from .outputs import claim_folder
 
-    writable_dir(args.out)
+    if args.fps <= 0:
+        raise ValueError(f"--fps must be > 0 (frames per second of a frame folder); got {args.fps:g}")
+    claim_folder(args.out, "reward", own_files=("values.csv",))
     clip, text, goal = _clip_and_goal(args, "reward")
     model = args.weights.load()
     summary = score_video(model, clip, args.out, text=text, goal_image=goal, goal_image_path=args.goal_image,
@@ -356,9 +360,9 @@ class EvalRewardArgs:
 def eval_reward(args: EvalRewardArgs) -> int:
     from .data import open_dataset
     from .evaluation import evaluate_dataset, format_evaluation, save_evaluation
-    from .outputs import writable_dir
+    from .outputs import claim_folder
 
-    writable_dir(args.out)
+    claim_folder(args.out, "eval-reward", own_files=("metrics.json",))
     dataset = open_dataset(args.data, camera=args.camera, frame_offset=args.frame_offset)
     model = args.weights.load()
     paraphrases = None
@@ -398,9 +402,11 @@ class EmbedArgs:
 def embed(args: EmbedArgs) -> int:
     from .data import open_dataset
     from .evaluation import embed_dataset
-    from .outputs import writable_dir
+    from .outputs import claim_folder
 
-    writable_dir(args.out)
+    if args.batch_size < 1:
+        raise ValueError(f"--batch-size must be >= 1; got {args.batch_size}")
+    claim_folder(args.out, "embed", own_files=("frames.parquet",))
     dataset = open_dataset(args.data, camera=args.camera, frame_offset=args.frame_offset)
     model = args.weights.load()
     written = embed_dataset(model, dataset, args.out, batch_size=args.batch_size)
@@ -462,8 +468,11 @@ def relabel(args: RelabelArgs) -> int:
                              units=args.units, batch_size=args.batch_size, camera=args.camera,
                              frame_offset=args.frame_offset)
     wrote = " and ".join(str(p) for p in (result["file"], result["dataset"]) if p is not None)
+    this_run = result["frames_this_run"]
     print(f"wrote {wrote}: {result['transitions']} transitions of {result['episodes']} episodes "
-          f"({result['frames']} frames, {result['frames'] / max(result['seconds'], 1e-9):.0f} frames/s this run)")
+          f"({result['frames']} frames; " + (f"{this_run} relabelled this run, {this_run / max(result['seconds'], 1e-9):.0f} "
+                                             f"frames/s" if this_run < result["frames"] else
+                                             f"{this_run / max(result['seconds'], 1e-9):.0f} frames/s") + ")")
     return 0
 
 
@@ -525,7 +534,7 @@ class PlanArgs:
 def plan(args: PlanArgs) -> int:
     import dataclasses
 
-    from .outputs import writable_dir
+    from .outputs import claim_folder
     from .planning import CEMConfig, MPPIConfig, PlanSettings, plan_to_folder
 
     try:
@@ -546,9 +555,23 @@ def plan(args: PlanArgs) -> int:
             raise ValueError(f"{what} has no goal to give: --text and --goal-image go with --reward model")
     if args.planner == "random" and (args.iterations != 1 or args.receding):
         raise ValueError("--iterations and --receding do not apply to --planner random")
-    writable_dir(args.out)
+    defaults = PlanArgs(task=args.task, out=args.out)
+    own = {"cem": {"population", "elite_fraction", "horizon", "iterations", "receding"},
+           "mppi": {"paths", "horizon", "iterations"}, "random": set()}[args.planner]
+    foreign = [name for name in ("population", "elite_fraction", "paths", "horizon", "receding")
+               if name not in own and getattr(args, name) != getattr(defaults, name)]
+    if foreign:
+        raise ValueError(f"{', '.join('--' + f.replace('_', '-') for f in foreign)} do"
+                         f"{'es' if len(foreign) == 1 else ''} not apply to --planner {args.planner}"
+                         + {"cem": "", "mppi": " (MPPI plans again before every step; --paths sets its sequences)",
+                            "random": " (random actions, no search)"}[args.planner])
+    for name in ("horizon", "steps", "size"):
+        value = getattr(args, name)
+        if value is not None and value < 1:
+            raise ValueError(f"--{name} must be >= 1; got {value}")
+    claim_folder(args.out, "plan", own_files=("settings.json",))
     select_gl_backend()
-    model_id, size, factory = None, args.size or 112, None
+    model_id, size, factory = None, 112 if args.size is None else args.size, None
     reward = "none" if args.planner == "random" else args.reward
     if reward == "model":
         import functools
@@ -559,7 +582,7 @@ def plan(args: PlanArgs) -> int:
         model = args.weights.load()
         dtype = model.autocast_dtype() or "fp32"
         model_id = f"{model.config.arch}-{weights_hash(model)}-{dtype}-{model.resolved_backend()}"
-        size = args.size or model.image_size
+        size = model.image_size if args.size is None else args.size
         model.inference_engine()  # converts (and caches) once here, not in every worker
         factory = functools.partial(create_model, args.weights.model, pretrained=args.weights.pretrained,
                                     allow_torchscript=args.weights.allow_torchscript,
@@ -569,9 +592,10 @@ def plan(args: PlanArgs) -> int:
         from .data.base import read_image
 
         goal = read_image(args.goal_image)
-    cem = CEMConfig(horizon=args.horizon or 20, population=args.population, elite_fraction=args.elite_fraction,
-                    iterations=args.iterations)
-    mppi = dataclasses.replace(MPPIConfig(), horizon=args.horizon or 12, paths=args.paths, iterations=args.iterations)
+    cem = CEMConfig(horizon=20 if args.horizon is None else args.horizon, population=args.population,
+                    elite_fraction=args.elite_fraction, iterations=args.iterations)
+    mppi = dataclasses.replace(MPPIConfig(), horizon=12 if args.horizon is None else args.horizon, paths=args.paths,
+                               iterations=args.iterations)
     settings = PlanSettings(task=args.task, planner=args.planner, reward=reward, model_factory=factory,
                             text=args.text, goal_image=goal, steps_before_success=args.steps_before_success,
                             size=size, camera=args.camera, cem=cem, mppi=mppi,
@@ -657,30 +681,38 @@ class BCTrainArgs:
 
 
 def bc_train(args: BCTrainArgs) -> int:
-    from .outputs import writable_dir
+    from .outputs import claim_folder
     from .policy import PRESETS, BCConfig, resume_bc, train_bc
 
     defaults = BCTrainArgs(out=args.out)
+    if args.steps is not None and args.steps < 1:
+        raise ValueError(f"--steps must be >= 1; got {args.steps}")
     if args.resume:
         changed = [f.name for f in dataclasses.fields(args) if f.name not in ("out", "steps", "resume")
                    and getattr(args, f.name) != getattr(defaults, f.name)]
         if changed:
             raise ValueError(f"--resume continues {args.out} with its own settings; these flags cannot apply: "
                              + ", ".join("--" + c.replace("_", "-") for c in changed))
+        claim_folder(args.out, "bc train", own_files=("policy.json",))
         result = resume_bc(args.out, steps=args.steps)
     else:
         if args.data is None:
             raise ValueError("give the demo dataset: --data DS (or --resume to continue the run in --out)")
-        writable_dir(args.out)
+        claim_folder(args.out, "bc train", own_files=("policy.json",))
         preset = {k: v for k, v in PRESETS[args.preset].items() if getattr(args, k) == getattr(defaults, k)}
         w = args.weights
         encoder = {"model": w.model, "pretrained": w.pretrained, "allow_torchscript": w.allow_torchscript,
                    "precision": w.precision, "backend": w.backend, "strict_text": w.strict_text}
         config = BCConfig(data=args.data, out=args.out, encoder=encoder, task_encoding=args.task_encoding,
                           proprio=args.proprio, no_image=args.no_image, hidden=list(args.hidden),
-                          batchnorm=args.batchnorm, lr=args.lr, batch_size=args.batch_size, steps=args.steps or 20000,
+                          batchnorm=args.batchnorm, lr=args.lr, batch_size=args.batch_size,
+                          steps=20000 if args.steps is None else args.steps,
                           seed=args.seed, checkpoint_every=args.checkpoint_every, camera=args.camera)
         result = train_bc(dataclasses.replace(config, **preset))
+    if result["trained"] == 0:
+        print(f"{result['run']} is at step {result['step']} already (its last logged loss {result['loss']:.4f}); "
+              f"nothing to train: give --steps N > {result['step']} to continue it")
+        return 0
     skipped = ", ".join(f"{n} {'failure' if k == 'not expert' else 'unsuccessful expert'} episodes"
                         for k, n in result["skipped"].items())
     print(f"trained {result['run']} to step {result['step']} on {result['frames']} frames (loss {result['loss']:.4f}, "
@@ -790,7 +822,8 @@ def report(args: ReportArgs) -> int:
         if args.out is not None:
             out = args.out
         elif args.video is not None:
-            out = args.video.with_name(f"{args.video.stem}_report.html")
+            video = args.video.resolve()  # `--video .` has no name of its own
+            out = video.with_name(f"{video.stem}_report.html")
         else:
             out = Path(f"report_episode_{args.episode}.html")
         path = report_from_video(args.weights.load(), clip, out, text=text, goal_image=goal)
@@ -926,7 +959,7 @@ def main(argv: list[str] | None = None) -> int:
         args, handler = _dispatch(_COMMANDS, argv, "liv")
         return handler(args)
     except (CheckpointError, DatasetError, FileNotFoundError, FileExistsError, ValueError, RuntimeError,
-            PermissionError) as e:
+            PermissionError, FloatingPointError) as e:
         print(f"liv: error: {e}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:

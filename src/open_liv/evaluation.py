@@ -258,7 +258,7 @@ def score_video(model, clip, out: str | Path, *, text: str | None = None, goal_i
     labels = {"text": f'text goal: "{text}"', "image": "image goal"}
     reward_curve(values, thumbs, out / "reward_curve.png", labels=labels, title=clip.name)
     if animate:
-        reward_animation(values, frames, out / "reward_curve.gif", fps=int(min(fps, 15)))
+        reward_animation(values, frames, out / "reward_curve.gif", fps=max(1, round(min(fps, 15))))
     return summary
 
 

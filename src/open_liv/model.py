@@ -226,7 +226,8 @@ class LIVModel(nn.Module):
         if self._precision == "fp32":
             return None
         if self._precision == "bf16":
-            if self.device.type == "cpu" and not native_bf16_cpu():
+            if self.device.type == "cpu" and not native_bf16_cpu() and self.resolved_backend() == "torch":
+                # (openvino and compile run fp32 there, and say so when their engine is built)
                 say_once(logging.WARNING, EMULATED_BF16.format(isa=cpu_isa(), cost=EMULATED_BF16_COST))
             return torch.bfloat16
         return fast_dtype(self.device)
@@ -331,6 +332,10 @@ class LIVModel(nn.Module):
                 engine = backends.ENGINES["torch"](self)
             self._engine = (key, engine)
             say_once(logging.INFO, f"inference: {engine.name} backend, {numerics_path(self.device, engine.dtype)}")
+            if self._precision == "bf16" and engine.dtype is None:  # a forced bf16 the engine cannot run: said
+                say_once(logging.WARNING, f"--precision bf16: the {engine.name} backend runs fp32 on this CPU "
+                                          f"({cpu_isa()}: no native bf16), so results are fp32's; --backend torch "
+                                          f"emulates bf16 (slowly)")
         return self._engine[1]
 
     def encode_text(self, texts: str | Sequence[str] | torch.Tensor) -> torch.Tensor:
@@ -452,7 +457,7 @@ def create_model(
         directory = Path(name_or_path)
         config = _read_model_config(directory)
         model = LIVModel(config, precision="fp32")
-        state = weights.read_state_dict(directory / WEIGHTS_NAME)
+        state = weights.read_model_directory_weights(directory / WEIGHTS_NAME)
     else:
         if Path(name_or_path).exists():
             raise ValueError(f"{name_or_path} exists but is not a model directory (no {CONFIG_NAME}); "

@@ -27,3 +27,45 @@ def writable_dir(path: str | os.PathLike, flag: str = "--out") -> Path:
         raise OutputError(f"{flag} {path}: cannot write there ({e.strerror or e}); pick a folder you can "
                           f"write to") from e
     return path
+
+
+MARKER = ".open_liv_job"
+"""The file in an output folder that names the command that made it."""
+
+
+def claim_folder(path: str | os.PathLike, command: str, flag: str = "--out", *,
+                 own_files: tuple[str, ...] = ()) -> Path:
+    """`path` as the output folder of `liv <command>`: created when missing, reused when that command made
+    it. A folder another command made (its marker names it), or a non-empty one without a marker, is
+    refused, so no command writes into another's folder or over files it did not make. `own_files`:
+    files by which a folder this command wrote before markers existed is recognised (and adopted)."""
+    path = writable_dir(path, flag)
+    marker = path / MARKER
+    if marker.is_file():
+        made_by = marker.read_text().strip() or "?"
+        if made_by != command:
+            raise OutputError(f"{flag} {path} was made by `liv {made_by}`; `liv {command}` writes only into a new "
+                              f"folder or one of its own: pick another {flag}")
+        return path
+    entries = sorted(p.name for p in path.iterdir())
+    if entries and not (own_files and any((path / name).exists() for name in own_files)):
+        shown = ", ".join(entries[:5]) + (", ..." if len(entries) > 5 else "")
+        raise OutputError(f"{flag} {path} is not empty ({shown}) and was not made by `liv {command}`; pick a new or "
+                          f"empty folder (no command writes over files it did not make)")
+    marker.write_text(command + "\n")
+    return path
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
+    """Write `text` to `path` through a temporary file in the same folder, renamed when complete: a
+    reader sees the old content or the new, never a cut-short file."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.chmod(tmp, 0o644)  # mkstemp's 0600 would make it private
+        os.replace(tmp, path)
+    finally:
+        Path(tmp).unlink(missing_ok=True)
+    return path

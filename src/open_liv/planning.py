@@ -439,6 +439,10 @@ class PlanSettings:
             raise ValueError("a model reward needs a model")
         if self.planner != "random" and self.reward == "none":
             raise ValueError(f"the {self.planner} planner needs a reward (model or oracle)")
+        if self.size < 8 or self.size % 2:
+            raise ValueError(f"the render size must be even and >= 8 (videos are h264, 4:2:0); got {self.size}")
+        if self.steps is not None and self.steps < 1:
+            raise ValueError(f"executed steps must be >= 1; got {self.steps}")
         if self.goal_image is not None:
             if self.text is not None:
                 raise ValueError("give one goal: --text or --goal-image (a plan scores its final frames against one)")
@@ -578,13 +582,19 @@ def plan_to_folder(settings: PlanSettings, episodes: int, out, *, model_id: str 
     record = settings_record(settings, model_id)
     settings_file = out / "settings.json"
     if settings_file.exists():
-        saved = json.loads(settings_file.read_text())
+        try:
+            saved = json.loads(settings_file.read_text())
+        except ValueError:
+            raise ValueError(f"{settings_file}: unreadable (cut short?), so the episodes beside it cannot be matched "
+                             f"to these settings; delete {out} to start over or pick another --out") from None
         if saved != record:
             changed = sorted(k for k in record if saved.get(k) != record[k])
             raise ValueError(f"{out} holds episodes planned with other settings ({', '.join(changed)} differ); "
                              f"pick another --out or delete it")
     (out / "episodes").mkdir(parents=True, exist_ok=True)
-    settings_file.write_text(json.dumps(record, indent=2) + "\n")
+    from .outputs import atomic_write_text
+
+    atomic_write_text(settings_file, json.dumps(record, indent=2) + "\n")
     path = lambda i: out / "episodes" / f"episode_{i:03d}.json"  # noqa: E731
     todo = [i for i in range(episodes) if not path(i).exists()]
     videos = min(videos, episodes)

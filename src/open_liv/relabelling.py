@@ -89,11 +89,25 @@ class ReplayBuffer:
         if ids.shape != (len(self.obs),):
             raise ValueError(f"{self.path}: episode must hold one id per row of obs ({len(self.obs)}); got shape "
                              f"{ids.shape}")
-        self.tasks = np.asarray(_open_member(self.path, "task")).astype(str) if "task" in names else None
+        try:
+            self.tasks = np.asarray(_open_member(self.path, "task")).astype(str) if "task" in names else None
+        except ValueError as e:  # an object array: refused unread (unpickling it could run code)
+            raise ValueError(f"{self.path}: task must be a string array (np.array(tasks, dtype=str)); this one "
+                             f"is {e}") from None
         if self.tasks is not None and self.tasks.shape != (len(self.obs),):
             raise ValueError(f"{self.path}: task must hold one string per row of obs ({len(self.obs)}); got shape "
                              f"{self.tasks.shape}")
         starts = np.flatnonzero(np.r_[True, ids[1:] != ids[:-1]])
+        seen, again = set(), None
+        for start in starts:
+            if int(ids[start]) in seen:
+                again = start
+                break
+            seen.add(int(ids[start]))
+        if again is not None:
+            raise ValueError(f"{self.path}: episode id {ids[again]} comes back at row {again} after other episodes: "
+                             f"each episode's rows must be contiguous and in time order (sort the buffer by "
+                             f"episode, keeping each episode's order)")
         self.starts = starts
         self.lengths = np.diff(np.r_[starts, len(ids)])
         self.ids = ids[starts]
@@ -212,10 +226,15 @@ def _fingerprint(model, source_path: Path, reader, texts: list[str], **settings)
     """What the parts depend on: a resumed run must match it exactly."""
     from .backends import weights_hash
 
+    from .policy.embeddings import dataset_signature
+
     stat = source_path.stat() if source_path.is_file() else None
     episodes = hashlib.sha256(json.dumps([[int(n) for n in reader.lengths], texts]).encode()).hexdigest()[:24]
+    # a dataset's content, not only its shape: every file's size and time (one of the same shape swapped in differs)
+    files = None if isinstance(reader, ReplayBuffer) else dataset_signature(reader.dataset)["files"]
     return {"source": str(source_path.resolve()), "source_size": stat.st_size if stat else None,
-            "source_mtime": stat.st_mtime if stat else None, "episodes": episodes, "weights": weights_hash(model),
+            "source_mtime": stat.st_mtime if stat else None, "source_files": files, "episodes": episodes,
+            "weights": weights_hash(model),
             # parts of one file come from one numeric path: backends and precisions differ in the 3rd decimal
             "precision": model.precision, "autocast": str(model.autocast_dtype()), "backend": model.resolved_backend(),
             "chunk_frames": CHUNK_FRAMES, "part_frames": PART_FRAMES, **settings}
@@ -251,6 +270,8 @@ def relabel_dataset(model, source: str | os.PathLike | Any, out: str | os.PathLi
         raise ValueError("--text is empty; the goal needs words")
     if units not in ("similarity", "value"):
         raise ValueError(f"units must be 'similarity' or 'value'; got {units!r}")
+    if batch_size < 1:
+        raise ValueError(f"--batch-size must be >= 1; got {batch_size}")
     if out is None and into is None:
         raise ValueError("give where to write: --out FILE.parquet, --into NEW_DATASET, or both")
     if out is not None:
@@ -301,7 +322,11 @@ def relabel_dataset(model, source: str | os.PathLike | Any, out: str | os.PathLi
                                camera=camera, frame_offset=frame_offset)
     manifest = parts_dir / _MANIFEST
     if parts_dir.exists():
-        found = json.loads(manifest.read_text()) if manifest.is_file() else None
+        try:
+            found = json.loads(manifest.read_text()) if manifest.is_file() else None
+        except ValueError:
+            raise ValueError(f"{manifest}: unreadable (cut short?), so the finished parts beside it cannot be "
+                             f"matched to these settings; remove {parts_dir} to start over") from None
         if found != fingerprint:
             differ = sorted(k for k in fingerprint if (found or {}).get(k) != fingerprint[k])
             raise ValueError(f"{parts_dir} holds an unfinished relabelling with other settings ({', '.join(differ)} "
@@ -309,7 +334,9 @@ def relabel_dataset(model, source: str | os.PathLike | Any, out: str | os.PathLi
                              f"another --out")
     else:
         parts_dir.mkdir(parents=True)
-        manifest.write_text(json.dumps(fingerprint, indent=2) + "\n")
+        from .outputs import atomic_write_text
+
+        atomic_write_text(manifest, json.dumps(fingerprint, indent=2) + "\n")
 
     scale = 1.0 / (1.0 - model.gamma) if units == "value" else 1.0
     with inference(model):
@@ -393,7 +420,8 @@ def relabel_dataset(model, source: str | os.PathLike | Any, out: str | os.PathLi
         write_rewarded_dataset(reader.dataset, rewards_table, into, metadata)
     shutil.rmtree(parts_dir)
     return {"frames": total, "transitions": total - len(reader.lengths), "episodes": len(reader.lengths),
-            "seconds": time.perf_counter() - start_time, "file": out, "dataset": into}
+            "frames_this_run": total - done, "seconds": time.perf_counter() - start_time, "file": out,
+            "dataset": into}
 
 
 def _link(src: Path, dst: Path) -> None:

@@ -157,7 +157,9 @@ def write_report(path: str | Path, episodes: Sequence[EpisodeView], *, title: st
                     f"<td>{html.escape(ep.task)}</td><td class='flag'>{flag}</td>{vocs}</tr>")
     voc_head = "".join(f"<th>VOC text, {html.escape(m)}</th>" for m in voc_models)
     data = {"title": title, "episodes": [_episode_json(ep, image_size) for ep in episodes], "models": models}
-    payload = json.dumps(data).replace("</", "<\\/")  # no "</script>" inside the data block
+    # no "<" at all inside the data block: "</script>", "<!--" and "<script" all change how a browser
+    # parses a script element; "\u003c" is the same character to JSON
+    payload = json.dumps(data).replace("<", "\\u003c")
     parts = [
         "<!doctype html><html lang='en'><head><meta charset='utf-8'>",
         f"<title>{html.escape(title)}</title><style>{_CSS}</style></head><body>",
@@ -332,6 +334,7 @@ _JS = r"""
     const w = +svg.getAttribute('width'), h = +svg.getAttribute('height');
     let lo = Infinity, hi = -Infinity;
     for (const v of lists) for (const x of v) { if (x < lo) lo = x; if (x > hi) hi = x; }
+    if (!isFinite(lo) || !isFinite(hi)) { lo = 0; hi = 0; }  // no values (a 1-frame clip has no reward)
     if (!(hi > lo)) { lo -= 0.5; hi += 0.5; }
     const pad = 0.05 * (hi - lo); lo -= pad; hi += pad;
     return {w, h, lo, hi,

@@ -69,6 +69,20 @@ def read_state_dict(path: str | os.PathLike, *, allow_torchscript: bool = False)
     return normalize_state_dict(obj, source=str(path))
 
 
+def read_model_directory_weights(path: Path) -> dict[str, torch.Tensor]:
+    """A model directory's model.safetensors: safetensors only (a pickle there is refused unread)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: missing (a model directory holds config.json and model.safetensors)")
+    with open(path, "rb") as f:
+        head = f.read(16)
+    if not _looks_like_safetensors(head, path.stat().st_size):
+        kind = "a pickle or torch.save archive" if head[:1] == b"\x80" or head[:4] == b"PK\x03\x04" else "not safetensors"
+        raise CheckpointError(f"{path}: {kind}, not a safetensors file; a model directory's weights are "
+                              f"safetensors only (write them with save_pretrained or `liv convert`)")
+    return normalize_state_dict(_read_safetensors(path), source=str(path))
+
+
 def _looks_like_safetensors(head: bytes, size: int) -> bool:
     if len(head) < 9:
         return False

@@ -102,7 +102,7 @@ def read_clip(video: str | Path | None = None, *, data: str | Path | None = None
         if not frames:
             raise DatasetError(f"{video}: no frames")
         fps = probe(video).fps if video.is_file() else None
-        return Clip(np.stack(frames), video.name, fps, None, {"video": str(video)})
+        return Clip(np.stack(frames), video.resolve().name, fps, None, {"video": str(video)})
     if episode is None:
         raise ValueError(f"--data {data}: give --episode N, the episode to score")
     dataset = open_dataset(data, camera=camera, frame_offset=frame_offset)

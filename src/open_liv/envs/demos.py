@@ -65,6 +65,9 @@ class DemoConfig:
         for flag in ("size", "max_steps", "failure_steps"):
             if getattr(self, flag) < 1:
                 raise ValueError(f"--{flag.replace('_', '-')} must be >= 1; got {getattr(self, flag)}")
+        if self.size % 2:  # h264's 4:2:0 chroma needs even sides: refused here, not half-way through writing
+            raise ValueError(f"--size must be even (the videos are h264, 4:2:0); got {self.size}: try "
+                             f"{self.size + 1}")
         for flag in ("episodes", "failures", "steps_after_success", "workers"):
             if getattr(self, flag) < 0:
                 raise ValueError(f"--{flag.replace('_', '-')} must be >= 0; got {getattr(self, flag)}")

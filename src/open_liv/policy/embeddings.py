@@ -62,8 +62,14 @@ def dataset_embeddings(model, dataset, *, cache: str | os.PathLike | None = None
     path = folder / f"{name}.npy"
     total = sum(ep.length for ep in dataset.episodes)
     if path.is_file():
-        z = np.load(path, mmap_mode="r")
-        if z.shape == (total, model.embed_dim):
+        try:
+            z = np.load(path, mmap_mode="r")
+        except (ValueError, OSError) as e:  # cut short: computed again and rewritten
+            import logging
+
+            logging.getLogger("open_liv").warning(f"{path}: unreadable embedding cache ({e}); computing it again")
+            z = None
+        if z is not None and z.shape == (total, model.embed_dim):
             return np.asarray(z), key
     parts = []
     for ep in tqdm(dataset.episodes, desc="embed frames", unit="episode", disable=not progress):

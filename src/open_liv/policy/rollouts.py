@@ -19,6 +19,7 @@ from .training import InputLayout, load_policy, make_encoder, policy_inputs, tas
 # Placements no demo split (train 0.., heldout 1_000_003..) nor the planning study (3_000_017..) uses.
 EVAL_SEED = 5_000_011
 STATE_DIM = 18  # the current half of MetaWorld's stacked observation, as the demos record it
+ACTION_DIM = 4  # MetaWorld's arm: hand xyz and gripper
 
 
 def placement_seeds(task: str, episodes: int, offset: int = 0) -> list[int]:
@@ -189,22 +190,34 @@ def evaluate_run(run: str | Path, *, episodes_per_task: int = 10, max_steps: int
     from ..tasks import TASKS, get_task
     from .training import _checkpoint_paths
 
+    wanted = None
+    if checkpoints not in ("all", "last"):
+        try:
+            wanted = {int(s) for s in checkpoints.split(",") if s.strip()}
+        except ValueError:
+            raise ValueError(f"--checkpoints {checkpoints!r}: give all, last, or comma-separated steps "
+                             f"such as 2000,4000") from None
+        if not wanted:
+            raise ValueError(f"--checkpoints {checkpoints!r}: no step given")
+    if videos is not None and videos < 0:
+        raise ValueError(f"--videos must be >= 0 (0: none); got {videos}")
+    if episodes_per_task < 1 or max_steps < 1:
+        raise ValueError(f"--episodes-per-task and --max-steps must be >= 1; got {episodes_per_task}, {max_steps}")
     run = Path(run)
     _, meta, _ = load_policy(run)
+    if meta["action_dim"] != ACTION_DIM:
+        raise ValueError(f"{run}: the policy acts in {meta['action_dim']} dimensions, MetaWorld's arm in "
+                         f"{ACTION_DIM}; `liv bc eval` rolls out in MetaWorld, so it needs a policy trained on "
+                         f"MetaWorld demos (`liv demos metaworld`)")
     paths = _checkpoint_paths(run)
     if checkpoints == "last":
         paths = paths[-1:]
-    elif checkpoints != "all":
-        wanted = {int(s) for s in checkpoints.split(",") if s.strip()}
+    elif wanted is not None:
         paths = [p for p in paths if int(p.stem.split("_")[1]) in wanted]
         missing = wanted - {int(p.stem.split("_")[1]) for p in paths}
         if missing:
             raise ValueError(f"{run}: no checkpoint at steps {sorted(missing)}; it has "
                              f"{[int(p.stem.split('_')[1]) for p in _checkpoint_paths(run)]}")
-    if videos is not None and videos < 0:
-        raise ValueError(f"--videos must be >= 0 (0: none); got {videos}")
-    if episodes_per_task < 1 or max_steps < 1:
-        raise ValueError(f"--episodes-per-task and --max-steps must be >= 1; got {episodes_per_task}, {max_steps}")
     names_by_text = {t.instruction: t.name for t in TASKS.values()}
     trained = [names_by_text.get(text) for text in meta["layout"]["tasks"]]
     if tasks is None:

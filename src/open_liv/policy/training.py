@@ -175,29 +175,82 @@ def _checkpoint_paths(run: Path) -> list[Path]:
     return sorted((run / "checkpoints").glob("step_*.pt"))
 
 
-def _save(run: Path, policy, optimizer, generator, step: int) -> Path:
+def _save(run: Path, policy, optimizer, generator, step: int, window: list[float]) -> Path:
     path = run / "checkpoints" / f"step_{step:08d}.pt"
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp")
+    # the losses since the last log line: a resumed run logs the same mean as an uninterrupted one
     torch.save({"format": "open_liv-bc", "step": step, "policy": policy.state_dict(),
-                "optimizer": optimizer.state_dict(), "generator": generator.get_state()}, tmp)
+                "optimizer": optimizer.state_dict(), "generator": generator.get_state(),
+                "window": torch.tensor(window, dtype=torch.float64)}, tmp)
     os.replace(tmp, path)
     return path
+
+
+def _load_checkpoint(path: Path) -> dict:
+    """A `liv bc train` checkpoint; anything else (a pickle of arbitrary objects, a cut-short file) is a
+    ValueError naming the file."""
+    import pickle
+    import zipfile
+
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as e:
+        raise ValueError(f"{path}: not a `liv bc train` checkpoint: it holds pickled objects beyond tensors, "
+                         f"which are never loaded (they could run code)") from e
+    except (RuntimeError, EOFError, zipfile.BadZipFile, OSError) as e:
+        raise ValueError(f"{path}: unreadable checkpoint, cut short or corrupt ({str(e).splitlines()[0]})") from e
+    if not isinstance(state, dict) or state.get("format") != "open_liv-bc":
+        raise ValueError(f"{path}: not a `liv bc train` checkpoint")
+    return state
+
+
+def _last_good_checkpoint(run: Path) -> tuple[Path, dict] | None:
+    """The newest readable checkpoint of a run; a cut-short newer one is reported and skipped."""
+    import logging
+
+    for path in reversed(_checkpoint_paths(run)):
+        try:
+            return path, _load_checkpoint(path)
+        except ValueError as e:
+            logging.getLogger("open_liv").warning(f"{e}; falling back to the checkpoint before it")
+    return None
+
+
+def read_policy_meta(run: Path) -> dict:
+    """A run's policy.json; a missing or cut-short one is an error naming it."""
+    meta_file = Path(run) / "policy.json"
+    if not meta_file.is_file():
+        raise FileNotFoundError(f"{run}: no policy.json; is it a `liv bc train` run folder?")
+    try:
+        return json.loads(meta_file.read_text())
+    except ValueError as e:
+        raise ValueError(f"{meta_file}: unreadable ({e}); the run's settings are lost: start a new run") from e
+
+
+def read_metrics(path: Path) -> list[dict]:
+    """The records of a metrics.jsonl; a line cut short by a crash is skipped."""
+    records = []
+    if path.is_file():
+        for line in path.read_text().splitlines():
+            try:
+                records.append(json.loads(line))
+            except ValueError:
+                continue
+    return records
 
 
 def load_policy(run: Path, checkpoint: Path | None = None) -> tuple[BCPolicy, dict, int]:
     """The policy of a run (its last checkpoint unless given), the run's policy.json and the step."""
     run = Path(run)
-    meta_file = run / "policy.json"
-    if not meta_file.is_file():
-        raise FileNotFoundError(f"{run}: no policy.json; is it a `liv bc train` run folder?")
-    meta = json.loads(meta_file.read_text())
-    paths = [checkpoint] if checkpoint is not None else _checkpoint_paths(run)[-1:]
-    if not paths:
-        raise FileNotFoundError(f"{run}/checkpoints: no checkpoint yet; train first (liv bc train)")
-    state = torch.load(paths[0], map_location="cpu", weights_only=True)
-    if state.get("format") != "open_liv-bc":
-        raise ValueError(f"{paths[0]}: not a `liv bc train` checkpoint")
+    meta = read_policy_meta(run)
+    if checkpoint is not None:
+        state = _load_checkpoint(Path(checkpoint))
+    else:
+        found = _last_good_checkpoint(run)
+        if found is None:
+            raise FileNotFoundError(f"{run}/checkpoints: no readable checkpoint; train first (liv bc train)")
+        state = found[1]
     config = BCConfig.from_dict(meta["config"])
     policy = BCPolicy(meta["layout"]["dim"], meta["action_dim"], config.hidden, config.batchnorm)
     policy.load_state_dict(state["policy"])
@@ -230,11 +283,16 @@ def make_encoder(spec: dict):
 def resume_bc(run: str | os.PathLike, *, steps: int | None = None, progress: bool = True) -> dict:
     """Continue the run in `run` from its last checkpoint (to `steps` in all when given)."""
     run = Path(run)
-    meta_file = run / "policy.json"
-    if not meta_file.is_file():
+    if not (run / "policy.json").is_file():
         raise FileNotFoundError(f"--resume {run}: no policy.json there (nothing to continue)")
-    saved = BCConfig.from_dict(json.loads(meta_file.read_text())["config"])
-    return train_bc(dataclasses.replace(saved, out=run, progress=progress, steps=steps or saved.steps), resume=True)
+    saved = BCConfig.from_dict(read_policy_meta(run)["config"])
+    found = _last_good_checkpoint(run)
+    done = 0 if found is None else int(found[1]["step"])
+    total = saved.steps if steps is None else steps
+    if total < done:
+        raise ValueError(f"--steps {total}: {run} has trained {done} steps already; give --steps >= {done} "
+                         f"to continue it (a run is never cut back)")
+    return train_bc(dataclasses.replace(saved, out=run, progress=progress, steps=total), resume=True)
 
 
 def train_bc(config: BCConfig, *, resume: bool = False) -> dict:
@@ -255,6 +313,9 @@ def train_bc(config: BCConfig, *, resume: bool = False) -> dict:
     if config.data is None:
         raise ValueError("--data is required: the demo dataset to imitate")
     torch.manual_seed(config.seed)
+    spec = config.encoder
+    if spec.get("model") and Path(spec["model"]).exists():  # a model folder: found again from any folder
+        config = dataclasses.replace(config, encoder={**spec, "model": str(Path(spec["model"]).resolve())})
     model = make_encoder(config.encoder) if (not config.no_image or config.task_encoding == "text") else None
     if model is not None and _random_init(config.encoder):
         # an architecture at random init exists only in this process: keep it, so evaluation rolls out
@@ -265,35 +326,47 @@ def train_bc(config: BCConfig, *, resume: bool = False) -> dict:
     dataset = open_dataset(config.data, camera=config.camera)
     x, y, layout, skipped = demo_arrays(dataset, config, model)
     embedding_key = skipped.pop("embedding_key", None)
+    inputs_key = _inputs_key(x, y)
     if resume and meta_file.is_file():
-        before = json.loads(meta_file.read_text())
+        before = read_policy_meta(run)
         weights = None if model is None else _weights(model)  # the text codes too, where no frame is embedded
         if before.get("embedding_key") != embedding_key or before.get("encoder_weights") != weights:
             raise ValueError(f"--resume {run}: the frozen embeddings differ from the ones this run was trained on "
                              f"(the dataset or the encoder changed); start a new run")
+        if before.get("inputs_key", inputs_key) != inputs_key:
+            raise ValueError(f"--resume {run}: the training inputs differ from the ones this run was trained on "
+                             f"({before.get('frames')} frames then, {len(x)} now: the dataset {config.data} changed); "
+                             f"start a new run")
     policy = BCPolicy(layout.dim, y.shape[1], config.hidden, config.batchnorm)
     optimizer = torch.optim.Adam(policy.parameters(), lr=config.lr)
     generator = torch.Generator().manual_seed(config.seed)
-    step = 0
-    if resume and _checkpoint_paths(run):
-        state = torch.load(_checkpoint_paths(run)[-1], map_location="cpu", weights_only=True)
+    step, window = 0, []
+    found = _last_good_checkpoint(run) if resume else None
+    if found is not None:
+        state = found[1]
         policy.load_state_dict(state["policy"])
         optimizer.load_state_dict(state["optimizer"])
         generator.set_state(state["generator"])
         step = int(state["step"])
+        window = [float(v) for v in state.get("window", torch.zeros(0)).tolist()]
+        for newer in [p for p in _checkpoint_paths(run) if p.name > found[0].name]:  # cut short: redone
+            newer.unlink()
     run.mkdir(parents=True, exist_ok=True)
     meta = {"config": config.to_dict(), "layout": {**dataclasses.asdict(layout), "dim": layout.dim},
             "action_dim": int(y.shape[1]), "frames": int(len(x)), "skipped": skipped, "embedding_key": embedding_key,
-            "encoder_weights": None if model is None else _weights(model),
+            "inputs_key": inputs_key, "encoder_weights": None if model is None else _weights(model),
             "image_size": int(dataset.read_frames(0, [0]).shape[1]),
             "camera": str(getattr(dataset, "camera", None) or "corner").removeprefix("observation.images.")}
-    meta_file.write_text(json.dumps(meta, indent=2) + "\n")
+    from ..outputs import atomic_write_text
+
+    atomic_write_text(meta_file, json.dumps(meta, indent=2) + "\n")
     log_file = run / "metrics.jsonl"
+    records = read_metrics(log_file)
     if log_file.exists():  # lines past the checkpoint resumed from were lost with the kill: drop them
-        kept = [line for line in log_file.read_text().splitlines() if line and json.loads(line)["step"] <= step]
-        log_file.write_text("".join(line + "\n" for line in kept))
+        atomic_write_text(log_file, "".join(json.dumps(r) + "\n" for r in records if r.get("step", 0) <= step))
     xs, ys = torch.from_numpy(x), torch.from_numpy(y)
-    start, loss_value, window = time.perf_counter(), math.nan, []
+    losses = [r["loss"] for r in records if "loss" in r and r.get("step", 0) <= step]
+    start, loss_value = time.perf_counter(), (losses[-1] if losses else math.nan)
     bar = tqdm(total=config.steps, initial=step, desc="bc train", unit="step", disable=not config.progress)
     policy.train()
     with open(run / "metrics.jsonl", "a") as log:
@@ -314,8 +387,18 @@ def train_bc(config: BCConfig, *, resume: bool = False) -> dict:
                 log.flush()
                 bar.set_postfix(loss=f"{loss_value:.4f}")
             if step % config.checkpoint_every == 0 or step == config.steps:
-                _save(run, policy, optimizer, generator, step)
+                _save(run, policy, optimizer, generator, step, window)
             bar.update(1)
     bar.close()
     return {"run": run, "step": step, "loss": loss_value, "seconds": time.perf_counter() - start,
-            "frames": len(x), "skipped": skipped}
+            "frames": len(x), "skipped": skipped, "trained": step - (0 if found is None else int(found[1]["step"]))}
+
+
+def _inputs_key(x: np.ndarray, y: np.ndarray) -> str:
+    """What a run trains on, exactly: a resumed run must see the same inputs and actions."""
+    import hashlib
+
+    digest = hashlib.sha256(str((x.shape, y.shape)).encode())
+    digest.update(np.ascontiguousarray(x).tobytes())
+    digest.update(np.ascontiguousarray(y).tobytes())
+    return digest.hexdigest()[:24]
