@@ -425,3 +425,19 @@ def test_embed_batch_size_must_be_positive(tmp_path, actions2d, capsys):
         assert "--batch-size must be >= 1" in _err(capsys)
     assert os.path.isdir(tmp_path / "e") is False or not any(p.name != ".open_liv_job"
                                                             for p in (tmp_path / "e").iterdir())
+
+
+def test_no_output_inside_the_input_it_reads(tmp_path, actions2d, capsys):
+    from PIL import Image
+
+    (tmp_path / "clip").mkdir()
+    for i, frame in enumerate(video_frames(3, 32, 32)):
+        Image.fromarray(frame).save(tmp_path / "clip" / f"{i}.png")
+    # reward_curve.png inside the frame folder would be read as a frame next time
+    assert main(["reward", "--video", str(tmp_path / "clip"), "--text", "a", "--out", str(tmp_path / "clip" / "o")]) == 1
+    assert "lies inside" in _err(capsys) and not (tmp_path / "clip" / "o").exists()
+    for command in (["eval-reward"], ["embed"]):
+        assert main([*command, "--data", str(actions2d), "--out", str(actions2d / "meta" / "x")]) == 1
+        assert "lies inside" in _err(capsys)
+    assert _bc(["--out", str(actions2d / "bc"), "--data", str(actions2d), *BC, "--steps", "2"]) == 1
+    assert "lies inside" in _err(capsys) and not (actions2d / "bc").exists()

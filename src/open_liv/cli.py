@@ -327,7 +327,7 @@ def reward(args: RewardArgs) -> int:
 
     if args.fps <= 0:
         raise ValueError(f"--fps must be > 0 (frames per second of a frame folder); got {args.fps:g}")
-    claim_folder(args.out, "reward", own_files=("values.csv",))
+    claim_folder(args.out, "reward", own_files=("values.csv",), inputs=(args.video, args.data))
     clip, text, goal = _clip_and_goal(args, "reward")
     model = args.weights.load()
     summary = score_video(model, clip, args.out, text=text, goal_image=goal, goal_image_path=args.goal_image,
@@ -362,7 +362,7 @@ def eval_reward(args: EvalRewardArgs) -> int:
     from .evaluation import evaluate_dataset, format_evaluation, save_evaluation
     from .outputs import claim_folder
 
-    claim_folder(args.out, "eval-reward", own_files=("metrics.json",))
+    claim_folder(args.out, "eval-reward", own_files=("metrics.json",), inputs=(args.data,))
     dataset = open_dataset(args.data, camera=args.camera, frame_offset=args.frame_offset)
     model = args.weights.load()
     paraphrases = None
@@ -406,7 +406,7 @@ def embed(args: EmbedArgs) -> int:
 
     if args.batch_size < 1:
         raise ValueError(f"--batch-size must be >= 1; got {args.batch_size}")
-    claim_folder(args.out, "embed", own_files=("frames.parquet",))
+    claim_folder(args.out, "embed", own_files=("frames.parquet",), inputs=(args.data,))
     dataset = open_dataset(args.data, camera=args.camera, frame_offset=args.frame_offset)
     model = args.weights.load()
     written = embed_dataset(model, dataset, args.out, batch_size=args.batch_size)
@@ -698,7 +698,7 @@ def bc_train(args: BCTrainArgs) -> int:
     else:
         if args.data is None:
             raise ValueError("give the demo dataset: --data DS (or --resume to continue the run in --out)")
-        claim_folder(args.out, "bc train", own_files=("policy.json",))
+        claim_folder(args.out, "bc train", own_files=("policy.json",), inputs=(args.data,))
         preset = {k: v for k, v in PRESETS[args.preset].items() if getattr(args, k) == getattr(defaults, k)}
         w = args.weights
         encoder = {"model": w.model, "pretrained": w.pretrained, "allow_torchscript": w.allow_torchscript,

@@ -33,12 +33,25 @@ MARKER = ".open_liv_job"
 """The file in an output folder that names the command that made it."""
 
 
+def is_inside(path: Path, folder: Path) -> bool:
+    """`path` is `folder` or lies somewhere under it (links resolved)."""
+    path, folder = path.resolve(), folder.resolve()
+    return path == folder or folder in path.parents
+
+
 def claim_folder(path: str | os.PathLike, command: str, flag: str = "--out", *,
-                 own_files: tuple[str, ...] = ()) -> Path:
+                 own_files: tuple[str, ...] = (), inputs: tuple = ()) -> Path:
     """`path` as the output folder of `liv <command>`: created when missing, reused when that command made
     it. A folder another command made (its marker names it), or a non-empty one without a marker, is
     refused, so no command writes into another's folder or over files it did not make. `own_files`:
-    files by which a folder this command wrote before markers existed is recognised (and adopted)."""
+    files by which a folder this command wrote before markers existed is recognised (and adopted).
+    `inputs`: the folders (or files) the command reads; the output may not lie inside one."""
+    for given in inputs:
+        if given is not None:
+            source = Path(given) if Path(given).is_dir() else Path(given).parent
+            if Path(given).exists() and is_inside(Path(path), source):
+                raise OutputError(f"{flag} {path} lies inside {given}, which `liv {command}` reads; write it "
+                                  f"elsewhere (no command writes into its own input)")
     path = writable_dir(path, flag)
     marker = path / MARKER
     if marker.is_file():

@@ -37,6 +37,7 @@ from typing import Any, Iterator
 
 import numpy as np
 
+from .outputs import is_inside
 from .reward import DEFAULT_BATCH, encode_frames, inference
 
 CHUNK_FRAMES = 1024  # frames of one episode per chunk, and of consecutive chunks encoded together
@@ -240,11 +241,6 @@ def _fingerprint(model, source_path: Path, reader, texts: list[str], **settings)
             "chunk_frames": CHUNK_FRAMES, "part_frames": PART_FRAMES, **settings}
 
 
-def _inside(path: Path, folder: Path) -> bool:
-    path, folder = path.resolve(), folder.resolve()
-    return path == folder or folder in path.parents
-
-
 def relabel_dataset(model, source: str | os.PathLike | Any, out: str | os.PathLike | None = None, *,
                     into: str | os.PathLike | None = None, text: str | None = None, text_from_task: bool = False,
                     goal_image: Any = None, goal_image_path: str | os.PathLike | None = None,
@@ -291,7 +287,7 @@ def relabel_dataset(model, source: str | os.PathLike | Any, out: str | os.PathLi
     native = not is_buffer and reader.lerobot
     source_root = source_path if source_path.is_dir() else source_path.parent
     for flag, target in (("--out", out), ("--into", into)):
-        if target is not None and not is_buffer and _inside(Path(target), source_root):
+        if target is not None and not is_buffer and is_inside(Path(target), source_root):
             raise ValueError(f"{flag} {target} lies inside the dataset it relabels ({source_root}); write it "
                              f"elsewhere: no command writes into a dataset it reads")
     if out is not None and out.exists() and out.resolve() == source_path.resolve():
