@@ -378,6 +378,8 @@ def test_bc_eval_bad_flags(tmp_path, actions2d, capsys):
         evaluate_run(tmp_path, checkpoints="abc")
     with pytest.raises(ValueError, match="--videos must be >= 0"):
         evaluate_run(tmp_path, videos=-1)
+    with pytest.raises(ValueError, match="--workers must be >= 1"):
+        evaluate_run(tmp_path, workers=0)
 
 
 # --- plan ----------------------------------------------------------------------------------------------
@@ -393,6 +395,9 @@ def test_bc_eval_bad_flags(tmp_path, actions2d, capsys):
     (["--planner", "random", "--horizon", "7", "--elite-fraction", "0.5"],
      "--elite-fraction, --horizon do not apply to --planner random"),
     (["--paths", "0"], "--paths does not apply to --planner cem"),
+    (["--workers", "0"], "--workers must be >= 1; got 0"),
+    (["--episodes", "0"], "--episodes must be >= 1; got 0"),
+    (["--videos", "-1"], "--videos must be >= 0"),
 ])
 def test_plan_refuses_flags_that_cannot_apply_and_numbers_out_of_range(tmp_path, capsys, extra, message):
     assert main(["plan", "--task", "button-press", "--reward", "oracle", "--out", str(tmp_path / "p"), *extra]) == 1
@@ -441,3 +446,19 @@ def test_no_output_inside_the_input_it_reads(tmp_path, actions2d, capsys):
         assert "lies inside" in _err(capsys)
     assert _bc(["--out", str(actions2d / "bc"), "--data", str(actions2d), *BC, "--steps", "2"]) == 1
     assert "lies inside" in _err(capsys) and not (actions2d / "bc").exists()
+
+
+def test_a_cut_short_evaluation_is_named_by_the_report(tmp_path, actions2d, capsys):
+    assert main(["eval-reward", "--data", str(actions2d), "--out", str(tmp_path / "e"), "--precision", "fp32"]) == 0
+    curves = tmp_path / "e" / "curves.json"
+    curves.write_text(curves.read_text()[:40])
+    capsys.readouterr()
+    assert main(["report", "--eval", str(tmp_path / "e")]) == 1
+    assert f"{curves}: unreadable" in _err(capsys)
+
+
+def test_an_output_beside_an_input_file_is_fine(tmp_path):
+    from open_liv.data.video import write_video
+
+    write_video(tmp_path / "clip.mp4", video_frames(4, 32, 32), 10)
+    assert main(["reward", "--video", str(tmp_path / "clip.mp4"), "--text", "a", "--out", str(tmp_path / "o")]) == 0

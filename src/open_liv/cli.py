@@ -565,10 +565,12 @@ def plan(args: PlanArgs) -> int:
                          f"{'es' if len(foreign) == 1 else ''} not apply to --planner {args.planner}"
                          + {"cem": "", "mppi": " (MPPI plans again before every step; --paths sets its sequences)",
                             "random": " (random actions, no search)"}[args.planner])
-    for name in ("horizon", "steps", "size"):
+    for name in ("horizon", "steps", "size", "workers", "episodes"):
         value = getattr(args, name)
         if value is not None and value < 1:
             raise ValueError(f"--{name} must be >= 1; got {value}")
+    if args.videos < 0:
+        raise ValueError(f"--videos must be >= 0 (0: none); got {args.videos}")
     claim_folder(args.out, "plan", own_files=("settings.json",))
     select_gl_backend()
     model_id, size, factory = None, 112 if args.size is None else args.size, None

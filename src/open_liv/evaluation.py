@@ -193,6 +193,7 @@ def save_evaluation(result: dict, dataset, out, *, source: dict | None = None) -
     PNG per goal (its first successful episode, with five frames above). `source` (the dataset path,
     camera, frame offset and the model's input size) goes into metrics.json, so `liv report` can
     re-read the frames. Returns the paths written."""
+    from .outputs import atomic_write_text
     from .plots import confusion_heatmap, reward_curve
 
     out = Path(out)
@@ -202,8 +203,8 @@ def save_evaluation(result: dict, dataset, out, *, source: dict | None = None) -
     if source is not None:
         scalars["source"] = source
     paths = [out / "metrics.json", out / "curves.json"]
-    paths[0].write_text(json.dumps(scalars, indent=2) + "\n")
-    paths[1].write_text(json.dumps(curves) + "\n")
+    atomic_write_text(paths[1], json.dumps(curves) + "\n")
+    atomic_write_text(paths[0], json.dumps(scalars, indent=2) + "\n")  # last: the evaluation is complete
     if "confusion" in result:
         paths.append(confusion_heatmap(np.array(result["confusion"]), result["goals"], out / "confusion.png",
                                        title="final value S(last frame, goal text)"))

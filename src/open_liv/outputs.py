@@ -47,9 +47,11 @@ def claim_folder(path: str | os.PathLike, command: str, flag: str = "--out", *,
     files by which a folder this command wrote before markers existed is recognised (and adopted).
     `inputs`: the folders (or files) the command reads; the output may not lie inside one."""
     for given in inputs:
-        if given is not None:
-            source = Path(given) if Path(given).is_dir() else Path(given).parent
-            if Path(given).exists() and is_inside(Path(path), source):
+        if given is not None and Path(given).exists():
+            # a folder input (a dataset, frame folder) holds no output; a file input is only not overwritten
+            inside = is_inside(Path(path), Path(given)) if Path(given).is_dir() else (
+                Path(path).resolve() == Path(given).resolve())
+            if inside:
                 raise OutputError(f"{flag} {path} lies inside {given}, which `liv {command}` reads; write it "
                                   f"elsewhere (no command writes into its own input)")
     path = writable_dir(path, flag)

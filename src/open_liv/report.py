@@ -204,6 +204,13 @@ def _evaluations(folder: Path) -> dict[str, Path]:
     return dict(sorted(found.items(), key=lambda kv: kv[0] != "trained"))
 
 
+def _read_json(path: Path):
+    try:
+        return json.loads(path.read_text())
+    except ValueError as e:
+        raise ValueError(f"{path}: unreadable ({e}; cut short?); run `liv eval-reward` again") from None
+
+
 def report_from_evaluation(folder: str | Path, out: str | Path | None = None, *, data: str | Path | None = None,
                            progress: bool = True) -> Path:
     """The report of an `liv eval-reward` output folder, or of a `liv quickstart` folder (its trained and
@@ -216,8 +223,8 @@ def report_from_evaluation(folder: str | Path, out: str | Path | None = None, *,
 
     folder = Path(folder)
     evaluations = _evaluations(folder)
-    metrics = {name: json.loads((p / "metrics.json").read_text()) for name, p in evaluations.items()}
-    curves = {name: json.loads((p / "curves.json").read_text()) for name, p in evaluations.items()}
+    metrics = {name: _read_json(p / "metrics.json") for name, p in evaluations.items()}
+    curves = {name: _read_json(p / "curves.json") for name, p in evaluations.items()}
     first = next(iter(metrics.values()))
     source = dict(first.get("source") or {})
     if data is not None:

@@ -201,6 +201,8 @@ def evaluate_run(run: str | Path, *, episodes_per_task: int = 10, max_steps: int
             raise ValueError(f"--checkpoints {checkpoints!r}: no step given")
     if videos is not None and videos < 0:
         raise ValueError(f"--videos must be >= 0 (0: none); got {videos}")
+    if workers is not None and workers < 1:
+        raise ValueError(f"--workers must be >= 1; got {workers}")
     if episodes_per_task < 1 or max_steps < 1:
         raise ValueError(f"--episodes-per-task and --max-steps must be >= 1; got {episodes_per_task}, {max_steps}")
     run = Path(run)
