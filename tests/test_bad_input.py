@@ -45,10 +45,10 @@ def test_bc_train_refuses_the_folder_of_another_command(tmp_path, actions2d, cap
     (run / "checkpoints").mkdir(parents=True)
     (run / "checkpoints" / "step_00000004.pt").write_bytes(b"a liv train checkpoint")
     (run / "metrics.jsonl").write_text('{"step": 2}\n{"step": 4}\n')
-    for extra in ([], ["--resume"]):
+    for extra, message in (([], "is not empty"), (["--resume"], "holds no `liv bc train` run (no policy.json)")):
         flags = ["--out", str(run)] + (["--data", str(actions2d), *BC, "--steps", "4"] if not extra else extra)
         assert main(["bc", "train", *flags]) == 1
-        assert "is not empty" in _err(capsys)
+        assert message in _err(capsys)
     assert (run / "checkpoints" / "step_00000004.pt").read_bytes() == b"a liv train checkpoint"
     assert len((run / "metrics.jsonl").read_text().splitlines()) == 2
     assert main(["reward", "--video", str(tmp_path / "x.mp4"), "--text", "a", "--out", str(run)]) == 1
@@ -462,3 +462,43 @@ def test_an_output_beside_an_input_file_is_fine(tmp_path):
 
     write_video(tmp_path / "clip.mp4", video_frames(4, 32, 32), 10)
     assert main(["reward", "--video", str(tmp_path / "clip.mp4"), "--text", "a", "--out", str(tmp_path / "o")]) == 0
+
+
+def test_a_claimed_folder_left_empty_is_anyones_and_dotfiles_do_not_count(tmp_path, actions2d, capsys):
+    (tmp_path / "res").mkdir()
+    (tmp_path / "res" / ".gitkeep").write_text("")
+    assert main(["reward", "--data", str(actions2d), "--episode", "99", "--out", str(tmp_path / "res")]) == 1
+    assert "has 3 episodes" in _err(capsys)
+    assert (tmp_path / "res" / ".open_liv_job").read_text() == "reward\n"  # claimed, nothing written
+    assert main(["eval-reward", "--data", str(actions2d), "--out", str(tmp_path / "res"), "--precision", "fp32"]) == 0
+    assert (tmp_path / "res" / ".open_liv_job").read_text() == "eval-reward\n"
+    assert main(["bc", "train", "--out", str(tmp_path / "typo"), "--resume"]) == 1
+    assert not (tmp_path / "typo").exists()
+
+
+def test_relabel_into_refuses_up_front_what_it_would_refuse_at_the_end(tiny_rn, tmp_path, monkeypatch):
+    import json as json_module
+
+    from open_liv import relabelling
+    from open_liv.relabelling import relabel_dataset
+
+    write_lerobot_v3(tmp_path / "ds", [5, 6], ["a", "b"])
+    monkeypatch.setattr(relabelling, "_values", lambda *a, **k: pytest.fail("encoded before refusing"))
+    with pytest.raises(ValueError, match="lies inside --into"):
+        relabel_dataset(tiny_rn, tmp_path / "ds", tmp_path / "new" / "r.parquet", into=tmp_path / "new", text="a")
+    info_path = tmp_path / "ds" / "meta" / "info.json"
+    info = json_module.loads(info_path.read_text())
+    info["features"]["next.reward"] = {"dtype": "float32", "shape": [1], "names": None}
+    info_path.write_text(json_module.dumps(info))
+    with pytest.raises(ValueError, match="has a next.reward feature already"):
+        relabel_dataset(tiny_rn, tmp_path / "ds", into=tmp_path / "new2", text="a")
+
+
+@requires_sim
+def test_a_plan_folder_of_the_old_default_warm_start_says_how_to_continue(tmp_path, capsys):
+    flags = ["plan", "--task", "drawer-close", "--planner", "random", "--episodes", "1", "--steps", "2",
+             "--size", "32", "--videos", "0", "--out", str(tmp_path / "p")]
+    assert main([*flags, "--steps-before-success", "10"]) == 0
+    capsys.readouterr()
+    assert main(flags) == 1  # the default is now drawer-close's 20
+    assert "pass --steps-before-success 10 to continue this folder" in _err(capsys)

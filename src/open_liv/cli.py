@@ -695,6 +695,8 @@ def bc_train(args: BCTrainArgs) -> int:
         if changed:
             raise ValueError(f"--resume continues {args.out} with its own settings; these flags cannot apply: "
                              + ", ".join("--" + c.replace("_", "-") for c in changed))
+        if not (args.out / "policy.json").is_file():
+            raise FileNotFoundError(f"--resume: {args.out} holds no `liv bc train` run (no policy.json) to continue")
         claim_folder(args.out, "bc train", own_files=("policy.json",))
         result = resume_bc(args.out, steps=args.steps)
     else:

@@ -57,6 +57,7 @@ def evaluate_dataset(model, dataset, *, paraphrases: dict[str, Sequence[str]] | 
         paraphrases = {t: list(ps) for t, ps in (paraphrases or {}).items() if t in texts}
         para_texts = sorted({p for ps in paraphrases.values() for p in ps})
         para_emb = model.encode_text(para_texts) if para_texts else None
+    image_goals = _task_goal_images(model, dataset) if any(ep.success is False for ep in dataset.episodes) else {}
     rows = []
     for ep in tqdm(dataset.episodes, desc="eval-reward", unit="episode", disable=not progress):
         z = encode_frames(model, dataset.read_frames(ep.index, range(ep.length)), batch_size)
@@ -65,12 +66,16 @@ def evaluate_dataset(model, dataset, *, paraphrases: dict[str, Sequence[str]] | 
             to_last = model.similarity(z, z[-1:]).cpu().numpy()
             to_para = None if para_emb is None else model.similarity(z[:, None], para_emb[None]).cpu().numpy()
         success = True if ep.success is None else ep.success
+        image_goal = None
+        if not success:  # a failure's own last frame is no goal: its task's goal image, or no image curve
+            goal = image_goals.get(ep.text)
+            with torch.inference_mode():
+                to_last = None if goal is None else model.similarity(z, goal[1]).cpu().numpy()
+            image_goal = None if goal is None else f"last frame of episode {goal[0]} (a success of this task)"
         rows.append({"episode": ep.index, "text": ep.text, "goal": texts.index(ep.text),
                      "labelled": ep.success is not None, "success": success, "kind": ep.kind,
-                     "values": to_texts, "image": to_last, "image_goal": None if success else "own last frame",
-                     "paraphrase_values": to_para, "embeddings": None if success else z,
-                     "last_embedding": z[-1:] if success else None})
-    _image_goals_of_failures(model, rows)
+                     "values": to_texts, "image": to_last, "image_goal": image_goal,
+                     "paraphrase_values": to_para})
     labelled = sum(r["labelled"] for r in rows)
     if rows and not labelled:
         notes.append("no success labels: every episode is scored as a demonstration; success AUC needs "
@@ -140,25 +145,18 @@ def evaluate_dataset(model, dataset, *, paraphrases: dict[str, Sequence[str]] | 
     return result
 
 
-def _image_goals_of_failures(model, rows: list[dict]) -> None:
-    """A failed episode's own last frame is no goal (its image curve would rise to 1 and read like a
-    success): score it against the last frame of its task's first successful episode instead, or give
-    it no image curve when its task has none."""
-    goals: dict[str, tuple[int, torch.Tensor]] = {}
-    for r in rows:
-        if r["success"] and r["text"] not in goals:
-            goals[r["text"]] = (r["episode"], r.get("last_embedding"))
-    for r in rows:
-        z = r.pop("embeddings")
-        if r["success"]:
-            continue
-        if r["text"] not in goals:
-            r["image"], r["image_goal"] = None, None
-            continue
-        episode, goal = goals[r["text"]]
-        with torch.inference_mode():
-            r["image"] = model.similarity(z, goal).cpu().numpy()
-        r["image_goal"] = f"last frame of episode {episode} (a success of this task)"
+def _task_goal_images(model, dataset) -> dict[str, tuple[int, torch.Tensor]]:
+    """{task text: (episode, embedding of its last frame)} of each task's first successful episode: the
+    image goal a failed episode of that task is scored against."""
+    firsts: dict[str, int] = {}
+    for ep in dataset.episodes:
+        if ep.success is not False and ep.text not in firsts:
+            firsts[ep.text] = ep.index
+    frames = [dataset.read_frames(i, [dataset.episodes[i].length - 1])[0] for i in firsts.values()]  # by position
+    if not frames:
+        return {}
+    z = encode_frames(model, np.stack(frames))
+    return {text: (i, z[k:k + 1]) for k, (text, i) in enumerate(firsts.items())}
 
 
 def _failure_auc(rows: list[dict], texts: list[str], kind: str) -> float | None:

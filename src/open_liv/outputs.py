@@ -56,14 +56,15 @@ def claim_folder(path: str | os.PathLike, command: str, flag: str = "--out", *,
                                   f"elsewhere (no command writes into its own input)")
     path = writable_dir(path, flag)
     marker = path / MARKER
+    entries = sorted(p.name for p in path.iterdir() if not p.name.startswith("."))  # not .gitkeep, .DS_Store
     if marker.is_file():
         made_by = marker.read_text().strip() or "?"
-        if made_by != command:
+        if made_by != command and entries:  # (a claimed folder that holds nothing yet is anyone's)
             raise OutputError(f"{flag} {path} was made by `liv {made_by}`; `liv {command}` writes only into a new "
                               f"folder or one of its own: pick another {flag}")
-        return path
-    entries = sorted(p.name for p in path.iterdir())
-    if entries and not (own_files and any((path / name).exists() for name in own_files)):
+        if made_by == command:
+            return path
+    elif entries and not (own_files and any((path / name).exists() for name in own_files)):
         shown = ", ".join(entries[:5]) + (", ..." if len(entries) > 5 else "")
         raise OutputError(f"{flag} {path} is not empty ({shown}) and was not made by `liv {command}`; pick a new or "
                           f"empty folder (no command writes over files it did not make)")

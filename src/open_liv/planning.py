@@ -589,8 +589,11 @@ def plan_to_folder(settings: PlanSettings, episodes: int, out, *, model_id: str 
                              f"to these settings; delete {out} to start over or pick another --out") from None
         if saved != record:
             changed = sorted(k for k in record if saved.get(k) != record[k])
+            hint = (f"; the default warm start is now the planning study's k for the task: pass "
+                    f"--steps-before-success {saved['steps_before_success']} to continue this folder"
+                    if "steps_before_success" in changed else "")
             raise ValueError(f"{out} holds episodes planned with other settings ({', '.join(changed)} differ); "
-                             f"pick another --out or delete it")
+                             f"pick another --out or delete it" + hint)
     (out / "episodes").mkdir(parents=True, exist_ok=True)
     from .outputs import atomic_write_text
 

@@ -175,6 +175,8 @@ def plan(lengths, chunk_frames: int | None = None) -> list[Chunk]:
     chunk_frames = chunk_frames or CHUNK_FRAMES
     chunks = []
     for episode, length in enumerate(lengths):
+        if int(length) == 0:  # no frame, no transition: nothing to write
+            continue
         for start in range(0, max(int(length) - 1, 1), chunk_frames):
             chunks.append(Chunk(episode, start, min(start + chunk_frames + 1, int(length)), int(length)))
     return chunks
@@ -300,6 +302,10 @@ def relabel_dataset(model, source: str | os.PathLike | Any, out: str | os.PathLi
                              f"use --out FILE.parquet")
         if into.exists() and (not into.is_dir() or any(into.iterdir())):
             raise ValueError(f"--into {into} already exists; give a new folder for the rewarded dataset")
+        if out is not None and is_inside(out, into):
+            raise ValueError(f"--out {out} lies inside --into {into}; the new dataset holds only the dataset's "
+                             f"own files: write the parquet elsewhere")
+        _check_rewardable(reader)
     if len(reader.lengths) == 0:
         raise ValueError(f"{source_path}: no episodes to relabel")
     if goal_image is not None:
@@ -420,6 +426,27 @@ def relabel_dataset(model, source: str | os.PathLike | Any, out: str | os.PathLi
             "dataset": into}
 
 
+def _check_rewardable(reader: "_DatasetSource") -> None:
+    """Before any encoding: a LeRobot dataset that can take a next.reward feature, every data row of
+    which is a frame the relabelling scores (once)."""
+    import pyarrow.parquet as pq
+
+    dataset = reader.dataset
+    if "next.reward" in dataset.info.get("features", {}):
+        raise ValueError(f"{dataset.root}: the dataset has a next.reward feature already; --into adds one, so "
+                         f"relabel a copy without it, or write the rewards beside it with --out")
+    scored = np.concatenate(reader.index) if reader.index else np.zeros(0, np.int64)
+    if len(np.unique(scored)) != len(scored):
+        raise ValueError(f"{dataset.root}: the `index` column repeats values across episodes, so rewards cannot be "
+                         f"joined back row by row; --into needs one index per frame")
+    for path in sorted((Path(dataset.root) / "data").rglob("*.parquet")):
+        rows = pq.read_table(path, columns=["index"]).column("index").to_numpy()
+        missing = rows[~np.isin(rows, scored)]
+        if len(missing):
+            raise ValueError(f"{path}: row index {int(missing[0])} belongs to no frame the dataset's metadata lists "
+                             f"(`liv data check {dataset.root}` shows what disagrees); --into needs them to agree")
+
+
 def _link(src: Path, dst: Path) -> None:
     """A hard link where the file system allows it, else a symbolic link: videos are never copied."""
     dst.parent.mkdir(parents=True, exist_ok=True)
@@ -451,7 +478,13 @@ def write_rewarded_dataset(dataset, rewards, into: str | os.PathLike, metadata: 
     index = rewards.column("index").to_numpy()
     values = rewards.column("next.reward").to_numpy(zero_copy_only=False).astype(np.float32)  # null -> NaN
     by_index = dict(zip(index.tolist(), values.tolist()))
+    if len(by_index) != len(index):
+        raise ValueError(f"{root}: the `index` column repeats values; rewards cannot be joined back row by row")
     episode_of = rewards.column("episode_index").to_numpy()
+    order = np.argsort(episode_of, kind="stable")  # each episode's rewards, found once, not by a scan per episode
+    bounds = np.r_[0, np.flatnonzero(np.diff(episode_of[order])) + 1, len(order)]
+    per_episode_values = {int(episode_of[order[a]]): values[order[a:b]] for a, b in zip(bounds[:-1], bounds[1:])}
+    empty = np.zeros(0, np.float32)
     tmp = into.with_name(f".{into.name}.tmp")
     if tmp.exists():
         shutil.rmtree(tmp)
@@ -460,8 +493,8 @@ def write_rewarded_dataset(dataset, rewards, into: str | os.PathLike, metadata: 
         for path in sorted(root.rglob("*")):
             rel = path.relative_to(root)
             dst = tmp / rel
-            if path.is_dir():
-                continue
+            if path.is_dir() or any(part.startswith(".") for part in rel.parts):
+                continue  # no hidden trees (.git with its LFS copies, caches): the dataset's own files only
             if rel.parts[0] == "videos":
                 _link(path, dst)
             elif rel.parts[0] == "data" and path.suffix == ".parquet":
@@ -498,20 +531,22 @@ def write_rewarded_dataset(dataset, rewards, into: str | os.PathLike, metadata: 
             for line in episode_stats.read_text().splitlines():
                 if line.strip():
                     row = json.loads(line)
-                    row.setdefault("stats", {})["next.reward"] = _stats(values[episode_of == row["episode_index"]])
+                    row.setdefault("stats", {})["next.reward"] = _stats(
+                        per_episode_values.get(int(row["episode_index"]), empty))
                     lines.append(json.dumps(row))
             episode_stats.write_text("\n".join(lines) + "\n")
         for path in sorted((tmp / "meta" / "episodes").glob("*/*.parquet")):  # v3.0: per-episode stats columns
             table = pq.read_table(path)
             if not any(name.startswith("stats/") for name in table.column_names):
                 continue
-            per_episode = [_stats(values[episode_of == e]) for e in table.column("episode_index").to_pylist()]
+            per_episode = [_stats(per_episode_values.get(int(e), empty))
+                           for e in table.column("episode_index").to_pylist()]
             for key in ("min", "max", "mean", "std", "count"):
                 kind = pa.int64() if key == "count" else pa.float64()
                 table = table.append_column(f"stats/next.reward/{key}",
                                             pa.array([s[key] for s in per_episode], pa.list_(kind)))
             pq.write_table(table, path)
-        if into.exists():  # an empty folder the user made
+        if into.exists():  # an empty folder the user made (anything in it was refused up front)
             into.rmdir()
         os.replace(tmp, into)
     except BaseException:

@@ -326,7 +326,7 @@ def train_bc(config: BCConfig, *, resume: bool = False) -> dict:
     dataset = open_dataset(config.data, camera=config.camera)
     x, y, layout, skipped = demo_arrays(dataset, config, model)
     embedding_key = skipped.pop("embedding_key", None)
-    inputs_key = _inputs_key(x, y)
+    inputs_key = _inputs_key(x, y, layout)
     if resume and meta_file.is_file():
         before = read_policy_meta(run)
         weights = None if model is None else _weights(model)  # the text codes too, where no frame is embedded
@@ -394,11 +394,14 @@ def train_bc(config: BCConfig, *, resume: bool = False) -> dict:
             "frames": len(x), "skipped": skipped, "trained": step - (0 if found is None else int(found[1]["step"]))}
 
 
-def _inputs_key(x: np.ndarray, y: np.ndarray) -> str:
-    """What a run trains on, exactly: a resumed run must see the same inputs and actions."""
+def _inputs_key(x: np.ndarray, y: np.ndarray, layout: InputLayout) -> str:
+    """What a run trains on: the demos' actions and proprioception and the task table, exactly. The
+    embeddings are left out (the embedding key and the encoder's weights cover them): recomputed on
+    another CPU they may differ in the last bit, which must not refuse a resume."""
     import hashlib
 
-    digest = hashlib.sha256(str((x.shape, y.shape)).encode())
-    digest.update(np.ascontiguousarray(x).tobytes())
+    proprio = x[:, x.shape[1] - PROPRIO_DIMS[layout.proprio]:]
+    digest = hashlib.sha256(json.dumps([list(x.shape), list(y.shape), layout.tasks]).encode())
+    digest.update(np.ascontiguousarray(proprio).tobytes())
     digest.update(np.ascontiguousarray(y).tobytes())
     return digest.hexdigest()[:24]
