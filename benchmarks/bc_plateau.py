@@ -41,7 +41,7 @@ def main(argv=None) -> int:
 
     from open_liv.data import open_dataset
     from open_liv.policy import BCConfig, load_policy, train_bc
-    from open_liv.policy.training import _checkpoint_paths, demo_arrays, make_encoder
+    from open_liv.policy.training import checkpoint_paths, demo_arrays, make_encoder
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=40000)
@@ -63,7 +63,7 @@ def main(argv=None) -> int:
     inputs, actions, _, _ = demo_arrays(open_dataset(val), config, make_encoder(config.encoder))
     logged = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines() if '"loss"' in line]
     rows = []
-    for path in _checkpoint_paths(run):
+    for path in checkpoint_paths(run):
         policy, _, step = load_policy(run, path)
         with torch.no_grad():
             mse = float(torch.nn.functional.mse_loss(policy(torch.from_numpy(inputs)), torch.from_numpy(actions)))

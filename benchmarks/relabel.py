@@ -28,7 +28,7 @@ import torch
 
 import open_liv
 from open_liv.data import open_dataset
-from open_liv.relabelling import _DatasetSource, _groups, _parts, plan, relabel_dataset
+from open_liv.relabelling import DatasetSource, batch_groups, output_parts, plan, relabel_dataset
 from open_liv.reward import encode_frames
 
 
@@ -57,8 +57,8 @@ def main() -> None:
           f"{first.shape[0]}), {args.arch}, {torch.get_num_threads()} threads")
     if args.memory:
         return peak_memory(dataset, args)
-    source = _DatasetSource(dataset)
-    groups = [g for part in _parts(plan(source.lengths)) for g in _groups(part)]
+    source = DatasetSource(dataset)
+    groups = [g for part in output_parts(plan(source.lengths)) for g in batch_groups(part)]
     start = time.perf_counter()
     decoded = [np.concatenate([source.frames(c.episode, c.start, c.stop) for c in g]) for g in groups]
     decode_s = time.perf_counter() - start

@@ -77,7 +77,7 @@ def demos(args) -> Path:
 
 def run_policy(config: dict, seed: int, data: Path, dirs: dict, args) -> dict:
     from open_liv.policy import BCConfig, evaluate_run, train_bc
-    from open_liv.policy.training import _checkpoint_paths
+    from open_liv.policy.training import checkpoint_paths
 
     run = args.out / "policies" / f"{config['name']}__seed{seed}"
     start = time.perf_counter()
@@ -85,7 +85,7 @@ def run_policy(config: dict, seed: int, data: Path, dirs: dict, args) -> dict:
     wanted = BCConfig(data=data, out=run, encoder=encoder, task_encoding=config["task_encoding"],
                       no_image=config.get("no_image", False), steps=args.steps, checkpoint_every=args.steps // 2,
                       seed=seed, progress=not args.smoke)
-    done = (_checkpoint_paths(run) and int(_checkpoint_paths(run)[-1].stem.split("_")[1]) == args.steps
+    done = (checkpoint_paths(run) and int(checkpoint_paths(run)[-1].stem.split("_")[1]) == args.steps
             and json.loads((run / "policy.json").read_text())["config"] == wanted.to_dict())
     if not done:  # a killed or differently configured training starts over: a policy trains in minutes
         shutil.rmtree(run, ignore_errors=True)

@@ -151,7 +151,9 @@ def _open_member(path: Path, name: str) -> np.ndarray:
             return np.lib.format.read_array(member, allow_pickle=False)
 
 
-class _DatasetSource:
+class DatasetSource:
+    """A dataset as relabelling reads it: episode lengths, global frame indices, texts and frame ranges."""
+
     def __init__(self, dataset):
         self.dataset = dataset
         self.lengths = [ep.length for ep in dataset.episodes]
@@ -187,7 +189,8 @@ def _rows(chunk: Chunk) -> int:
     return chunk.stop - chunk.start - (0 if chunk.stop == chunk.length else 1)
 
 
-def _parts(chunks: list[Chunk]) -> list[list[Chunk]]:
+def output_parts(chunks: list[Chunk]) -> list[list[Chunk]]:
+    """The chunks cut into output parts of about PART_FRAMES rows (one parquet file each while running)."""
     parts, current, count = [], [], 0
     for chunk in chunks:
         current.append(chunk)
@@ -200,7 +203,7 @@ def _parts(chunks: list[Chunk]) -> list[list[Chunk]]:
     return parts
 
 
-def _groups(chunks: list[Chunk]) -> Iterator[list[Chunk]]:
+def batch_groups(chunks: list[Chunk]) -> Iterator[list[Chunk]]:
     """Consecutive chunks of about CHUNK_FRAMES frames together: short episodes share full batches."""
     group, count = [], 0
     for chunk in chunks:
@@ -285,7 +288,7 @@ def relabel_dataset(model, source: str | os.PathLike | Any, out: str | os.PathLi
 
         dataset = open_dataset(source, camera=camera, frame_offset=frame_offset) if isinstance(
             source, (str, os.PathLike)) else source
-        reader, source_path, is_buffer = _DatasetSource(dataset), Path(dataset.root), False
+        reader, source_path, is_buffer = DatasetSource(dataset), Path(dataset.root), False
     native = not is_buffer and reader.lerobot
     source_root = source_path if source_path.is_dir() else source_path.parent
     for flag, target in (("--out", out), ("--into", into)):
@@ -369,7 +372,7 @@ def relabel_dataset(model, source: str | os.PathLike | Any, out: str | os.PathLi
     schema = pa.schema(keys_schema + [(reward_name, pa.float32()), ("text", pa.dictionary(pa.int32(), pa.string()))],
                        metadata={METADATA_KEY: json.dumps(metadata).encode()})
     int_columns = [name for name, _ in keys_schema]
-    parts = _parts(plan(reader.lengths))
+    parts = output_parts(plan(reader.lengths))
     total = sum(int(n) for n in reader.lengths)
     todo = [k for k in range(len(parts)) if not (parts_dir / f"part-{k:05d}.parquet").is_file()]
     start_time = time.perf_counter()
@@ -377,7 +380,7 @@ def relabel_dataset(model, source: str | os.PathLike | Any, out: str | os.PathLi
     bar = tqdm(total=total, initial=done, desc="relabel", unit="frame", disable=not progress)
     for k in todo:
         columns: dict[str, list] = {name: [] for name in schema.names}
-        for group in _groups(parts[k]):
+        for group in batch_groups(parts[k]):
             for chunk, values in zip(group, _values(model, reader, group, goals, keys, batch_size)):
                 values = values * scale
                 last = chunk.stop == chunk.length  # this chunk holds the episode's last frame
@@ -426,7 +429,7 @@ def relabel_dataset(model, source: str | os.PathLike | Any, out: str | os.PathLi
             "dataset": into}
 
 
-def _check_rewardable(reader: "_DatasetSource") -> None:
+def _check_rewardable(reader: "DatasetSource") -> None:
     """Before any encoding: a LeRobot dataset that can take a next.reward feature, every data row of
     which is a frame the relabelling scores (once)."""
     import pyarrow.parquet as pq

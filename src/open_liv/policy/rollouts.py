@@ -188,7 +188,7 @@ def evaluate_run(run: str | Path, *, episodes_per_task: int = 10, max_steps: int
     from ..data.video import write_video
     from ..plots import captioned, write_gif
     from ..tasks import TASKS, get_task
-    from .training import _checkpoint_paths
+    from .training import checkpoint_paths
 
     wanted = None
     if checkpoints not in ("all", "last"):
@@ -211,7 +211,7 @@ def evaluate_run(run: str | Path, *, episodes_per_task: int = 10, max_steps: int
         raise ValueError(f"{run}: the policy acts in {meta['action_dim']} dimensions, MetaWorld's arm in "
                          f"{ACTION_DIM}; `liv bc eval` rolls out in MetaWorld, so it needs a policy trained on "
                          f"MetaWorld demos (`liv demos metaworld`)")
-    paths = _checkpoint_paths(run)
+    paths = checkpoint_paths(run)
     if checkpoints == "last":
         paths = paths[-1:]
     elif wanted is not None:
@@ -219,7 +219,7 @@ def evaluate_run(run: str | Path, *, episodes_per_task: int = 10, max_steps: int
         missing = wanted - {int(p.stem.split("_")[1]) for p in paths}
         if missing:
             raise ValueError(f"{run}: no checkpoint at steps {sorted(missing)}; it has "
-                             f"{[int(p.stem.split('_')[1]) for p in _checkpoint_paths(run)]}")
+                             f"{[int(p.stem.split('_')[1]) for p in checkpoint_paths(run)]}")
     names_by_text = {t.instruction: t.name for t in TASKS.values()}
     trained = [names_by_text.get(text) for text in meta["layout"]["tasks"]]
     if tasks is None:

@@ -171,7 +171,8 @@ def demo_arrays(dataset, config: BCConfig, model) -> tuple[np.ndarray, np.ndarra
     return policy_inputs(layout, image, task, state), actions, layout, skipped
 
 
-def _checkpoint_paths(run: Path) -> list[Path]:
+def checkpoint_paths(run: Path) -> list[Path]:
+    """A `liv bc train` run's checkpoint files, oldest first."""
     return sorted((run / "checkpoints").glob("step_*.pt"))
 
 
@@ -209,7 +210,7 @@ def _last_good_checkpoint(run: Path) -> tuple[Path, dict] | None:
     """The newest readable checkpoint of a run; a cut-short newer one is reported and skipped."""
     import logging
 
-    for path in reversed(_checkpoint_paths(run)):
+    for path in reversed(checkpoint_paths(run)):
         try:
             return path, _load_checkpoint(path)
         except ValueError as e:
@@ -349,7 +350,7 @@ def train_bc(config: BCConfig, *, resume: bool = False) -> dict:
         generator.set_state(state["generator"])
         step = int(state["step"])
         window = [float(v) for v in state.get("window", torch.zeros(0)).tolist()]
-        for newer in [p for p in _checkpoint_paths(run) if p.name > found[0].name]:  # cut short: redone
+        for newer in [p for p in checkpoint_paths(run) if p.name > found[0].name]:  # cut short: redone
             newer.unlink()
     run.mkdir(parents=True, exist_ok=True)
     meta = {"config": config.to_dict(), "layout": {**dataclasses.asdict(layout), "dim": layout.dim},
