@@ -37,6 +37,7 @@ import torch
 from torch import nn
 
 from .cpu import native_bf16_cpu
+from .jobs import atomic_folder
 
 log = logging.getLogger(__name__)
 
@@ -140,7 +141,7 @@ class TorchEngine:
     def encode_image(self, x: torch.Tensor) -> torch.Tensor:
         if self.tower is not None:
             return self.tower(x.to(self.dtype).contiguous(memory_format=torch.channels_last)).float()
-        if self.model._uses_channels_last():
+        if self.model.uses_channels_last():
             x = x.contiguous(memory_format=torch.channels_last)
         with self.model.autocast():
             return self.model.clip.encode_image(x).float()
@@ -284,16 +285,9 @@ class OpenVINOEngine:
                                            input=[(-1, 3, size, size)])
             text_model = ov.convert_model(text, example_input=torch.zeros(1, ctx, dtype=torch.long),
                                           input=[((-1, ctx), ov.Type.i64)])
-        folder.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
-        try:  # written whole, then renamed: a killed conversion never leaves a half model to read
+        with atomic_folder(folder, replace=True) as tmp:  # a killed conversion never leaves a half model to read
             ov.save_model(image_model, tmp / "image.xml", compress_to_fp16=False)
             ov.save_model(text_model, tmp / "text.xml", compress_to_fp16=False)
-            if folder.exists():
-                shutil.rmtree(folder)
-            os.replace(tmp, folder)
-        finally:
-            shutil.rmtree(tmp, ignore_errors=True)
 
     def _collect(self, request, index: int) -> None:
         self._parts[index] = request.get_output_tensor(0).data.copy()

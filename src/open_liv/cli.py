@@ -14,6 +14,8 @@ from typing import Annotated, Literal, Optional, Union
 
 import tyro
 
+from .modelspec import ModelSpec
+
 _METAVARS = {Path: "PATH", str: "STR", int: "INT", float: "FLOAT"}
 
 
@@ -36,40 +38,17 @@ def optional_flags(cls):
         annotations[f.name] = Annotated[kind, tyro.conf.arg(metavar=metavar, help_behavior_hint="(optional)")]
     if not annotations:
         return cls
+    fields = [f.name for f in dataclasses.fields(cls) if f.init]
+
+    def __reduce__(self):  # pickles (to a worker process) as the library's own class
+        return cls, tuple(getattr(self, name) for name in fields)
+
     namespace = {"__annotations__": annotations, **dict.fromkeys(annotations), "__doc__": cls.__doc__,
-                 "__module__": cls.__module__, "__qualname__": cls.__qualname__}
+                 "__module__": cls.__module__, "__qualname__": cls.__qualname__, "__reduce__": __reduce__}
     return dataclass(type(cls.__name__, (cls,), namespace))
 
 
-@optional_flags
-@dataclass
-class ModelArgs:
-    """The model: an architecture at random init, the same with a weights file, or a model directory."""
-
-    model: str = "tiny-rn"
-    """An architecture name (see `liv models`; random weights unless --pretrained) or a model directory."""
-    pretrained: Optional[str] = None
-    """Weights for the architecture: a released LIV model.pt, an OpenAI CLIP / open_clip file, a
-    `liv train` checkpoint (RUN/checkpoints/step_*.pt), or the tags liv / openai."""
-    allow_torchscript: bool = False
-    """Allow TorchScript --pretrained files (OpenAI's CLIP downloads); unpickling them runs code."""
-    precision: Literal["auto", "bf16", "fp32"] = "auto"
-    """Tower numerics: auto (bf16 + channels_last where this machine runs it fast), bf16, fp32."""
-    backend: Literal["auto", "torch", "compile", "openvino"] = "auto"
-    """Who runs inference: auto (OpenVINO on a CPU where it is installed, else torch; $OPEN_LIV_BACKEND
-    pins it), torch (eager), compile (torch.compile, compiled per batch size on first use), openvino."""
-    strict_text: bool = False
-    """Refuse texts longer than the 77-token context instead of warning and cutting them."""
-
-    def load(self):
-        from .model import create_model
-
-        model = create_model(self.model, pretrained=self.pretrained, allow_torchscript=self.allow_torchscript,
-                             precision=self.precision, backend=self.backend)
-        model.strict_text = self.strict_text
-        return model
-
-
+ModelArgs = optional_flags(ModelSpec)
 Model = tyro.conf.OmitArgPrefixes[ModelArgs]  # flags --model, --pretrained, ... in every command that encodes
 
 
@@ -323,7 +302,7 @@ def _clip_and_goal(args, command: str):
 
 def reward(args: RewardArgs) -> int:
     from .evaluation import score_video
-    from .outputs import claim_folder
+    from .jobs import claim_folder
 
     if args.fps <= 0:
         raise ValueError(f"--fps must be > 0 (frames per second of a frame folder); got {args.fps:g}")
@@ -360,7 +339,7 @@ class EvalRewardArgs:
 def eval_reward(args: EvalRewardArgs) -> int:
     from .data import open_dataset
     from .evaluation import evaluate_dataset, format_evaluation, save_evaluation
-    from .outputs import claim_folder
+    from .jobs import claim_folder
 
     claim_folder(args.out, "eval-reward", own_files=("metrics.json",), inputs=(args.data,))
     dataset = open_dataset(args.data, camera=args.camera, frame_offset=args.frame_offset)
@@ -402,7 +381,7 @@ class EmbedArgs:
 def embed(args: EmbedArgs) -> int:
     from .data import open_dataset
     from .evaluation import embed_dataset
-    from .outputs import claim_folder
+    from .jobs import claim_folder
 
     if args.batch_size < 1:
         raise ValueError(f"--batch-size must be >= 1; got {args.batch_size}")
@@ -451,7 +430,7 @@ class RelabelArgs:
 
 def relabel(args: RelabelArgs) -> int:
     from .data.base import read_image
-    from .outputs import writable_dir
+    from .jobs import writable_dir
     from .relabelling import relabel_dataset
 
     if args.data.suffix == ".npz" and (args.camera is not None or args.frame_offset):
@@ -534,7 +513,7 @@ class PlanArgs:
 def plan(args: PlanArgs) -> int:
     import dataclasses
 
-    from .outputs import claim_folder
+    from .jobs import claim_folder
     from .planning import CEMConfig, MPPIConfig, PlanSettings, plan_to_folder
 
     try:
@@ -683,7 +662,7 @@ class BCTrainArgs:
 
 
 def bc_train(args: BCTrainArgs) -> int:
-    from .outputs import claim_folder
+    from .jobs import claim_folder
     from .policy import PRESETS, BCConfig, resume_bc, train_bc
 
     defaults = BCTrainArgs(out=args.out)
@@ -803,7 +782,7 @@ class ReportArgs:
 
 
 def report(args: ReportArgs) -> int:
-    from .outputs import writable_dir
+    from .jobs import writable_dir
     from .report import report_from_evaluation, report_from_video
 
     if args.out is not None and args.out.is_dir():
@@ -847,7 +826,7 @@ def demos_metaworld(args) -> int:
     import time
 
     from .envs.demos import generate
-    from .outputs import writable_dir
+    from .jobs import writable_dir
 
     args.validate()
     writable_dir(args.out.parent)

@@ -10,13 +10,13 @@ from __future__ import annotations
 import csv
 import json
 import os
-import tempfile
 from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 import torch
 
+from .jobs import atomic_path, atomic_write_json, atomic_write_text
 from .metrics import goal_confusion, roc_auc, voc
 from .reward import RewardModel, encode_frames, inference
 
@@ -191,7 +191,6 @@ def save_evaluation(result: dict, dataset, out, *, source: dict | None = None) -
     PNG per goal (its first successful episode, with five frames above). `source` (the dataset path,
     camera, frame offset and the model's input size) goes into metrics.json, so `liv report` can
     re-read the frames. Returns the paths written."""
-    from .outputs import atomic_write_text
     from .plots import confusion_heatmap, reward_curve
 
     out = Path(out)
@@ -237,22 +236,20 @@ def score_video(model, clip, out: str | Path, *, text: str | None = None, goal_i
     fps = clip.fps or fps
     out.mkdir(parents=True, exist_ok=True)
     names = list(values)
-    tmp = out / ".values.csv.tmp"
-    with open(tmp, "w", newline="") as f:
+    with atomic_path(out / "values.csv") as tmp, open(tmp, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["frame", "time_s"] + [f"value_{n}" for n in names] + [f"next.reward_{n}" for n in names])
         for t in range(len(frames)):
             last = t == len(frames) - 1  # no transition starts at the last frame
             w.writerow([t, round(t / fps, 4)] + [f"{values[n][t]:.6f}" for n in names]
                        + ["" if last else f"{rewards[n][t]:.6f}" for n in names])
-    os.replace(tmp, out / "values.csv")
     summary = {**clip.source, "name": clip.name, "model": model_name, "units": units,
                "gamma": float(model.gamma), "fps": fps, "text": text,
                "goal_image": None if goal_image_path is None else str(goal_image_path),
                "reward_convention": REWARD_CONVENTION,
                "values": {n: v.tolist() for n, v in values.items()},
                "rewards": {n: r.tolist() for n, r in rewards.items()}}
-    (out / "values.json").write_text(json.dumps(summary, indent=1) + "\n")
+    atomic_write_json(out / "values.json", summary, indent=1)
     thumbs = [frames[i] for i in np.linspace(0, len(frames) - 1, min(6, len(frames))).astype(int)]
     labels = {"text": f'text goal: "{text}"', "image": "image goal"}
     reward_curve(values, thumbs, out / "reward_curve.png", labels=labels, title=clip.name)
@@ -275,10 +272,8 @@ def embed_dataset(model, dataset, out: str | Path, *, batch_size: int = 64, prog
     def vectors(z: np.ndarray):
         return pa.FixedSizeListArray.from_arrays(pa.array(z.ravel()), z.shape[1])
 
-    fd, tmp = tempfile.mkstemp(dir=out, prefix=".frames.", suffix=".parquet.tmp")
-    os.close(fd)
     frames_total = 0
-    try:
+    with atomic_path(out / "frames.parquet") as tmp, atomic_path(out / "episodes.parquet") as episodes_tmp:
         schema = pa.schema([("episode", pa.int64()), ("frame", pa.int64()),
                             ("embedding", pa.list_(pa.float32(), model.embed_dim))])
         with pq.ParquetWriter(tmp, schema) as writer:
@@ -290,14 +285,8 @@ def embed_dataset(model, dataset, out: str | Path, *, batch_size: int = 64, prog
                 frames_total += len(z)
         with inference(model):
             texts = model.encode_text([ep.text for ep in dataset.episodes]).cpu().numpy()
-        episodes_tmp = out / ".episodes.parquet.tmp"
         pq.write_table(pa.table({"episode": [ep.index for ep in dataset.episodes],
                                  "text": [ep.text for ep in dataset.episodes], "embedding": vectors(texts)}),
                        episodes_tmp)
-        os.replace(tmp, out / "frames.parquet")
-        os.replace(episodes_tmp, out / "episodes.parquet")
-    finally:
-        for leftover in (Path(tmp), out / ".episodes.parquet.tmp"):
-            leftover.unlink(missing_ok=True)
     return {"frames": frames_total, "episodes": len(dataset), "embed_dim": model.embed_dim,
             "files": [out / "frames.parquet", out / "episodes.parquet"]}

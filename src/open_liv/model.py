@@ -239,7 +239,7 @@ class LIVModel(nn.Module):
             return contextlib.nullcontext()
         return torch.autocast(device_type=self.device.type, dtype=dtype)
 
-    def _tower_context(self) -> contextlib.ExitStack:
+    def tower_context(self) -> contextlib.ExitStack:
         """Autocast, and on CPU under autograd the math attention kernel: the CPU flash-attention
         backward costs ~70 ms per call on the tiny towers (a training step is 1.2x faster without it)."""
         stack = contextlib.ExitStack()
@@ -250,13 +250,13 @@ class LIVModel(nn.Module):
             stack.enter_context(sdpa_kernel([SDPBackend.MATH]))
         return stack
 
-    def _uses_channels_last(self) -> bool:
+    def uses_channels_last(self) -> bool:
         """A conv tower runs channels_last in bf16, and in fp32 on a CPU too (oneDNN's fp32 convolutions:
         training steps 1.2-1.3x faster on AVX2 and AVX-512, benchmarks/RESULTS.md)."""
         return hasattr(self.clip.visual, "layer1") and (self.autocast_dtype() is not None or self.device.type == "cpu")
 
     def _apply_memory_format(self) -> None:
-        fmt = torch.channels_last if self._uses_channels_last() else torch.contiguous_format
+        fmt = torch.channels_last if self.uses_channels_last() else torch.contiguous_format
         self.clip.visual.to(memory_format=fmt)
 
     # --- encoding -------------------------------------------------------------------------------
@@ -304,9 +304,9 @@ class LIVModel(nn.Module):
         engine = self.inference_engine()
         if engine is not None:
             return engine.encode_image(x)
-        if self._uses_channels_last():
+        if self.uses_channels_last():
             x = x.contiguous(memory_format=torch.channels_last)
-        with self._tower_context():
+        with self.tower_context():
             return self.clip.encode_image(x).float()
 
     def inference_engine(self):
@@ -344,7 +344,7 @@ class LIVModel(nn.Module):
         engine = self.inference_engine()
         if engine is not None:
             return engine.encode_text(tokens.to(self.device))
-        with self._tower_context():
+        with self.tower_context():
             z = self.clip.encode_text(tokens.to(self.device))
         return z.float()
 
@@ -369,24 +369,16 @@ class LIVModel(nn.Module):
         """Write `config.json` + `model.safetensors` (atomically) to `directory`."""
         from safetensors.torch import save_file
 
+        from .jobs import atomic_path, atomic_write_json
+
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
         state = {k: v.detach().to("cpu").contiguous() for k, v in self.clip.state_dict().items()}
         config = {"format": FORMAT_NAME, "format_version": FORMAT_VERSION, **asdict(self.config)}
-        weights_tmp = directory / f".{WEIGHTS_NAME}.tmp"
-        config_tmp = directory / f".{CONFIG_NAME}.tmp"
-        save_file(state, str(weights_tmp), metadata={"format": "pt", "open_liv_arch": self.config.arch})
-        config_tmp.write_text(json.dumps(config, indent=2) + "\n")
-        os.chmod(weights_tmp, 0o666 & ~_umask())  # safetensors writes 0600; files follow the umask
-        os.replace(weights_tmp, directory / WEIGHTS_NAME)
-        os.replace(config_tmp, directory / CONFIG_NAME)
+        with atomic_path(directory / WEIGHTS_NAME) as weights_tmp:
+            save_file(state, str(weights_tmp), metadata={"format": "pt", "open_liv_arch": self.config.arch})
+        atomic_write_json(directory / CONFIG_NAME, config)
         return directory
-
-
-def _umask() -> int:
-    mask = os.umask(0o022)  # reading the umask means setting it: put it straight back
-    os.umask(mask)
-    return mask
 
 
 def is_model_directory(path: str | os.PathLike) -> bool:

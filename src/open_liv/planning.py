@@ -595,7 +595,7 @@ def plan_to_folder(settings: PlanSettings, episodes: int, out, *, model_id: str 
             raise ValueError(f"{out} holds episodes planned with other settings ({', '.join(changed)} differ); "
                              f"pick another --out or delete it" + hint)
     (out / "episodes").mkdir(parents=True, exist_ok=True)
-    from .outputs import atomic_write_text
+    from .jobs import atomic_write_text
 
     atomic_write_text(settings_file, json.dumps(record, indent=2) + "\n")
     path = lambda i: out / "episodes" / f"episode_{i:03d}.json"  # noqa: E731

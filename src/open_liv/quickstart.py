@@ -17,8 +17,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Literal
 
-# The six tasks of ../shared/FINDINGS.md, so the quickstart's numbers compare with its best recipe.
-DEFAULT_TASKS = ["drawer-open", "drawer-close", "faucet-open", "faucet-close", "button-press", "door-open"]
+from .jobs import atomic_write_json, mismatch_message
+from .tasks import DEFAULT_TASKS
 TABLE_METRICS = (("voc_text", "VOC (text goal)"), ("voc_other_text", "VOC, other tasks' text"),
                  ("voc_image", "VOC (image goal)"), ("goal_accuracy", "goal accuracy"),
                  ("correct_minus_random", "correct - random goal"), ("success_auc", "success AUC"),
@@ -107,11 +107,9 @@ class _State:
         if self.path.exists():
             saved = json.loads(self.path.read_text())
             if saved.get("config") != self.identity:
-                diff = {k: (saved.get("config", {}).get(k), v) for k, v in self.identity.items()
-                        if saved.get("config", {}).get(k) != v}
-                shown = ", ".join(f"{k} {a!r} there vs {b!r} now" for k, (a, b) in diff.items())
-                raise FileExistsError(f"{config.out} holds a quickstart with other settings ({shown}); "
-                                      f"rerun with those settings to continue it, or pick another --out")
+                raise FileExistsError(mismatch_message(config.out, "a quickstart", saved.get("config", {}),
+                                                       self.identity, "rerun with those settings to continue it, "
+                                                       "or pick another --out"))
             self.done = dict(saved.get("done", {}))
             self.resumed = True
         elif config.out.exists() and any(config.out.iterdir()):
@@ -124,14 +122,12 @@ class _State:
 
     def save(self) -> None:
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = self.path.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps({"config": self.identity, "done": self.done}, indent=2) + "\n")
-        tmp.replace(self.path)
+        atomic_write_json(self.path, {"config": self.identity, "done": self.done})
 
 
 def run_quickstart(config: QuickstartConfig, say: Callable[[str], None] = print) -> QuickstartResult:
     """Run (or continue) the quickstart in `config.out`; `say` prints each stage's progress."""
-    from .outputs import writable_dir
+    from .jobs import writable_dir
 
     config.validate()
     if config.out.exists() and not config.out.is_dir():

@@ -28,7 +28,6 @@ import hashlib
 import json
 import os
 import shutil
-import tempfile
 import time
 import zipfile
 from dataclasses import dataclass
@@ -37,7 +36,7 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from .outputs import is_inside
+from .jobs import atomic_folder, atomic_path, check_settings, is_inside
 from .reward import DEFAULT_BATCH, encode_frames, inference
 
 CHUNK_FRAMES = 1024  # frames of one episode per chunk, and of consecutive chunks encoded together
@@ -230,9 +229,10 @@ def _values(model, reader, group: list[Chunk], goals: dict, keys: list[str], bat
 
 def _fingerprint(model, source_path: Path, reader, texts: list[str], **settings) -> dict:
     """What the parts depend on: a resumed run must match it exactly."""
-    from .backends import weights_hash
-
+    from .modelspec import model_fingerprint
     from .policy.embeddings import dataset_signature
+
+    identity = model_fingerprint(model)
 
     stat = source_path.stat() if source_path.is_file() else None
     episodes = hashlib.sha256(json.dumps([[int(n) for n in reader.lengths], texts]).encode()).hexdigest()[:24]
@@ -240,9 +240,9 @@ def _fingerprint(model, source_path: Path, reader, texts: list[str], **settings)
     files = None if isinstance(reader, ReplayBuffer) else dataset_signature(reader.dataset)["files"]
     return {"source": str(source_path.resolve()), "source_size": stat.st_size if stat else None,
             "source_mtime": stat.st_mtime if stat else None, "source_files": files, "episodes": episodes,
-            "weights": weights_hash(model),
             # parts of one file come from one numeric path: backends and precisions differ in the 3rd decimal
-            "precision": model.precision, "autocast": str(model.autocast_dtype()), "backend": model.resolved_backend(),
+            "weights": identity["weights"], "precision": identity["precision"], "autocast": str(identity["autocast"]),
+            "backend": identity["backend"],
             "chunk_frames": CHUNK_FRAMES, "part_frames": PART_FRAMES, **settings}
 
 
@@ -326,22 +326,12 @@ def relabel_dataset(model, source: str | os.PathLike | Any, out: str | os.PathLi
     fingerprint = _fingerprint(model, source_path, reader, keys, text=text, image=image_sha, units=units,
                                camera=camera, frame_offset=frame_offset)
     manifest = parts_dir / _MANIFEST
-    if parts_dir.exists():
-        try:
-            found = json.loads(manifest.read_text()) if manifest.is_file() else None
-        except ValueError:
-            raise ValueError(f"{manifest}: unreadable (cut short?), so the finished parts beside it cannot be "
-                             f"matched to these settings; remove {parts_dir} to start over") from None
-        if found != fingerprint:
-            differ = sorted(k for k in fingerprint if (found or {}).get(k) != fingerprint[k])
-            raise ValueError(f"{parts_dir} holds an unfinished relabelling with other settings ({', '.join(differ)} "
-                             f"differ); run it again with its settings, remove the folder to start over, or pick "
-                             f"another --out")
-    else:
-        parts_dir.mkdir(parents=True)
-        from .outputs import atomic_write_text
-
-        atomic_write_text(manifest, json.dumps(fingerprint, indent=2) + "\n")
+    if parts_dir.exists() and not manifest.is_file():
+        raise ValueError(f"{parts_dir} holds no {_MANIFEST}, so its parts cannot be matched to these settings; "
+                         f"remove the folder to start over, or pick another --out")
+    parts_dir.mkdir(parents=True, exist_ok=True)
+    check_settings(manifest, fingerprint, holds="an unfinished relabelling",
+                   remedy="run it again with its settings, remove the folder to start over, or pick another --out")
 
     scale = 1.0 / (1.0 - model.gamma) if units == "value" else 1.0
     with inference(model):
@@ -403,24 +393,14 @@ def relabel_dataset(model, source: str | os.PathLike | Any, out: str | os.PathLi
         table = pa.table({name: (pa.array(np.concatenate(v), pa.int64()) if name in int_columns
                                  else pa.array(v, schema.field(name).type)) for name, v in columns.items()},
                          schema=schema)
-        fd, tmp = tempfile.mkstemp(dir=parts_dir, prefix=".part.", suffix=".tmp")
-        os.close(fd)
-        try:
+        with atomic_path(parts_dir / f"part-{k:05d}.parquet") as tmp:
             pq.write_table(table, tmp)
-            os.replace(tmp, parts_dir / f"part-{k:05d}.parquet")
-        finally:
-            Path(tmp).unlink(missing_ok=True)
     bar.close()
     rewards_table = pa.concat_tables([pq.read_table(parts_dir / f"part-{k:05d}.parquet", schema=schema)
                                       for k in range(len(parts))])
     if out is not None:
-        fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp")
-        os.close(fd)
-        try:
+        with atomic_path(out) as tmp:
             pq.write_table(rewards_table, tmp)
-            os.replace(tmp, out)
-        finally:
-            Path(tmp).unlink(missing_ok=True)
     if into is not None:
         write_rewarded_dataset(reader.dataset, rewards_table, into, metadata)
     shutil.rmtree(parts_dir)
@@ -488,11 +468,7 @@ def write_rewarded_dataset(dataset, rewards, into: str | os.PathLike, metadata: 
     bounds = np.r_[0, np.flatnonzero(np.diff(episode_of[order])) + 1, len(order)]
     per_episode_values = {int(episode_of[order[a]]): values[order[a:b]] for a, b in zip(bounds[:-1], bounds[1:])}
     empty = np.zeros(0, np.float32)
-    tmp = into.with_name(f".{into.name}.tmp")
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir(parents=True)
-    try:
+    with atomic_folder(into) as tmp:
         for path in sorted(root.rglob("*")):
             rel = path.relative_to(root)
             dst = tmp / rel
@@ -549,10 +525,4 @@ def write_rewarded_dataset(dataset, rewards, into: str | os.PathLike, metadata: 
                 table = table.append_column(f"stats/next.reward/{key}",
                                             pa.array([s[key] for s in per_episode], pa.list_(kind)))
             pq.write_table(table, path)
-        if into.exists():  # an empty folder the user made (anything in it was refused up front)
-            into.rmdir()
-        os.replace(tmp, into)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return into

@@ -183,9 +183,9 @@ def write_report(path: str | Path, episodes: Sequence[EpisodeView], *, title: st
     ]
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text("".join(parts), encoding="utf-8")
-    tmp.replace(path)
+    from .jobs import atomic_write_text
+
+    atomic_write_text(path, "".join(parts))
     return path
 
 

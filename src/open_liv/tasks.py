@@ -40,6 +40,9 @@ TASKS: dict[str, Task] = {t.name: t for t in (
           "pick the disc up and set it at the target")),
 )}
 
+DEFAULT_TASKS = ["drawer-open", "drawer-close", "faucet-open", "faucet-close", "button-press", "door-open"]
+"""The six-task suite the quickstart and the studies train and score on."""
+
 
 def get_task(name: str) -> Task:
     """A task by short name (`drawer-open`) or MetaWorld name (`drawer-open-v3`)."""

@@ -22,6 +22,8 @@ from typing import Any, Callable, Mapping
 import torch
 from torch import nn
 
+from .jobs import atomic_path
+
 # OpenAI's CLIP files carry three ints beside the weights (open_clip drops them too); TorchScript
 # archives also hold the text tower's causal mask, which open_clip rebuilds as a non-persistent buffer.
 _OPENAI_EXTRA_KEYS = ("input_resolution", "context_length", "vocab_size", "attn_mask")
@@ -270,30 +272,26 @@ def download(url: str, dest: str | os.PathLike, *, sha256: str | None = None, ti
     """Download `url` to `dest` via a temporary file renamed on success (never a partial file)."""
     dest = Path(dest)
     dest.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(dir=dest.parent, prefix=f".{dest.name}.", suffix=".part")
     digest = hashlib.sha256()
     try:
-        with os.fdopen(fd, "wb") as out, urllib.request.urlopen(url, timeout=timeout) as response:
-            total = int(response.headers.get("Content-Length") or 0) or None
-            from tqdm.auto import tqdm
+        with atomic_path(dest) as tmp_name:
+            with open(tmp_name, "wb") as out, urllib.request.urlopen(url, timeout=timeout) as response:
+                total = int(response.headers.get("Content-Length") or 0) or None
+                from tqdm.auto import tqdm
 
-            with tqdm(total=total, unit="B", unit_scale=True, desc=f"downloading {dest.name}",
-                      disable=total is None or total < 1 << 20) as bar:
-                while chunk := response.read(1 << 20):
-                    out.write(chunk)
-                    digest.update(chunk)
-                    bar.update(len(chunk))
-        if sha256 is not None and digest.hexdigest() != sha256.lower():
-            raise CheckpointError(f"{url}: checksum mismatch (expected sha256 {sha256}, got "
-                                  f"{digest.hexdigest()}); the download is corrupt")
-        os.replace(tmp_name, dest)
+                with tqdm(total=total, unit="B", unit_scale=True, desc=f"downloading {dest.name}",
+                          disable=total is None or total < 1 << 20) as bar:
+                    while chunk := response.read(1 << 20):
+                        out.write(chunk)
+                        digest.update(chunk)
+                        bar.update(len(chunk))
+            if sha256 is not None and digest.hexdigest() != sha256.lower():
+                raise CheckpointError(f"{url}: checksum mismatch (expected sha256 {sha256}, got "
+                                      f"{digest.hexdigest()}); the download is corrupt")
     except (urllib.error.URLError, OSError, TimeoutError) as e:
         raise CheckpointError(
             f"could not download {url} ({getattr(e, 'reason', e)}). If this machine is offline, download "
             f"the file elsewhere and place it at {dest}, or pass its path (CLI: --init PATH for liv train, "
             f"--pretrained PATH elsewhere; Python: pretrained=PATH)") from e
-    finally:
-        if os.path.exists(tmp_name):
-            os.unlink(tmp_name)
     return dest
 

@@ -14,6 +14,8 @@ from typing import Sequence
 
 import numpy as np
 
+from ..jobs import atomic_write_json
+
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
 EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
@@ -210,9 +212,7 @@ class LeRobotWriter:
                                                                                                   file_index=0))
         self._write_tasks(meta / "tasks.parquet")
         info = self._info()
-        tmp = meta / ".info.json.tmp"
-        tmp.write_text(json.dumps(info, indent=4) + "\n")
-        os.replace(tmp, meta / "info.json")  # last: a dataset without info.json is visibly unfinished
+        atomic_write_json(meta / "info.json", info, indent=4)  # last: a dataset without info.json is visibly unfinished
         return self.root
 
     def _write_tasks(self, path: Path) -> None:

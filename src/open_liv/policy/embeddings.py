@@ -16,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..jobs import atomic_path, atomic_write_json
+
 CACHE_VERSION = 1  # bump when what is stored (or how frames are read) changes
 
 
@@ -40,12 +42,12 @@ def dataset_signature(dataset) -> dict:
 
 
 def embedding_key(model, dataset) -> dict:
-    from ..backends import weights_hash
+    from ..modelspec import model_fingerprint
 
-    dtype = model.autocast_dtype()
-    return {"version": CACHE_VERSION, "arch": model.config.arch, "weights": weights_hash(model),
-            "image_size": model.image_size, "precision": str(dtype or "float32"),
-            "backend": model.resolved_backend(), "device": model.device.type, "dataset": dataset_signature(dataset)}
+    identity = model_fingerprint(model)
+    return {"version": CACHE_VERSION, "arch": identity["arch"], "weights": identity["weights"],
+            "image_size": identity["image_size"], "precision": identity["autocast"] or "float32",
+            "backend": identity["backend"], "device": identity["device"], "dataset": dataset_signature(dataset)}
 
 
 def dataset_embeddings(model, dataset, *, cache: str | os.PathLike | None = None, batch_size: int = 64,
@@ -76,12 +78,7 @@ def dataset_embeddings(model, dataset, *, cache: str | os.PathLike | None = None
         parts.append(encode_frames(model, dataset.read_frames(ep.index, range(ep.length)), batch_size).numpy())
     z = np.concatenate(parts).astype(np.float32)
     folder.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{name}.", suffix=".npy")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.save(f, z)
-        os.replace(tmp, path)
-        path.with_suffix(".json").write_text(json.dumps(key, indent=2) + "\n")
-    finally:
-        Path(tmp).unlink(missing_ok=True)
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        np.save(f, z)
+    atomic_write_json(path.with_suffix(".json"), key)
     return z, key

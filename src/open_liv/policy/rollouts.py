@@ -14,7 +14,8 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from .training import InputLayout, load_policy, make_encoder, policy_inputs, task_codes
+from ..modelspec import ModelSpec
+from .training import InputLayout, load_policy, policy_inputs, task_codes
 
 # Placements no demo split (train 0.., heldout 1_000_003..) nor the planning study (3_000_017..) uses.
 EVAL_SEED = 5_000_011
@@ -137,7 +138,7 @@ def _evaluate_tasks(run: str, checkpoints: list[str], tasks: list[str], episodes
     _, meta, _ = load_policy(Path(run), Path(checkpoints[0]))
     layout = InputLayout(**{k: v for k, v in meta["layout"].items() if k != "dim"})
     needs_encoder = layout.image_dim > 0 or layout.task_encoding == "text"
-    encoder = make_encoder(meta["config"]["encoder"]) if needs_encoder else None
+    encoder = ModelSpec.from_dict(meta["config"]["encoder"]).load() if needs_encoder else None
     if encoder is not None and meta.get("encoder_weights"):
         from ..backends import weights_hash
 

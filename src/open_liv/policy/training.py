@@ -21,6 +21,9 @@ import numpy as np
 import torch
 from torch import nn
 
+from ..jobs import atomic_path
+from ..modelspec import ModelSpec, model_fingerprint
+
 PROPRIO_DIMS = {"hand": 4, "none": 0}  # MetaWorld's state: hand xyz, gripper, then object poses
 
 
@@ -32,8 +35,8 @@ class BCConfig:
     """Demo dataset with actions and states (e.g. `liv demos metaworld`); only expert episodes are used."""
     out: Path = Path("runs/bc")
     """Run folder: policy.json, checkpoints/, metrics.jsonl."""
-    encoder: dict = field(default_factory=dict)
-    """The frozen encoder (create_model arguments: model, pretrained, precision, backend)."""
+    encoder: ModelSpec = field(default_factory=ModelSpec)
+    """The frozen encoder."""
     task_encoding: Literal["text", "onehot"] = "text"
     """The encoder's text embedding of the instruction, or one-hot per task."""
     proprio: Literal["hand", "none"] = "hand"
@@ -56,14 +59,16 @@ class BCConfig:
     """LeRobot camera key."""
     progress: bool = True
 
+    def __post_init__(self) -> None:
+        if isinstance(self.encoder, dict):  # a run's record, or create_model's arguments
+            self.encoder = ModelSpec.from_dict(self.encoder)
+
     def validate(self) -> None:
         for name in ("lr", "batch_size", "steps", "checkpoint_every", "log_every"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"--{name.replace('_', '-')} must be > 0; got {getattr(self, name)}")
         if any(h < 1 for h in self.hidden):
             raise ValueError(f"--hidden widths must be >= 1; got {self.hidden}")
-        if self.no_image and self.task_encoding == "text" and not self.encoder:
-            raise ValueError("--task-encoding text needs an encoder for the instruction")
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
@@ -179,12 +184,11 @@ def checkpoint_paths(run: Path) -> list[Path]:
 def _save(run: Path, policy, optimizer, generator, step: int, window: list[float]) -> Path:
     path = run / "checkpoints" / f"step_{step:08d}.pt"
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
     # the losses since the last log line: a resumed run logs the same mean as an uninterrupted one
-    torch.save({"format": "open_liv-bc", "step": step, "policy": policy.state_dict(),
-                "optimizer": optimizer.state_dict(), "generator": generator.get_state(),
-                "window": torch.tensor(window, dtype=torch.float64)}, tmp)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        torch.save({"format": "open_liv-bc", "step": step, "policy": policy.state_dict(),
+                    "optimizer": optimizer.state_dict(), "generator": generator.get_state(),
+                    "window": torch.tensor(window, dtype=torch.float64)}, tmp)
     return path
 
 
@@ -259,26 +263,8 @@ def load_policy(run: Path, checkpoint: Path | None = None) -> tuple[BCPolicy, di
     return policy, meta, int(state["step"])
 
 
-def _random_init(spec: dict) -> bool:
-    """An architecture name without weights (not a model directory or file)."""
-    return not Path(spec.get("model", "tiny-rn")).exists() and not spec.get("pretrained")
-
-
 def _weights(model) -> str:
-    from ..backends import weights_hash
-
-    return weights_hash(model)
-
-
-def make_encoder(spec: dict):
-    """The frozen encoder from a run's encoder spec (create_model's arguments)."""
-    from ..model import create_model
-
-    model = create_model(spec.get("model", "tiny-rn"), pretrained=spec.get("pretrained"),
-                         allow_torchscript=spec.get("allow_torchscript", False),
-                         precision=spec.get("precision", "auto"), backend=spec.get("backend", "auto"))
-    model.strict_text = spec.get("strict_text", False)
-    return model
+    return model_fingerprint(model)["weights"]
 
 
 def resume_bc(run: str | os.PathLike, *, steps: int | None = None, progress: bool = True) -> dict:
@@ -314,16 +300,14 @@ def train_bc(config: BCConfig, *, resume: bool = False) -> dict:
     if config.data is None:
         raise ValueError("--data is required: the demo dataset to imitate")
     torch.manual_seed(config.seed)
-    spec = config.encoder
-    if spec.get("model") and Path(spec["model"]).exists():  # a model folder: found again from any folder
-        config = dataclasses.replace(config, encoder={**spec, "model": str(Path(spec["model"]).resolve())})
-    model = make_encoder(config.encoder) if (not config.no_image or config.task_encoding == "text") else None
-    if model is not None and _random_init(config.encoder):
+    config = dataclasses.replace(config, encoder=config.encoder.resolved())  # a model folder: found from anywhere
+    model = config.encoder.load() if (not config.no_image or config.task_encoding == "text") else None
+    if model is not None and config.encoder.random_init():
         # an architecture at random init exists only in this process: keep it, so evaluation rolls out
         # with the very weights the policy was trained on
         model.save_pretrained(run / "encoder")
-        config = dataclasses.replace(config, encoder={**config.encoder, "model": str((run / "encoder").resolve()),
-                                                      "pretrained": None})
+        config = dataclasses.replace(config, encoder=dataclasses.replace(
+            config.encoder, model=str((run / "encoder").resolve()), pretrained=None))
     dataset = open_dataset(config.data, camera=config.camera)
     x, y, layout, skipped = demo_arrays(dataset, config, model)
     embedding_key = skipped.pop("embedding_key", None)
@@ -358,7 +342,7 @@ def train_bc(config: BCConfig, *, resume: bool = False) -> dict:
             "inputs_key": inputs_key, "encoder_weights": None if model is None else _weights(model),
             "image_size": int(dataset.read_frames(0, [0]).shape[1]),
             "camera": str(getattr(dataset, "camera", None) or "corner").removeprefix("observation.images.")}
-    from ..outputs import atomic_write_text
+    from ..jobs import atomic_write_text
 
     atomic_write_text(meta_file, json.dumps(meta, indent=2) + "\n")
     log_file = run / "metrics.jsonl"

@@ -8,6 +8,8 @@ from pathlib import Path
 
 import torch
 
+from ..jobs import atomic_path
+
 from ..model import LIVModel
 from ..weights import CheckpointError
 from .config import TrainConfig
@@ -25,12 +27,11 @@ def save_checkpoint(run: Path, model: LIVModel, optimizer, config: TrainConfig, 
     folder = run / "checkpoints"
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / f"step_{step:08d}.pt"
-    tmp = folder / f".{path.name}.tmp"
     state = {"format": "open_liv-train", "config": config.to_dict(), "step": step,
              "model": {k: v.detach().cpu() for k, v in model.clip.state_dict().items()},
              "optimizer": optimizer.state_dict(), "rng": torch.get_rng_state(), "counters": counters}
-    torch.save(state, tmp)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        torch.save(state, tmp)
     for old in checkpoint_paths(run)[:-config.keep_checkpoints]:
         old.unlink()
     return path

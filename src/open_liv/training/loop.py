@@ -26,7 +26,7 @@ from .. import objectives
 from ..data import LIVSampler, SamplerConfig, frame_roles, open_dataset
 from ..evaluation import evaluate_dataset
 from ..model import LIVModel, create_model, is_model_directory, numerics_path
-from ..outputs import writable_dir
+from ..jobs import atomic_write_text, writable_dir
 from ..reward import encode_frames, inference
 from ..weights import CheckpointError
 from .checkpoints import checkpoint_paths, load_checkpoint, save_checkpoint
@@ -269,9 +269,7 @@ def truncate_metrics(path: Path, step: int) -> None:
     lines = path.read_text().splitlines(keepends=True)
     kept = [line for line in lines if line.strip() and before(line)]
     if len(kept) != len(lines):
-        tmp = path.with_name(f".{path.name}.tmp")
-        tmp.write_text("".join(kept))
-        os.replace(tmp, path)
+        atomic_write_text(path, "".join(kept))
 
 
 class _Interrupt:

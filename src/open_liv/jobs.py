@@ -1,0 +1,261 @@
+"""The parts every folder-writing command shares: output folders checked before any work starts (so a
+long job never fails at its first write) and owned by the command that made them, atomic writes,
+a settings record that refuses a rerun with other settings and names what differs, and one process
+pool for simulator work."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Any, Callable, Iterable, Iterator
+
+
+class OutputError(ValueError):
+    """An output path that cannot be written; the message names it and the reason."""
+
+
+def writable_dir(path: str | os.PathLike, flag: str = "--out") -> Path:
+    """Create `path` (and its parents) if needed and check that files can be written in it.
+
+    Raises OutputError naming the path when it is a file, cannot be created, or is not writable.
+    """
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise OutputError(f"{flag} {path}: is a file, not a folder; pick another {flag}")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path):
+            pass
+    except OSError as e:
+        raise OutputError(f"{flag} {path}: cannot write there ({e.strerror or e}); pick a folder you can "
+                          f"write to") from e
+    return path
+
+
+MARKER = ".open_liv_job"
+"""The file in an output folder that names the command that made it."""
+
+
+def is_inside(path: Path, folder: Path) -> bool:
+    """`path` is `folder` or lies somewhere under it (links resolved)."""
+    path, folder = path.resolve(), folder.resolve()
+    return path == folder or folder in path.parents
+
+
+def claim_folder(path: str | os.PathLike, command: str, flag: str = "--out", *,
+                 own_files: tuple[str, ...] = (), inputs: tuple = ()) -> Path:
+    """`path` as the output folder of `liv <command>`: created when missing, reused when that command made
+    it. A folder another command made (its marker names it), or a non-empty one without a marker, is
+    refused, so no command writes into another's folder or over files it did not make. `own_files`:
+    files by which a folder this command wrote before markers existed is recognised (and adopted).
+    `inputs`: the folders (or files) the command reads; the output may not lie inside one."""
+    for given in inputs:
+        if given is not None and Path(given).exists():
+            # a folder input (a dataset, frame folder) holds no output; a file input is only not overwritten
+            inside = is_inside(Path(path), Path(given)) if Path(given).is_dir() else (
+                Path(path).resolve() == Path(given).resolve())
+            if inside:
+                raise OutputError(f"{flag} {path} lies inside {given}, which `liv {command}` reads; write it "
+                                  f"elsewhere (no command writes into its own input)")
+    path = writable_dir(path, flag)
+    marker = path / MARKER
+    entries = sorted(p.name for p in path.iterdir() if not p.name.startswith("."))  # not .gitkeep, .DS_Store
+    if marker.is_file():
+        made_by = marker.read_text().strip() or "?"
+        if made_by != command and entries:  # (a claimed folder that holds nothing yet is anyone's)
+            raise OutputError(f"{flag} {path} was made by `liv {made_by}`; `liv {command}` writes only into a new "
+                              f"folder or one of its own: pick another {flag}")
+        if made_by == command:
+            return path
+    elif entries and not (own_files and any((path / name).exists() for name in own_files)):
+        shown = ", ".join(entries[:5]) + (", ..." if len(entries) > 5 else "")
+        raise OutputError(f"{flag} {path} is not empty ({shown}) and was not made by `liv {command}`; pick a new or "
+                          f"empty folder (no command writes over files it did not make)")
+    marker.write_text(command + "\n")
+    return path
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
+    """A temporary path in `path`'s folder to write (with any library: parquet, safetensors, torch.save);
+    renamed onto `path` when the block ends, removed when it raises. A reader sees the old file or the
+    new one, never a cut-short one."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        yield Path(tmp)
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp's 0600 would make it private; files follow the umask
+        os.replace(tmp, path)
+    finally:
+        Path(tmp).unlink(missing_ok=True)
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
+    """Write `text` to `path` atomically (see `atomic_path`)."""
+    with atomic_path(path) as tmp:
+        tmp.write_text(text)
+    return Path(path)
+
+
+def atomic_write_json(path: str | os.PathLike, record: Any, *, indent: int | None = 2) -> Path:
+    """Write `record` as JSON (one line with `indent=None`) to `path` atomically."""
+    return atomic_write_text(path, json.dumps(record, indent=indent) + "\n")
+
+
+@contextlib.contextmanager
+def atomic_folder(path: str | os.PathLike, *, replace: bool = False) -> Iterator[Path]:
+    """A temporary folder beside `path` to fill; renamed to `path` when the block ends, removed when it
+    raises (a half-built folder is never seen under the final name). An empty folder at `path` is
+    replaced; a full one only with `replace` (a cache rebuilt whole)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+    try:
+        yield tmp
+        if path.is_dir() and (replace or not any(path.iterdir())):
+            shutil.rmtree(path)
+        os.replace(tmp, path)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+class SettingsMismatch(ValueError):
+    """A folder holds work done with other settings; `.differ` names the settings that differ."""
+
+    def __init__(self, message: str, differ: list[str], saved: dict):
+        super().__init__(message)
+        self.differ, self.saved = differ, saved
+
+
+def read_settings(path: str | os.PathLike) -> dict | None:
+    """The settings record at `path`, None when there is none; a cut-short one is named."""
+    path = Path(path)
+    if not path.exists():
+        return None
+    try:
+        saved = json.loads(path.read_text())
+    except ValueError:
+        raise ValueError(f"{path}: unreadable (cut short?), so the work beside it cannot be matched to these "
+                         f"settings; remove {path.parent} to start over, or pick another folder") from None
+    if not isinstance(saved, dict):
+        raise ValueError(f"{path}: not a settings record; remove {path.parent} to start over, or pick another folder")
+    return saved
+
+
+def _shown(value: Any) -> bool:
+    return isinstance(value, (bool, int, float, str, type(None))) and len(repr(value)) <= 40
+
+
+def mismatch_message(folder: str | os.PathLike, holds: str, saved: dict, settings: dict, remedy: str) -> str:
+    """"FOLDER holds HOLDS with other settings (...); REMEDY", naming each setting that differs (with
+    both values where they are short)."""
+    differ = sorted(k for k in set(settings) | set(saved) if saved.get(k) != settings.get(k))
+    parts = [f"{k} {saved.get(k)!r} there vs {settings.get(k)!r} now" if _shown(saved.get(k)) and _shown(settings.get(k))
+             else k for k in differ]
+    named = ", ".join(parts) + (" differ" if all(p in differ for p in parts) else "")
+    return f"{folder} holds {holds} with other settings ({named}); {remedy}"
+
+
+def check_settings(path: str | os.PathLike, settings: dict, *, holds: str, remedy: str,
+                   hint: Callable[[list[str], dict], str] | None = None, write: bool = True) -> bool:
+    """Compare `settings` (JSON-able) with the record a previous run left at `path` and write it when
+    there is none (`write`). Returns True when a record was found (the folder continues that work).
+    Other settings raise SettingsMismatch naming each setting that differs (`mismatch_message`), plus
+    `hint(differ, saved)`."""
+    path = Path(path)
+    saved = read_settings(path)
+    if saved is not None and saved != settings:
+        differ = sorted(k for k in set(settings) | set(saved) if saved.get(k) != settings.get(k))
+        message = mismatch_message(path.parent, holds, saved, settings, remedy) + (hint(differ, saved) if hint else "")
+        raise SettingsMismatch(message, differ, saved)
+    if saved is None and write:
+        atomic_write_json(path, settings)
+    return saved is not None
+
+
+# One process pool for simulator work: spawned processes (no GL state inherited from the parent), each
+# with its share of the cores, an optional per-process initialiser, and progress reported to the parent.
+_progress_queue = None
+
+
+def _init_process(threads: int | None, queue, initializer, initargs) -> None:
+    global _progress_queue
+    _progress_queue = queue
+    if threads is not None:
+        import torch
+
+        torch.set_num_threads(threads)
+    if initializer is not None:
+        initializer(*initargs)
+
+
+def report_progress(n: int = 1) -> None:
+    """From work run by `map_in_processes`: `n` more units done (its `on_progress` hears it)."""
+    if callable(_progress_queue):
+        _progress_queue(n)
+    elif _progress_queue is not None:
+        _progress_queue.put(n)
+
+
+def map_in_processes(fn: Callable, items: Iterable, *, workers: int = 1, initializer: Callable | None = None,
+                     initargs: tuple = (), ordered: bool = True, threads: int | None = None,
+                     on_progress: Callable[[int], None] | None = None) -> Iterator:
+    """`fn(item)` for every item, yielded in order (`ordered`) or as each finishes. With workers > 1 in
+    spawned processes, each running `initializer(*initargs)` once and using `threads` torch threads
+    (default: cores / workers); with workers == 1 here, in this process, threads untouched. A worker's
+    error is raised here. `on_progress(n)` hears every `report_progress(n)` of the work."""
+    global _progress_queue
+    items = list(items)
+    if not items:
+        return
+    workers = max(1, min(workers, len(items)))
+    if workers == 1:
+        saved = _progress_queue
+        _init_process(None, on_progress, initializer, initargs)
+        try:
+            for item in items:
+                yield fn(item)
+        finally:
+            _progress_queue = saved
+        return
+    import multiprocessing as mp
+    import queue as queue_module
+
+    ctx = mp.get_context("spawn")
+    threads = threads or max(1, (os.cpu_count() or 1) // workers)
+    queue = ctx.Queue() if on_progress is not None else None
+
+    def drain(timeout: float | None) -> None:
+        if queue is None:
+            return
+        try:
+            on_progress(queue.get(timeout=timeout) if timeout else queue.get_nowait())
+            while True:
+                on_progress(queue.get_nowait())
+        except queue_module.Empty:
+            pass
+
+    with ctx.Pool(workers, initializer=_init_process, initargs=(threads, queue, initializer, initargs)) as pool:
+        if ordered:
+            pending = [pool.apply_async(fn, (item,)) for item in items]
+            for job in pending:
+                while not job.ready():
+                    drain(0.2) if queue is not None else job.wait(0.2)
+                drain(None)
+                yield job.get()  # re-raises a worker's error here
+        else:
+            for result in pool.imap_unordered(fn, items):
+                drain(None)
+                yield result
+        drain(None)
