@@ -277,3 +277,27 @@ def test_mt1_placements_walk_metaworlds_own_list(tmp_path):
     generate(seeded, progress=False)
     other = open_dataset(tmp_path / "seeded")
     assert not np.allclose(other.episodes[0].fields["state"][0], ds.episodes[0].fields["state"][0])
+
+
+def test_the_placement_seed_ranges_are_disjoint_and_each_use_stays_in_its_own():
+    """One table (envs.placements) holds every simulator use's seeds; no two ranges overlap, and a seed
+    that would leave its range (and reuse another split's placements) is refused."""
+    import itertools
+    import zlib
+
+    from open_liv.envs.placements import PLACEMENT_RANGES, bc_eval_seeds, demo_seed, planning_seed
+
+    for (a, ra), (b, rb) in itertools.combinations(PLACEMENT_RANGES.items(), 2):
+        assert ra.stop <= rb.start or rb.stop <= ra.start, (a, b)
+    crc = zlib.crc32(b"button-press") % 100_000
+    assert demo_seed("train", 0, "button-press") == crc  # the values the committed studies used
+    assert demo_seed("heldout", 2, "button-press") == 1_000_003 + 2 + crc
+    assert planning_seed(1, 7) == 3_000_017 + 10_000 + 7
+    assert bc_eval_seeds("button-press", 2) == [5_000_011 + crc * 100, 5_000_011 + crc * 100 + 1]
+    for task in ("drawer-open", "door-open", "push"):
+        assert demo_seed("train", 0, task) in PLACEMENT_RANGES["demos/train"]
+        assert all(s in PLACEMENT_RANGES["bc-eval"] for s in bc_eval_seeds(task, 100, offset=99))
+    with pytest.raises(ValueError, match="outside its range"):
+        planning_seed(200, 0)
+    with pytest.raises(ValueError, match="outside its range"):
+        demo_seed("train", 1_000_000, "button-press")

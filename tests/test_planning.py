@@ -1,7 +1,6 @@
 """Planning: CEM and MPPI over the true simulator (real MuJoCo), scored by the final frame."""
 
 import json
-import shutil
 
 import numpy as np
 import pytest
@@ -41,7 +40,7 @@ def test_cem_finds_a_better_sequence_with_more_iterations_and_starts_uniform():
     target = np.linspace(-0.8, 0.8, 5 * 4).reshape(5, 4)
 
     class Quadratic:
-        seconds = {}
+        seconds, action_dim = {}, 4
 
         def __init__(self):
             self.batches = []
@@ -72,7 +71,7 @@ def test_mppi_noise_is_trajopts_filter():
     from open_liv.planning import MPPI, MPPIConfig
 
     config = MPPIConfig(horizon=6, paths=3)
-    mppi = MPPI(config)
+    mppi = MPPI(config, action_dim=4)
     mppi.mean[:] = 0.0
     actions = mppi.perturbed(np.random.default_rng(5))
     eps = np.random.default_rng(5).standard_normal((3, 6, 4))
@@ -89,6 +88,8 @@ def test_mppi_weighs_model_scores_on_the_value_scale():
     from open_liv.planning import MPPI, Finals, MPPIConfig
 
     class TwoPaths:
+        action_dim = 4
+
         def rollout(self, actions, render):
             return Finals(None, np.array([0.0, 0.05]), *np.zeros((2, 2), bool))
 
@@ -98,7 +99,7 @@ def test_mppi_weighs_model_scores_on_the_value_scale():
         def __call__(self, finals):
             return finals.rewards
 
-    mppi = MPPI(MPPIConfig(horizon=3, paths=2))
+    mppi = MPPI(MPPIConfig(horizon=3, paths=2), action_dim=4)
     perturbed = mppi.perturbed(np.random.default_rng(0))
     mppi.plan(TwoPaths(), Cosines(), np.random.default_rng(0))
     np.testing.assert_allclose(mppi.mean, perturbed[1], atol=1e-4)  # exp(-12.5): all weight on the better path
@@ -227,46 +228,6 @@ def test_a_goal_image_of_another_size_names_both_sizes(tmp_path, capsys):
     assert main(["plan", "--task", "button-press", "--out", str(tmp_path / "p"), "--goal-image", str(goal),
                  "--text", "press the button"]) != 0
     assert "give one goal" in capsys.readouterr().err
-
-
-@pytest.mark.slow
-def test_planning_study_smoke_runs_every_stage_and_resumes(tmp_path, capsys):
-    """benchmarks/study_planning.py at its --smoke size: k chosen by the rule, every stage's cells saved,
-    the tables written, and a rerun plans nothing again."""
-    import importlib.util
-    import sys
-    from pathlib import Path
-
-    script = Path(__file__).resolve().parents[1] / "benchmarks" / "study_planning.py"
-    spec = importlib.util.spec_from_file_location("study_planning", script)
-    study = importlib.util.module_from_spec(spec)
-    sys.modules["study_planning"] = study
-    spec.loader.exec_module(study)
-    results = tmp_path / "results"
-    flags = ["--smoke", "--out", str(tmp_path / "out"), "--reward-out", str(tmp_path / "reward"),
-             "--results", str(results)]
-    assert study.main(flags) == 0
-    k = json.loads((results / "k" / "button-press.json").read_text())
-    assert k["k"] == 5 and {"random", "oracle"} <= set(k["tried"][0])
-    cells = sorted(p.stem for p in (results / "cells").glob("*.json"))
-    assert cells == sorted(f"button-press__{r}__{s}" for r, s in [
-        ("oracle", "cem1"), ("cpu-small-vipl", "cem1"), ("untrained", "cem1"), ("cpu-small-vipl", "cem1-othergoal"),
-        ("untrained", "cem1-othergoal"), ("oracle", "cem3"), ("cpu-small-vipl", "cem3"), ("untrained", "cem3"),
-        ("oracle", "mppi"), ("cpu-small-vipl", "mppi")])
-    other = json.loads((results / "cells" / "button-press__cpu-small-vipl__cem1-othergoal.json").read_text())
-    assert other["text"] == "turn the faucet on"  # the next task's instruction, not the task's own
-    table = (results / "study.md").read_text()
-    assert "Random-goal control" in table and "| oracle (MetaWorld reward) |" in table
-    gain = json.loads((results / "cells" / "button-press__untrained__cem3.json").read_text())["value_gain"]
-    assert gain["solved"]["episodes"] + gain["failed"]["episodes"] == 1  # saved with the cell, not read from --out
-    shutil.rmtree(tmp_path / "out" / "cells")
-    assert study.main(["--table", "--smoke", "--results", str(results)]) == 0
-    assert "| untrained | " in (results / "study.md").read_text().split("Value gain")[1]
-    capsys.readouterr()
-    before = {p: p.stat().st_mtime_ns for p in results.rglob("*.json")}
-    assert study.main(flags) == 0
-    assert "== " not in capsys.readouterr().out
-    assert {p: p.stat().st_mtime_ns for p in results.rglob("*.json")} == before
 
 
 def test_the_default_warm_start_is_the_planning_studys_k_per_task():

@@ -552,22 +552,16 @@ def plan(args: PlanArgs) -> int:
         raise ValueError(f"--videos must be >= 0 (0: none); got {args.videos}")
     claim_folder(args.out, "plan", own_files=("settings.json",))
     select_gl_backend()
-    model_id, size, factory = None, 112 if args.size is None else args.size, None
+    model_id, size, spec = None, 112 if args.size is None else args.size, None
     reward = "none" if args.planner == "random" else args.reward
     if reward == "model":
-        import functools
+        from .planning import plan_model_id
 
-        from .backends import weights_hash
-        from .model import create_model
-
-        model = args.weights.load()
-        dtype = model.autocast_dtype() or "fp32"
-        model_id = f"{model.config.arch}-{weights_hash(model)}-{dtype}-{model.resolved_backend()}"
-        size = model.image_size if args.size is None else args.size
+        spec = ModelSpec(**dataclasses.asdict(args.weights))
+        model = spec.load()
         model.inference_engine()  # converts (and caches) once here, not in every worker
-        factory = functools.partial(create_model, args.weights.model, pretrained=args.weights.pretrained,
-                                    allow_torchscript=args.weights.allow_torchscript,
-                                    precision=args.weights.precision, backend=args.weights.backend)
+        model_id = plan_model_id(model)
+        size = model.image_size if args.size is None else args.size
     goal = None
     if args.goal_image is not None:
         from .data.base import read_image
@@ -577,7 +571,7 @@ def plan(args: PlanArgs) -> int:
                     elite_fraction=args.elite_fraction, iterations=args.iterations)
     mppi = dataclasses.replace(MPPIConfig(), horizon=12 if args.horizon is None else args.horizon, paths=args.paths,
                                iterations=args.iterations)
-    settings = PlanSettings(task=args.task, planner=args.planner, reward=reward, model_factory=factory,
+    settings = PlanSettings(task=args.task, planner=args.planner, reward=reward, model=spec,
                             text=args.text, goal_image=goal, steps_before_success=args.steps_before_success,
                             size=size, camera=args.camera, cem=cem, mppi=mppi,
                             receding=True if args.receding else None, steps=args.steps, seed=args.seed)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator, Literal
@@ -12,9 +11,9 @@ import numpy as np
 from ..data.writer import LeRobotWriter
 from ..tasks import TASKS, get_task
 from .metaworld import MetaWorldEnv, expert_policy
+from .placements import demo_seed
 
 FPS = 80  # MetaWorld's control rate: 5 physics steps of 2.5 ms per action
-SPLIT_SEEDS = {"train": 0, "heldout": 1_000_003}
 
 
 @dataclass
@@ -114,7 +113,7 @@ def rollout(env: MetaWorldEnv, act, rng: np.random.Generator, *, noise: float, m
 
 
 def _seed(config: DemoConfig, task: str) -> int:
-    return SPLIT_SEEDS[config.split] + config.seed + zlib.crc32(task.encode()) % 100_000
+    return demo_seed(config.split, config.seed, task)
 
 
 def task_episodes(config: DemoConfig, task_name: str) -> Iterator[tuple[str, tuple]]:

@@ -6,7 +6,6 @@ batch, tasks split over processes. Success = MetaWorld's success flag at any ste
 from __future__ import annotations
 
 import json
-import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
@@ -14,19 +13,17 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
+from ..envs.placements import bc_eval_seeds
 from ..modelspec import ModelSpec
 from .training import InputLayout, load_policy, policy_inputs, task_codes
 
-# Placements no demo split (train 0.., heldout 1_000_003..) nor the planning study (3_000_017..) uses.
-EVAL_SEED = 5_000_011
 STATE_DIM = 18  # the current half of MetaWorld's stacked observation, as the demos record it
 ACTION_DIM = 4  # MetaWorld's arm: hand xyz and gripper
 
 
 def placement_seeds(task: str, episodes: int, offset: int = 0) -> list[int]:
-    """Reset seeds of a task's evaluation episodes."""
-    base = EVAL_SEED + offset + zlib.crc32(task.encode()) % 100_000 * 100
-    return [base + i for i in range(episodes)]
+    """Reset seeds of a task's evaluation episodes (`envs.placements`: no demo or planning placement)."""
+    return bc_eval_seeds(task, episodes, offset)
 
 
 class PolicyActor:
