@@ -9,6 +9,7 @@ from typing import Iterator, Literal
 import numpy as np
 
 from ..data.writer import LeRobotWriter
+from ..jobs import map_in_processes, report_progress
 from ..tasks import TASKS, get_task
 from .metaworld import MetaWorldEnv, expert_policy
 from .placements import demo_seed
@@ -144,42 +145,22 @@ def task_episodes(config: DemoConfig, task_name: str) -> Iterator[tuple[str, tup
         env.close()
 
 
-_progress = None  # a worker's queue for "one episode done"
-
-
-def _init_worker(queue) -> None:
-    global _progress
-    _progress = queue
-
-
 def _task_job(config: DemoConfig, task_name: str) -> list:
     out = []
     for item in task_episodes(config, task_name):
         out.append(item)
-        _progress.put(1)
+        report_progress(1)
     return out
 
 
 def _parallel_episodes(config: DemoConfig, names: list[str], workers: int, bar) -> Iterator[tuple[str, str, tuple]]:
     """Tasks simulated in `workers` processes, yielded in task order as each task completes."""
-    import multiprocessing as mp
-    import queue as queue_module
+    import functools
 
-    ctx = mp.get_context("spawn")  # a clean process per worker: no GL state inherited from the parent
-    progress = ctx.Queue()
-    with ctx.Pool(workers, initializer=_init_worker, initargs=(progress,)) as pool:
-        jobs = [pool.apply_async(_task_job, (config, name)) for name in names]
-        for name, job in zip(names, jobs):
-            while not job.ready():
-                try:
-                    progress.get(timeout=0.2)
-                    bar.update(1)
-                except queue_module.Empty:
-                    pass
-            for kind, episode in job.get():  # re-raises a worker's error here
-                yield name, kind, episode
-        while not progress.empty():
-            bar.update(progress.get())
+    done = map_in_processes(functools.partial(_task_job, config), names, workers=workers, on_progress=bar.update)
+    for name, episodes in zip(names, done):
+        for kind, episode in episodes:
+            yield name, kind, episode
 
 
 def generate(config: DemoConfig, progress: bool = True) -> DemoSummary:

@@ -1,6 +1,6 @@
 """The one table of MetaWorld placement seeds: which seeds each use of the simulator draws its object
 placements from. The ranges are disjoint (a test checks it), so no evaluation ever starts from a
-placement a demo split trained on. Plain data: importable without the [sim] extra."""
+placement a demo split trained on."""
 
 from __future__ import annotations
 

@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from ..envs.placements import bc_eval_seeds
+from ..jobs import map_in_processes
 from ..modelspec import ModelSpec
 from .training import InputLayout, load_policy, policy_inputs, task_codes
 
@@ -122,16 +123,29 @@ def choose_videos(success: list[bool], videos: int | None) -> list[int]:
     return sorted(chosen)
 
 
-def _evaluate_tasks(run: str, checkpoints: list[str], tasks: list[str], episodes: int, max_steps: int,
-                    videos: int | None, threads: int | None, progress: bool = True, position: int = 0) -> dict:
+@dataclass
+class _Share:
+    """One process's share of `evaluate_run`: every checkpoint on some of the tasks."""
+
+    run: str
+    checkpoints: list[str]
+    tasks: list[str]
+    episodes: int
+    max_steps: int
+    videos: int | None
+    progress: bool = True
+    position: int = 0
+
+
+def _evaluate_tasks(share: _Share) -> dict:
     """One process's share: every checkpoint on its tasks (the encoder and envs built once)."""
+    run, checkpoints, tasks, episodes = share.run, share.checkpoints, share.tasks, share.episodes
+    max_steps, videos, progress, position = share.max_steps, share.videos, share.progress, share.position
     from tqdm.auto import tqdm
 
     from ..envs.metaworld import MetaWorldEnv
     from ..tasks import get_task
 
-    if threads:
-        torch.set_num_threads(threads)
     _, meta, _ = load_policy(Path(run), Path(checkpoints[0]))
     layout = InputLayout(**{k: v for k, v in meta["layout"].items() if k != "dim"})
     needs_encoder = layout.image_dim > 0 or layout.task_encoding == "text"
@@ -228,16 +242,9 @@ def evaluate_run(run: str | Path, *, episodes_per_task: int = 10, max_steps: int
     tasks = [get_task(t).name for t in tasks]
     workers = max(1, min(workers or os.cpu_count() or 1, len(tasks)))  # default: one process per core
     shares = [tasks[i::workers] for i in range(workers)]
-    jobs = [(str(run), [str(p) for p in paths], share, episodes_per_task, max_steps, videos,
-             max(1, (os.cpu_count() or 1) // workers) if workers > 1 else None, progress, k)
+    jobs = [_Share(str(run), [str(p) for p in paths], share, episodes_per_task, max_steps, videos, progress, k)
             for k, share in enumerate(shares)]
-    if workers == 1:
-        parts = [_evaluate_tasks(*jobs[0])]
-    else:
-        import multiprocessing as mp
-
-        with mp.get_context("spawn").Pool(workers) as pool:
-            parts = pool.starmap(_evaluate_tasks, jobs)
+    parts = list(map_in_processes(_evaluate_tasks, jobs, workers=workers))
     per_checkpoint: dict[str, dict] = {}
     videos_out, cosines = {}, {}
     for part in parts:
