@@ -16,7 +16,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 test: $(STAMP)
-	$(PY) -m pytest --durations=15 tests
+	$(PY) -m pytest --durations=15 tests benchmarks/tests
 
 # The numerics tests on the AVX2 kernels (fp32 only, no native bf16), run on a CPU that has more by
 # capping ATen's and oneDNN's kernels; on an AVX2-only CPU `make test` already ran them so.

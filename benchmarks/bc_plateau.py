@@ -20,8 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import study_bc  # noqa: E402
+import studylib
 
 
 def heldout_demos(args) -> Path:
@@ -41,7 +40,7 @@ def main(argv=None) -> int:
 
     from open_liv.data import open_dataset
     from open_liv.policy import BCConfig, load_policy, train_bc
-    from open_liv.policy.training import checkpoint_paths, demo_arrays, make_encoder
+    from open_liv.policy.training import checkpoint_paths, demo_arrays
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=40000)
@@ -49,10 +48,10 @@ def main(argv=None) -> int:
     parser.add_argument("--val-demos", type=int, default=5, help="held-out expert demos per task")
     parser.add_argument("--tolerance", type=float, default=0.05, help="relative to the best held-out MSE")
     own, rest = parser.parse_known_args(argv)
-    args = study_bc.parse_args(rest + ["--encoders", "liv"])
+    args = studylib.parse_bc_args(rest + ["--encoders", "liv"])
     args.val_demos = own.val_demos
-    dirs = study_bc.encoders(args)
-    data, val = study_bc.demos(args), heldout_demos(args)
+    dirs = studylib.bc_encoders(args)
+    data, val = studylib.bc_demos(args), heldout_demos(args)
     run = args.out / "plateau"
     config = BCConfig(data=data, out=run, encoder={"model": str(dirs["liv"])}, task_encoding="onehot",
                       steps=own.steps, checkpoint_every=own.every, log_every=own.every // 5, seed=0)
@@ -60,7 +59,7 @@ def main(argv=None) -> int:
     shutil.rmtree(run, ignore_errors=True)
     train_bc(config)
     seconds = time.perf_counter() - start
-    inputs, actions, _, _ = demo_arrays(open_dataset(val), config, make_encoder(config.encoder))
+    inputs, actions, _, _ = demo_arrays(open_dataset(val), config, config.encoder.load())
     logged = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines() if '"loss"' in line]
     rows = []
     for path in checkpoint_paths(run):

@@ -16,18 +16,17 @@ ATen's `_slow_conv2d_forward` under ONEDNN_MAX_CPU_ISA=AVX2, which leaves PyTorc
 from __future__ import annotations
 
 import copy
-import sys
 from pathlib import Path
 
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests.factories
+import studylib
+from open_liv.backends import fold_batchnorm
+from open_liv.model import cpu_isa
+from open_liv.reward import RewardModel
 
-from open_liv.backends import fold_batchnorm  # noqa: E402
-from open_liv.model import cpu_isa  # noqa: E402
-from open_liv.reward import RewardModel  # noqa: E402
-from tests.factories import fit_to_video, textured_video, video_frames  # noqa: E402
+factories = studylib.factories()  # tests/factories.py
 
 TEXT = "open microwave"
 EPIC = Path(__file__).resolve().parents[2] / "shared" / "data" / "epic_open_microwave"
@@ -58,7 +57,7 @@ def errors(values: np.ndarray, reference: np.ndarray) -> tuple[float, float]:
 
 
 def main() -> None:
-    videos = {"flat": video_frames(57, 128, 224), "textured": textured_video(57, 128, 224)}
+    videos = {"flat": factories.video_frames(57, 128, 224), "textured": factories.textured_video(57, 128, 224)}
     if EPIC.is_dir():
         from PIL import Image
 
@@ -67,7 +66,7 @@ def main() -> None:
           f"1e-2 and 0.1)")
     rows: dict[str, dict[str, tuple[float, float]]] = {}
     for name, frames in videos.items():
-        model = fit_to_video(frames, TEXT)
+        model = factories.fit_to_video(frames, TEXT)
         model.precision, model.backend = "fp32", "torch"
         reference = RewardModel(model, text=TEXT).values(frames)
         with torch.no_grad():

@@ -87,7 +87,7 @@ def naive(dataset, samples: int, rule: str) -> float:
                 frame = decode_at_times(dataset.video_path(episode), [dataset.video_time(episode, int(i))],
                                         TOLERANCE_S)[0]
             else:
-                frame = dataset._read_unique(episode, [int(i)])[0]
+                frame = dataset.read_frames(episode, [int(i)])[0]
             x = torch.from_numpy(np.array(frame)).permute(2, 0, 1)[None].contiguous().float()
             frames.append(resize_shorter_and_crop(x, 224).round().to(torch.uint8))
         torch.cat(frames)

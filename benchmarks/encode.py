@@ -18,7 +18,7 @@ fit_to_video), RN50 with its attention-pool head and text tower fitted on frozen
 
 Every row also gives GFLOP/s (frames/s x the tower's GFLOP per frame, counted by torch's flop counter)
 and its fraction of the machine's peak for the numerics that path ran (fp32, or bf16 where the CPU runs it
-natively); `benchmarks/machine.py` says how the peak is computed.
+natively); `benchmarks/studylib.py` says how the peak is computed.
 
     python benchmarks/encode.py                                  # the table in RESULTS.md
     python benchmarks/encode.py --arch tiny-rn --batch 16 --seconds 2 --paths fp32 openvino
@@ -39,14 +39,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests.factories
-
-import open_liv  # noqa: E402
-from machine import count_gflop, describe, machine_fraction  # noqa: E402
+import open_liv
+import studylib
+from studylib import count_gflop, describe, machine_fraction
 
 SHARED_FRAMES = Path(__file__).resolve().parents[2] / "shared" / "data" / "epic_open_microwave"
-PATHS = {"fp32": ("fp32", "torch"), "torch": ("auto", "torch"), "compile": ("auto", "compile"),
-         "openvino": ("auto", "openvino")}
+PATHS = studylib.INFERENCE_PATHS  # path -> (precision, backend)
 
 
 def timed(model, frames, seconds: float) -> float:
@@ -103,9 +101,7 @@ def bench(arch: str, batches: list[int], paths: list[str], seconds: float, round
 def fitted(arch: str, frames: np.ndarray, text: str):
     """A model whose values rise along `frames` (see the module docstring)."""
     if arch == "tiny-rn":
-        from tests.factories import fit_to_video
-
-        return fit_to_video(frames, text)
+        return studylib.factories().fit_to_video(frames, text)
     torch.manual_seed(0)
     model = open_liv.create_model(arch, precision="fp32", backend="torch")
     visual = model.clip.visual

@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 import open_liv
+import studylib
 from open_liv.reward import RewardModel
 
 
@@ -32,10 +33,9 @@ def rss_mib() -> float:
 
 def throughput(arch: str, n: int, path: str, batch: int) -> float:
     """values() frames/s of one path at one batch size (run in a worker process)."""
-    from encode import PATHS
-
     torch.manual_seed(0)
-    model = open_liv.create_model(arch, precision=PATHS[path][0], backend=PATHS[path][1])
+    precision, backend = studylib.INFERENCE_PATHS[path]
+    model = open_liv.create_model(arch, precision=precision, backend=backend)
     size = model.image_size
     frames = np.random.default_rng(0).integers(0, 256, (n, size, size, 3), dtype=np.uint8)
     rm = RewardModel(model, text="open the drawer", batch_size=batch)

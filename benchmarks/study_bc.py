@@ -8,7 +8,8 @@ reward study's OUT when missing, about 12 min each, the same models the reward s
 was trained (LIV, CLIP, TCN+CLIP): language vs one-hot is read only there. --seeds policy seeds each;
 every policy is rolled out --episodes per task at its half-way and final checkpoints. The scripted
 expert on the same placements is the ceiling. Every policy's evaluation is saved as it finishes
-(RESULTS/<config>__seed<k>.json); a rerun skips finished ones. Writes RESULTS/study.md.
+(RESULTS/<config>__seed<k>.json); a rerun skips finished ones. Writes RESULTS/study.md. The settings, the
+encoders and the demos are in studylib.py (shared with bc_plateau.py).
 
     python benchmarks/bc_plateau.py --reward-out runs/study        # sets --steps (15 000), ~15 min
     python benchmarks/study_bc.py --reward-out runs/study          # the study (~2.5 h on 2 cores)
@@ -17,18 +18,15 @@ expert on the same placements is the ceiling. Every policy's evaluation is saved
 
 from __future__ import annotations
 
-import argparse
 import json
 import shutil
 import time
 from pathlib import Path
 
 import numpy as np
-from study_planning import reward_study
 
-HERE = Path(__file__).resolve().parent
-# encoder name -> the reward study's row
-ENCODERS = {"untrained": "untrained", "liv": "liv", "clip": "clip", "vip": "vip", "tcn+clip": "tcn-0.1"}
+import studylib
+
 TEXT_TRAINED = ("liv", "clip", "tcn+clip")
 LABELS = {"untrained": "untrained", "liv": "LIV", "clip": "CLIP (InfoNCE only)", "vip": "VIP-I",
           "tcn+clip": "TCN+CLIP 0.1", "none": "no image (task + proprioception)"}
@@ -40,39 +38,6 @@ def configs(args) -> list[dict]:
     out += [{"name": f"{e}__text", "encoder": e, "task_encoding": "text"} for e in args.encoders if e in TEXT_TRAINED]
     out.append({"name": "none__onehot", "encoder": "none", "task_encoding": "onehot", "no_image": True})
     return out
-
-
-def encoders(args) -> dict[str, Path]:
-    study = reward_study()
-    reward_args = study.parse_args(["--out", str(args.reward_out)] + (["--smoke"] if args.smoke else []))
-    rows = {r.name: r for r in study.rows(3)}
-    dirs, train_data = {}, None
-    for name in args.encoders:
-        target = args.out / "encoders" / f"{ENCODERS[name]}__seed{args.model_seed}"
-        if not (target / "model.safetensors").is_file():
-            print(f"== encoder {name}: the reward study's row {ENCODERS[name]!r}, seed {args.model_seed}", flush=True)
-            if train_data is None:
-                train_data = study.make_set(args.reward_out, "train", reward_args, episodes=reward_args.episodes,
-                                            failures=0, failure_kind="random", split="train")
-            model, _ = study.train_row(rows[ENCODERS[name]], args.model_seed, train_data, args.reward_out,
-                                       reward_args)
-            model.save_pretrained(target)
-        dirs[name] = target
-    return dirs
-
-
-def demos(args) -> Path:
-    import zlib
-
-    from open_liv.envs.demos import DemoConfig, generate
-
-    target = args.out / "data" / f"train{args.demos}-{args.size}px-{zlib.crc32(' '.join(args.tasks).encode()):08x}"
-    if not (target / ".complete").exists():
-        shutil.rmtree(target, ignore_errors=True)
-        generate(DemoConfig(out=target, tasks=args.tasks, episodes=args.demos, size=args.size, split="train",
-                            workers=args.workers), progress=not args.smoke)
-        (target / ".complete").write_text("")
-    return target
 
 
 def run_policy(config: dict, seed: int, data: Path, dirs: dict, args) -> dict:
@@ -140,13 +105,13 @@ def expert_ceiling(args) -> dict:
         for env in envs:
             env.close()
     out = {"per_task": rates, "mean": float(np.mean(list(rates.values()))), "settings": study_settings(args)}
-    path.write_text(json.dumps(out, indent=2) + "\n")
+    studylib.save_json(path, out, indent=2)
     return out
 
 
 def table(args, results: dict[str, list[dict]], ceiling: dict) -> str:
     def ms(values):
-        return f"{np.mean(values):.0%} ± {np.std(values):.0%}" if len(values) > 1 else f"{values[0]:.0%}"
+        return studylib.mean_std(values, ".0%")
 
     lines = [f"LCBC study: {len(args.tasks)} tasks, {args.demos} demos per task, {args.steps} steps, "
              f"{args.episodes} rollouts per task and checkpoint (half-way and final), mean success over tasks, "
@@ -174,31 +139,8 @@ def table(args, results: dict[str, list[dict]], ceiling: dict) -> str:
 
 
 def parse_args(argv=None):
-    from open_liv.quickstart import DEFAULT_TASKS
-
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--out", type=Path, default=Path("runs/study_bc"))
-    parser.add_argument("--reward-out", type=Path, default=Path("runs/study"))
-    parser.add_argument("--results", type=Path, default=HERE / "study_bc")
-    parser.add_argument("--tasks", nargs="+", default=DEFAULT_TASKS)
-    parser.add_argument("--encoders", nargs="+", default=list(ENCODERS), choices=list(ENCODERS))
-    parser.add_argument("--demos", type=int, default=50, help="expert demos per task")
-    parser.add_argument("--steps", type=int, default=15000,  # where bc_plateau.py's held-out MSE flattens
-                        help="policy steps (checkpoints at half and end)")
-    parser.add_argument("--episodes", type=int, default=10, help="rollouts per task and checkpoint")
-    parser.add_argument("--max-steps", type=int, default=150)
-    parser.add_argument("--seeds", type=int, default=3)
-    parser.add_argument("--model-seed", type=int, default=1, help="which seed of the reward study's rows")
-    parser.add_argument("--size", type=int, default=112)
-    parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--table", action="store_true", help="only write study.md from the saved results")
-    parser.add_argument("--smoke", action="store_true", help="1 task, 1 demo, 2 encoders, 20 steps, 1 episode")
-    args = parser.parse_args(argv)
-    if args.smoke:
-        args.tasks, args.encoders = ["button-press"], ["untrained", "liv"]
-        args.demos, args.steps, args.episodes = 1, 20, 1
-        args.max_steps, args.seeds, args.size, args.workers = 10, 1, 32, 1
-    return args
+    """The study's command line (studylib.parse_bc_args, with this module's docstring as its help)."""
+    return studylib.parse_bc_args(argv, description=__doc__)
 
 
 def main(argv=None) -> int:
@@ -206,7 +148,7 @@ def main(argv=None) -> int:
     start = time.perf_counter()
     args.results.mkdir(parents=True, exist_ok=True)
     if not args.table:
-        dirs, data = encoders(args), demos(args)
+        dirs, data = studylib.bc_encoders(args), studylib.bc_demos(args)
     ceiling = saved(args.results / "expert.json", args) if args.table else expert_ceiling(args)
     results: dict[str, list[dict]] = {}
     for seed in range(args.seeds):  # every configuration's seed 0 first
@@ -217,7 +159,7 @@ def main(argv=None) -> int:
                     continue
                 print(f"== {config['name']}, seed {seed}", flush=True)
                 result = run_policy(config, seed, data, dirs, args)
-                path.write_text(json.dumps(result) + "\n")
+                studylib.save_json(path, result)
                 print(f"   {config['name']} seed {seed}: last {result['last']:.0%}, best {result['best']:.0%} "
                       f"({result['seconds']:.0f} s)", flush=True)
             results.setdefault(config["name"], []).append(json.loads(path.read_text()))

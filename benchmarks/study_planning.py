@@ -19,8 +19,8 @@ Stages, each saved as it finishes (a rerun skips finished work; episodes are sav
   4. MPPI with a receding horizon for the oracle and the best learned reward (cpu-small-vipl).
   5. CEM-3 for every reward (a stronger optimiser exploits weak rewards; the longest stage, last).
 The learned rewards are the reward study's rows (benchmarks/study_rewards.py), trained by this script
-into the reward study's OUT when their model is missing (about 12 min each), the same models the
-reward study scores. Writes RESULTS/study.md (the tables) beside the per-cell JSON files.
+into the reward study's OUT when their model is missing (about 12 min each, studylib.train_reward_row),
+the same models the reward study scores. Writes RESULTS/study.md (the tables) beside the per-cell JSON files.
 
     python benchmarks/study_planning.py --reward-out runs/study           # the study (~3.5 h on 2 cores)
     python benchmarks/study_planning.py --table                           # study.md from the cells so far
@@ -30,13 +30,13 @@ reward study scores. Writes RESULTS/study.md (the tables) beside the per-cell JS
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
+
+import studylib
 
 HERE = Path(__file__).resolve().parent
 TASKS = ["drawer-close", "button-press", "faucet-open", "drawer-open", "door-open"]
@@ -47,20 +47,8 @@ LABELS = {"oracle": "oracle (MetaWorld reward)", "cpu-small-vipl": "cpu-small-vi
           "clip": "CLIP (InfoNCE only)", "untrained": "untrained", "random": "random actions"}
 
 
-def reward_study():
-    spec = importlib.util.spec_from_file_location("study_rewards", HERE / "study_rewards.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["study_rewards"] = module  # dataclasses look their module up
-    spec.loader.exec_module(module)
-    return module
-
-
 def models(args) -> dict[str, Path]:
     """A model directory per learned reward: the reward study's runs (trained when missing)."""
-    study = reward_study()
-    reward_args = study.parse_args(["--out", str(args.reward_out)] + (["--smoke"] if args.smoke else []))
-    rows = {r.name: r for r in study.rows(3)}
-    train_data = None
     dirs = {}
     for name in args.rewards:
         row_name = REWARDS[name]
@@ -73,25 +61,19 @@ def models(args) -> dict[str, Path]:
                 raise RuntimeError(f"{run} is a reward-study run that has not finished (it may be training now); "
                                    f"let the reward study finish it first")
             print(f"== model for {name}: the reward study's row {row_name!r}, seed {args.model_seed}", flush=True)
-            if train_data is None:  # the reward study's training split (generated once, as it does)
-                train_data = study.make_set(args.reward_out, "train", reward_args, episodes=reward_args.episodes,
-                                            failures=0, failure_kind="random", split="train")
-            model, _ = study.train_row(rows[row_name], args.model_seed, train_data, args.reward_out, reward_args)
-            model.save_pretrained(target)
+            studylib.train_reward_row(row_name, args.model_seed, args.reward_out, args.smoke).save_pretrained(target)
         dirs[name] = target
     return dirs
 
 
 def settings_for(task: str, reward: str, k: int, args, model_dirs, *, planner="cem", iterations=1, text=None):
-    import functools
-
-    from open_liv.model import create_model
+    from open_liv.modelspec import ModelSpec
     from open_liv.planning import CEMConfig, MPPIConfig, PlanSettings
 
     learned = reward not in ("oracle", "random")
     return PlanSettings(task=task, planner="random" if reward == "random" else planner,
                         reward="none" if reward == "random" else ("oracle" if reward == "oracle" else "model"),
-                        model_factory=functools.partial(create_model, str(model_dirs[reward])) if learned else None,
+                        model=ModelSpec(str(model_dirs[reward])) if learned else None,
                         text=text, steps_before_success=k, size=args.size,
                         cem=CEMConfig(horizon=args.horizon, population=args.population, iterations=iterations),
                         mppi=MPPIConfig(), steps=args.horizon, seed=args.seed)
@@ -121,7 +103,7 @@ def cell(name: str, settings, args, model_dirs, reward: str) -> dict:
     if reward not in ("oracle", "random"):
         summary["value_gain"] = value_gain(args.out / "cells" / name / "episodes")
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(summary, indent=2) + "\n")
+    studylib.save_json(path, summary, indent=2)
     print(f"   {name}: {summary['successes']}/{summary['episodes']} ({summary['wall_seconds']:.0f} s)", flush=True)
     return summary
 
@@ -167,7 +149,7 @@ def choose_k(task: str, args, model_dirs) -> dict:
         chosen = max(tried, key=lambda t: t["oracle"] - t["random"])["k"]
     result = {"task": task, "k": chosen, "meets_rule": not fallback, "tried": tried, "study": study}
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(result, indent=2) + "\n")
+    studylib.save_json(path, result, indent=2)
     print(f"== {task}: k = {chosen} ({'meets' if not fallback else 'no k meets'} the rule; tried "
           + ", ".join(f"k {t['k']}: random {t['random']:.0%} oracle {t['oracle']:.0%}" for t in tried) + ")",
           flush=True)

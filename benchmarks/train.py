@@ -8,7 +8,7 @@ is the default path with PyTorch's own choice of attention kernel (flash attenti
 `LIVModel` replaces by the math kernel under autograd on CPU. The fp32 baseline is the original's eager
 path in NCHW; the default's fp32 (on a CPU without native bf16) runs the conv tower channels_last. Each
 row also gives GFLOP/s (the step's FLOPs counted by torch's flop counter) and their share of the
-machine's peak for the numerics that ran (`benchmarks/machine.py`).
+machine's peak for the numerics that ran (`benchmarks/studylib.py`).
 
     python benchmarks/train.py                       # RN50 @224 (batch 4) and tiny-rn @112 (batch 16)
     python benchmarks/train.py --arch tiny-rn --batch 32 --steps 10
@@ -25,8 +25,8 @@ import time
 import torch
 
 import open_liv
-from machine import count_gflop, describe, machine_fraction
 from open_liv import objectives
+from studylib import count_gflop, describe, machine_fraction
 
 TEXTS = ["open the drawer", "close the drawer", "push the button", "open the window"]
 
@@ -73,14 +73,13 @@ def bench(arch: str, batch: int, steps: int, rounds: int) -> dict:
     generator = torch.Generator().manual_seed(0)
     speeds = {"fp32": [], "auto": [], "flash": []}
     peaks = {"fp32": 0.0, "auto": 0.0, "flash": 0.0}
-    ours, channels_last = model._tower_context, model._uses_channels_last
+    ours, channels_last = model.tower_context, model.uses_channels_last
 
     def use(path: str) -> None:
-        model.precision = "fp32" if path == "fp32" else "auto"
         # fp32: the original's eager path, NCHW (the default's fp32 on a CPU is channels_last)
-        model._uses_channels_last = (lambda: False) if path == "fp32" else channels_last
-        model._apply_memory_format()
-        model._tower_context = model.autocast if path == "flash" else ours  # flash: autocast only
+        model.uses_channels_last = (lambda: False) if path == "fp32" else channels_last
+        model.precision = "fp32" if path == "fp32" else "auto"  # (setting it lays the conv tower out anew)
+        model.tower_context = model.autocast if path == "flash" else ours  # flash: autocast only
 
     for path in speeds:  # warm-up
         use(path)

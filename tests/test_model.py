@@ -133,7 +133,7 @@ def test_default_fast_path_is_close_to_fp32():
     assert torch.nn.functional.cosine_similarity(text, ref_text).min() > 0.99
     model.precision = "fp32"  # on a CPU fp32 keeps channels_last (faster oneDNN convolutions); elsewhere NCHW
     assert model.clip.visual.conv1.weight.is_contiguous(memory_format=torch.channels_last)
-    assert model._uses_channels_last() == (model.device.type == "cpu")
+    assert model.uses_channels_last() == (model.device.type == "cpu")
     with pytest.raises(ValueError, match="precision"):
         model.precision = "fp16-please"
 

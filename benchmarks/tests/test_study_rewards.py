@@ -1,34 +1,25 @@
 """benchmarks/study_rewards.py end to end at its --smoke size: every row runs, results are saved per
-run, a rerun skips them, and the table and figure are written."""
+run, a rerun skips them, and the table and figure are written; its rows and the recipe search's decision
+rule (studylib)."""
 
-import importlib.util
 import json
-import sys
 from pathlib import Path
 
 import pytest
 
-from .conftest import requires_sim
-
-SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "study_rewards.py"
-
-
-@pytest.fixture(scope="module")
-def study():
-    spec = importlib.util.spec_from_file_location("study_rewards", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["study_rewards"] = module  # dataclasses look their module up
-    spec.loader.exec_module(module)
-    return module
+import study_rewards as study  # benchmarks/ is on sys.path (conftest.py)
+import studylib
+from open_liv.quickstart import DEFAULT_TASKS
+from tests.conftest import requires_sim
 
 
 @pytest.mark.slow
 @requires_sim
-def test_smoke_study_runs_every_row_and_resumes(study, tmp_path, capsys):
+def test_smoke_study_runs_every_row_and_resumes(tmp_path, capsys):
     out = tmp_path / "study"
     flags = ["--smoke", "--out", str(tmp_path / "work"), "--results", str(out)]
     assert study.main(flags) == 0
-    names = [r.name for r in study.rows(1, smoke=True)]
+    names = [r.name for r in studylib.rows(1, smoke=True)]
     saved = sorted(p.stem for p in out.glob("*__seed*.json"))
     assert saved == sorted(f"{n}__seed0" for n in names)
     liv = json.loads((out / "liv__seed0.json").read_text())
@@ -68,34 +59,36 @@ def test_smoke_study_runs_every_row_and_resumes(study, tmp_path, capsys):
         study.main([*flags, "--arch", "tiny-vit"])
 
 
-def test_rows_cover_the_papers_comparison(study):
-    rows = {r.name: r for r in study.rows(3)}
+def test_rows_cover_the_papers_comparison():
+    rows = {r.name: r for r in studylib.rows(3)}
     assert rows["liv"].seeds == rows["clip"].seeds == rows["best"].seeds == rows["tcn-0.1"].seeds == 3
     assert rows["clip"].overrides["objective"] == "clip" and rows["vip"].overrides["objective"] == "vip"
     assert {rows["tcn-0.1"].overrides["tcn_alpha"], rows["tcn-0.5"].overrides["tcn_alpha"]} == {0.1, 0.5}
     assert rows["liv-episode"].overrides["sampling"] == "episode" and rows["liv-mask"].overrides["mask_duplicate_texts"]
     temps = {rows[n].overrides.get("temperature", "none") for n in ("vipl-1", "best", "vipl-1-learnable")}
     assert temps == {"none", "fixed", "learnable"}
-    search = [r for r in study.rows(3) if r.name.startswith(("s-", "l-"))]
+    search = [r for r in studylib.rows(3) if r.name.startswith(("s-", "l-"))]
     assert len(search) <= 8  # the issue's budget of candidates
     assert rows["l-tcn0.3"].overrides == {"tcn_weight": 0.3}  # the LIV row's objective, not cpu-small's
-    cpu_small = {k: v for k, v in study.CPU_SMALL.items() if k != "num_negatives"}  # s-neg7 changes that one
+    cpu_small = {k: v for k, v in studylib.CPU_SMALL.items() if k != "num_negatives"}  # s-neg7 changes that one
     assert all(r.overrides.items() >= cpu_small.items() for r in search if r.name.startswith("s-"))
-    capped = {r.name: r.seeds for r in study.rows(1)}
-    assert capped["l-t0.1"] == 1 and {r.name: r.seeds for r in search}["l-t0.1"] == study.SEARCH_SEEDS["l-t0.1"] == 3
+    capped = {r.name: r.seeds for r in studylib.rows(1)}
+    assert capped["l-t0.1"] == 1
+    assert {r.name: r.seeds for r in search}["l-t0.1"] == studylib.SEARCH_SEEDS["l-t0.1"] == 3
 
 
-def test_ten_task_suite_and_a_data_folder_of_another_study(study, tmp_path, capsys):
+def test_ten_task_suite_and_a_data_folder_of_another_study(tmp_path, capsys):
     args = study.parse_args(["--suite", "ten"])
-    assert len(args.tasks) == 10 and args.out == Path("runs/study-ten") and args.results == study.RESULTS / "ten"
-    assert study.parse_args([]).tasks == study.DEFAULT_TASKS
+    assert len(args.tasks) == 10 and args.out == Path("runs/study-ten")
+    assert args.results == studylib.RESULTS / "ten"
+    assert study.parse_args([]).tasks == DEFAULT_TASKS
     with pytest.raises(SystemExit):
         study.parse_args(["--suite", "ten", "--tasks", "push"])
     assert "give --tasks or --suite" in capsys.readouterr().err
     # a six-task --out must not hand its demos to a ten-task study (the data has no settings of its own)
     work = tmp_path / "work"
     work.mkdir()
-    (work / "settings.json").write_text(json.dumps({"tasks": study.DEFAULT_TASKS}))
+    (work / "settings.json").write_text(json.dumps({"tasks": DEFAULT_TASKS}))
     with pytest.raises(SystemExit):
         study.main(["--suite", "ten", "--out", str(work), "--results", str(tmp_path / "results")])
     err = capsys.readouterr().err
@@ -110,45 +103,46 @@ def _runs(row, vocs, goal=1.0, other=0.0, mt1=None):
     return runs
 
 
-def test_decision_rule_ties_keep_liv_and_constraints_exclude(study):
-    rows = study.rows(3)
+def test_decision_rule_ties_keep_liv_and_constraints_exclude():
+    rows = studylib.rows(3)
     results = {"liv": _runs("liv", [0.69, 0.70, 0.71]),
                "best": _runs("best", [0.95, 0.96, 0.97], other=0.9),  # rises under any instruction: excluded
                "l-aug": _runs("l-aug", [0.70, 0.73, 0.76])}  # ahead by 0.03, above its std 0.024: a win
-    text = study.decide(results, rows)
+    text = studylib.decide(results, rows)
     assert "| no |" in text.splitlines()[7]  # cpu-small's row fails the other-words constraint
     assert "winner: LIV + metaworld augmentation" in text
     results["liv"] = _runs("liv", [0.69, 0.70, 0.71], mt1=[0.66, 0.67, 0.68])
     results["l-aug"] = _runs("l-aug", [0.70, 0.73, 0.76], mt1=[0.66, 0.68, 0.70])  # ahead on validation only
-    assert "leads on validation but not on mt1 (text VOC 0.68 vs LIV's 0.67)" in study.decide(results, rows)
+    assert "leads on validation but not on mt1 (text VOC 0.68 vs LIV's 0.67)" in studylib.decide(results, rows)
     results["l-aug"] = _runs("l-aug", [0.70, 0.73, 0.76], mt1=[0.72, 0.74, 0.76])  # ahead on both
-    assert "winner: LIV + metaworld augmentation" in study.decide(results, rows)
+    assert "winner: LIV + metaworld augmentation" in studylib.decide(results, rows)
     results["l-aug"] = _runs("l-aug", [0.66, 0.72, 0.78])  # mean 0.72, std 0.049: within the tie band
-    assert "ties the LIV recipe: the tie keeps LIV" in study.decide(results, rows)
+    assert "ties the LIV recipe: the tie keeps LIV" in studylib.decide(results, rows)
     results["l-aug"] = _runs("l-aug", [0.9, 0.9, 0.9], goal=0.9)  # goal accuracy below 0.97: excluded
-    assert "winner: LIV" in study.decide(results, rows)
+    assert "winner: LIV" in studylib.decide(results, rows)
     results["l-aug"] = _runs("l-aug", [0.9])  # seed 0 alone, within reach of LIV's mean - std
-    text = study.decide(results, rows)
+    text = studylib.decide(results, rows)
     assert "winner: LIV" in text and "within-reach threshold 0.69" in text
     assert text.splitlines()[-3].endswith("| yes | yes |") and "final all the same" not in text
     assert "get seeds 1 and 2 before the decision is final" in text
     results["l-aug"] = _runs("l-aug", [0.70, 0.51])  # within reach at seed 0, then far below: no seed 2 can win
-    assert "final all the same, since no text VOC" in study.decide(results, rows)
+    assert "final all the same, since no text VOC" in studylib.decide(results, rows)
     results["l-aug"] = _runs("l-aug", [0.70, 0.51, 0.60])  # its third seed: nothing is pending
     results["l-lr3e-4"] = _runs("l-lr3e-4", [0.30])  # seed 0 alone, out of reach: needs no more seeds
-    assert "every candidate within it has its 3 seeds, so the decision is final" in study.decide(results, rows)
-    assert study._could_win([0.69, 0.75], {"mean": 0.70, "std": 0.01})  # a seed 2 of 0.9 would win
+    assert "every candidate within it has its 3 seeds, so the decision is final" in studylib.decide(results, rows)
+    assert studylib._could_win([0.69, 0.75], {"mean": 0.70, "std": 0.01})  # a seed 2 of 0.9 would win
     other_words = {"liv__seed0/validation": {"voc_other_text": 0.5}}  # filled in for runs saved without it
     results["liv"][0]["sets"]["validation"].pop("voc_other_text")
-    assert "| 0.50 |" not in study.decide(results, rows) and "| 0.17 |" in study.decide(results, rows, other_words)
+    assert "| 0.50 |" not in studylib.decide(results, rows)
+    assert "| 0.17 |" in studylib.decide(results, rows, other_words)
 
 
-def test_an_interrupted_training_ends_the_study_with_how_to_continue(study, tmp_path, monkeypatch):
+def test_an_interrupted_training_ends_the_study_with_how_to_continue(tmp_path, monkeypatch):
     import open_liv.training as training
 
     args = study.parse_args(["--smoke", "--out", str(tmp_path / "work"), "--results", str(tmp_path / "out")])
     run = tmp_path / "work" / "runs" / "liv__seed0"
     monkeypatch.setattr(training, "train", lambda config: training.TrainResult(run, 1, None, interrupted=True))
-    rows = {r.name: r for r in study.rows(1, smoke=True)}
+    rows = {r.name: r for r in studylib.rows(1, smoke=True)}
     with pytest.raises(SystemExit, match=f"interrupted at step 1: {run} is checkpointed; the same command"):
-        study.train_row(rows["liv"], 0, tmp_path / "data", tmp_path / "work", args)
+        studylib.train_row(rows["liv"], 0, tmp_path / "data", tmp_path / "work", args)
