@@ -156,7 +156,7 @@ def test_relabel_refuses_interleaved_episode_ids_and_object_tasks(tiny_rn, tmp_p
     with pytest.raises(ValueError, match="task must be a string array"):
         relabel_dataset(tiny_rn, tmp_path / "obj.npz", tmp_path / "r.parquet", text_from_task=True, progress=False)
     for bad in (0, -1):
-        with pytest.raises(ValueError, match="--batch-size must be >= 1"):
+        with pytest.raises(ValueError, match="batch_size must be >= 1"):
             relabel_dataset(tiny_rn, tmp_path / "obj.npz", tmp_path / "r.parquet", text="a", batch_size=bad)
 
 
@@ -374,11 +374,11 @@ def test_bc_eval_refuses_a_policy_of_another_action_size_and_bad_checkpoints(tmp
 def test_bc_eval_bad_flags(tmp_path, actions2d, capsys):
     from open_liv.policy.rollouts import evaluate_run
 
-    with pytest.raises(ValueError, match="--checkpoints 'abc': give all, last, or comma-separated steps"):
+    with pytest.raises(ValueError, match="^checkpoints 'abc': give all, last, or comma-separated steps"):
         evaluate_run(tmp_path, checkpoints="abc")
-    with pytest.raises(ValueError, match="--videos must be >= 0"):
+    with pytest.raises(ValueError, match="^videos must be >= 0"):
         evaluate_run(tmp_path, videos=-1)
-    with pytest.raises(ValueError, match="--workers must be >= 1"):
+    with pytest.raises(ValueError, match="^workers must be >= 1"):
         evaluate_run(tmp_path, workers=0)
 
 
@@ -484,7 +484,7 @@ def test_relabel_into_refuses_up_front_what_it_would_refuse_at_the_end(tiny_rn, 
 
     write_lerobot_v3(tmp_path / "ds", [5, 6], ["a", "b"])
     monkeypatch.setattr(relabelling, "_values", lambda *a, **k: pytest.fail("encoded before refusing"))
-    with pytest.raises(ValueError, match="lies inside --into"):
+    with pytest.raises(ValueError, match="^out .* lies inside into "):
         relabel_dataset(tiny_rn, tmp_path / "ds", tmp_path / "new" / "r.parquet", into=tmp_path / "new", text="a")
     info_path = tmp_path / "ds" / "meta" / "info.json"
     info = json_module.loads(info_path.read_text())

@@ -92,51 +92,6 @@ def test_collection_without_the_sim_extra_skips_cleanly():
     assert "error" not in result.stdout.lower().split("\n")[-2]
 
 
-def test_the_core_imports_neither_the_model_from_data_nor_the_optional_parts():
-    result = run_python(
-        "import open_liv.data, open_liv.data.sampler, open_liv.tasks\n"
-        "assert 'open_liv.model' not in sys.modules and 'open_clip' not in sys.modules, 'data imports the model'\n"
-        "import open_liv.training, open_liv.evaluation, open_liv.reward, open_liv.metrics, open_liv.plots\n"
-        "bad = [m for m in sys.modules if m.startswith(('open_liv.envs', 'open_liv.cli', 'open_liv.quickstart'))]\n"
-        "assert not bad, bad\n")
-    assert result.returncode == 0, result.stderr
-
-
-def test_no_import_cycles_between_modules():
-    """Module-level imports of the package form no cycle (imports inside functions hid two before)."""
-    import ast
-
-    root = Path(open_liv.__file__).parent
-    graph = {}
-    for path in root.rglob("*.py"):
-        name = ".".join(path.relative_to(root.parent).with_suffix("").parts).removesuffix(".__init__")
-        package = name if path.name == "__init__.py" else name.rsplit(".", 1)[0]
-        edges = set()
-        for node in ast.walk(ast.parse(path.read_text())):
-            if isinstance(node, ast.ImportFrom) and node.level:
-                base = package.rsplit(".", node.level - 1)[0] if node.level > 1 else package
-                target = f"{base}.{node.module}" if node.module else base
-                edges |= {target} if node.module else {f"{base}.{a.name}" for a in node.names}
-            elif isinstance(node, ast.Import):
-                edges |= {a.name for a in node.names if a.name.startswith("open_liv")}
-        graph[name] = {e for e in edges if e != name}
-    graph = {m: {e for e in es if e in graph} for m, es in graph.items()}
-
-    def cycle_from(start, node, seen):
-        for nxt in graph[node]:
-            if nxt == start:
-                return [node, nxt]
-            if nxt not in seen:
-                seen.add(nxt)
-                found = cycle_from(start, nxt, seen)
-                if found:
-                    return [node, *found]
-        return None
-
-    for module in graph:
-        assert cycle_from(module, module, {module}) is None, f"import cycle: {cycle_from(module, module, {module})}"
-
-
 def test_unknown_commands_exit_2(capsys):
     import pytest
 

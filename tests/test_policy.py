@@ -207,7 +207,7 @@ def test_liv_bc_train_and_eval_end_to_end(tmp_path, demos, capsys):
     logged = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert [e["step"] for e in logged if "success/mean" in e] == [10, 20]
     assert main(["bc", "train", "--out", str(run), "--resume", "--lr", "0.1"]) == 1
-    assert "cannot apply: --lr" in capsys.readouterr().err
+    assert "cannot change on resume: --lr (allowed: --steps, --progress)" in capsys.readouterr().err
 
 
 def test_bc_refuses_a_dataset_without_actions(tmp_path):
@@ -224,7 +224,8 @@ def test_bc_refuses_a_dataset_without_actions(tmp_path):
 def test_the_papers_metaworld_preset_trains(tmp_path, demos):
     from open_liv.policy import PRESETS, load_policy, train_bc
 
-    train_bc(config(tmp_path, demos, steps=3, checkpoint_every=3, **PRESETS["metaworld-paper"]))
+    train_bc(config(tmp_path, demos, steps=3, checkpoint_every=3, hidden=PRESETS["metaworld-paper"].hidden,
+                     batch_size=PRESETS["metaworld-paper"].batch_size))
     policy, meta, step = load_policy(tmp_path / "run")
     widths = [m.out_features for m in policy.net if isinstance(m, torch.nn.Linear)]
     assert widths == [1024, 1024, 1024, 4] and meta["config"]["batch_size"] == 4096 and step == 3

@@ -256,5 +256,5 @@ def test_relabel_with_an_image_goal_and_into_refused_for_other_formats(tiny_rn, 
     from open_liv.relabelling import reward_metadata
 
     assert reward_metadata(tmp_path / "r.parquet")["goal"]["kind"] == "image"
-    with pytest.raises(ValueError, match="--into writes a LeRobot dataset.*liv-manifest"):
+    with pytest.raises(ValueError, match="^into writes a LeRobot dataset.*liv-manifest.*: use out FILE.parquet"):
         relabel_dataset(tiny_rn, tmp_path / "data", into=tmp_path / "new", text="push", progress=False)

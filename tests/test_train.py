@@ -201,7 +201,7 @@ def test_clear_errors(dataset, tmp_path):
         train(config_for(tmp_path / "missing", tmp_path / "run"))
     with pytest.raises(ValueError, match="unknown objective 'dino'"):
         config_for(dataset, tmp_path / "run", objective="dino").validate()
-    with pytest.raises(ValueError, match="--data is required"):
+    with pytest.raises(ValueError, match="data is required"):
         TrainConfig().validate()
     vit = tmp_path / "vit.pt"
     torch.save(build_model(config_for(dataset, tmp_path, arch="tiny-vit"), torch.device("cpu")).clip.state_dict(), vit)
@@ -246,7 +246,7 @@ def test_time_budget_stops_checkpointed_and_counts_across_resumes(dataset, tmp_p
     assert again.step == 1 and again.out_of_time
     more = train(resume_config(out, steps=3, minutes=10.0))
     assert more.step == 3 and not more.out_of_time and more.seconds > result.seconds
-    with pytest.raises(ValueError, match="--minutes must be > 0"):
+    with pytest.raises(ValueError, match="minutes must be > 0"):
         train(config_for(dataset, tmp_path / "bad", minutes=0))
 
 
@@ -382,7 +382,7 @@ def test_a_tcn_term_on_the_liv_objective(dataset, tmp_path):
     logged = json.loads((result.run / "metrics.jsonl").read_text().splitlines()[-1])
     assert logged["loss/total"] == pytest.approx(logged["loss/infonce"] + logged["loss/vip_image"]
                                                  + logged["loss/vip_text"] + 0.5 * logged["loss/tcn"], abs=1e-4)
-    with pytest.raises(ValueError, match="--tcn-weight must be >= 0"):
+    with pytest.raises(ValueError, match="tcn_weight must be >= 0"):
         config_for(dataset, tmp_path / "x", tcn_weight=-1.0).validate()
-    with pytest.raises(ValueError, match="tcn\\+clip mixes it with --tcn-alpha"):
+    with pytest.raises(ValueError, match="tcn\\+clip mixes it with tcn_alpha"):
         config_for(dataset, tmp_path / "x", objective="tcn+clip", tcn_weight=0.5).validate()

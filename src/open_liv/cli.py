@@ -15,6 +15,8 @@ from typing import Annotated, Literal, Optional, Union
 import tyro
 
 from .modelspec import ModelSpec
+from .planning.config import PlanConfig
+from .readoptions import ReadOptions
 
 _METAVARS = {Path: "PATH", str: "STR", int: "INT", float: "FLOAT"}
 
@@ -23,9 +25,16 @@ def optional_flags(cls):
     """`cls` with its `Optional[X] = None` flags shown as `--flag X ... (optional)` in --help, not tyro's
     `--flag {None}|X ... (default: None)`, which reads as if None were a value to type."""
     hints = typing.get_type_hints(cls, include_extras=True)
-    annotations = {}
+    annotations, defaults = {}, {}
     for f in dataclasses.fields(cls):
         kind = hints[f.name]
+        nested = None if f.default_factory is dataclasses.MISSING else f.default_factory()
+        if dataclasses.is_dataclass(nested) and optional_flags(type(nested)) is not type(nested):
+            sub = optional_flags(type(nested))  # a sub-config (BCConfig's encoder): its flags too
+            annotations[f.name] = sub
+            defaults[f.name] = field(default_factory=lambda sub=sub, nested=nested: sub(**{
+                g.name: getattr(nested, g.name) for g in dataclasses.fields(nested) if g.init}))
+            continue
         if f.default is not None or typing.get_origin(kind) not in (Union, types.UnionType):
             continue
         inner = [a for a in typing.get_args(kind) if a is not type(None)]
@@ -36,6 +45,7 @@ def optional_flags(cls):
         else:
             metavar = _METAVARS.get(inner[0], getattr(inner[0], "__name__", "VALUE").upper())
         annotations[f.name] = Annotated[kind, tyro.conf.arg(metavar=metavar, help_behavior_hint="(optional)")]
+        defaults[f.name] = None
     if not annotations:
         return cls
     fields = [f.name for f in dataclasses.fields(cls) if f.init]
@@ -43,13 +53,15 @@ def optional_flags(cls):
     def __reduce__(self):  # pickles (to a worker process) as the library's own class
         return cls, tuple(getattr(self, name) for name in fields)
 
-    namespace = {"__annotations__": annotations, **dict.fromkeys(annotations), "__doc__": cls.__doc__,
+    namespace = {"__annotations__": annotations, **defaults, "__doc__": cls.__doc__,
                  "__module__": cls.__module__, "__qualname__": cls.__qualname__, "__reduce__": __reduce__}
     return dataclass(type(cls.__name__, (cls,), namespace))
 
 
 ModelArgs = optional_flags(ModelSpec)
 Model = tyro.conf.OmitArgPrefixes[ModelArgs]  # flags --model, --pretrained, ... in every command that encodes
+ReadArgs = optional_flags(ReadOptions)
+Read = tyro.conf.OmitArgPrefixes[ReadArgs]  # flags --camera, --frame-offset in every command that reads a dataset
 
 
 @optional_flags
@@ -155,10 +167,7 @@ class DataCheckArgs:
     """Dataset folder or annotation file."""
     format: Optional[str] = None
     """Override the detected format (lerobot, liv-manifest, epic-kitchens, videos)."""
-    camera: Optional[str] = None
-    """LeRobot video feature key, e.g. observation.images.corner (default: the first)."""
-    frame_offset: int = 0
-    """EPIC-KITCHENS only: 1 reads every frame one index late, as the original release did."""
+    read: Read = field(default_factory=ReadArgs)
     sample: Optional[int] = None
     """Fully decode only N episodes (evenly spread) and the first, middle and last frame of the rest
     (default: decode every frame of every episode)."""
@@ -175,63 +184,71 @@ def data_check(args: DataCheckArgs) -> int:
         raise ValueError(f"--sample must be >= 0; got {args.sample}")
     if args.samples < 0:
         raise ValueError(f"--samples must be >= 0 (0: skip the sampler's speed); got {args.samples}")
-    report = check_dataset(args.path, format=args.format, camera=args.camera, frame_offset=args.frame_offset,
-                           samples=args.samples, sample=args.sample, progress=not args.json)
+    report = check_dataset(args.path, format=args.format, camera=args.read.camera,
+                           frame_offset=args.read.frame_offset, samples=args.samples, sample=args.sample, progress=not args.json)
     print(json.dumps(report.to_dict(), indent=2) if args.json else "\n".join(report.lines()))
     return 0 if report.ok else 1
 
 
-# Flags that a resumed run may change; every other setting is the run's own.
-RESUME_FLAGS = ("steps", "minutes", "workers", "progress", "eval_every", "log_every", "checkpoint_every",
-                "keep_checkpoints", "resume")
-
-
-def flags_given(argv: list[str], config_type) -> set[str]:
-    """The config fields named by the flags in `argv` (`--lr 1`, `--lr=1`, `--no-progress`)."""
-    import dataclasses
-
+def flags_given(argv: list[str], config_type, nested: dict[str, type] | None = None) -> set[str]:
+    """The config fields named by the flags in `argv` (`--lr 1`, `--lr=1`, `--no-progress`). `nested`:
+    fields whose sub-config's flags appear unprefixed (ModelSpec's --model ... as `encoder`)."""
     names = {f.name for f in dataclasses.fields(config_type)}
+    owners = {f.name: field_name for field_name, sub in (nested or {}).items() for f in dataclasses.fields(sub)}
     given = set()
     for token in argv:
         if not token.startswith("--"):
             continue
         name = token[2:].split("=", 1)[0].replace("-", "_")
-        if name not in names and name.startswith("no_") and name[3:] in names:
+        if name not in names and name not in owners and name.startswith("no_"):
             name = name[3:]
-        if name in names:
+        if name in owners:
+            given.add(owners[name])
+        elif name in names:
             given.add(name)
     return given
 
 
-def train_command(argv: list[str]) -> int:
+def _preset_name(name: str | None, presets: dict, command: str) -> str | None:
+    if name is not None and name not in presets:
+        raise SystemExit(f"liv {command}: --preset takes one of {', '.join(presets)}; got {name!r}")
+    return name
+
+
+def _train_args():
+    """`liv train`'s flags: the library's TrainConfig (unprefixed) and the preset it starts from."""
+    from .training import TrainConfig  # here, not at import: torch is heavy for `liv --help`
+
+    preset_help = tyro.conf.arg(metavar="NAME", help_behavior_hint="(optional)",
+                                help="finetune, pretrain, cpu-small or cpu-small-vipl: its settings, under the "
+                                     "flags given.")
+    from .training import PRESETS, RESUMABLE
+
+    args = dataclasses.make_dataclass("TrainArgs", [
+        ("config", tyro.conf.OmitArgPrefixes[optional_flags(TrainConfig)]),
+        ("preset", Annotated[Optional[str], preset_help], None)])
+    args.__doc__ = (TrainConfig.__doc__ or "") + (
+        f" Presets (--preset NAME): {', '.join(PRESETS)}; the flags given override the preset's settings."
+        f" --resume RUN continues a run; it may change only --{', --'.join(f.replace('_', '-') for f in RESUMABLE)}"
+        " (--steps N extends it to N total steps).")
+    return args
+
+
+def train_command(args, argv: list[str]) -> int:
     """`liv train [--preset finetune|pretrain|cpu-small|cpu-small-vipl] --data D ...`, or
     `liv train --resume RUN [--steps N]`."""
-    import copy
-
+    from .jobs import apply_preset
     from .training import PRESETS, TrainConfig, resume_config, train
 
-    presets = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
-    presets.add_argument("--preset", choices=list(PRESETS))
-    try:
-        known, argv = presets.parse_known_args(argv)
-    except SystemExit:
-        raise SystemExit(f"liv train: --preset takes one of {', '.join(PRESETS)}")
-    default = copy.deepcopy(PRESETS[known.preset]) if known.preset else TrainConfig()
-    description = (TrainConfig.__doc__ or "") + (
-        f" Presets (--preset NAME, before or after other flags): {', '.join(PRESETS)}."
-        f" --resume RUN continues a run; it may change only --{', --'.join(f.replace('_', '-') for f in RESUME_FLAGS[:-1])}"
-        " (--steps N extends it to N total steps).")
-    config = tyro.cli(optional_flags(TrainConfig), default=default, args=argv, prog="liv train",
-                      description=description)
+    preset = _preset_name(args.preset, PRESETS, "train")
+    config, given = args.config, flags_given(argv, TrainConfig)
     if config.resume is not None:
-        given = flags_given(argv, TrainConfig)
-        refused = sorted(given - set(RESUME_FLAGS)) + (["preset"] if known.preset else [])
-        if refused:
-            raise ValueError(f"--resume {config.resume} continues that run with its own settings; these flags "
-                             f"cannot change on resume: {', '.join('--' + f.replace('_', '-') for f in refused)} "
-                             f"(allowed: {', '.join('--' + f.replace('_', '-') for f in RESUME_FLAGS[:-1])}). "
-                             f"Start a new run with --out to change them")
-        config = resume_config(config.resume, **{k: getattr(config, k) for k in given if k != "resume"})
+        changes = {k: getattr(config, k) for k in given if k != "resume"}
+        if preset is not None:
+            changes["preset"] = preset  # refused by the resume rule: the run keeps its own settings
+        config = resume_config(config.resume, **changes)
+    elif preset is not None:
+        config = apply_preset(PRESETS[preset], {k: getattr(config, k) for k in given})
     result = train(config)
     if result.interrupted:
         print(f"liv train: interrupted at step {result.step}, checkpointed; continue with: liv train --resume "
@@ -262,10 +279,7 @@ class RewardArgs:
     """A dataset (any format `liv data check` reads), with --episode N: score that episode."""
     episode: Optional[int] = None
     """With --data: the episode to score (0-based)."""
-    camera: Optional[str] = None
-    """With --data: the LeRobot camera key (default: the first)."""
-    frame_offset: int = 0
-    """With --data, EPIC-KITCHENS only: 1 reads every frame one index late, as the original release did."""
+    read: Read = field(default_factory=ReadArgs)
     weights: Model = field(default_factory=ModelArgs)
     text: Optional[str] = None
     """The text goal (with --data and no goal given: the episode's own instruction)."""
@@ -288,8 +302,8 @@ def _clip_and_goal(args, command: str):
         raise ValueError("--text is empty; the goal needs words")
     if args.text is None and args.goal_image is None and args.data is None:
         raise ValueError(f"liv {command}: give a goal: --text \"...\", --goal-image IMG, or both")
-    clip = read_clip(args.video, data=args.data, episode=args.episode, camera=args.camera,
-                     frame_offset=args.frame_offset)
+    clip = read_clip(args.video, data=args.data, episode=args.episode, camera=args.read.camera,
+                     frame_offset=args.read.frame_offset)
     text = args.text
     if text is None and args.goal_image is None:
         if not (clip.text or "").strip():
@@ -328,10 +342,7 @@ class EvalRewardArgs:
     out: Path
     """Output folder: metrics.json, curves.json, confusion.png, curve_*.png."""
     weights: Model = field(default_factory=ModelArgs)
-    camera: Optional[str] = None
-    """LeRobot camera key."""
-    frame_offset: int = 0
-    """EPIC-KITCHENS only: 1 reads every frame one index late, as the original release did."""
+    read: Read = field(default_factory=ReadArgs)
     paraphrases: bool = True
     """Also score the MetaWorld task table's held-out paraphrases of each instruction found in the data."""
 
@@ -342,7 +353,7 @@ def eval_reward(args: EvalRewardArgs) -> int:
     from .jobs import claim_folder
 
     claim_folder(args.out, "eval-reward", own_files=("metrics.json",), inputs=(args.data,))
-    dataset = open_dataset(args.data, camera=args.camera, frame_offset=args.frame_offset)
+    dataset = open_dataset(args.data, camera=args.read.camera, frame_offset=args.read.frame_offset)
     model = args.weights.load()
     paraphrases = None
     if args.paraphrases:
@@ -350,8 +361,8 @@ def eval_reward(args: EvalRewardArgs) -> int:
 
         paraphrases = {t.instruction: t.paraphrases for t in TASKS.values()}
     result = evaluate_dataset(model, dataset, paraphrases=paraphrases)
-    save_evaluation(result, dataset, args.out, source={"data": str(args.data.resolve()), "camera": args.camera,
-                                                       "frame_offset": args.frame_offset,
+    save_evaluation(result, dataset, args.out, source={"data": str(args.data.resolve()), "camera": args.read.camera,
+                                                       "frame_offset": args.read.frame_offset,
                                                        "image_size": model.image_size})
     print("\n".join(format_evaluation(result)))
     print(f"wrote {args.out}/metrics.json, curves.json" + (", confusion.png" if "confusion" in result else "")
@@ -370,10 +381,7 @@ class EmbedArgs:
     out: Path
     """Output folder: frames.parquet (episode, frame, embedding) and episodes.parquet (episode, text, embedding)."""
     weights: Model = field(default_factory=ModelArgs)
-    camera: Optional[str] = None
-    """LeRobot camera key."""
-    frame_offset: int = 0
-    """EPIC-KITCHENS only: 1 reads every frame one index late, as the original release did."""
+    read: Read = field(default_factory=ReadArgs)
     batch_size: int = 64
     """Frames per forward pass."""
 
@@ -386,7 +394,7 @@ def embed(args: EmbedArgs) -> int:
     if args.batch_size < 1:
         raise ValueError(f"--batch-size must be >= 1; got {args.batch_size}")
     claim_folder(args.out, "embed", own_files=("frames.parquet",), inputs=(args.data,))
-    dataset = open_dataset(args.data, camera=args.camera, frame_offset=args.frame_offset)
+    dataset = open_dataset(args.data, camera=args.read.camera, frame_offset=args.read.frame_offset)
     model = args.weights.load()
     written = embed_dataset(model, dataset, args.out, batch_size=args.batch_size)
     print(f"wrote {args.out}/frames.parquet ({written['frames']} x {written['embed_dim']}) and episodes.parquet "
@@ -420,10 +428,7 @@ class RelabelArgs:
     """One image goal (a PNG/JPEG) for every episode instead."""
     units: Literal["similarity", "value"] = "similarity"
     """similarity: S(t+1) - S(t); value: the same divided by 1 - gamma (the paper's eq. 2)."""
-    camera: Optional[str] = None
-    """LeRobot camera key."""
-    frame_offset: int = 0
-    """EPIC-KITCHENS only: 1 reads every frame one index late, as the original release did."""
+    read: Read = field(default_factory=ReadArgs)
     batch_size: int = 64
     """Frames per forward pass."""
 
@@ -433,7 +438,7 @@ def relabel(args: RelabelArgs) -> int:
     from .jobs import writable_dir
     from .relabelling import relabel_dataset
 
-    if args.data.suffix == ".npz" and (args.camera is not None or args.frame_offset):
+    if args.data.suffix == ".npz" and args.read.given():
         raise ValueError("--camera and --frame-offset apply to datasets, not to a replay-buffer .npz")
     if args.out is None and args.into is None:
         raise ValueError("give where to write: --out FILE.parquet, --into NEW_DATASET, or both")
@@ -444,8 +449,8 @@ def relabel(args: RelabelArgs) -> int:
     model = args.weights.load()
     result = relabel_dataset(model, args.data, args.out, into=args.into, text=args.text,
                              text_from_task=args.text_from_task, goal_image=goal, goal_image_path=args.goal_image,
-                             units=args.units, batch_size=args.batch_size, camera=args.camera,
-                             frame_offset=args.frame_offset)
+                             units=args.units, batch_size=args.batch_size, camera=args.read.camera,
+                             frame_offset=args.read.frame_offset)
     wrote = " and ".join(str(p) for p in (result["file"], result["dataset"]) if p is not None)
     this_run = result["frames_this_run"]
     print(f"wrote {wrote}: {result['transitions']} transitions of {result['episodes']} episodes "
@@ -455,141 +460,14 @@ def relabel(args: RelabelArgs) -> int:
     return 0
 
 
-@optional_flags
-@dataclass
-class PlanArgs:
-    """Plan with a reward in MetaWorld: each episode starts from the scripted expert's state some steps
-    before its first success on a held-out placement; CEM (one open-loop plan, the paper's protocol) or
-    MPPI (receding horizon) searches action sequences on the true simulator, scored by the reward's value
-    of their final frame toward the goal, and the plan is executed. Success = MetaWorld's success flag
-    at any executed step. Writes OUT/summary.json, OUT/episodes/*.json, OUT/values.png and videos; a
-    killed run continues where it stopped."""
-
-    task: str
-    """MetaWorld task (see the task table, e.g. drawer-close)."""
-    out: Path
-    """Output folder."""
-    weights: Model = field(default_factory=ModelArgs)
-    text: Optional[str] = None
-    """The goal text (default: the task's instruction). Another task's instruction is the random-goal control."""
-    goal_image: Optional[Path] = None
-    """An image goal (PNG/JPEG of the render's size) instead of --text."""
-    reward: Literal["model", "oracle"] = "model"
-    """model: the LIV value of the final frame; oracle: MetaWorld's shaped reward of the final state."""
-    planner: Literal["cem", "mppi", "random"] = "cem"
-    """cem, mppi, or random actions (the baseline; no reward)."""
-    episodes: int = 20
-    """Episodes (held-out placements 0..N-1)."""
-    steps_before_success: Optional[int] = None
-    """The warm start: this many expert steps before its first success (default: the planning study's k
-    for the task: drawer-close 20, button-press 9, faucet-open, drawer-open and door-open 10; 10 for
-    tasks it did not measure)."""
-    iterations: int = 1
-    """CEM iterations (1 or 3 in the paper) or MPPI iterations per step."""
-    population: int = 200
-    """CEM sequences per iteration."""
-    elite_fraction: float = 0.1
-    """CEM elites."""
-    horizon: Optional[int] = None
-    """Planning horizon (default: CEM 20, MPPI 12)."""
-    paths: int = 32
-    """MPPI sequences per step (K)."""
-    receding: bool = False
-    """CEM: plan again before every step (MPPI always does)."""
-    steps: Optional[int] = None
-    """Executed steps (default: the CEM horizon; 20 for MPPI and random)."""
-    size: Optional[int] = None
-    """Render size (default: the model's input size; 112 with --reward oracle)."""
-    camera: str = "corner"
-    """MetaWorld camera (the one the model was trained on)."""
-    seed: int = 0
-    """Shifts the placements and seeds the planner's noise."""
-    workers: int = 1
-    """Processes planning different episodes (one env and one model each)."""
-    videos: int = 2
-    """MP4 + GIF of the first N episodes with the instruction on the frame."""
-
-
-def plan(args: PlanArgs) -> int:
-    import dataclasses
-
-    from .jobs import claim_folder
-    from .planning import CEMConfig, MPPIConfig, PlanSettings, plan_to_folder
-
+def plan(args) -> int:
     try:
-        from .envs.metaworld import select_gl_backend
-    except ImportError as e:  # the sim extra is optional
+        from .envs.metaworld import select_gl_backend  # noqa: F401 (the sim extra is optional)
+    except ImportError as e:
         raise SystemExit(f"liv plan needs the simulation extra: pip install 'open-liv[sim]' ({e})")
-    from .tasks import get_task
+    from .planning import run_plan
 
-    get_task(args.task)  # an unknown task lists the table before anything is written
-    if args.text is not None and not args.text.strip():
-        raise ValueError("--text is empty; give the instruction to plan for (or leave it out for the task's own)")
-    default_model = ModelArgs()
-    if args.reward == "oracle" or args.planner == "random":
-        what = "--reward oracle" if args.reward == "oracle" else "--planner random"
-        if args.weights != default_model:
-            raise ValueError(f"{what} uses no model; leave out --model/--pretrained/--precision/--backend")
-        if args.text is not None or args.goal_image is not None:
-            raise ValueError(f"{what} has no goal to give: --text and --goal-image go with --reward model")
-    if args.planner == "random" and (args.iterations != 1 or args.receding):
-        raise ValueError("--iterations and --receding do not apply to --planner random")
-    defaults = PlanArgs(task=args.task, out=args.out)
-    own = {"cem": {"population", "elite_fraction", "horizon", "iterations", "receding"},
-           "mppi": {"paths", "horizon", "iterations"}, "random": set()}[args.planner]
-    foreign = [name for name in ("population", "elite_fraction", "paths", "horizon", "receding")
-               if name not in own and getattr(args, name) != getattr(defaults, name)]
-    if foreign:
-        raise ValueError(f"{', '.join('--' + f.replace('_', '-') for f in foreign)} do"
-                         f"{'es' if len(foreign) == 1 else ''} not apply to --planner {args.planner}"
-                         + {"cem": "", "mppi": " (MPPI plans again before every step; --paths sets its sequences)",
-                            "random": " (random actions, no search)"}[args.planner])
-    for name in ("horizon", "steps", "size", "workers", "episodes"):
-        value = getattr(args, name)
-        if value is not None and value < 1:
-            raise ValueError(f"--{name} must be >= 1; got {value}")
-    if args.videos < 0:
-        raise ValueError(f"--videos must be >= 0 (0: none); got {args.videos}")
-    claim_folder(args.out, "plan", own_files=("settings.json",))
-    select_gl_backend()
-    model_id, size, spec = None, 112 if args.size is None else args.size, None
-    reward = "none" if args.planner == "random" else args.reward
-    if reward == "model":
-        from .planning import plan_model_id
-
-        spec = ModelSpec(**dataclasses.asdict(args.weights))
-        model = spec.load()
-        model.inference_engine()  # converts (and caches) once here, not in every worker
-        model_id = plan_model_id(model)
-        size = model.image_size if args.size is None else args.size
-    goal = None
-    if args.goal_image is not None:
-        from .data.base import read_image
-
-        goal = read_image(args.goal_image)
-    cem = CEMConfig(horizon=20 if args.horizon is None else args.horizon, population=args.population,
-                    elite_fraction=args.elite_fraction, iterations=args.iterations)
-    mppi = dataclasses.replace(MPPIConfig(), horizon=12 if args.horizon is None else args.horizon, paths=args.paths,
-                               iterations=args.iterations)
-    settings = PlanSettings(task=args.task, planner=args.planner, reward=reward, model=spec,
-                            text=args.text, goal_image=goal, steps_before_success=args.steps_before_success,
-                            size=size, camera=args.camera, cem=cem, mppi=mppi,
-                            receding=True if args.receding else None, steps=args.steps, seed=args.seed)
-    try:
-        settings.validate()
-    except ValueError as e:
-        if goal is not None and "goal image" in str(e):
-            raise ValueError(f"{args.goal_image}: {e}") from None
-        raise
-    from .planning import WARM_STARTS
-
-    if args.steps_before_success is None:
-        measured = get_task(args.task).name in WARM_STARTS
-        print(f"warm start: {settings.steps_before_success} expert steps before success ("
-              + ("the planning study's k for this task" if measured else "the planning study did not measure this "
-                 "task; the default") + "; --steps-before-success changes it)")
-    summary = plan_to_folder(settings, args.episodes, args.out, model_id=model_id, workers=args.workers,
-                             videos=args.videos)
+    summary = run_plan(args)
     split = summary["seconds_split"]
     if not summary["episodes"]:
         raise RuntimeError(f"the scripted expert never succeeded from the {summary['skipped']} placements, so no "
@@ -617,75 +495,44 @@ def plan(args: PlanArgs) -> int:
     return 0
 
 
-@optional_flags
-@dataclass
-class BCTrainArgs:
-    """Behaviour cloning on frozen embeddings (the paper's LCBC): every frame of the demo dataset's
+def _bc_train_args():
+    """`liv bc train`'s flags: the library's BCConfig (its encoder's as --model ...), the preset it
+    starts from, and --resume."""
+    from .policy import BCConfig
+
+    config = optional_flags(BCConfig)
+    args = dataclasses.make_dataclass("BCTrainArgs", [
+        ("config", tyro.conf.OmitArgPrefixes[config], field(default_factory=lambda: config(out=tyro.MISSING))),
+        ("preset", Literal["default", "metaworld-paper"], field(default="default")),
+        ("resume", bool, field(default=False))])
+    args.__doc__ = """Behaviour cloning on frozen embeddings (the paper's LCBC): every frame of the demo dataset's
     expert episodes is embedded once by the frozen encoder (cached on disk, keyed by the weights, the
     dataset, preprocessing, precision and backend), and an MLP learns the action from [image embedding,
-    task encoding, proprioception] with MSE. Writes RUN/policy.json, RUN/checkpoints/, RUN/metrics.jsonl."""
-
-    out: Path
-    """Run folder."""
-    data: Optional[Path] = None
-    """Demo dataset with actions and states (`liv demos metaworld`); failure episodes are skipped.
-    Required unless --resume."""
-    weights: Model = field(default_factory=ModelArgs)
-    task_encoding: Literal["text", "onehot"] = "text"
-    """text: the encoder's embedding of the instruction; onehot: one code per task."""
-    proprio: Literal["hand", "none"] = "hand"
-    """hand: hand position + gripper (state[:4], the paper's FrankaKitchen setting); none: its MetaWorld one."""
-    no_image: bool = False
-    """Task encoding + proprioception only: the baseline that shows what vision adds."""
-    preset: Literal["default", "metaworld-paper"] = "default"
-    """metaworld-paper: the paper's MetaWorld MLP ([1024]x3, batch 4096)."""
-    hidden: list[int] = field(default_factory=lambda: [256, 256])
-    """MLP hidden widths."""
-    batchnorm: bool = True
-    """BatchNorm on the policy input (as R3M; --no-batchnorm turns it off)."""
-    lr: float = 1e-3
-    batch_size: int = 32
-    steps: Optional[int] = None
-    """Optimiser steps in all (default 20 000; with --resume, the run's own)."""
-    seed: int = 0
-    checkpoint_every: int = 2000
-    camera: Optional[str] = None
-    """LeRobot camera key."""
-    resume: bool = False
-    """Continue the run in --out from its last checkpoint (only --steps may change)."""
+    task encoding, proprioception] with MSE. Writes RUN/policy.json, RUN/checkpoints/, RUN/metrics.jsonl.
+    --resume continues the run in --out from its last checkpoint (only --steps may change)."""
+    return args
 
 
-def bc_train(args: BCTrainArgs) -> int:
-    from .jobs import claim_folder
-    from .policy import PRESETS, BCConfig, resume_bc, train_bc
+def bc_train(args, argv: list[str]) -> int:
+    from .jobs import apply_preset, claim_folder
+    from .policy import BC_RESUMABLE, PRESETS, BCConfig, resume_bc, train_bc
 
-    defaults = BCTrainArgs(out=args.out)
-    if args.steps is not None and args.steps < 1:
-        raise ValueError(f"--steps must be >= 1; got {args.steps}")
+    config = args.config
+    given = flags_given(argv, BCConfig, nested={"encoder": ModelSpec}) - {"out"}
     if args.resume:
-        changed = [f.name for f in dataclasses.fields(args) if f.name not in ("out", "steps", "resume")
-                   and getattr(args, f.name) != getattr(defaults, f.name)]
-        if changed:
-            raise ValueError(f"--resume continues {args.out} with its own settings; these flags cannot apply: "
-                             + ", ".join("--" + c.replace("_", "-") for c in changed))
-        if not (args.out / "policy.json").is_file():
-            raise FileNotFoundError(f"--resume: {args.out} holds no `liv bc train` run (no policy.json) to continue")
-        claim_folder(args.out, "bc train", own_files=("policy.json",))
-        result = resume_bc(args.out, steps=args.steps)
+        if not (config.out / "policy.json").is_file():
+            raise FileNotFoundError(f"--resume: {config.out} holds no `liv bc train` run (no policy.json) to continue")
+        claim_folder(config.out, "bc train", own_files=("policy.json",))
+        changes = {k: getattr(config, k) for k in given}
+        if "preset" in flags_given(argv, args):
+            changes["preset"] = args.preset  # refused by the resume rule: the run keeps its own settings
+        result = resume_bc(config.out, **changes)
     else:
-        if args.data is None:
+        if config.data is None:
             raise ValueError("give the demo dataset: --data DS (or --resume to continue the run in --out)")
-        claim_folder(args.out, "bc train", own_files=("policy.json",), inputs=(args.data,))
-        preset = {k: v for k, v in PRESETS[args.preset].items() if getattr(args, k) == getattr(defaults, k)}
-        w = args.weights
-        encoder = {"model": w.model, "pretrained": w.pretrained, "allow_torchscript": w.allow_torchscript,
-                   "precision": w.precision, "backend": w.backend, "strict_text": w.strict_text}
-        config = BCConfig(data=args.data, out=args.out, encoder=encoder, task_encoding=args.task_encoding,
-                          proprio=args.proprio, no_image=args.no_image, hidden=list(args.hidden),
-                          batchnorm=args.batchnorm, lr=args.lr, batch_size=args.batch_size,
-                          steps=20000 if args.steps is None else args.steps,
-                          seed=args.seed, checkpoint_every=args.checkpoint_every, camera=args.camera)
-        result = train_bc(dataclasses.replace(config, **preset))
+        claim_folder(config.out, "bc train", own_files=("policy.json",), inputs=(config.data,))
+        given |= {"data", "out", "encoder"}  # never a preset's
+        result = train_bc(apply_preset(PRESETS[args.preset], {k: getattr(config, k) for k in given}))
     if result["trained"] == 0:
         print(f"{result['run']} is at step {result['step']} already (its last logged loss {result['loss']:.4f}); "
               f"nothing to train: give --steps N > {result['step']} to continue it")
@@ -759,10 +606,7 @@ class ReportArgs:
     where the evaluation recorded it."""
     episode: Optional[int] = None
     """With --data: the episode to score (0-based)."""
-    camera: Optional[str] = None
-    """With --data --episode: the LeRobot camera key (default: the first)."""
-    frame_offset: int = 0
-    """With --data --episode, EPIC-KITCHENS only: 1 reads every frame one index late."""
+    read: Read = field(default_factory=ReadArgs)
     video: Optional[Path] = None
     """An mp4/webm file or a frame folder, scored against --text and/or --goal-image."""
     weights: Model = field(default_factory=ModelArgs)
@@ -791,7 +635,7 @@ def report(args: ReportArgs) -> int:
     if args.eval is not None:
         if args.text is not None or args.goal_image is not None:
             raise ValueError("--text and --goal-image go with --video or --episode; an evaluation has its own goals")
-        if args.camera is not None or args.frame_offset:
+        if args.read.given():
             raise ValueError("--camera and --frame-offset go with --data --episode; an evaluation records its own")
         path = report_from_evaluation(args.eval, args.out, data=args.data)
     else:
@@ -860,8 +704,8 @@ _COMMANDS = {
     "embed": (EmbedArgs, embed),
     "relabel": (RelabelArgs, relabel),
     "report": (ReportArgs, report),
-    "plan": (PlanArgs, plan),
-    "bc": {"train": (BCTrainArgs, bc_train), "eval": (BCEvalArgs, bc_eval)},
+    "plan": (tyro.conf.OmitArgPrefixes[optional_flags(PlanConfig)], plan),
+    "bc": {"train": (None, bc_train), "eval": (BCEvalArgs, bc_eval)},
     "data": {"check": (DataCheckArgs, data_check)},
     "demos": {"metaworld": (None, demos_metaworld)},
     "quickstart": (None, quickstart),
@@ -870,7 +714,7 @@ _COMMANDS = {
 
 def _unknown(commands: dict, argv: list[str], prog: str) -> str | None:
     """An error message when argv names no command of this level (tyro would print the help and exit 0)."""
-    names = [*commands, *(["train"] if prog == "liv" else [])]
+    names = list(commands)
     if argv and not argv[0].startswith("-") and argv[0] not in names:
         return f"{prog}: unknown command {argv[0]!r}; commands: {', '.join(names)} (see `{prog} --help`)"
     return None
@@ -880,10 +724,13 @@ def _dispatch(commands: dict, argv: list[str], prog: str):
     if prog == "liv demos":  # resolved late: the MetaWorld extra is optional
         if not _unknown(commands, argv, prog):
             commands = {"metaworld": (_demo_config(), demos_metaworld)}
+    if prog == "liv bc":  # resolved late: torch is heavy for `liv --help`
+        commands = {**commands, "train": (_bc_train_args(), bc_train)}
     if prog == "liv":
         from .quickstart import QuickstartConfig
 
-        commands = {**commands, "quickstart": (QuickstartConfig, quickstart)}
+        commands = {**commands, "quickstart": (QuickstartConfig, quickstart),
+                    **({"train": (_train_args(), train_command)} if argv and argv[0] == "train" else {})}
     unknown = _unknown(commands, argv, prog)
     if unknown:
         print(unknown, file=sys.stderr)
@@ -892,14 +739,17 @@ def _dispatch(commands: dict, argv: list[str], prog: str):
         return _dispatch(commands[argv[0]], argv[1:], f"{prog} {argv[0]}")
     flat = {name: entry[0] for name, entry in commands.items() if not isinstance(entry, dict)}
     groups = {name: sub for name, sub in commands.items() if isinstance(sub, dict)}
-    more = [f"`{prog} {g} {n}`" for g, sub in groups.items() for n in sub] + (["`liv train`"] if prog == "liv" else [])
+    more = [f"`{prog} {g} {n}`" for g, sub in groups.items() for n in sub] + (
+        ["`liv train`"] if prog == "liv" and "train" not in commands else [])
     description = "more subcommands: " + ", ".join(more) if more else None
     if flat:
         args = tyro.extras.subcommand_cli_from_dict(flat, args=argv, prog=prog, description=description)
     else:  # a group with no plain commands
         args = tyro.extras.subcommand_cli_from_dict({n: e[0] for n, e in commands.items()}, args=argv, prog=prog)
     entries = [e for e in commands.values() if not isinstance(e, dict)]
-    return args, next(fn for cls, fn in entries if isinstance(args, cls))
+    plain = lambda kind: typing.get_args(kind)[0] if typing.get_origin(kind) is Annotated else kind  # noqa: E731
+    handler = next(fn for kind, fn in entries if isinstance(args, plain(kind)))
+    return args, handler, argv[1:]
 
 
 def _show_library_messages() -> None:
@@ -926,15 +776,19 @@ def _show_library_messages() -> None:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the `liv` console script."""
     from .data import DatasetError
+    from .jobs import SettingError
     from .weights import CheckpointError
 
     argv = sys.argv[1:] if argv is None else argv
     _show_library_messages()
     try:
-        if argv and argv[0] == "train":  # presets need the raw flags
-            return train_command(argv[1:])
-        args, handler = _dispatch(_COMMANDS, argv, "liv")
+        args, handler, command_argv = _dispatch(_COMMANDS, argv, "liv")
+        if handler in (train_command, bc_train):  # a preset or a resume applies the flags that were given
+            return handler(args, command_argv)
         return handler(args)
+    except SettingError as e:
+        print(f"liv: error: {e.with_flags()}", file=sys.stderr)
+        return 1
     except (CheckpointError, DatasetError, FileNotFoundError, FileExistsError, ValueError, RuntimeError,
             PermissionError, FloatingPointError) as e:
         print(f"liv: error: {e}", file=sys.stderr)

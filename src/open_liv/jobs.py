@@ -237,7 +237,7 @@ def map_in_processes(fn: Callable, items: Iterable, *, workers: int = 1, initial
     queue = ctx.Queue() if on_progress is not None else None
 
     def drain(timeout: float | None) -> None:
-        if queue is None:
+        if queue is None or on_progress is None:
             return
         try:
             on_progress(queue.get(timeout=timeout) if timeout else queue.get_nowait())
@@ -259,3 +259,49 @@ def map_in_processes(fn: Callable, items: Iterable, *, workers: int = 1, initial
                 drain(None)
                 yield result
         drain(None)
+
+
+def literal(value: Any) -> str:
+    """`value` as text inside a SettingError template (its braces doubled, so str.format keeps them)."""
+    return str(value).replace("{", "{{").replace("}", "}}")
+
+
+class SettingError(ValueError):
+    """A problem with named settings of a config. `str()` names them as settings (`steps must be >= 1`);
+    `with_flags()` names each by its command-line flag (`--steps must be >= 1`), as the CLI shows it.
+    `template` has one `{}` per entry of `settings`; an entry that is a list names several."""
+
+    def __init__(self, template: str, *settings: str | list[str] | tuple[str, ...]):
+        self.template, self.settings = template, settings
+        super().__init__(self._format(lambda name: name))
+
+    def _format(self, name: Callable[[str], str]) -> str:
+        return self.template.format(*(", ".join(map(name, s)) if isinstance(s, (list, tuple)) else name(s)
+                                      for s in self.settings))
+
+    def with_flags(self, flag: Callable[[str], str] | None = None) -> str:
+        return self._format(flag or (lambda name: "--" + name.replace("_", "-")))
+
+
+def resume_with(saved, given: dict[str, Any], resumable: Iterable[str], *, run: str | os.PathLike):
+    """The one resume rule: a resumed job keeps its own settings (`saved`, a run's config), except
+    those in `resumable`, which `given` may change. Any other given setting raises a SettingError
+    naming it, so nothing the user asked for is silently ignored."""
+    import dataclasses
+
+    resumable = tuple(resumable)
+    refused = sorted(set(given) - set(resumable))
+    if refused:
+        raise SettingError("{} " + literal(run) + " continues that run with its own settings; these cannot change on "
+                           "resume: {} (allowed: {}); start a new run to change them", "resume", refused,
+                           list(resumable))
+    return dataclasses.replace(saved, **given)
+
+
+def apply_preset(preset, given: dict[str, Any]):
+    """A named preset (a config instance) with the settings the user gave on top: presets fill in what
+    was not given, never what was."""
+    import copy
+    import dataclasses
+
+    return dataclasses.replace(copy.deepcopy(preset), **given)

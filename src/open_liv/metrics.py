@@ -59,20 +59,20 @@ def goal_confusion(scores: np.ndarray, true_goal: Sequence[int]) -> dict:
     than two goals the accuracy and the gap are None: there is no other goal to tell apart.
     """
     scores = np.asarray(scores, dtype=np.float64)
-    true_goal = np.asarray(true_goal)
-    if scores.ndim != 2 or len(true_goal) != len(scores):
+    goal = np.asarray(true_goal)
+    if scores.ndim != 2 or len(goal) != len(scores):
         raise ValueError(f"scores must be (videos, goals) with one true goal per video; got {scores.shape}, "
-                         f"{len(true_goal)} labels")
+                         f"{len(goal)} labels")
     n_goals = scores.shape[1]
     matrix = np.full((n_goals, n_goals), np.nan)
     for g in range(n_goals):
-        if (true_goal == g).any():
-            matrix[g] = scores[true_goal == g].mean(axis=0)
+        if (goal == g).any():
+            matrix[g] = scores[goal == g].mean(axis=0)
     if n_goals < 2:  # nothing to confuse: a perfect accuracy here would say nothing about the model
         return {"goal_accuracy": None, "correct_minus_random": None, "confusion": matrix}
     rows = np.arange(len(scores))
-    accuracy = float((scores.argmax(axis=1) == true_goal).mean())
-    correct = scores[rows, true_goal]
+    accuracy = float((scores.argmax(axis=1) == goal).mean())
+    correct = scores[rows, goal]
     others = (scores.sum(axis=1) - correct) / (n_goals - 1)
     return {"goal_accuracy": accuracy, "correct_minus_random": float((correct - others).mean()),
             "confusion": matrix}
@@ -91,5 +91,5 @@ def mean_progress_curve(curves: Sequence[dict], key: str, points: int = 50) -> t
         rows.append((v - v.min()) / span if span > 0 else np.zeros(points))
     if not rows:
         raise ValueError("no successful episodes to average")
-    rows = np.stack(rows)
-    return rows.mean(axis=0), rows.std(axis=0)
+    stacked = np.stack(rows)
+    return stacked.mean(axis=0), stacked.std(axis=0)

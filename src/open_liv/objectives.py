@@ -108,7 +108,7 @@ def _text_ids(texts: Sequence[str] | Tensor, batch: int, device: torch.device) -
 @_full_precision
 def infonce_loss(
     image_emb: Tensor,
-    text_emb: Tensor | None,
+    text_emb: Tensor,
     *,
     temperature: float | Tensor | None = None,
     texts: Sequence[str] | Tensor | None = None,

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Literal
 
-from .jobs import atomic_write_json, mismatch_message
+from .jobs import SettingError, atomic_write_json, mismatch_message
 from .tasks import DEFAULT_TASKS
 TABLE_METRICS = (("voc_text", "VOC (text goal)"), ("voc_other_text", "VOC, other tasks' text"),
                  ("voc_image", "VOC (image goal)"), ("goal_accuracy", "goal accuracy"),
@@ -78,12 +78,12 @@ class QuickstartConfig:
         for name in self.task_names():
             get_task(name)  # unknown names list the table
         if not self.task_names():
-            raise ValueError("--tasks is empty")
+            raise SettingError("{} is empty", "tasks")
         for name in ("episodes", "heldout_episodes", "steps", "batch_size", "size"):
             if getattr(self, name) < 1:
-                raise ValueError(f"--{name.replace('_', '-')} must be >= 1")
+                raise SettingError("{} must be >= 1", name)
         if not self.minutes > 0:
-            raise ValueError(f"--minutes must be > 0; got {self.minutes}")
+            raise SettingError("{} must be > 0; got " + str(self.minutes), "minutes")
 
 
 @dataclass

@@ -36,7 +36,7 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from .jobs import atomic_folder, atomic_path, check_settings, is_inside
+from .jobs import SettingError, atomic_folder, atomic_path, check_settings, is_inside, literal
 from .reward import DEFAULT_BATCH, encode_frames, inference
 
 CHUNK_FRAMES = 1024  # frames of one episode per chunk, and of consecutive chunks encoded together
@@ -44,6 +44,7 @@ PART_FRAMES = 16384  # frames per parquet part (the unit of resumption)
 _MANIFEST = "manifest.json"
 METADATA_KEY = b"open_liv"
 IMAGE_GOAL = "\x00image"  # the goal key of an image goal (no text is this)
+
 
 
 def reward_metadata(path: str | os.PathLike) -> dict:
@@ -79,8 +80,9 @@ class ReplayBuffer:
             raise ValueError(f"{self.path}: not a readable .npz ({e})") from e
         missing = {"obs", "episode"} - names
         if missing:
-            raise ValueError(f"{self.path}: a replay buffer needs arrays obs and episode (and task for "
-                             f"--text-from-task); missing {sorted(missing)}, has {sorted(names)}")
+            raise SettingError(literal(self.path) + ": a replay buffer needs arrays obs and episode (and task "
+                               "for {}); missing " + literal(sorted(missing)) + ", has " + literal(sorted(names)),
+                               "text_from_task")
         self.obs = _open_member(self.path, "obs")
         if self.obs.ndim != 4 or self.obs.dtype != np.uint8 or 3 not in (self.obs.shape[1], self.obs.shape[3]):
             raise ValueError(f"{self.path}: obs must be uint8 (N,H,W,3) or (N,3,H,W) frames; got {self.obs.dtype} "
@@ -117,7 +119,8 @@ class ReplayBuffer:
 
     def text(self, episode: int) -> str:
         if self.tasks is None:
-            raise ValueError(f"{self.path}: no task array, so there is no instruction per episode; pass --text")
+            raise SettingError(literal(self.path) + ": no task array, so there is no instruction per episode; "
+                               "pass {}", "text")
         start, stop = self.starts[episode], self.starts[episode] + self.lengths[episode]
         texts = set(self.tasks[start:stop])
         if len(texts) != 1:
@@ -265,22 +268,22 @@ def relabel_dataset(model, source: str | os.PathLike | Any, out: str | os.PathLi
     from .reward import REWARD_CONVENTION
 
     if sum([text_from_task, text is not None, goal_image is not None]) != 1:
-        raise ValueError("give one goal: text_from_task=True (each episode's instruction; --text-from-task), one "
-                         "text for every episode (--text) or one goal image (--goal-image)")
+        raise SettingError("give one goal: {} (each episode's instruction), {} (one text for every episode) or "
+                           "{} (one goal image)", "text_from_task", "text", "goal_image")
     if text is not None and not text.strip():
-        raise ValueError("--text is empty; the goal needs words")
+        raise SettingError("{} is empty; the goal needs words", "text")
     if units not in ("similarity", "value"):
         raise ValueError(f"units must be 'similarity' or 'value'; got {units!r}")
     if batch_size < 1:
-        raise ValueError(f"--batch-size must be >= 1; got {batch_size}")
+        raise SettingError("{} must be >= 1; got " + literal(batch_size), "batch_size")
     if out is None and into is None:
-        raise ValueError("give where to write: --out FILE.parquet, --into NEW_DATASET, or both")
+        raise SettingError("give where to write: {} FILE.parquet, {} NEW_DATASET, or both", "out", "into")
     if out is not None:
         out = Path(out)
         if out.suffix != ".parquet":
-            raise ValueError(f"--out {out}: give a .parquet file to write")
+            raise SettingError("{} " + literal(out) + ": give a .parquet file to write", "out")
         if out.is_dir():
-            raise ValueError(f"--out {out} is a folder; give the .parquet file to write")
+            raise SettingError("{} " + literal(out) + " is a folder; give the .parquet file to write", "out")
     if isinstance(source, (str, os.PathLike)) and Path(source).suffix == ".npz":
         reader, source_path, is_buffer = ReplayBuffer(source), Path(source), True
     else:
@@ -291,23 +294,25 @@ def relabel_dataset(model, source: str | os.PathLike | Any, out: str | os.PathLi
         reader, source_path, is_buffer = DatasetSource(dataset), Path(dataset.root), False
     native = not is_buffer and reader.lerobot
     source_root = source_path if source_path.is_dir() else source_path.parent
-    for flag, target in (("--out", out), ("--into", into)):
+    for name, target in (("out", out), ("into", into)):
         if target is not None and not is_buffer and is_inside(Path(target), source_root):
-            raise ValueError(f"{flag} {target} lies inside the dataset it relabels ({source_root}); write it "
-                             f"elsewhere: no command writes into a dataset it reads")
+            raise SettingError("{} " + literal(target) + " lies inside the dataset it relabels ("
+                               + literal(source_root) + "); write it elsewhere: no command writes into a dataset "
+                               "it reads", name)
     if out is not None and out.exists() and out.resolve() == source_path.resolve():
-        raise ValueError(f"--out {out} is the replay buffer it relabels; pick another file")
+        raise SettingError("{} " + literal(out) + " is the replay buffer it relabels; pick another file", "out")
     if into is not None:
         into = Path(into)
         if not native:
-            raise ValueError(f"--into writes a LeRobot dataset with the reward as a feature; {source_path} is "
-                             f"{'a replay buffer' if is_buffer else 'a ' + reader.dataset.format + ' dataset'}: "
-                             f"use --out FILE.parquet")
+            kind = "a replay buffer" if is_buffer else "a " + reader.dataset.format + " dataset"
+            raise SettingError("{} writes a LeRobot dataset with the reward as a feature; " + literal(source_path)
+                               + " is " + literal(kind) + ": use {} FILE.parquet", "into", "out")
         if into.exists() and (not into.is_dir() or any(into.iterdir())):
-            raise ValueError(f"--into {into} already exists; give a new folder for the rewarded dataset")
+            raise SettingError("{} " + literal(into) + " already exists; give a new folder for the rewarded "
+                               "dataset", "into")
         if out is not None and is_inside(out, into):
-            raise ValueError(f"--out {out} lies inside --into {into}; the new dataset holds only the dataset's "
-                             f"own files: write the parquet elsewhere")
+            raise SettingError("{} " + literal(out) + " lies inside {} " + literal(into) + "; the new dataset "
+                               "holds only the dataset's own files: write the parquet elsewhere", "out", "into")
         _check_rewardable(reader)
     if len(reader.lengths) == 0:
         raise ValueError(f"{source_path}: no episodes to relabel")
@@ -327,8 +332,8 @@ def relabel_dataset(model, source: str | os.PathLike | Any, out: str | os.PathLi
                                camera=camera, frame_offset=frame_offset)
     manifest = parts_dir / _MANIFEST
     if parts_dir.exists() and not manifest.is_file():
-        raise ValueError(f"{parts_dir} holds no {_MANIFEST}, so its parts cannot be matched to these settings; "
-                         f"remove the folder to start over, or pick another --out")
+        raise SettingError(literal(parts_dir) + " holds no " + _MANIFEST + ", so its parts cannot be matched to "
+                           "these settings; remove the folder to start over, or pick another {}", "out")
     parts_dir.mkdir(parents=True, exist_ok=True)
     check_settings(manifest, fingerprint, holds="an unfinished relabelling",
                    remedy="run it again with its settings, remove the folder to start over, or pick another --out")
@@ -416,18 +421,19 @@ def _check_rewardable(reader: "DatasetSource") -> None:
 
     dataset = reader.dataset
     if "next.reward" in dataset.info.get("features", {}):
-        raise ValueError(f"{dataset.root}: the dataset has a next.reward feature already; --into adds one, so "
-                         f"relabel a copy without it, or write the rewards beside it with --out")
+        raise SettingError(literal(dataset.root) + ": the dataset has a next.reward feature already; {} adds "
+                           "one, so relabel a copy without it, or write the rewards beside it with {}", "into", "out")
     scored = np.concatenate(reader.index) if reader.index else np.zeros(0, np.int64)
     if len(np.unique(scored)) != len(scored):
-        raise ValueError(f"{dataset.root}: the `index` column repeats values across episodes, so rewards cannot be "
-                         f"joined back row by row; --into needs one index per frame")
+        raise SettingError(literal(dataset.root) + ": the `index` column repeats values across episodes, so "
+                           "rewards cannot be joined back row by row; {} needs one index per frame", "into")
     for path in sorted((Path(dataset.root) / "data").rglob("*.parquet")):
         rows = pq.read_table(path, columns=["index"]).column("index").to_numpy()
         missing = rows[~np.isin(rows, scored)]
         if len(missing):
-            raise ValueError(f"{path}: row index {int(missing[0])} belongs to no frame the dataset's metadata lists "
-                             f"(`liv data check {dataset.root}` shows what disagrees); --into needs them to agree")
+            raise SettingError(literal(path) + f": row index {int(missing[0])} belongs to no frame the dataset's "
+                               "metadata lists (`liv data check " + literal(dataset.root) + "` shows what "
+                               "disagrees); {} needs them to agree", "into")
 
 
 def _link(src: Path, dst: Path) -> None:

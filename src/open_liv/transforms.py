@@ -59,8 +59,7 @@ def frames_to_tensor(frames: Any) -> torch.Tensor:
     if not t.is_floating_point():
         raise TypeError(f"frames must be uint8 (0-255) or float (0-1); got dtype {t.dtype}")
     t = t.float()
-    lo, hi = torch.aminmax(t)
-    lo, hi = float(lo), float(hi)
+    lo, hi = (float(v) for v in torch.aminmax(t))
     if not (np.isfinite(lo) and np.isfinite(hi)):
         raise ValueError("float frames contain NaN or infinite values")
     if lo < 0.0 or hi > 1.0:

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..jobs import SettingError, literal
 from .base import DatasetError, Episode, Problem, VideoDataset
 from .folders import EpicKitchensDataset, ManifestDataset, PlainVideoDataset, frame_files, is_epic_csv, read_video
 from .lerobot import LeRobotDataset
@@ -93,10 +94,11 @@ def read_clip(video: str | Path | None = None, *, data: str | Path | None = None
     from .video import probe
 
     if (video is None) == (data is None):
-        raise ValueError("give either a video (--video V) or a dataset episode (--data DS --episode N)")
+        raise SettingError("give either a video ({} V) or a dataset episode ({} DS {} N)", "video", "data", "episode")
     if video is not None:
         if episode is not None or camera is not None or frame_offset:
-            raise ValueError("--episode, --camera and --frame-offset pick an episode of --data; a --video has one")
+            raise SettingError("{}, {} and {} pick an episode of {}; a {} has one", "episode", "camera",
+                               "frame_offset", "data", "video")
         video = Path(video)
         frames = list(read_video(video))
         if not frames:
@@ -104,10 +106,12 @@ def read_clip(video: str | Path | None = None, *, data: str | Path | None = None
         fps = probe(video).fps if video.is_file() else None
         return Clip(np.stack(frames), video.resolve().name, fps, None, {"video": str(video)})
     if episode is None:
-        raise ValueError(f"--data {data}: give --episode N, the episode to score")
+        raise SettingError("{} " + literal(data) + ": give {} N, the episode to "
+                           "score", "data", "episode")
     dataset = open_dataset(data, camera=camera, frame_offset=frame_offset)
     if not 0 <= episode < len(dataset):
-        raise ValueError(f"--episode {episode}: {data} has {len(dataset)} episodes (0..{len(dataset) - 1})")
+        shown = literal(f"{data} has {len(dataset)} episodes (0..{len(dataset) - 1})")
+        raise SettingError("{} " + f"{episode}: " + shown, "episode")
     ep = dataset.episodes[episode]
     if ep.length == 0:
         raise DatasetError(f"{data}: episode {episode} has no frames")

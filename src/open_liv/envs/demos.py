@@ -9,7 +9,7 @@ from typing import Iterator, Literal
 import numpy as np
 
 from ..data.writer import LeRobotWriter
-from ..jobs import map_in_processes, report_progress
+from ..jobs import SettingError, map_in_processes, report_progress
 from ..tasks import TASKS, get_task
 from .metaworld import MetaWorldEnv, expert_policy
 from .placements import demo_seed
@@ -59,20 +59,20 @@ class DemoConfig:
         """Clear errors for settings that cannot make a dataset (before any simulator starts)."""
         names = [t.strip() for item in self.tasks for t in item.split(",") if t.strip()]
         if not names:
-            raise ValueError("--tasks is empty")
+            raise SettingError("{} is empty", "tasks")
         for name in names:
             get_task(name)  # an unknown name lists the table
-        for flag in ("size", "max_steps", "failure_steps"):
-            if getattr(self, flag) < 1:
-                raise ValueError(f"--{flag.replace('_', '-')} must be >= 1; got {getattr(self, flag)}")
+        for name in ("size", "max_steps", "failure_steps"):
+            if getattr(self, name) < 1:
+                raise SettingError("{} must be >= 1; got " + str(getattr(self, name)), name)
         if self.size % 2:  # h264's 4:2:0 chroma needs even sides: refused here, not half-way through writing
-            raise ValueError(f"--size must be even (the videos are h264, 4:2:0); got {self.size}: try "
-                             f"{self.size + 1}")
-        for flag in ("episodes", "failures", "steps_after_success", "workers"):
-            if getattr(self, flag) < 0:
-                raise ValueError(f"--{flag.replace('_', '-')} must be >= 0; got {getattr(self, flag)}")
+            raise SettingError("{} must be even (the videos are h264, 4:2:0); got " + f"{self.size}: try "
+                               f"{self.size + 1}", "size")
+        for name in ("episodes", "failures", "steps_after_success", "workers"):
+            if getattr(self, name) < 0:
+                raise SettingError("{} must be >= 0; got " + str(getattr(self, name)), name)
         if self.episodes + self.failures == 0:
-            raise ValueError("--episodes and --failures are both 0: nothing to write")
+            raise SettingError("{} and {} are both 0: nothing to write", "episodes", "failures")
 
 
 @dataclass

@@ -13,14 +13,23 @@ the scorers, one executed episode), `metaworld` (the warm-start protocol and the
 and `job` (`plan_to_folder`, `liv plan`'s resumable folder).
 """
 
-from .job import plan_episodes, plan_model_id, plan_to_folder, settings_record
-from .metaworld import (DEFAULT_WARM_START, ORACLE_SUCCESS, WARM_STARTS, EpisodeRunner, PlanSettings, oracle_ceiling,
-                        warm_start, warm_start_steps)
-from .planners import MPPI, CEMConfig, Dynamics, Finals, MPPIConfig, Plan, PlannerName, Scorer, plan_cem, score_rollouts
-from .rollout import EpisodeResult, ModelScorer, OracleScorer, SimulatorDynamics, run_episode
+import importlib
 
-__all__ = ["CEMConfig", "DEFAULT_WARM_START", "Dynamics", "EpisodeResult", "EpisodeRunner", "Finals", "MPPI",
-           "MPPIConfig", "ModelScorer", "ORACLE_SUCCESS", "OracleScorer", "Plan", "PlanSettings", "PlannerName",
-           "Scorer", "SimulatorDynamics", "WARM_STARTS", "oracle_ceiling", "plan_cem", "plan_episodes",
-           "plan_model_id", "plan_to_folder", "run_episode", "score_rollouts", "settings_record", "warm_start",
-           "warm_start_steps"]
+_EXPORTS = {
+    "config": ["PlanConfig"],
+    "job": ["plan_episodes", "plan_model_id", "plan_to_folder", "run_plan", "settings_record"],
+    "metaworld": ["DEFAULT_WARM_START", "ORACLE_SUCCESS", "WARM_STARTS", "EpisodeRunner", "PlanSettings",
+                  "oracle_ceiling", "warm_start", "warm_start_steps"],
+    "planners": ["MPPI", "CEMConfig", "Dynamics", "Finals", "MPPIConfig", "Plan", "PlannerName", "Scorer", "plan_cem",
+                 "score_rollouts"],
+    "rollout": ["EpisodeResult", "ModelScorer", "OracleScorer", "SimulatorDynamics", "run_episode"],
+}
+_HOME = {name: module for module, names in _EXPORTS.items() for name in names}
+__all__ = sorted(_HOME)
+
+
+def __getattr__(name: str):
+    """Names load their submodule on first use: `planning.config` imports no torch, the rest do."""
+    if name in _HOME:
+        return getattr(importlib.import_module(f".{_HOME[name]}", __name__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

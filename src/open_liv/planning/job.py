@@ -3,12 +3,13 @@ with the same settings continuing a killed one, then the summary, the value curv
 
 from __future__ import annotations
 
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 import numpy as np
 
-from ..jobs import atomic_write_json, check_settings, map_in_processes
-from .metaworld import EpisodeRunner, PlanSettings, oracle_ceiling
+from ..jobs import atomic_write_json, check_settings, claim_folder, map_in_processes
+from .config import PlanConfig
+from .metaworld import WARM_STARTS, EpisodeRunner, PlanSettings, oracle_ceiling
 
 _runner: EpisodeRunner | None = None
 
@@ -152,3 +153,27 @@ def plan_to_folder(settings: PlanSettings, episodes: int, out, *, model_id: str 
                        f"{summary['successes']}/{summary['episodes']} solved)",
                        ylabel="value S(frame, goal)" if settings.reward == "model" else "MetaWorld reward")
     return summary
+
+
+def run_plan(config: PlanConfig, *, say: Callable[[str], None] = print, progress: bool = True) -> dict[str, Any]:
+    """`liv plan`: validate, claim OUT, load the model once (its engine converted here, not in every
+    worker), plan and write the folder (`plan_to_folder`); returns its summary."""
+    from ..envs.metaworld import select_gl_backend
+    from ..tasks import get_task
+
+    config.validate()
+    claim_folder(config.out, "plan", own_files=("settings.json",))
+    select_gl_backend()
+    model_id, image_size = None, None
+    if config.planner != "random" and config.reward == "model":
+        model = config.model.load()
+        model.inference_engine()  # converts (and caches) once here, not in every worker
+        model_id, image_size = plan_model_id(model), model.image_size
+    settings = config.settings(image_size)
+    if config.steps_before_success is None:
+        measured = get_task(config.task).name in WARM_STARTS
+        say(f"warm start: {settings.steps_before_success} expert steps before success ("
+            + ("the planning study's k for this task" if measured else "the planning study did not measure this "
+               "task; the default") + "; --steps-before-success changes it)")
+    return plan_to_folder(settings, config.episodes, config.out, model_id=model_id, workers=config.workers,
+                          videos=config.videos, progress=progress)

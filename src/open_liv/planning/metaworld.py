@@ -8,7 +8,6 @@ from typing import Any, Literal
 
 import numpy as np
 
-from ..envs.placements import planning_seed
 from ..modelspec import ModelSpec
 from ..reward import RewardModel
 from .planners import CEMConfig, MPPIConfig, PlannerName
@@ -166,6 +165,8 @@ class EpisodeRunner:
     def run(self, episode: int) -> dict[str, Any]:
         """The episode's summary (and `frames` when recorded); None-success when the expert never got there."""
         s = self.settings
+        from ..envs.placements import planning_seed  # here: the envs need the [sim] extra
+
         seed = planning_seed(s.seed, episode)
         expert_steps = warm_start(self.env, seed, s.steps_before_success)
         if expert_steps is None:

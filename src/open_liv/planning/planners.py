@@ -109,8 +109,9 @@ def plan_cem(dynamics: Dynamics, scorer: Scorer, config: CEMConfig, rng: np.rand
     seconds = {} if seconds is None else seconds
     shape = (config.population, config.horizon, dynamics.action_dim)
     elites = max(1, int(round(config.elite_fraction * config.population)))
-    best, best_score, per_iteration = None, -np.inf, []
-    mean = std = None
+    best: np.ndarray | None = None
+    best_score, per_iteration = -np.inf, []
+    mean = std = np.zeros(0)
     for iteration in range(config.iterations):
         if iteration == 0:
             actions = rng.uniform(-1.0, 1.0, size=shape)
@@ -123,6 +124,7 @@ def plan_cem(dynamics: Dynamics, scorer: Scorer, config: CEMConfig, rng: np.rand
         if scores[order[-1]] > best_score:
             best, best_score = actions[order[-1]].copy(), float(scores[order[-1]])
         per_iteration.append(float(scores[order[-1]]))
+    assert best is not None  # the first iteration's best beats -inf (scores are finite)
     return Plan(best, best_score, per_iteration)
 
 

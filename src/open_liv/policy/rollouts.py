@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from ..envs.placements import bc_eval_seeds
-from ..jobs import map_in_processes
+from ..jobs import SettingError, literal, map_in_processes
 from ..modelspec import ModelSpec
 from .training import InputLayout, load_policy, policy_inputs, task_codes
 
@@ -188,6 +188,7 @@ def _evaluate_tasks(share: _Share) -> dict:
     return out
 
 
+
 def evaluate_run(run: str | Path, *, episodes_per_task: int = 10, max_steps: int = 150, checkpoints: str = "all",
                  tasks: list[str] | None = None, workers: int | None = None, videos: int | None = None,
                  progress: bool = True) -> dict:
@@ -207,16 +208,17 @@ def evaluate_run(run: str | Path, *, episodes_per_task: int = 10, max_steps: int
         try:
             wanted = {int(s) for s in checkpoints.split(",") if s.strip()}
         except ValueError:
-            raise ValueError(f"--checkpoints {checkpoints!r}: give all, last, or comma-separated steps "
-                             f"such as 2000,4000") from None
+            raise SettingError("{} " + literal(repr(checkpoints)) + ": give all, last, or comma-separated steps "
+                               "such as 2000,4000", "checkpoints") from None
         if not wanted:
-            raise ValueError(f"--checkpoints {checkpoints!r}: no step given")
+            raise SettingError("{} " + literal(repr(checkpoints)) + ": no step given", "checkpoints")
     if videos is not None and videos < 0:
-        raise ValueError(f"--videos must be >= 0 (0: none); got {videos}")
+        raise SettingError("{} must be >= 0 (0: none); got " + literal(videos), "videos")
     if workers is not None and workers < 1:
-        raise ValueError(f"--workers must be >= 1; got {workers}")
+        raise SettingError("{} must be >= 1; got " + literal(workers), "workers")
     if episodes_per_task < 1 or max_steps < 1:
-        raise ValueError(f"--episodes-per-task and --max-steps must be >= 1; got {episodes_per_task}, {max_steps}")
+        raise SettingError("{} and {} must be >= 1; got " + literal(f"{episodes_per_task}, {max_steps}"),
+                           "episodes_per_task", "max_steps")
     run = Path(run)
     _, meta, _ = load_policy(run)
     if meta["action_dim"] != ACTION_DIM:
@@ -237,7 +239,8 @@ def evaluate_run(run: str | Path, *, episodes_per_task: int = 10, max_steps: int
     if tasks is None:
         unknown = [text for text, name in zip(meta["layout"]["tasks"], trained) if name is None]
         if unknown:
-            raise ValueError(f"{run}: instructions {unknown} are no MetaWorld task's; give --tasks to roll out")
+            raise SettingError(literal(f"{run}: instructions {unknown}") + " are no MetaWorld task's; give {} to "
+                               "roll out", "tasks")
         tasks = trained
     tasks = [get_task(t).name for t in tasks]
     workers = max(1, min(workers or os.cpu_count() or 1, len(tasks)))  # default: one process per core

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from ..jobs import atomic_path
+from ..jobs import SettingError, atomic_path, literal, resume_with
 from ..modelspec import ModelSpec, model_fingerprint
 
 PROPRIO_DIMS = {"hand": 4, "none": 0}  # MetaWorld's state: hand xyz, gripper, then object poses
@@ -32,7 +32,8 @@ class BCConfig:
     """`liv bc train`: an MLP policy on a frozen encoder's embeddings of a demo dataset."""
 
     data: Optional[Path] = None
-    """Demo dataset with actions and states (e.g. `liv demos metaworld`); only expert episodes are used."""
+    """Demo dataset with actions and states (e.g. `liv demos metaworld`); only expert episodes are used,
+    failures are skipped. Required unless --resume."""
     out: Path = Path("runs/bc")
     """Run folder: policy.json, checkpoints/, metrics.jsonl."""
     encoder: ModelSpec = field(default_factory=ModelSpec)
@@ -64,11 +65,13 @@ class BCConfig:
             self.encoder = ModelSpec.from_dict(self.encoder)
 
     def validate(self) -> None:
-        for name in ("lr", "batch_size", "steps", "checkpoint_every", "log_every"):
-            if getattr(self, name) <= 0:
-                raise ValueError(f"--{name.replace('_', '-')} must be > 0; got {getattr(self, name)}")
+        if not self.lr > 0:
+            raise SettingError("{} must be > 0; got " + str(self.lr), "lr")
+        for name in ("batch_size", "steps", "checkpoint_every", "log_every"):
+            if getattr(self, name) < 1:
+                raise SettingError("{} must be >= 1; got " + str(getattr(self, name)), name)
         if any(h < 1 for h in self.hidden):
-            raise ValueError(f"--hidden widths must be >= 1; got {self.hidden}")
+            raise SettingError("{} widths must be >= 1; got " + str(self.hidden), "hidden")
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
@@ -83,7 +86,9 @@ class BCConfig:
 
 
 # The paper's MetaWorld policy (its LCBC table): tested for a few steps, never run by the study.
-PRESETS = {"default": {}, "metaworld-paper": {"hidden": [1024, 1024, 1024], "batch_size": 4096}}
+PRESETS = {"default": BCConfig(), "metaworld-paper": BCConfig(hidden=[1024, 1024, 1024], batch_size=4096)}
+BC_RESUMABLE = ("steps", "progress")
+"""The settings a resumed run may change; every other one is the run's own (`jobs.resume_with`)."""
 
 
 class BCPolicy(nn.Module):
@@ -263,23 +268,27 @@ def load_policy(run: Path, checkpoint: Path | None = None) -> tuple[BCPolicy, di
     return policy, meta, int(state["step"])
 
 
+
 def _weights(model) -> str:
     return model_fingerprint(model)["weights"]
 
 
-def resume_bc(run: str | os.PathLike, *, steps: int | None = None, progress: bool = True) -> dict:
-    """Continue the run in `run` from its last checkpoint (to `steps` in all when given)."""
+def resume_bc(run: str | os.PathLike, *, steps: int | None = None, progress: bool = True, **changes) -> dict:
+    """Continue the run in `run` from its last checkpoint (to `steps` in all when given). Only the
+    settings in BC_RESUMABLE may change (`jobs.resume_with`); any other raises a SettingError."""
     run = Path(run)
     if not (run / "policy.json").is_file():
         raise FileNotFoundError(f"--resume {run}: no policy.json there (nothing to continue)")
     saved = BCConfig.from_dict(read_policy_meta(run)["config"])
+    config = resume_with(saved, {**changes, **({} if steps is None else {"steps": steps})}, BC_RESUMABLE, run=run)
     found = _last_good_checkpoint(run)
     done = 0 if found is None else int(found[1]["step"])
-    total = saved.steps if steps is None else steps
-    if total < done:
-        raise ValueError(f"--steps {total}: {run} has trained {done} steps already; give --steps >= {done} "
-                         f"to continue it (a run is never cut back)")
-    return train_bc(dataclasses.replace(saved, out=run, progress=progress, steps=total), resume=True)
+    if config.steps < 1:
+        raise SettingError("{} must be >= 1; got " + str(config.steps), "steps")
+    if config.steps < done:
+        raise SettingError("{} " + f"{config.steps}: " + literal(run) + f" has trained {done} steps already; give "
+                           + "{} " + f">= {done} to continue it (a run is never cut back)", "steps", "steps")
+    return train_bc(dataclasses.replace(config, out=run, progress=progress), resume=True)
 
 
 def train_bc(config: BCConfig, *, resume: bool = False) -> dict:
@@ -298,7 +307,7 @@ def train_bc(config: BCConfig, *, resume: bool = False) -> dict:
         raise FileExistsError(f"{run} holds a policy run already; continue it with --resume or pick another --out")
     config.validate()
     if config.data is None:
-        raise ValueError("--data is required: the demo dataset to imitate")
+        raise SettingError("{} is required: the demo dataset to imitate", "data")
     torch.manual_seed(config.seed)
     config = dataclasses.replace(config, encoder=config.encoder.resolved())  # a model folder: found from anywhere
     model = config.encoder.load() if (not config.no_image or config.task_encoding == "text") else None
@@ -316,12 +325,13 @@ def train_bc(config: BCConfig, *, resume: bool = False) -> dict:
         before = read_policy_meta(run)
         weights = None if model is None else _weights(model)  # the text codes too, where no frame is embedded
         if before.get("embedding_key") != embedding_key or before.get("encoder_weights") != weights:
-            raise ValueError(f"--resume {run}: the frozen embeddings differ from the ones this run was trained on "
-                             f"(the dataset or the encoder changed); start a new run")
+            raise SettingError("{} " + literal(run) + ": the frozen embeddings differ from the ones this run was "
+                               "trained on (the dataset or the encoder changed); start a new run", "resume")
         if before.get("inputs_key", inputs_key) != inputs_key:
-            raise ValueError(f"--resume {run}: the training inputs differ from the ones this run was trained on "
-                             f"({before.get('frames')} frames then, {len(x)} now: the dataset {config.data} changed); "
-                             f"start a new run")
+            raise SettingError("{} " + literal(run) + ": the training inputs differ from the ones this run was "
+                               "trained on (" + literal(f"{before.get('frames')} frames then, {len(x)} now: the "
+                                                         f"dataset {config.data} changed") + "); start a new run",
+                               "resume")
     policy = BCPolicy(layout.dim, y.shape[1], config.hidden, config.batchnorm)
     optimizer = torch.optim.Adam(policy.parameters(), lr=config.lr)
     generator = torch.Generator().manual_seed(config.seed)

@@ -4,10 +4,10 @@ One code path for one process and for N processes under torchrun; `train(config)
 """
 
 from .checkpoints import checkpoint_paths, load_checkpoint, resume_config, save_checkpoint
-from .config import OBJECTIVE_WEIGHTS, PRESETS, Objective, TrainConfig
+from .config import OBJECTIVE_WEIGHTS, PRESETS, RESUMABLE, Objective, TrainConfig
 from .distributed import Dist, gather, setup_distributed
 from .loop import TrainResult, batch_loss, build_model, build_optimizer, build_sampler, train
 
-__all__ = ["OBJECTIVE_WEIGHTS", "PRESETS", "Dist", "Objective", "TrainConfig", "TrainResult", "batch_loss",
+__all__ = ["OBJECTIVE_WEIGHTS", "PRESETS", "RESUMABLE", "Dist", "Objective", "TrainConfig", "TrainResult", "batch_loss",
            "build_model", "build_optimizer", "build_sampler", "checkpoint_paths", "gather", "load_checkpoint",
            "resume_config", "save_checkpoint", "setup_distributed", "train"]

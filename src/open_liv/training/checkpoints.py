@@ -8,11 +8,11 @@ from pathlib import Path
 
 import torch
 
-from ..jobs import atomic_path
+from ..jobs import atomic_path, resume_with
 
 from ..model import LIVModel
 from ..weights import CheckpointError
-from .config import TrainConfig
+from .config import RESUMABLE, TrainConfig
 
 log = logging.getLogger(__name__)
 
@@ -37,15 +37,14 @@ def save_checkpoint(run: Path, model: LIVModel, optimizer, config: TrainConfig, 
     return path
 
 
-def resume_config(run: Path, steps: int | None = None, **overrides) -> TrainConfig:
-    """The config of the run in `run`, set to continue it (to `steps` total steps when given)."""
+def resume_config(run: Path, steps: int | None = None, **changes) -> TrainConfig:
+    """The config of the run in `run`, set to continue it (to `steps` total steps when given). Only the
+    settings in RESUMABLE may change (`jobs.resume_with`); any other raises a SettingError."""
     config = TrainConfig.from_dict(load_checkpoint(run, quiet=True)["config"])
     config.out, config.resume = Path(run), Path(run)
     if steps is not None:
-        config.steps = steps
-    for k, v in overrides.items():
-        setattr(config, k, v)
-    return config
+        changes["steps"] = steps
+    return resume_with(config, changes, RESUMABLE, run=run)
 
 
 def _read(path: Path) -> dict:

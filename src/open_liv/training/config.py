@@ -7,6 +7,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal, Optional
 
+from ..jobs import SettingError
+
 Objective = Literal["liv", "clip", "vip", "tcn+clip", "liv+vipl"]
 # (clip_weight, vision_weight, lang_weight) of the LIV family; DESIGN.md "LIV".
 OBJECTIVE_WEIGHTS = {"liv": (1.0, 1.0, 0.0), "clip": (1.0, 0.0, 0.0), "vip": (0.0, 1.0, 0.0),
@@ -128,22 +130,23 @@ class TrainConfig:
 
     def validate(self) -> None:
         if self.data is None:
-            raise ValueError("--data is required (or --resume RUN)")
+            raise SettingError("{} is required (or {} RUN)", "data", "resume")
         if self.objective not in OBJECTIVE_WEIGHTS and self.objective != "tcn+clip":
             raise ValueError(f"unknown objective {self.objective!r}; one of {', '.join(OBJECTIVE_WEIGHTS)}, tcn+clip")
         if self.objective != "tcn+clip" and not any(self.weights()):
             raise ValueError("all objective weights are 0: nothing to train")
         for name in ("batch_size", "steps", "eval_every", "checkpoint_every", "log_every", "keep_checkpoints"):
             if getattr(self, name) < 1:
-                raise ValueError(f"--{name.replace('_', '-')} must be >= 1")
+                raise SettingError("{} must be >= 1", name)
         if not 0.0 <= self.gamma < 1.0:
-            raise ValueError(f"--gamma must lie in [0, 1); got {self.gamma}")
+            raise SettingError("{} must lie in [0, 1); got " + str(self.gamma), "gamma")
         if self.tcn_weight < 0:
-            raise ValueError(f"--tcn-weight must be >= 0; got {self.tcn_weight}")
+            raise SettingError("{} must be >= 0; got " + str(self.tcn_weight), "tcn_weight")
         if self.tcn_weight and self.objective == "tcn+clip":
-            raise ValueError("--tcn-weight adds TCN to a LIV-family objective; tcn+clip mixes it with --tcn-alpha")
+            raise SettingError("{} adds TCN to a LIV-family objective; tcn+clip mixes it with {}", "tcn_weight",
+                               "tcn_alpha")
         if self.minutes is not None and not self.minutes > 0:
-            raise ValueError(f"--minutes must be > 0; got {self.minutes}")
+            raise SettingError("{} must be > 0; got " + str(self.minutes), "minutes")
 
     def to_dict(self) -> dict:
         return {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(self).items()}
@@ -155,6 +158,10 @@ class TrainConfig:
                   for k, v in d.items() if k in names}
         return cls(**kwargs)
 
+
+RESUMABLE = ("steps", "minutes", "workers", "progress", "eval_every", "log_every", "checkpoint_every",
+             "keep_checkpoints")
+"""The settings a resumed run may change; every other one is the run's own (`jobs.resume_with`)."""
 
 PRESETS: dict[str, TrainConfig] = {
     # The paper's fine-tuning: LIV (1, 1, 0), batch 64, 10k steps, lr 1e-5, RN50.

@@ -26,7 +26,7 @@ from .. import objectives
 from ..data import LIVSampler, SamplerConfig, frame_roles, open_dataset
 from ..evaluation import evaluate_dataset
 from ..model import LIVModel, create_model, is_model_directory, numerics_path
-from ..jobs import atomic_write_text, writable_dir
+from ..jobs import SettingError, atomic_write_text, literal, writable_dir
 from ..reward import encode_frames, inference
 from ..weights import CheckpointError
 from .checkpoints import checkpoint_paths, load_checkpoint, save_checkpoint
@@ -101,8 +101,9 @@ def build_model(config: TrainConfig, device: torch.device, *, load_init: bool = 
         model = create_model(config.init, precision=config.precision, device=device)
     else:
         if config.init != "none" and Path(config.init).is_dir():
-            raise ValueError(f"--init {config.init} is a folder but not a model directory (no config.json); for "
-                             f"a training run pass RUN/final or one of RUN/checkpoints/step_*.pt")
+            shown = literal(config.init)
+            raise SettingError("{} " + shown + " is a folder but not a model directory (no config.json); for a "
+                               "training run pass RUN/final or one of RUN/checkpoints/step_*.pt", "init")
         pretrained = None if config.init == "none" or not load_init else config.init
         try:
             model = create_model(config.arch, pretrained=pretrained, precision=config.precision, device=device,
@@ -324,7 +325,7 @@ def train(config: TrainConfig) -> TrainResult:
     if d.world > 1:
         if config.sync_batchnorm:
             if device.type != "cuda":
-                raise ValueError("--sync-batchnorm needs CUDA (PyTorch has no CPU SyncBatchNorm)")
+                raise SettingError("{} needs CUDA (PyTorch has no CPU SyncBatchNorm)", "sync_batchnorm")
             wrapped = nn.SyncBatchNorm.convert_sync_batchnorm(wrapped)
         wrapped = nn.parallel.DistributedDataParallel(wrapped, device_ids=[d.local_rank] if device.type == "cuda"
                                                       else None)

@@ -1,0 +1,134 @@
+"""`liv plan`'s settings: `PlanConfig`, the command's flags and the library's config in one (imports
+no torch, so `liv --help` stays fast); `settings()` builds the workers' `PlanSettings` from it."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal, Optional
+
+from ..jobs import SettingError
+from ..modelspec import ModelSpec
+from .planners import CEMConfig, MPPIConfig
+
+
+@dataclass
+class PlanConfig:
+    """Plan with a reward in MetaWorld: each episode starts from the scripted expert's state some steps
+    before its first success on a held-out placement; CEM (one open-loop plan, the paper's protocol) or
+    MPPI (receding horizon) searches action sequences on the true simulator, scored by the reward's value
+    of their final frame toward the goal, and the plan is executed. Success = MetaWorld's success flag
+    at any executed step. Writes OUT/summary.json, OUT/episodes/*.json, OUT/values.png and videos; a
+    killed run continues where it stopped (`liv plan`; `run_plan`)."""
+
+    task: str
+    """MetaWorld task (see the task table, e.g. drawer-close)."""
+    out: Path
+    """Output folder."""
+    model: ModelSpec = field(default_factory=ModelSpec)
+    """The reward's model (with --reward model)."""
+    text: Optional[str] = None
+    """The goal text (default: the task's instruction). Another task's instruction is the random-goal control."""
+    goal_image: Optional[Path] = None
+    """An image goal (PNG/JPEG of the render's size) instead of --text."""
+    reward: Literal["model", "oracle"] = "model"
+    """model: the LIV value of the final frame; oracle: MetaWorld's shaped reward of the final state."""
+    planner: Literal["cem", "mppi", "random"] = "cem"
+    """cem, mppi, or random actions (the baseline; no reward)."""
+    episodes: int = 20
+    """Episodes (held-out placements 0..N-1)."""
+    steps_before_success: Optional[int] = None
+    """The warm start: this many expert steps before its first success (default: the planning study's k
+    for the task: drawer-close 20, button-press 9, faucet-open, drawer-open and door-open 10; 10 for
+    tasks it did not measure)."""
+    iterations: int = 1
+    """CEM iterations (1 or 3 in the paper) or MPPI iterations per step."""
+    population: int = 200
+    """CEM sequences per iteration."""
+    elite_fraction: float = 0.1
+    """CEM elites."""
+    horizon: Optional[int] = None
+    """Planning horizon (default: CEM 20, MPPI 12)."""
+    paths: int = 32
+    """MPPI sequences per step (K)."""
+    receding: bool = False
+    """CEM: plan again before every step (MPPI always does)."""
+    steps: Optional[int] = None
+    """Executed steps (default: the CEM horizon; 20 for MPPI and random)."""
+    size: Optional[int] = None
+    """Render size (default: the model's input size; 112 with --reward oracle)."""
+    camera: str = "corner"
+    """MetaWorld camera (the one the model was trained on)."""
+    seed: int = 0
+    """Shifts the placements and seeds the planner's noise."""
+    workers: int = 1
+    """Processes planning different episodes (one env and one model each)."""
+    videos: int = 2
+    """MP4 + GIF of the first N episodes with the instruction on the frame."""
+
+    def validate(self) -> None:
+        """Every setting checked before anything is written: SettingErrors name the settings."""
+        from ..tasks import get_task
+
+        get_task(self.task)  # an unknown task lists the table
+        if self.text is not None and not self.text.strip():
+            raise SettingError("{} is empty; give the instruction to plan for (or leave it out for the task's own)",
+                               "text")
+        if self.reward == "oracle" or self.planner == "random":
+            what = "{} oracle" if self.reward == "oracle" else "{} random"
+            which = "reward" if self.reward == "oracle" else "planner"
+            if dataclasses.asdict(self.model) != dataclasses.asdict(ModelSpec()):
+                raise SettingError(what + " uses no model; leave out {}/{}/{}/{}", which, "model", "pretrained",
+                                   "precision", "backend")
+            if self.text is not None or self.goal_image is not None:
+                raise SettingError(what + " has no goal to give: {} and {} go with {} model", which, "text",
+                                   "goal_image", "reward")
+        if self.planner == "random" and (self.iterations != 1 or self.receding):
+            raise SettingError("{} and {} do not apply to {} random", "iterations", "receding", "planner")
+        defaults = PlanConfig(task=self.task, out=self.out)
+        own = {"cem": {"population", "elite_fraction", "horizon", "iterations", "receding"},
+               "mppi": {"paths", "horizon", "iterations"}, "random": set()}[self.planner]
+        foreign = [name for name in ("population", "elite_fraction", "paths", "horizon", "receding")
+                   if name not in own and getattr(self, name) != getattr(defaults, name)]
+        if foreign:
+            why = {"cem": "", "mppi": " (MPPI plans again before every step; {} sets its sequences)",
+                   "random": " (random actions, no search)"}[self.planner]
+            raise SettingError("{} do" + ("es" if len(foreign) == 1 else "") + " not apply to {} " + self.planner
+                               + why, foreign, "planner", *(["paths"] if self.planner == "mppi" else []))
+        for name in ("horizon", "steps", "size", "workers", "episodes"):
+            value = getattr(self, name)
+            if value is not None and value < 1:
+                raise SettingError("{} must be >= 1; got " + str(value), name)
+        if self.videos < 0:
+            raise SettingError("{} must be >= 0 (0: none); got " + str(self.videos), "videos")
+
+    def settings(self, image_size: int | None = None):
+        """The worker-side settings (the goal image read, the planners' configs built); `image_size`: the
+        model's input size, the default render size."""
+        from .metaworld import PlanSettings
+
+        goal = None
+        if self.goal_image is not None:
+            from ..data.base import read_image
+
+            goal = read_image(self.goal_image)
+        reward = "none" if self.planner == "random" else self.reward
+        size = self.size if self.size is not None else (image_size if reward == "model" and image_size else 112)
+        cem = CEMConfig(horizon=20 if self.horizon is None else self.horizon, population=self.population,
+                        elite_fraction=self.elite_fraction, iterations=self.iterations)
+        mppi = dataclasses.replace(MPPIConfig(), horizon=12 if self.horizon is None else self.horizon,
+                                   paths=self.paths, iterations=self.iterations)
+        settings = PlanSettings(task=self.task, planner=self.planner, reward=reward,
+                                model=ModelSpec(**{f.name: getattr(self.model, f.name)
+                                                   for f in dataclasses.fields(ModelSpec)}) if reward == "model" else None,
+                                text=self.text, goal_image=goal, steps_before_success=self.steps_before_success,
+                                size=size, camera=self.camera, cem=cem, mppi=mppi,
+                                receding=True if self.receding else None, steps=self.steps, seed=self.seed)
+        try:
+            settings.validate()
+        except ValueError as e:
+            if goal is not None and "goal image" in str(e):
+                raise ValueError(f"{self.goal_image}: {e}") from None
+            raise
+        return settings
