@@ -16,6 +16,8 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 test: $(STAMP)
+	$(PY) -m ruff check src tests benchmarks
+	$(PY) -m mypy
 	$(PY) -m pytest --durations=15 tests benchmarks/tests
 
 # The numerics tests on the AVX2 kernels (fp32 only, no native bf16), run on a CPU that has more by

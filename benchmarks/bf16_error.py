@@ -19,9 +19,9 @@ import copy
 from pathlib import Path
 
 import numpy as np
+import studylib
 import torch
 
-import studylib
 from open_liv.backends import fold_batchnorm
 from open_liv.model import cpu_isa
 from open_liv.reward import RewardModel

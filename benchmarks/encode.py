@@ -37,11 +37,11 @@ import time
 from pathlib import Path
 
 import numpy as np
+import studylib
 import torch
+from studylib import count_gflop, describe, machine_fraction
 
 import open_liv
-import studylib
-from studylib import count_gflop, describe, machine_fraction
 
 SHARED_FRAMES = Path(__file__).resolve().parents[2] / "shared" / "data" / "epic_open_microwave"
 PATHS = studylib.INFERENCE_PATHS  # path -> (precision, backend)

@@ -71,7 +71,7 @@ def main(argv=None) -> int:
     print("| reward | px | plans/s | s per plan | physics | rendering | reward (encode + score) |")
     print("|---|---|---|---|---|---|---|")
     for label, px, r in rows:
-        share = lambda k: f"{r[k]:.2f} s ({r[k] / r['wall']:.0%})"  # noqa: E731
+        share = lambda k: f"{r[k]:.2f} s ({r[k] / r['wall']:.0%})"  # noqa: E731, B023 (used at once)
         print(f"| {label} | {px} | {1 / r['wall']:.2f} | {r['wall']:.2f} | {share('physics')} | {share('render')} | "
               f"{share('reward')} |")
     return 0

@@ -3,8 +3,8 @@
 For each dataset and backend: the whole relabelling (frames/s over all frames), then its two halves
 alone, in the same process: decoding every chunk (`read_frames`, as relabel reads them) and encoding
 the same frames already in memory (`encode_frames`, a group of chunks at a time, as relabel encodes
-them; timed on a second pass). Run one backend per process: runtimes loaded side by side slow each other. The halves do not add up to
-the whole exactly: decoding runs on the same two cores as encoding.
+them; timed on a second pass). Run one backend per process: runtimes loaded side by side slow each other.
+The halves do not add up to the whole exactly: decoding runs on the same two cores as encoding.
 
     python benchmarks/relabel.py --data runs/study/data/train --backends torch             # tiny-rn, 112 px
     python benchmarks/relabel.py --data runs/study/data/train --backends openvino
@@ -28,7 +28,7 @@ import torch
 
 import open_liv
 from open_liv.data import open_dataset
-from open_liv.relabelling import DatasetSource, batch_groups, output_parts, plan, relabel_dataset
+from open_liv.relabelling import DatasetSource, batch_groups, chunk_episodes, output_parts, relabel_dataset
 from open_liv.reward import encode_frames
 
 
@@ -58,7 +58,7 @@ def main() -> None:
     if args.memory:
         return peak_memory(dataset, args)
     source = DatasetSource(dataset)
-    groups = [g for part in output_parts(plan(source.lengths)) for g in batch_groups(part)]
+    groups = [g for part in output_parts(chunk_episodes(source.lengths)) for g in batch_groups(part)]
     start = time.perf_counter()
     decoded = [np.concatenate([source.frames(c.episode, c.start, c.stop) for c in g]) for g in groups]
     decode_s = time.perf_counter() - start

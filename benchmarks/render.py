@@ -43,8 +43,8 @@ def main() -> None:
     import metaworld
 
     print(f"# render benchmark, MUJOCO_GL={backend}, {os.cpu_count()} cores")
-    print(f"{'px':>4} {'default frames/s':>17} {'open-liv frames/s':>18} {'ratio':>6} {'steps/s (physics+policy+render)':>32} "
-          f"{'mean |diff|':>11}")
+    print(f"{'px':>4} {'default frames/s':>17} {'open-liv frames/s':>18} {'ratio':>6} "
+          f"{'steps/s (physics+policy+render)':>32} {'mean |diff|':>11}")
     task = mw.get_task(args.task)
     keep = []  # closing gymnasium's viewer breaks GL contexts made after it: close all at the end
     for size in args.sizes:
@@ -62,9 +62,9 @@ def main() -> None:
         policy = mw.expert_policy(task)
         state = {"obs": ours.reset()[0]}
 
-        def step():
-            state["obs"], *_ = ours.step(policy.get_action(state["obs"]))
-            ours.render()
+        def step():  # run at once, inside this iteration
+            state["obs"], *_ = ours.step(policy.get_action(state["obs"]))  # noqa: B023
+            ours.render()  # noqa: B023
 
         steps = per_second(step, args.frames)
         print(f"{size:>4} {default_fps:>17.1f} {fast_fps:>18.1f} {fast_fps / default_fps:>5.1f}x {steps:>32.1f} "

@@ -19,10 +19,10 @@ import statistics
 import time
 
 import numpy as np
+import studylib
 import torch
 
 import open_liv
-import studylib
 from open_liv.reward import RewardModel
 
 

@@ -24,7 +24,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-
 import studylib
 
 TEXT_TRAINED = ("liv", "clip", "tcn+clip")
@@ -99,7 +98,7 @@ def expert_ceiling(args) -> dict:
         expert = expert_policy(task)
         envs = [MetaWorldEnv(task, size=args.size) for _ in range(args.episodes)]
         result = rollout_task(envs, placement_seeds(task, args.episodes),
-                              lambda frames, obs: np.stack([expert.get_action(o) for o in obs]),
+                              lambda frames, obs: np.stack([expert.get_action(o) for o in obs]),  # noqa: B023
                               max_steps=args.max_steps)
         rates[task] = result.rate
         for env in envs:

@@ -35,7 +35,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-
 import studylib
 
 HERE = Path(__file__).resolve().parent

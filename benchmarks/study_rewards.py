@@ -35,7 +35,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-
 import studylib
 
 METRICS = ("voc_text", "voc_image", "goal_accuracy", "correct_minus_random", "success_auc",

@@ -23,10 +23,10 @@ import threading
 import time
 
 import torch
+from studylib import count_gflop, describe, machine_fraction
 
 import open_liv
 from open_liv import objectives
-from studylib import count_gflop, describe, machine_fraction
 
 TEXTS = ["open the drawer", "close the drawer", "push the button", "open the window"]
 

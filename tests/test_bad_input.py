@@ -200,7 +200,8 @@ def test_forced_bf16_that_openvino_runs_in_fp32_is_said(monkeypatch, caplog):
     pytest.importorskip("openvino")
     import logging
 
-    from open_liv import backends, model as model_module
+    from open_liv import backends
+    from open_liv import model as model_module
 
     monkeypatch.setattr(backends, "native_bf16_cpu", lambda: False)
     monkeypatch.setattr(model_module, "_said", set())
@@ -214,7 +215,8 @@ def test_forced_bf16_that_openvino_runs_in_fp32_is_said(monkeypatch, caplog):
 
 def test_reward_fps_must_be_positive(tmp_path, capsys):
     for fps in ("-5", "0"):
-        assert main(["reward", "--video", str(tmp_path), "--text", "a", "--fps", fps, "--out", str(tmp_path / "o")]) == 1
+        assert main(["reward", "--video", str(tmp_path), "--text", "a", "--fps", fps,
+                     "--out", str(tmp_path / "o")]) == 1
         assert "--fps must be > 0" in _err(capsys)
 
 
@@ -253,8 +255,8 @@ def test_report_edges_in_a_real_browser(tmp_path, capsys):
     if test_report.CHROMIUM is None or test_report.CHROMEDRIVER is None:
         pytest.skip("no Chromium + ChromeDriver here")
     webdriver = pytest.importorskip("selenium.webdriver")
-    from selenium.webdriver.chrome.service import Service
     from PIL import Image
+    from selenium.webdriver.chrome.service import Service
 
     (tmp_path / "one").mkdir()
     Image.fromarray(video_frames(1, 32, 32)[0]).save(tmp_path / "one" / "0.png")
@@ -439,7 +441,8 @@ def test_no_output_inside_the_input_it_reads(tmp_path, actions2d, capsys):
     for i, frame in enumerate(video_frames(3, 32, 32)):
         Image.fromarray(frame).save(tmp_path / "clip" / f"{i}.png")
     # reward_curve.png inside the frame folder would be read as a frame next time
-    assert main(["reward", "--video", str(tmp_path / "clip"), "--text", "a", "--out", str(tmp_path / "clip" / "o")]) == 1
+    assert main(["reward", "--video", str(tmp_path / "clip"), "--text", "a",
+                 "--out", str(tmp_path / "clip" / "o")]) == 1
     assert "lies inside" in _err(capsys) and not (tmp_path / "clip" / "o").exists()
     for command in (["eval-reward"], ["embed"]):
         assert main([*command, "--data", str(actions2d), "--out", str(actions2d / "meta" / "x")]) == 1

@@ -129,7 +129,8 @@ def test_frame_offset_applies_to_epic_only(tmp_path, capsys):
     from .factories import write_manifest
 
     write_manifest(tmp_path / "m", [5, 6], ["a", "b"])
-    assert main(["eval-reward", "--data", str(tmp_path / "m"), "--frame-offset", "1", "--out", str(tmp_path / "e")]) == 1
+    assert main(["eval-reward", "--data", str(tmp_path / "m"), "--frame-offset", "1",
+                 "--out", str(tmp_path / "e")]) == 1
     assert "frame_offset= applies to EPIC-KITCHENS datasets only" in capsys.readouterr().err
 
 

@@ -71,7 +71,8 @@ def test_lerobot_v3_tasks_parquet_as_pandas_writes_it(tmp_path):
     # a file written by pandas<2 names the index column __index_level_0__: read that too
     import pyarrow as pa
 
-    pq.write_table(pa.table({"task_index": [0, 1], "__index_level_0__": ["a", "b"]}), tmp_path / "ds/meta/tasks.parquet")
+    pq.write_table(pa.table({"task_index": [0, 1], "__index_level_0__": ["a", "b"]}),
+                   tmp_path / "ds/meta/tasks.parquet")
     assert [e.text for e in open_dataset(tmp_path / "ds").episodes] == ["a", "b"]
 
 

@@ -102,11 +102,11 @@ def test_vip_loss_is_stable_where_plain_exp_overflows():
 
 
 def test_proposition_1_vip_on_degenerate_videos_is_infonce_plus_one():
-    """DESIGN.md: every frame equals its goal g_i, one shared text goal l."""
+    """DESIGN.md: every frame equals its goal g_i, one shared text goal (lang)."""
     g = torch.randn(B, D, dtype=torch.float32)
-    l = torch.randn(1, D).expand(B, D)
-    vip = objectives.vip_loss(e0=g, et=g, et1=g, eg=l, gamma=GAMMA)
-    s = [cos(g[i], l[0]) for i in range(B)]
+    lang = torch.randn(1, D).expand(B, D)
+    vip = objectives.vip_loss(e0=g, et=g, et1=g, eg=lang, gamma=GAMMA)
+    s = [cos(g[i], lang[0]) for i in range(B)]
     text_to_image_infonce = sum(-x for x in s) / B + log_mean_exp(s)
     assert vip.item() == pytest.approx(text_to_image_infonce + 1.0, abs=1e-5)
 
@@ -172,7 +172,8 @@ def test_infonce_rejects_bad_input():
 def test_liv_loss_is_the_weighted_sum_of_its_terms():
     e0, eg, et, et1, etext, text = embeddings(6, seed=8)
     terms = objectives.liv_loss(e0=e0, eg=eg, et=et, et1=et1, etext=etext, text_emb=text, clip_weight=0.5,
-                                vision_weight=2.0, lang_weight=0.1, num_negatives=3, generator=torch.Generator().manual_seed(1))
+                                vision_weight=2.0, lang_weight=0.1, num_negatives=3,
+                                generator=torch.Generator().manual_seed(1))
     g = torch.Generator().manual_seed(1)
     perms_image = [torch.randperm(B, generator=g).tolist() for _ in range(3)]
     perms_text = [torch.randperm(B, generator=g).tolist() for _ in range(3)]

@@ -160,7 +160,7 @@ def test_liv_reward_and_liv_relabel_give_the_same_rows_on_a_lerobot_episode(tiny
 
     from open_liv.relabelling import reward_metadata
 
-    from .factories import write_lerobot_v21, write_lerobot_v3
+    from .factories import write_lerobot_v3, write_lerobot_v21
 
     lengths, tasks = [6, 9, 7], ["open the drawer", "press the button", "open the drawer"]
     (write_lerobot_v3 if version == "v3.0" else write_lerobot_v21)(tmp_path / "ds", lengths, tasks)
@@ -206,7 +206,7 @@ def test_relabel_into_a_new_lerobot_dataset(tiny_rn, tmp_path, version):
     from open_liv.data import open_dataset
     from open_liv.relabelling import reward_metadata
 
-    from .factories import write_lerobot_v21, write_lerobot_v3
+    from .factories import write_lerobot_v3, write_lerobot_v21
 
     lengths, tasks = [6, 9, 7], ["open the drawer", "press the button", "open the drawer"]
     (write_lerobot_v3 if version == "v3.0" else write_lerobot_v21)(tmp_path / "ds", lengths, tasks)

@@ -191,7 +191,8 @@ def test_nonfinite_losses_are_skipped_then_stop_the_run(dataset, tmp_path, monke
     result = train(config_for(dataset, tmp_path / "a", steps=3))
     assert result.skipped_nonfinite == 1 and result.step == 3
 
-    monkeypatch.setattr(train_module, "batch_loss", lambda *a, **k: objectives.LossTerms(total=torch.tensor(float("inf"))))
+    monkeypatch.setattr(train_module, "batch_loss",
+                        lambda *a, **k: objectives.LossTerms(total=torch.tensor(float("inf"))))
     with pytest.raises(RuntimeError, match="3 non-finite losses in a row"):
         train(config_for(dataset, tmp_path / "b", steps=10, max_nonfinite=3))
 

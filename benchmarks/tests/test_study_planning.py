@@ -4,8 +4,8 @@ import json
 import shutil
 
 import pytest
-
 import study_planning as study  # benchmarks/ is on sys.path (conftest.py)
+
 from tests.conftest import requires_sim
 
 pytestmark = requires_sim

@@ -6,9 +6,9 @@ import json
 from pathlib import Path
 
 import pytest
-
 import study_rewards as study  # benchmarks/ is on sys.path (conftest.py)
 import studylib
+
 from open_liv.quickstart import DEFAULT_TASKS
 from tests.conftest import requires_sim
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import sys
@@ -147,7 +146,7 @@ def similarity(args: SimilarityArgs) -> int:
         try:
             frames.append(np.asarray(Image.open(path).convert("RGB")))
         except (OSError, ValueError) as e:
-            raise SystemExit(f"liv similarity: cannot read image {path}: {e}")
+            raise SystemExit(f"liv similarity: cannot read image {path}: {e}") from None
     with torch.inference_mode():
         s = model.similarity(model.encode_image(frames)[:, None], model.encode_text(args.text)[None])
     width = max(len(str(p)) for p in args.images)
@@ -185,7 +184,8 @@ def data_check(args: DataCheckArgs) -> int:
     if args.samples < 0:
         raise ValueError(f"--samples must be >= 0 (0: skip the sampler's speed); got {args.samples}")
     report = check_dataset(args.path, format=args.format, camera=args.read.camera,
-                           frame_offset=args.read.frame_offset, samples=args.samples, sample=args.sample, progress=not args.json)
+                           frame_offset=args.read.frame_offset, samples=args.samples, sample=args.sample,
+                           progress=not args.json)
     print(json.dumps(report.to_dict(), indent=2) if args.json else "\n".join(report.lines()))
     return 0 if report.ok else 1
 
@@ -328,7 +328,8 @@ def reward(args: RewardArgs) -> int:
     for n, v in summary["values"].items():
         print(f"{n:>5} goal: value {v[0]:+.4f} -> {v[-1]:+.4f} over {len(v)} frames, "
               f"summed reward {sum(summary['rewards'][n]):+.4f}")
-    print(f"wrote {args.out}/values.csv, values.json, reward_curve.png" + (", reward_curve.gif" if args.animate else ""))
+    print(f"wrote {args.out}/values.csv, values.json, reward_curve.png"
+          + (", reward_curve.gif" if args.animate else ""))
     return 0
 
 
@@ -454,7 +455,8 @@ def relabel(args: RelabelArgs) -> int:
     wrote = " and ".join(str(p) for p in (result["file"], result["dataset"]) if p is not None)
     this_run = result["frames_this_run"]
     print(f"wrote {wrote}: {result['transitions']} transitions of {result['episodes']} episodes "
-          f"({result['frames']} frames; " + (f"{this_run} relabelled this run, {this_run / max(result['seconds'], 1e-9):.0f} "
+          f"({result['frames']} frames; " + (f"{this_run} relabelled this run, "
+                                             f"{this_run / max(result['seconds'], 1e-9):.0f} "
                                              f"frames/s" if this_run < result["frames"] else
                                              f"{this_run / max(result['seconds'], 1e-9):.0f} frames/s") + ")")
     return 0
@@ -464,7 +466,7 @@ def plan(args) -> int:
     try:
         from .envs.metaworld import select_gl_backend  # noqa: F401 (the sim extra is optional)
     except ImportError as e:
-        raise SystemExit(f"liv plan needs the simulation extra: pip install 'open-liv[sim]' ({e})")
+        raise SystemExit(f"liv plan needs the simulation extra: pip install 'open-liv[sim]' ({e})") from None
     from .planning import run_plan
 
     summary = run_plan(args)
@@ -515,7 +517,7 @@ def _bc_train_args():
 
 def bc_train(args, argv: list[str]) -> int:
     from .jobs import apply_preset, claim_folder
-    from .policy import BC_RESUMABLE, PRESETS, BCConfig, resume_bc, train_bc
+    from .policy import PRESETS, BCConfig, resume_bc, train_bc
 
     config = args.config
     given = flags_given(argv, BCConfig, nested={"encoder": ModelSpec}) - {"out"}
@@ -656,7 +658,7 @@ def _demo_config():
     try:
         from .envs.demos import DemoConfig
     except ImportError as e:  # the sim extra is optional
-        raise SystemExit(f"liv demos needs the simulation extra: pip install 'open-liv[sim]' ({e})")
+        raise SystemExit(f"liv demos needs the simulation extra: pip install 'open-liv[sim]' ({e})") from None
     return DemoConfig
 
 
@@ -686,7 +688,8 @@ def quickstart(args) -> int:
     start = time.perf_counter()
     result = run_quickstart(args)
     m = result.metrics
-    print(f"\nheld-out split: {m['trained']['episodes']} episodes ({m['trained']['successful_episodes']} successful) of "
+    print(f"\nheld-out split: {m['trained']['episodes']} episodes "
+          f"({m['trained']['successful_episodes']} successful) of "
           f"{len(m['config']['tasks'])} tasks; trained {m['train_steps']} steps in {m['train_seconds'] / 60:.1f} min\n")
     print(format_table(m))
     print(f"\n{'continued' if result.resumed else 'finished'} in {(time.perf_counter() - start) / 60:.1f} min "

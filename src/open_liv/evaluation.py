@@ -9,9 +9,8 @@ from __future__ import annotations
 
 import csv
 import json
-import os
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Iterator, Sequence
 
 import numpy as np
 import torch
@@ -179,7 +178,8 @@ def format_evaluation(result: dict) -> list[str]:
             v = result[key]
             lines.append(f"{key:<28} " + ("-" if v is None else f"{v:.3f}" if isinstance(v, float) else str(v)))
     for kind, v in result.get("success_auc_by_failure_kind", {}).items():
-        lines.append(f"  success_auc vs {kind} failures{'':<{max(0, 12 - len(kind))}} " + ("-" if v is None else f"{v:.3f}"))
+        lines.append(f"  success_auc vs {kind} failures{'':<{max(0, 12 - len(kind))}} "
+                     + ("-" if v is None else f"{v:.3f}"))
     for task, v in result.get("voc_per_task", {}).items():
         lines.append(f"  voc_text  {task[:40]:<40} {v:+.3f}")
     lines += [f"note: {n}" for n in result.get("notes", [])]
@@ -258,13 +258,22 @@ def score_video(model, clip, out: str | Path, *, text: str | None = None, goal_i
     return summary
 
 
+def episode_embeddings(model, dataset, *, batch_size: int = 64, progress: bool = True,
+                       desc: str = "embed") -> Iterator[tuple[Any, np.ndarray]]:
+    """Each episode of `dataset`, in order, with its frames' image embeddings ((T, D) float32, CPU):
+    the one loop behind `liv embed` and the BC embedding cache."""
+    from tqdm.auto import tqdm
+
+    for ep in tqdm(dataset.episodes, desc=desc, unit="episode", disable=not progress):
+        yield ep, encode_frames(model, dataset.read_frames(ep.index, range(ep.length)), batch_size).cpu().numpy()
+
+
 def embed_dataset(model, dataset, out: str | Path, *, batch_size: int = 64, progress: bool = True) -> dict:
     """`liv embed`: per-frame image embeddings (frames.parquet: episode, frame, embedding) and per-episode
     text embeddings (episodes.parquet: episode, text, embedding) of a dataset. Each file is written to a
     temporary name and renamed when complete, so an error never leaves a partial file behind."""
     import pyarrow as pa
     import pyarrow.parquet as pq
-    from tqdm.auto import tqdm
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -277,8 +286,7 @@ def embed_dataset(model, dataset, out: str | Path, *, batch_size: int = 64, prog
         schema = pa.schema([("episode", pa.int64()), ("frame", pa.int64()),
                             ("embedding", pa.list_(pa.float32(), model.embed_dim))])
         with pq.ParquetWriter(tmp, schema) as writer:
-            for ep in tqdm(dataset.episodes, desc="embed", unit="episode", disable=not progress):
-                z = encode_frames(model, dataset.read_frames(ep.index, range(ep.length)), batch_size).cpu().numpy()
+            for ep, z in episode_embeddings(model, dataset, batch_size=batch_size, progress=progress):
                 writer.write_table(pa.table({"episode": pa.array([ep.index] * len(z), pa.int64()),
                                              "frame": pa.array(range(len(z)), pa.int64()),
                                              "embedding": vectors(z)}, schema=schema))

@@ -161,7 +161,8 @@ def mismatch_message(folder: str | os.PathLike, holds: str, saved: dict, setting
     """"FOLDER holds HOLDS with other settings (...); REMEDY", naming each setting that differs (with
     both values where they are short)."""
     differ = sorted(k for k in set(settings) | set(saved) if saved.get(k) != settings.get(k))
-    parts = [f"{k} {saved.get(k)!r} there vs {settings.get(k)!r} now" if _shown(saved.get(k)) and _shown(settings.get(k))
+    parts = [f"{k} {saved.get(k)!r} there vs {settings.get(k)!r} now"
+             if _shown(saved.get(k)) and _shown(settings.get(k))
              else k for k in differ]
     named = ", ".join(parts) + (" differ" if all(p in differ for p in parts) else "")
     return f"{folder} holds {holds} with other settings ({named}); {remedy}"

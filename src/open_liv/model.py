@@ -24,8 +24,8 @@ from open_clip.tokenizer import SimpleTokenizer
 from torch import nn
 
 from . import backends, weights
-from .cpu import cpu_isa, native_bf16_cpu  # noqa: F401  (public here, with fast_dtype)
 from .backends import fold_batchnorm  # noqa: F401  (public here since the first release)
+from .cpu import cpu_isa, native_bf16_cpu  # noqa: F401  (public here, with fast_dtype)
 from .transforms import preprocess_frames
 
 DEFAULT_GAMMA = 0.98
@@ -402,7 +402,8 @@ def _read_model_config(directory: Path) -> ModelConfig:
                          f"{raw['format_version']} > {FORMAT_VERSION})")
     path = directory / CONFIG_NAME
     arch, block, gamma = raw.get("arch"), raw.get("open_clip"), raw.get("gamma", DEFAULT_GAMMA)
-    if not isinstance(arch, str) or not isinstance(block, dict) or not {"embed_dim", "vision_cfg", "text_cfg"} <= set(block):
+    if (not isinstance(arch, str) or not isinstance(block, dict)
+            or not {"embed_dim", "vision_cfg", "text_cfg"} <= set(block)):
         raise ValueError(f"{path}: needs `arch` and an `open_clip` block with embed_dim, vision_cfg and text_cfg "
                          f"(written by save_pretrained / `liv convert`); this one has {sorted(raw)}")
     if isinstance(gamma, bool) or not isinstance(gamma, (int, float)) or not 0.0 <= gamma < 1.0:
@@ -453,8 +454,8 @@ def create_model(
     else:
         if Path(name_or_path).exists():
             raise ValueError(f"{name_or_path} exists but is not a model directory (no {CONFIG_NAME}); "
-                             f"to load a weights file pass it as --pretrained {name_or_path} with --model ARCH (Python: "
-                             f"create_model(ARCH, pretrained={str(name_or_path)!r}))")
+                             f"to load a weights file pass it as --pretrained {name_or_path} with --model ARCH "
+                             f"(Python: create_model(ARCH, pretrained={str(name_or_path)!r}))")
         arch = str(name_or_path)
         config = ModelConfig.from_arch(arch, gamma=gamma)
         model = LIVModel(config, precision="fp32")

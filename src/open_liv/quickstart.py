@@ -19,6 +19,7 @@ from typing import Callable, Literal
 
 from .jobs import SettingError, atomic_write_json, mismatch_message
 from .tasks import DEFAULT_TASKS
+
 TABLE_METRICS = (("voc_text", "VOC (text goal)"), ("voc_other_text", "VOC, other tasks' text"),
                  ("voc_image", "VOC (image goal)"), ("goal_accuracy", "goal accuracy"),
                  ("correct_minus_random", "correct - random goal"), ("success_auc", "success AUC"),

@@ -174,7 +174,7 @@ class DatasetSource:
         return self.dataset.read_frames(self.dataset.episodes[episode].index, range(start, stop))
 
 
-def plan(lengths, chunk_frames: int | None = None) -> list[Chunk]:
+def chunk_episodes(lengths, chunk_frames: int | None = None) -> list[Chunk]:
     """The chunks of every episode in order; each reads one frame past its rewards (but the last)."""
     chunk_frames = chunk_frames or CHUNK_FRAMES
     chunks = []
@@ -319,7 +319,8 @@ def relabel_dataset(model, source: str | os.PathLike | Any, out: str | os.PathLi
     if goal_image is not None:
         keys, goal_text = [IMAGE_GOAL] * len(reader.lengths), None
     else:
-        keys = [text] * len(reader.lengths) if text is not None else [reader.text(e) for e in range(len(reader.lengths))]
+        keys = ([text] * len(reader.lengths) if text is not None
+                else [reader.text(e) for e in range(len(reader.lengths))])
         goal_text = text
     image_sha = None
     if goal_image is not None:
@@ -360,14 +361,15 @@ def relabel_dataset(model, source: str | os.PathLike | Any, out: str | os.PathLi
         "model": {"arch": model.config.arch, "weights_sha256": fingerprint["weights"], "precision": model.precision,
                   "autocast": fingerprint["autocast"], "backend": fingerprint["backend"],
                   "image_size": model.image_size},
-        "source": {"path": str(source_path.resolve()), "format": "replay-buffer" if is_buffer else reader.dataset.format,
+        "source": {"path": str(source_path.resolve()),
+                   "format": "replay-buffer" if is_buffer else reader.dataset.format,
                    "camera": None if is_buffer else getattr(reader.dataset, "camera", None),
                    "frame_offset": frame_offset},
     }
     schema = pa.schema(keys_schema + [(reward_name, pa.float32()), ("text", pa.dictionary(pa.int32(), pa.string()))],
                        metadata={METADATA_KEY: json.dumps(metadata).encode()})
     int_columns = [name for name, _ in keys_schema]
-    parts = output_parts(plan(reader.lengths))
+    parts = output_parts(chunk_episodes(reader.lengths))
     total = sum(int(n) for n in reader.lengths)
     todo = [k for k in range(len(parts)) if not (parts_dir / f"part-{k:05d}.parquet").is_file()]
     start_time = time.perf_counter()

@@ -23,6 +23,8 @@ from typing import Sequence
 
 import numpy as np
 
+from .metrics import voc
+
 MAX_FRAMES = 64
 """Frames kept per episode; the quickstart's 60 episodes of 112 px frames make a page of 17 MB."""
 JPEG_QUALITY = 85
@@ -97,7 +99,8 @@ def _metrics_table(metrics: dict[str, dict]) -> str:
     for key in SCALARS:
         if any(key in metrics[m] for m in models):
             rows.append(f"<tr><td>{key}</td>{''.join(f'<td>{_cell(metrics[m].get(key))}</td>' for m in models)}</tr>")
-    for group, label in (("voc_per_task", "voc_text: {}"), ("success_auc_by_failure_kind", "success_auc vs {} failures")):
+    for group, label in (("voc_per_task", "voc_text: {}"),
+                         ("success_auc_by_failure_kind", "success_auc vs {} failures")):
         keys = sorted({k for m in models for k in (metrics[m].get(group) or {})})
         for key in keys:
             cells = "".join(f"<td>{_cell((metrics[m].get(group) or {}).get(key))}</td>" for m in models)
@@ -258,8 +261,6 @@ def report_from_evaluation(folder: str | Path, out: str | Path | None = None, *,
                 # a failure's own last frame is no goal: older evaluations scored it so, and are not shown
                 series.append(Series(f"{label}image goal" + (f": {image_goal}" if image_goal else ""),
                                      mine["value_image"], COLOURS[(2 * k + 1) % len(COLOURS)]))
-            from .metrics import voc
-
             vocs[name] = voc(mine["value_text"])
         reward = Series(f"{names[0] + ': ' if len(names) > 1 else ''}reward, text goal",
                         potential_rewards(c["value_text"]), "#444444")
@@ -309,7 +310,8 @@ table{border-collapse:collapse;font-size:12px} td,th{padding:3px 8px;border-bott
 th:first-child,td:first-child{text-align:left} .notes{font-size:12px;color:#a15c00;max-width:520px}
 .confusion td{text-align:center;min-width:44px} .confusion th.goal{writing-mode:vertical-rl;transform:rotate(180deg)}
 tr.episode{cursor:pointer} tr.episode:hover{background:#f2f6fb} tr.episode.selected{background:#dbe8f7}
-.flag{text-align:center} td.sub{padding-left:20px;color:#444} .player{display:flex;gap:16px;align-items:flex-start;flex-wrap:wrap}
+.flag{text-align:center} td.sub{padding-left:20px;color:#444}
+.player{display:flex;gap:16px;align-items:flex-start;flex-wrap:wrap}
 .charts{display:flex;flex-direction:column;gap:4px}
 .stage img{width:224px;height:224px;image-rendering:pixelated;border:1px solid #ccc;background:#000}
 #frame-label{font-size:12px;color:#555;margin-top:4px} .controls{display:flex;gap:12px;align-items:center;margin:8px 0}
@@ -363,13 +365,16 @@ _JS = r"""
       el('text', {x: (M.left + s.w - M.right) / 2, y: s.h - 6, 'text-anchor': 'middle'}, svg).textContent = 'frame';
     }
     el('text', {x: M.left, y: 12}, svg).textContent = yLabel;
-    const cursor = el('line', {class: 'cursor', y1: M.top, y2: s.h - M.bottom, stroke: '#bbb', 'stroke-dasharray': '3,3'}, svg);
+    const cursor = el('line', {class: 'cursor', y1: M.top, y2: s.h - M.bottom, stroke: '#bbb',
+                               'stroke-dasharray': '3,3'}, svg);
     const markers = [];
     series.forEach((c, j) => {
       const pts = c.values.map((v, t) => s.x(t).toFixed(1) + ',' + s.y(v).toFixed(1)).join(' ');
       el('polyline', {points: pts, fill: 'none', stroke: c.colour, 'stroke-width': 2}, svg);
-      el('text', {x: s.w - M.right + 8, y: M.top + 12 + 14 * j, fill: c.colour, style: 'fill:' + c.colour}, svg).textContent = c.label;
-      markers.push({c, dot: el('circle', {r: 4, fill: c.colour, stroke: '#fff', 'stroke-width': 1, class: 'marker'}, svg)});
+      el('text', {x: s.w - M.right + 8, y: M.top + 12 + 14 * j, fill: c.colour,
+                  style: 'fill:' + c.colour}, svg).textContent = c.label;
+      markers.push({c, dot: el('circle', {r: 4, fill: c.colour, stroke: '#fff', 'stroke-width': 1,
+                                          class: 'marker'}, svg)});
     });
     svg.addEventListener('mousemove', ev => {
       const box = svg.getBoundingClientRect();
@@ -429,7 +434,9 @@ _JS = r"""
   slider.addEventListener('input', () => show(+slider.value));
   playButton.addEventListener('click', play);
   document.querySelectorAll('tr.episode').forEach(r => {
-    r.addEventListener('click', () => { open(+r.dataset.index); document.getElementById('player').scrollIntoView({block: 'nearest'}); });
+    r.addEventListener('click', () => {
+      open(+r.dataset.index); document.getElementById('player').scrollIntoView({block: 'nearest'});
+    });
   });
   document.addEventListener('keydown', ev => {
     if (ev.target.tagName === 'INPUT' && ev.key !== ' ') return;  // the slider steps itself

@@ -12,7 +12,6 @@ import logging
 import os
 import pickle
 import struct
-import tempfile
 import urllib.error
 import urllib.request
 import zipfile
@@ -79,7 +78,8 @@ def read_model_directory_weights(path: Path) -> dict[str, torch.Tensor]:
     with open(path, "rb") as f:
         head = f.read(16)
     if not _looks_like_safetensors(head, path.stat().st_size):
-        kind = "a pickle or torch.save archive" if head[:1] == b"\x80" or head[:4] == b"PK\x03\x04" else "not safetensors"
+        kind = ("a pickle or torch.save archive" if head[:1] == b"\x80" or head[:4] == b"PK\x03\x04"
+                else "not safetensors")
         raise CheckpointError(f"{path}: {kind}, not a safetensors file; a model directory's weights are "
                               f"safetensors only (write them with save_pretrained or `liv convert`)")
     return normalize_state_dict(_read_safetensors(path), source=str(path))

@@ -17,7 +17,8 @@ FORMATS = ("lerobot", "liv-manifest", "epic-kitchens", "videos")
 
 __all__ = ["DatasetError", "Episode", "Problem", "VideoDataset", "LeRobotDataset", "ManifestDataset",
            "EpicKitchensDataset", "PlainVideoDataset", "LIVSampler", "SamplerConfig", "draw_indices",
-           "draw_tcn_indices", "frame_roles", "open_dataset", "detect_format", "Clip", "read_clip", "FORMATS", "frame_files", "read_video"]
+           "draw_tcn_indices", "frame_roles", "open_dataset", "detect_format", "Clip", "read_clip", "FORMATS",
+           "frame_files", "read_video"]
 
 
 def detect_format(path: str | Path) -> str:

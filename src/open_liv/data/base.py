@@ -102,6 +102,8 @@ def read_image(path: Path, episode: int | None = None) -> np.ndarray:
         with Image.open(path) as image:
             return np.asarray(image.convert("RGB"))
     except FileNotFoundError as e:
-        raise DatasetError(f"{path}: frame file missing" + (f" (episode {episode})" if episode is not None else "")) from e
+        raise DatasetError(f"{path}: frame file missing"
+                           + (f" (episode {episode})" if episode is not None else "")) from e
     except (UnidentifiedImageError, OSError, SyntaxError) as e:
-        raise DatasetError(f"{path}: corrupt image ({e})" + (f" (episode {episode})" if episode is not None else "")) from e
+        raise DatasetError(f"{path}: corrupt image ({e})"
+                           + (f" (episode {episode})" if episode is not None else "")) from e

@@ -41,7 +41,8 @@ class ManifestDataset(VideoDataset):
             try:
                 n = int(row["num_frames"])
             except ValueError:
-                raise DatasetError(f"{manifest}: row {i + 2}: num_frames {row['num_frames']!r} is not an integer")
+                raise DatasetError(f"{manifest}: row {i + 2}: num_frames {row['num_frames']!r} "
+                                   f"is not an integer") from None
             paths = []
             for k in range(n):
                 found = next((folder / f"{k}{s}" for s in IMAGE_SUFFIXES if (folder / f"{k}{s}").is_file()), None)
@@ -101,7 +102,7 @@ class EpicKitchensDataset(VideoDataset):
             try:
                 start, stop = int(row["start_frame"]), int(row["stop_frame"])
             except ValueError:
-                raise DatasetError(f"{annotations}: row {i + 2}: start_frame/stop_frame must be integers")
+                raise DatasetError(f"{annotations}: row {i + 2}: start_frame/stop_frame must be integers") from None
             if start < 1 or stop < start:
                 raise DatasetError(f"{annotations}: row {i + 2}: need 1 <= start_frame <= stop_frame "
                                    f"(EPIC frames are 1-based, inclusive); got {start}..{stop}")
@@ -161,7 +162,7 @@ class PlainVideoDataset(VideoDataset):
                 row = json.loads(line)
                 video = self.root / row["video"]
             except (json.JSONDecodeError, KeyError, TypeError) as e:
-                raise DatasetError(f"{annotations}: line {i + 1}: expected JSON with a `video` key ({e})")
+                raise DatasetError(f"{annotations}: line {i + 1}: expected JSON with a `video` key ({e})") from None
             info = None
             try:
                 info = probe(video)

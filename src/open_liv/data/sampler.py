@@ -194,7 +194,8 @@ class LIVSampler(IterableDataset):
         rank, world = self.rank, self.world_size
         if rank is None or world is None:
             dist = torch.distributed
-            rank, world = (dist.get_rank(), dist.get_world_size()) if dist.is_available() and dist.is_initialized() else (0, 1)
+            rank, world = ((dist.get_rank(), dist.get_world_size()) if dist.is_available() and dist.is_initialized()
+                           else (0, 1))
         return rank * workers + worker_id, world * workers
 
     def shard(self, stream: int, streams: int) -> list[int]:
@@ -268,7 +269,8 @@ class LIVSampler(IterableDataset):
         k = self._consumed()
         while episodes:
             epoch, position = divmod(k, len(episodes))
-            order = np.random.default_rng([self.config.seed, stream, streams, epoch, len(episodes)]).permutation(episodes)
+            order = np.random.default_rng([self.config.seed, stream, streams, epoch,
+                                           len(episodes)]).permutation(episodes)
             episode = int(order[position])
             rng = np.random.default_rng([self.config.seed, stream, streams, k, 1 << 20])
             k += 1

@@ -8,7 +8,6 @@ stream, so an episode's `from_timestamp` is exactly the running duration of the 
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 from typing import Sequence
 

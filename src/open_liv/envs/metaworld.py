@@ -182,7 +182,8 @@ class MetaWorldEnv(gym.Env):
         self._mujoco.mj_setState(m, d, state.physics, spec)
         self.env.curr_path_length = state.path_length
         self.env._prev_obs = np.array(state.prev_obs, copy=True)
-        self.env._last_stable_obs = None if state.last_stable_obs is None else np.array(state.last_stable_obs, copy=True)
+        self.env._last_stable_obs = (None if state.last_stable_obs is None
+                                     else np.array(state.last_stable_obs, copy=True))
         self.env._did_see_sim_exception = state.sim_exception
 
     def close(self) -> None:

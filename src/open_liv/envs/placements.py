@@ -28,7 +28,8 @@ def _checked(use: str, seed: int) -> int:
 
 def demo_seed(split: str, seed: int, task: str) -> int:
     """The env seed of a task's demos in `split` (train or heldout) with dataset seed `seed`."""
-    return _checked(f"demos/{split}", PLACEMENT_RANGES[f"demos/{split}"][0] + seed + zlib.crc32(task.encode()) % 100_000)
+    return _checked(f"demos/{split}",
+                    PLACEMENT_RANGES[f"demos/{split}"][0] + seed + zlib.crc32(task.encode()) % 100_000)
 
 
 def planning_seed(seed: int, episode: int) -> int:

@@ -121,7 +121,8 @@ class PlanConfig:
                                    paths=self.paths, iterations=self.iterations)
         settings = PlanSettings(task=self.task, planner=self.planner, reward=reward,
                                 model=ModelSpec(**{f.name: getattr(self.model, f.name)
-                                                   for f in dataclasses.fields(ModelSpec)}) if reward == "model" else None,
+                                                   for f in dataclasses.fields(ModelSpec)})
+                                      if reward == "model" else None,
                                 text=self.text, goal_image=goal, steps_before_success=self.steps_before_success,
                                 size=size, camera=self.camera, cem=cem, mppi=mppi,
                                 receding=True if self.receding else None, steps=self.steps, seed=self.seed)

@@ -5,5 +5,5 @@ from .embeddings import dataset_embeddings
 from .rollouts import evaluate_run, rollout_task
 from .training import BC_RESUMABLE, PRESETS, BCConfig, BCPolicy, load_policy, policy_inputs, resume_bc, train_bc
 
-__all__ = ["BC_RESUMABLE", "BCConfig", "BCPolicy", "PRESETS", "dataset_embeddings", "evaluate_run", "load_policy", "policy_inputs",
-           "resume_bc", "rollout_task", "train_bc"]
+__all__ = ["BC_RESUMABLE", "BCConfig", "BCPolicy", "PRESETS", "dataset_embeddings", "evaluate_run", "load_policy",
+           "policy_inputs", "resume_bc", "rollout_task", "train_bc"]

@@ -11,7 +11,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -54,9 +53,7 @@ def dataset_embeddings(model, dataset, *, cache: str | os.PathLike | None = None
                        progress: bool = True) -> tuple[np.ndarray, dict]:
     """(frames, D) float32 image embeddings of every frame of every episode, in episode order, and the
     cache entry's key. Read from the cache when its key matches, else computed and written atomically."""
-    from tqdm.auto import tqdm
-
-    from ..reward import encode_frames
+    from ..evaluation import episode_embeddings
 
     key = embedding_key(model, dataset)
     name = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:32]
@@ -73,9 +70,8 @@ def dataset_embeddings(model, dataset, *, cache: str | os.PathLike | None = None
             z = None
         if z is not None and z.shape == (total, model.embed_dim):
             return np.asarray(z), key
-    parts = []
-    for ep in tqdm(dataset.episodes, desc="embed frames", unit="episode", disable=not progress):
-        parts.append(encode_frames(model, dataset.read_frames(ep.index, range(ep.length)), batch_size).numpy())
+    parts = [z for _, z in episode_embeddings(model, dataset, batch_size=batch_size, progress=progress,
+                                              desc="embed frames")]
     z = np.concatenate(parts).astype(np.float32)
     folder.mkdir(parents=True, exist_ok=True)
     with atomic_path(path) as tmp, open(tmp, "wb") as f:

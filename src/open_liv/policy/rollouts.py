@@ -169,7 +169,7 @@ def _evaluate_tasks(share: _Share) -> dict:
                 last = k == len(checkpoints) - 1
                 record = episodes if last and videos != 0 else 0  # chosen once their outcomes are known
                 result = rollout_task(envs, placement_seeds(task, episodes),
-                                      lambda f, o: actor(f, o, text), max_steps=max_steps,
+                                      lambda f, o: actor(f, o, text), max_steps=max_steps,  # noqa: B023
                                       record=max(record, 1 if k == 0 and layout.image_dim else 0))
                 out["per_checkpoint"].setdefault(str(step), {})[task] = {
                     "success": result.rate, "episodes": len(result.success), "successes": int(sum(result.success)),

@@ -3,13 +3,11 @@
 from __future__ import annotations
 
 import logging
-import os
 from pathlib import Path
 
 import torch
 
 from ..jobs import atomic_path, resume_with
-
 from ..model import LIVModel
 from ..weights import CheckpointError
 from .config import RESUMABLE, TrainConfig

@@ -9,7 +9,6 @@ from __future__ import annotations
 import json
 import logging
 import math
-import os
 import shutil
 import signal
 import threading
@@ -25,8 +24,8 @@ from torch import nn
 from .. import objectives
 from ..data import LIVSampler, SamplerConfig, frame_roles, open_dataset
 from ..evaluation import evaluate_dataset
-from ..model import LIVModel, create_model, is_model_directory, numerics_path
 from ..jobs import SettingError, atomic_write_text, literal, writable_dir
+from ..model import LIVModel, create_model, is_model_directory, numerics_path
 from ..reward import encode_frames, inference
 from ..weights import CheckpointError
 from .checkpoints import checkpoint_paths, load_checkpoint, save_checkpoint
