@@ -193,7 +193,7 @@ _progress_queue = None
 def _init_process(threads: int | None, queue, initializer, initargs) -> None:
     global _progress_queue
     _progress_queue = queue
-    if threads is not None:
+    if threads:
         import torch
 
         torch.set_num_threads(threads)
@@ -214,8 +214,10 @@ def map_in_processes(fn: Callable, items: Iterable, *, workers: int = 1, initial
                      on_progress: Callable[[int], None] | None = None) -> Iterator:
     """`fn(item)` for every item, yielded in order (`ordered`) or as each finishes. With workers > 1 in
     spawned processes, each running `initializer(*initargs)` once and using `threads` torch threads
-    (default: cores / workers); with workers == 1 here, in this process, threads untouched. A worker's
-    error is raised here. `on_progress(n)` hears every `report_progress(n)` of the work."""
+    (default: cores / workers; 0: left as they are, for work that runs no torch: setting them changes
+    MuJoCo's first rendered frames by a few pixel levels); with workers == 1 here, in this process,
+    threads untouched. A worker's error is raised here. `on_progress(n)` hears every
+    `report_progress(n)` of the work."""
     global _progress_queue
     items = list(items)
     if not items:
@@ -234,7 +236,8 @@ def map_in_processes(fn: Callable, items: Iterable, *, workers: int = 1, initial
     import queue as queue_module
 
     ctx = mp.get_context("spawn")
-    threads = threads or max(1, (os.cpu_count() or 1) // workers)
+    if threads is None:
+        threads = max(1, (os.cpu_count() or 1) // workers)
     queue = ctx.Queue() if on_progress is not None else None
 
     def drain(timeout: float | None) -> None:

@@ -157,7 +157,8 @@ def _parallel_episodes(config: DemoConfig, names: list[str], workers: int, bar) 
     """Tasks simulated in `workers` processes, yielded in task order as each task completes."""
     import functools
 
-    done = map_in_processes(functools.partial(_task_job, config), names, workers=workers, on_progress=bar.update)
+    done = map_in_processes(functools.partial(_task_job, config), names, workers=workers, threads=0,
+                            on_progress=bar.update)
     for name, episodes in zip(names, done):
         for kind, episode in episodes:
             yield name, kind, episode
