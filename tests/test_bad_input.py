@@ -505,3 +505,18 @@ def test_a_plan_folder_of_the_old_default_warm_start_says_how_to_continue(tmp_pa
     capsys.readouterr()
     assert main(flags) == 1  # the default is now drawer-close's 20
     assert "pass --steps-before-success 10 to continue this folder" in _err(capsys)
+
+
+def test_a_seed_past_a_placement_range_is_refused_before_anything_is_written(tmp_path, capsys):
+    """Planning seed 200 would start from `liv bc eval`'s placements; demo seeds past the split likewise."""
+    from open_liv.cli import main
+
+    out = tmp_path / "p"
+    assert main(["plan", "--task", "drawer-open", "--out", str(out), "--reward", "oracle", "--episodes", "1",
+                 "--seed", "200"]) == 1
+    err = capsys.readouterr().err
+    assert "--seed 200 with --episodes 1: placement seed 5000017 of planning falls outside its range" in err
+    assert not out.exists()
+    assert main(["demos", "metaworld", "--out", str(tmp_path / "d"), "--tasks", "drawer-open", "--seed",
+                 "2000000"]) == 1
+    assert "--seed 2000000: placement seed" in capsys.readouterr().err and not (tmp_path / "d").exists()

@@ -85,6 +85,20 @@ def test_eval_reward_works_without_the_sim_extra(tmp_path):
     assert demos.returncode == 1 and "pip install 'open-liv[sim]'" in demos.stderr
 
 
+def test_relabel_and_the_policy_package_work_without_the_sim_extra(tmp_path):
+    """Only `liv bc eval` and the simulator commands need MetaWorld; the placement table imports without it."""
+    from .factories import write_lerobot_v3
+
+    write_lerobot_v3(tmp_path / "d", [6, 7], ["open the drawer", "press the button"], success=[True, False])
+    result = run_python("import open_liv.policy, open_liv.envs.placements\n"
+                        "from open_liv.cli import main; sys.exit(main(sys.argv[1:]))", "relabel", "--data",
+                        str(tmp_path / "d"), "--text-from-task", "--out", str(tmp_path / "r.parquet"))
+    assert result.returncode == 0, result.stderr
+    assert (tmp_path / "r.parquet").is_file()
+    help_text = run_python("from open_liv.cli import main; sys.exit(main(sys.argv[1:]))", "bc", "train", "--help")
+    assert help_text.returncode == 0 and "--task-encoding" in help_text.stdout, help_text.stderr
+
+
 def test_collection_without_the_sim_extra_skips_cleanly():
     result = run_python("import pytest; sys.exit(pytest.main(['--collect-only', '-q', '-p', 'no:cacheprovider', "
                         "'tests']))")

@@ -525,7 +525,8 @@ def bc_train(args, argv: list[str]) -> int:
         if not (config.out / "policy.json").is_file():
             raise FileNotFoundError(f"--resume: {config.out} holds no `liv bc train` run (no policy.json) to continue")
         claim_folder(config.out, "bc train", own_files=("policy.json",))
-        changes = {k: getattr(config, k) for k in given}
+        changes = {k: getattr(config, k) for k in given - {"encoder"}}
+        changes |= {k: getattr(config.encoder, k) for k in flags_given(argv, ModelSpec)}  # named by their flags
         if "preset" in flags_given(argv, args):
             changes["preset"] = args.preset  # refused by the resume rule: the run keeps its own settings
         result = resume_bc(config.out, **changes)
@@ -717,7 +718,7 @@ _COMMANDS = {
 
 def _unknown(commands: dict, argv: list[str], prog: str) -> str | None:
     """An error message when argv names no command of this level (tyro would print the help and exit 0)."""
-    names = list(commands)
+    names = [*commands, *(["train"] if prog == "liv" and "train" not in commands else [])]
     if argv and not argv[0].startswith("-") and argv[0] not in names:
         return f"{prog}: unknown command {argv[0]!r}; commands: {', '.join(names)} (see `{prog} --help`)"
     return None

@@ -79,10 +79,12 @@ def claim_folder(path: str | os.PathLike, command: str, flag: str = "--out", *,
     return path
 
 
+_UMASK = os.umask(0o022)  # reading the umask means setting it: once, at import, and put straight back
+os.umask(_UMASK)
+
+
 def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
+    return _UMASK
 
 
 @contextlib.contextmanager
@@ -91,11 +93,10 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     renamed onto `path` when the block ends, removed when it raises. A reader sees the old file or the
     new one, never a cut-short one."""
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
+    tmp = path.with_name(f".{path.name}.tmp")  # one fixed name: a killed write's leftover is replaced, not piled up
     try:
-        yield Path(tmp)
-        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp's 0600 would make it private; files follow the umask
+        yield tmp
+        os.chmod(tmp, 0o666 & ~_umask())  # safetensors writes 0600; files follow the umask
         os.replace(tmp, path)
     finally:
         Path(tmp).unlink(missing_ok=True)
@@ -119,10 +120,13 @@ def atomic_folder(path: str | os.PathLike, *, replace: bool = False) -> Iterator
     raises (a half-built folder is never seen under the final name). An empty folder at `path` is
     replaced; a full one only with `replace` (a cache rebuilt whole)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+    tmp = path.with_name(f".{path.name}.tmp")
+    if tmp.exists():  # left by a killed run
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
     try:
         yield tmp
+        os.chmod(tmp, 0o777 & ~_umask())  # a folder follows the umask (mkdir's mode is masked already)
         if path.is_dir() and (replace or not any(path.iterdir())):
             shutil.rmtree(path)
         os.replace(tmp, path)

@@ -9,7 +9,7 @@ from typing import Iterator, Literal
 import numpy as np
 
 from ..data.writer import LeRobotWriter
-from ..jobs import SettingError, map_in_processes, report_progress
+from ..jobs import SettingError, literal, map_in_processes, report_progress
 from ..tasks import TASKS, get_task
 from .metaworld import MetaWorldEnv, expert_policy
 from .placements import demo_seed
@@ -73,6 +73,11 @@ class DemoConfig:
                 raise SettingError("{} must be >= 0; got " + str(getattr(self, name)), name)
         if self.episodes + self.failures == 0:
             raise SettingError("{} and {} are both 0: nothing to write", "episodes", "failures")
+        for name in names:  # a seed past its split's range would reuse another split's placements
+            try:
+                demo_seed(self.split, self.seed, get_task(name).name)
+            except ValueError as e:
+                raise SettingError("{} " + str(self.seed) + ": " + literal(e), "seed") from None
 
 
 @dataclass

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal, Optional
 
-from ..jobs import SettingError
+from ..jobs import SettingError, literal
 from ..modelspec import ModelSpec
 from .planners import CEMConfig, MPPIConfig
 
@@ -102,6 +102,13 @@ class PlanConfig:
                 raise SettingError("{} must be >= 1; got " + str(value), name)
         if self.videos < 0:
             raise SettingError("{} must be >= 0 (0: none); got " + str(self.videos), "videos")
+        from ..envs.placements import planning_seed  # (imports torch: here, not when `liv --help` loads this)
+
+        try:  # a seed past planning's range would start from another use's placements
+            planning_seed(self.seed, self.episodes - 1)
+        except ValueError as e:
+            raise SettingError("{} " + str(self.seed) + " with {} " + str(self.episodes) + ": " + literal(e), "seed",
+                               "episodes") from None
 
     def settings(self, image_size: int | None = None):
         """The worker-side settings (the goal image read, the planners' configs built); `image_size`: the
