@@ -39,13 +39,14 @@ def configs(args) -> list[dict]:
     return out
 
 
-def run_policy(config: dict, seed: int, data: Path, dirs: dict, args) -> dict:
+def run_policy(config: dict, seed: int, data: Path, encoder_dir: Path | None, args, name: str,
+               placement_set: int = 0) -> dict:
     from open_liv.policy import BCConfig, evaluate_run, train_bc
     from open_liv.policy.training import checkpoint_paths
 
-    run = args.out / "policies" / f"{config['name']}__seed{seed}"
+    run = args.out / "policies" / name
     start = time.perf_counter()
-    encoder = {"model": str(dirs.get(config["encoder"], dirs.get("untrained", "tiny-rn")))}
+    encoder = {"model": str(encoder_dir or "tiny-rn")}
     wanted = BCConfig(data=data, out=run, encoder=encoder, task_encoding=config["task_encoding"],
                       no_image=config.get("no_image", False), steps=args.steps, checkpoint_every=args.steps // 2,
                       seed=seed, progress=not args.smoke)
@@ -56,20 +57,27 @@ def run_policy(config: dict, seed: int, data: Path, dirs: dict, args) -> dict:
         train_bc(wanted)
     trained = time.perf_counter() - start
     summary = evaluate_run(run, episodes_per_task=args.episodes, max_steps=args.max_steps, workers=args.workers,
-                           videos=1 if seed == 0 else 0, progress=not args.smoke)
+                           checkpoints=args.checkpoints, videos=1 if seed == 0 else 0, placement_set=placement_set,
+                           progress=not args.smoke)
     losses = [json.loads(line)["loss"] for line in (run / "metrics.jsonl").read_text().splitlines()
               if "loss" in line]
     return {"config": config["name"], "seed": seed, "steps": args.steps, "loss_curve": losses,
             "best": summary["best_mean_success"], "last": summary["last_mean_success"],
             "per_task_last": {t: r["success"] for t, r in
                               summary["checkpoints"][str(summary["last"])]["per_task"].items()},
+            "rollouts": sum(r["episodes"] for r in summary["checkpoints"][str(summary["last"])]["per_task"].values()),
+            "placement_set": placement_set,
             "h264_cosine": summary["h264_cosine"], "train_seconds": round(trained, 1),
             "seconds": round(time.perf_counter() - start, 1), "settings": study_settings(args)}
 
 
 def study_settings(args) -> dict:
     """What a saved result depends on: a rerun with other settings must not reuse it."""
-    return {k: getattr(args, k) for k in ("tasks", "demos", "steps", "episodes", "max_steps", "size", "model_seed")}
+    settings = {k: getattr(args, k) for k in ("tasks", "demos", "steps", "episodes", "max_steps", "size", "model_seed")}
+    if args.encoder_seeds is not None:  # the multi-seed design (absent from the first study's records)
+        settings.update(encoder_seeds=args.encoder_seeds, placements=args.placements, checkpoints=args.checkpoints)
+        del settings["model_seed"]
+    return settings
 
 
 def saved(path: Path, args) -> dict | None:
@@ -108,30 +116,80 @@ def expert_ceiling(args) -> dict:
     return out
 
 
+def shared_placements(runs: list[dict]) -> bool:
+    """Whether a row's policies were rolled out on the same placements (the first study's design)."""
+    return len({r.get("placement_set", 0) for r in runs}) < len(runs)
+
+
+def row_estimate(runs: list[dict]) -> studylib.Estimate:
+    """A configuration's last-checkpoint success by the verdict rule (placement noise included)."""
+    rollouts = runs[0].get("rollouts") or runs[0]["settings"]["episodes"] * len(runs[0]["per_task_last"])
+    return studylib.rate_estimate([r["last"] for r in runs], rollouts, shared_placements(runs))
+
+
+def claims(results: dict[str, list[dict]]) -> list[studylib.Claim]:
+    """The readings of the LCBC section, each a comparison by the verdict rule."""
+    est = {name: row_estimate(runs) for name, runs in results.items() if runs}
+    out = []
+
+    def add(claim, a, b, expect="a"):
+        if a in est and b in est:
+            out.append(studylib.Claim(claim, f"{LABELS[a.split('__')[0]]} {a.split('__')[1]}", est[a],
+                                      f"{LABELS[b.split('__')[0]]} {b.split('__')[1]}", est[b], expect, ".0%"))
+
+    for name in ("liv__onehot", "liv__text", "clip__onehot", "clip__text", "tcn+clip__onehot", "vip__onehot"):
+        add("vision helps (a trained encoder beats no image)", name, "none__onehot")
+    add("an untrained encoder is worse than no image (this study's reading, not the paper's)", "untrained__onehot",
+        "none__onehot", expect="b")
+    for encoding in ("onehot", "text"):
+        add("LIV beats CLIP (InfoNCE only)", f"liv__{encoding}", f"clip__{encoding}")
+        add("LIV beats TCN+CLIP 0.1", f"liv__{encoding}", f"tcn+clip__{encoding}")
+    add("LIV beats VIP-I", "liv__onehot", "vip__onehot")
+    add("language helps LIV (text beats one-hot)", "liv__text", "liv__onehot")
+    add("language hurts CLIP (the paper: it hurts the baselines)", "clip__text", "clip__onehot", expect="b")
+    add("language hurts TCN+CLIP (the paper: it hurts the baselines)", "tcn+clip__text", "tcn+clip__onehot",
+        expect="b")
+    return out
+
+
 def table(args, results: dict[str, list[dict]], ceiling: dict) -> str:
     def ms(values):
         return studylib.mean_std(values, ".0%")
 
+    everything = [r for runs in results.values() for r in runs]
+    per_policy = bool(everything) and not any(shared_placements(runs) for runs in results.values() if len(runs) > 1)
+    both = args.checkpoints == "all"
+    encoder_seeds = sorted({r["encoder_seed"] for r in everything if r.get("encoder_seed") is not None})
+    design = (f"encoder seeds {', '.join(map(str, encoder_seeds))} ({len(encoder_seeds)} models per objective), "
+              if len(encoder_seeds) > 1 else f"one encoder per objective (model seed {args.model_seed}), ")
+    design += ("each policy on its own placements" if per_policy else "every policy on the same placements")
     lines = [f"LCBC study: {len(args.tasks)} tasks, {args.demos} demos per task, {args.steps} steps, "
-             f"{args.episodes} rollouts per task and checkpoint (half-way and final), mean success over tasks, "
-             "mean ± population std over policy seeds.", "",
-             "| encoder | task encoding | seeds | last | best of 2 | " + " | ".join(args.tasks) + " (last) |",
-             "|---|---|---|---|---|" + "---|" * len(args.tasks)]
+             f"{args.episodes} rollouts per task and checkpoint ({'half-way and final' if both else 'final only'}), "
+             f"{design}; mean success over tasks, mean ± sample std (ddof 1) over the policies.", "",
+             "| encoder | task encoding | policies | last | " + ("best of 2 | " if both else "")
+             + " | ".join(args.tasks) + " (last) |",
+             "|---|---|---|---|" + ("---|" if both else "") + "---|" * len(args.tasks)]
     for config in configs(args):
         runs = results.get(config["name"], [])
         if not runs:
             continue
         lines.append(f"| {LABELS[config['encoder']]} | {config['task_encoding']} | {len(runs)} | "
-                     f"{ms([r['last'] for r in runs])} | {ms([r['best'] for r in runs])} | "
+                     f"{ms([r['last'] for r in runs])} | " + (f"{ms([r['best'] for r in runs])} | " if both else "")
                      + " | ".join(f"{np.mean([r['per_task_last'][t] for r in runs]):.0%}" for t in args.tasks) + " |")
-    lines.append(f"| scripted expert (ceiling) | – | – | {ceiling['mean']:.0%} | – | "
-                 + " | ".join(f"{ceiling['per_task'][t]:.0%}" for t in args.tasks) + " |")
+    if ceiling:
+        lines.append(f"| scripted expert (ceiling, placement set 0) | – | – | {ceiling['mean']:.0%} | "
+                     + ("– | " if both else "") + " | ".join(f"{ceiling['per_task'][t]:.0%}" for t in args.tasks)
+                     + " |")
     cosines = {c["encoder"]: np.mean([r["h264_cosine"] for r in results[c["name"]]]) for c in configs(args)
                if results.get(c["name"]) and results[c["name"]][0].get("h264_cosine") is not None}
     if cosines:
         lines += ["", "Mean cosine between a rendered frame's embedding and its h264-decoded copy's (training frames "
                   "come from mp4, rollout frames are raw renders): "
                   + ", ".join(f"{LABELS[e]} {c:.4f}" for e, c in cosines.items()) + "."]
+    found = claims(results)
+    if found:
+        lines += ["", "Claims by the verdict rule (last checkpoint):", "", *studylib.claims_table(found), "",
+                  f"The rule: {studylib.VERDICT_RULE}"]
     walls = sum(r["seconds"] for runs in results.values() for r in runs)
     lines += ["", f"Wall time of the policies (training + evaluation): {walls / 3600:.2f} h."]
     return "\n".join(lines) + "\n"
@@ -142,26 +200,51 @@ def parse_args(argv=None):
     return studylib.parse_bc_args(argv, description=__doc__)
 
 
+def policies(args) -> list[tuple[dict, int, int | None, str, int]]:
+    """Every policy of the study: (configuration, policy seed, encoder seed, name, placement set), every
+    configuration's first policy first. The first study: one encoder seed (--model-seed), every policy on the
+    same placements. With --encoder-seeds: each encoder seed's --seeds policies, and with --placements
+    per-policy the k-th policy of a configuration on the k-th placement set (the no-image baseline, which has no
+    encoder, takes as many policy seeds as the others have policies)."""
+    out = []
+    encoder_seeds = args.encoder_seeds or [args.model_seed]
+    for k in range(len(encoder_seeds) * args.seeds):
+        e, seed = encoder_seeds[k % len(encoder_seeds)], k // len(encoder_seeds)
+        placement_set = k if args.placements == "per-policy" else 0
+        for config in configs(args):
+            if args.encoder_seeds is None:
+                out.append((config, seed, e, f"{config['name']}__seed{seed}", placement_set))
+            elif config.get("no_image"):
+                out.append((config, k, None, f"{config['name']}__seed{k}", placement_set))
+            else:
+                out.append((config, seed, e, f"{config['name']}__enc{e}__seed{seed}", placement_set))
+    return out
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
     start = time.perf_counter()
     args.results.mkdir(parents=True, exist_ok=True)
     if not args.table:
-        dirs, data = studylib.bc_encoders(args), studylib.bc_demos(args)
+        data = studylib.bc_demos(args)
     ceiling = saved(args.results / "expert.json", args) if args.table else expert_ceiling(args)
     results: dict[str, list[dict]] = {}
-    for seed in range(args.seeds):  # every configuration's seed 0 first
-        for config in configs(args):
-            path = args.results / f"{config['name']}__seed{seed}.json"
-            if saved(path, args) is None:
-                if args.table:
-                    continue
-                print(f"== {config['name']}, seed {seed}", flush=True)
-                result = run_policy(config, seed, data, dirs, args)
-                studylib.save_json(path, result)
-                print(f"   {config['name']} seed {seed}: last {result['last']:.0%}, best {result['best']:.0%} "
-                      f"({result['seconds']:.0f} s)", flush=True)
-            results.setdefault(config["name"], []).append(json.loads(path.read_text()))
+    dirs: dict[int, dict[str, Path]] = {}
+    for config, seed, encoder_seed, name, placement_set in policies(args):
+        path = args.results / f"{name}.json"
+        if saved(path, args) is None:
+            if args.table:
+                continue
+            if encoder_seed is not None and encoder_seed not in dirs:  # trained when first needed
+                dirs[encoder_seed] = studylib.bc_encoders(args, encoder_seed)
+            encoder_dir = None if config.get("no_image") else dirs.get(encoder_seed, {}).get(config["encoder"])
+            print(f"== {name}", flush=True)
+            result = run_policy(config, seed, data, encoder_dir, args, name, placement_set)
+            result["encoder_seed"] = encoder_seed
+            studylib.save_json(path, result)
+            print(f"   {name}: last {result['last']:.0%}, best {result['best']:.0%} ({result['seconds']:.0f} s)",
+                  flush=True)
+        results.setdefault(config["name"], []).append(json.loads(path.read_text()))
     text = table(args, results, ceiling)
     (args.results / "study.md").write_text(text)
     print(text)

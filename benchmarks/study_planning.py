@@ -42,7 +42,8 @@ TASKS = ["drawer-close", "button-press", "faucet-open", "drawer-open", "door-ope
 K_CANDIDATES = (5, 10, 15, 20, 30)
 # reward name -> the reward study's row (None: MetaWorld's own reward)
 REWARDS = {"oracle": None, "cpu-small-vipl": "best", "liv": "liv", "clip": "clip", "untrained": "untrained"}
-LABELS = {"oracle": "oracle (MetaWorld reward)", "cpu-small-vipl": "cpu-small-vipl (LIV + VIP-L)", "liv": "LIV",
+LABELS = {"oracle": "oracle (MetaWorld's shaped reward of the final state)",  # a reference, not a ceiling
+          "cpu-small-vipl": "cpu-small-vipl (LIV + VIP-L)", "liv": "LIV",
           "clip": "CLIP (InfoNCE only)", "untrained": "untrained", "random": "random actions"}
 
 
@@ -65,7 +66,8 @@ def models(args) -> dict[str, Path]:
     return dirs
 
 
-def settings_for(task: str, reward: str, k: int, args, model_dirs, *, planner="cem", iterations=1, text=None):
+def settings_for(task: str, reward: str, k: int, args, model_dirs, *, planner="cem", iterations=1, text=None,
+                 seed=None):
     from open_liv.modelspec import ModelSpec
     from open_liv.planning import CEMConfig, MPPIConfig, PlanSettings
 
@@ -75,7 +77,7 @@ def settings_for(task: str, reward: str, k: int, args, model_dirs, *, planner="c
                         model=ModelSpec(str(model_dirs[reward])) if learned else None,
                         text=text, steps_before_success=k, size=args.size,
                         cem=CEMConfig(horizon=args.horizon, population=args.population, iterations=iterations),
-                        mppi=MPPIConfig(), steps=args.horizon, seed=args.seed)
+                        mppi=MPPIConfig(), steps=args.horizon, seed=args.seed if seed is None else seed)
 
 
 def cell(name: str, settings, args, model_dirs, reward: str) -> dict:
@@ -97,7 +99,8 @@ def cell(name: str, settings, args, model_dirs, reward: str) -> dict:
                              workers=args.workers, videos=args.videos, progress=not args.smoke)
     summary = {"cell": name, **{k: summary[k] for k in ("task", "planner", "reward", "text", "steps_before_success",
                                                          "episodes", "successes", "success_rate", "skipped",
-                                                         "seconds_per_episode", "seconds_split")},
+                                                         "seconds_per_episode", "seconds_split",
+                                                         "candidate_success_rate")},
                "settings": summary["settings"], "wall_seconds": round(time.perf_counter() - start, 1)}
     if reward not in ("oracle", "random"):
         summary["value_gain"] = value_gain(args.out / "cells" / name / "episodes")
@@ -107,11 +110,15 @@ def cell(name: str, settings, args, model_dirs, reward: str) -> dict:
     return summary
 
 
-def choose_k(task: str, args, model_dirs) -> dict:
-    """Scan K_CANDIDATES upwards; keep the largest k with random <= 10 % and oracle >= 80 %."""
-    path = args.results / "k" / f"{task}.json"
+def choose_k(task: str, args, model_dirs, seed: int | None = None) -> dict:
+    """Scan K_CANDIDATES upwards; keep the largest k with random <= 10 % and oracle >= 80 %. With `seed`
+    (the --k-seed stage), on that planner seed's placements, which the evaluated cells never start from."""
+    folder = "k" if seed is None else f"k-seed{seed}"
+    path = args.results / folder / f"{task}.json"
     study = {k: getattr(args, k) for k in ("episodes", "population", "horizon", "size", "seed", "model_seed")}
     study["k_candidates"] = list(args.k_candidates)
+    if seed is not None:
+        study["seed"] = seed
     if path.exists():
         saved = json.loads(path.read_text())
         if saved.get("study") != study:
@@ -123,8 +130,8 @@ def choose_k(task: str, args, model_dirs) -> dict:
     def attempt(k: int) -> dict:
         rates = {}
         for reward in ("random", "oracle"):
-            summary = cell(f"k/{task}__k{k}__{reward}", settings_for(task, reward, k, args, model_dirs), args,
-                           model_dirs, reward)
+            summary = cell(f"{folder}/{task}__k{k}__{reward}",
+                           settings_for(task, reward, k, args, model_dirs, seed=seed), args, model_dirs, reward)
             rates[reward] = summary["success_rate"]
         tried.append({"k": k, **rates})
         return rates
@@ -153,6 +160,28 @@ def choose_k(task: str, args, model_dirs) -> dict:
           + ", ".join(f"k {t['k']}: random {t['random']:.0%} oracle {t['oracle']:.0%}" for t in tried) + ")",
           flush=True)
     return result
+
+
+def record_ceiling(name: str, settings, args, model_dirs) -> dict:
+    """The oracle cell `name` planned again with every candidate's success recorded (cells saved before
+    `candidate_reached` existed lack it): its candidate success rate is the search's ceiling, the same for
+    every reward at CEM-1 (the first iteration samples before any score). The re-planned successes must
+    reproduce the saved ones; both are kept."""
+    from open_liv.planning import plan_to_folder
+
+    path = args.results / "cells" / f"{name}.json"
+    saved = cell(name, settings, args, model_dirs, "oracle")
+    if saved.get("candidate_success_rate") is not None:
+        return saved
+    again = plan_to_folder(settings, args.episodes, args.out / "cells-ceiling" / name, workers=args.workers, videos=0,
+                           progress=not args.smoke)
+    saved["candidate_success_rate"] = again["candidate_success_rate"]
+    saved["ceiling_replan"] = {"successes": again["successes"], "episodes": again["episodes"],
+                               "reproduces": again["successes"] == saved["successes"]}
+    studylib.save_json(path, saved, indent=2)
+    print(f"   {name}: ceiling {again['candidate_success_rate']:.0%} (re-planned {again['successes']}/"
+          f"{again['episodes']}, saved {saved['successes']}/{saved['episodes']})", flush=True)
+    return saved
 
 
 def other_instruction(task: str) -> tuple[str, str]:
@@ -190,6 +219,44 @@ def value_gains(results: dict, args, suffix: str) -> list[str]:
     return out if len(out) > 5 else []
 
 
+def row_estimate(results: dict, reward: str, suffix: str, tasks: list[str]) -> studylib.Estimate | None:
+    """A reward's success over a stage's cells (one model seed): the binomial error of its episodes."""
+    found = [results.get(f"{task}__{reward}__{suffix}") for task in tasks]
+    if not all(found):
+        return None
+    episodes = sum(r["episodes"] for r in found)
+    return studylib.rate_estimate([sum(r["successes"] for r in found) / episodes], episodes, shared=True)
+
+
+def claims(results: dict) -> list[studylib.Claim]:
+    """The planning section's readings, each a comparison by the verdict rule."""
+    tasks = sorted({r["task"] for r in results.values() if "task" in r and r["cell"].count("__") == 2})
+    out = []
+
+    def add(claim, a, b, expect="a"):
+        ea, eb = row_estimate(results, *a, tasks), row_estimate(results, *b, tasks)
+        if ea is not None and eb is not None:
+            out.append(studylib.Claim(claim, f"{LABELS[a[0]]} {a[1]}", ea, f"{LABELS[b[0]]} {b[1]}", eb, expect,
+                                      ".0%"))
+
+    add("fine-tuned LIV beats CLIP (InfoNCE only) as a reward", ("liv", "cem1"), ("clip", "cem1"))
+    add("fine-tuned LIV (+ VIP-L) beats CLIP as a reward", ("cpu-small-vipl", "cem1"), ("clip", "cem1"))
+    add("a reward trained in-domain beats the untrained model", ("liv", "cem1"), ("untrained", "cem1"))
+    add("a reward trained in-domain beats the untrained model", ("clip", "cem1"), ("untrained", "cem1"))
+    add("VIP-L's words-blind progress plans better than LIV (this study's reading)", ("cpu-small-vipl", "cem1"),
+        ("liv", "cem1"))
+    for reward in ("cpu-small-vipl", "liv", "clip", "untrained"):
+        add("success falls under another task's instruction (random-goal control)", (reward, "cem1"),
+            (reward, "cem1-othergoal"))
+    for reward in ("oracle", "cpu-small-vipl", "liv", "clip"):
+        add("with 3 CEM iterations in-domain rewards improve", (reward, "cem3"), (reward, "cem1"))
+    add("zero-shot rewards fall with 3 iterations (here: the untrained model)", ("untrained", "cem3"),
+        ("untrained", "cem1"), expect="b")
+    add("MPPI with a receding horizon beats one CEM plan (this study's reading)", ("cpu-small-vipl", "mppi"),
+        ("cpu-small-vipl", "cem1"))
+    return out
+
+
 def tables(args) -> str:
     results = {json.loads(p.read_text())["cell"]: json.loads(p.read_text())
                for p in (args.results / "cells").rglob("*.json")}
@@ -204,6 +271,17 @@ def tables(args) -> str:
         lines.append(f"| {task} | {k['k']}{'' if k['meets_rule'] else ' (rule not met)'} | {chosen['random']:.0%} | "
                      f"{chosen['oracle']:.0%} | " + ", ".join(f"{t['k']}: {t['random']:.0%} / {t['oracle']:.0%}"
                                                              for t in k["tried"]) + " |")
+    heldout = {t: json.loads((args.results / f"k-seed{args.k_seed}" / f"{t}.json").read_text()) for t in args.tasks
+               if (args.results / f"k-seed{args.k_seed}" / f"{t}.json").exists()}
+    if heldout:
+        lines += ["", f"k chosen again by the same rule on placements no evaluated cell starts from (planner seed "
+                  f"{args.k_seed}; the cells above chose k on the placements they are evaluated on):", "",
+                  f"| task | k (evaluation placements) | k (seed {args.k_seed}) | k tried (random / oracle) |",
+                  "|---|---|---|---|"]
+        for task, k in heldout.items():
+            lines.append(f"| {task} | {ks[task]['k'] if task in ks else '–'} | {k['k']}"
+                         f"{'' if k['meets_rule'] else ' (rule not met)'} | "
+                         + ", ".join(f"{t['k']}: {t['random']:.0%} / {t['oracle']:.0%}" for t in k["tried"]) + " |")
 
     def grid(title: str, suffix: str, rewards) -> list[str]:
         out = ["", title, "", "| reward | " + " | ".join(args.tasks) + " | mean | episodes |",
@@ -219,14 +297,36 @@ def tables(args) -> str:
                        + f" | **{mean:.0%}**{partial} | {sum(r['episodes'] for r in found)} |")
         return out if len(out) > 5 else out[:3] + ["(not run yet)"]
 
+    def ceiling(suffix: str, label: str) -> list[str]:
+        names = [f"{task}__oracle__{suffix}" for task in args.tasks]
+        rates = [results[n].get("candidate_success_rate") for n in names if n in results]
+        if not rates or any(r is None for r in rates) or len(rates) < len(names):
+            return []
+        episodes = sum(results[n]["episodes"] for n in names)
+        return [f"| {label} | " + " | ".join(f"{r:.0%}" for r in rates) + f" | **{np.mean(rates):.0%}** | "
+                f"{episodes} |"]
+
     lines += grid("CEM, 1 iteration (success rate per task):", "cem1", REWARDS)
+    lines += ceiling("cem1", "search ceiling: some candidate reaches success (the same 200 for every reward)")
     lines += grid("CEM, 3 iterations:", "cem3", REWARDS)
+    lines += ceiling("cem3", "oracle's search: some candidate reaches success (learned rewards' not measured)")
     lines += grid("Random-goal control, CEM-1 under the next task's instruction (success on the intended task):",
                   "cem1-othergoal", [r for r in REWARDS if r != "oracle"])
     lines += grid("MPPI, receding horizon (VIP's defaults: horizon 12, 32 sequences, kappa 5 on S / (1 - gamma)), "
                   "20 steps:",
                   "mppi", ["oracle", "cpu-small-vipl"])
+    lines += ceiling("mppi", "oracle's search: some path of some step reaches success")
+    replans = [r["ceiling_replan"] for r in results.values() if "ceiling_replan" in r]
+    if replans:
+        lines += ["", f"The ceilings come from the oracle's cells planned again with every candidate's success "
+                  f"recorded: {sum(r['reproduces'] for r in replans)} of {len(replans)} re-planned cells reproduce "
+                  "the saved successes exactly."]
     lines += value_gains(results, args, "cem3")
+    found = claims(results)
+    if found:
+        lines += ["", "Claims by the verdict rule (one model seed per reward: the error is the episodes' binomial "
+                  "one alone, seed noise is not measured):", "", *studylib.claims_table(found), "",
+                  f"The rule: {studylib.VERDICT_RULE}"]
     walls = sum(r["wall_seconds"] for r in results.values())
     lines += ["", f"Wall time of all cells: {walls / 3600:.2f} h ({args.workers} planning process"
               f"{'es' if args.workers > 1 else ''})."]
@@ -249,8 +349,11 @@ def parse_args(argv=None):
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--videos", type=int, default=1, help="MP4 + GIF of the first N episodes per cell")
     parser.add_argument("--rewards", nargs="+", default=list(REWARDS), choices=list(REWARDS))
-    parser.add_argument("--stages", nargs="+", default=["cem1", "othergoal", "mppi", "cem3"],
-                        choices=["cem1", "othergoal", "cem3", "mppi"])
+    parser.add_argument("--stages", nargs="+", default=["cem1", "othergoal", "mppi", "cem3", "k-heldout", "ceiling"],
+                        choices=["cem1", "othergoal", "cem3", "mppi", "k-heldout", "ceiling"],
+                        help="k-heldout: k chosen again on --k-seed's placements (never evaluated); ceiling: the "
+                             "oracle's cells with every candidate's success recorded (the search's ceiling)")
+    parser.add_argument("--k-seed", type=int, default=1, help="planner seed of the k-heldout stage's placements")
     parser.add_argument("--table", action="store_true", help="only write study.md from the saved cells")
     parser.add_argument("--smoke", action="store_true",
                         help="1 task, 1 episode, 3 rewards, one k, small plans, 32 px, 1 worker")
@@ -273,6 +376,15 @@ def main(argv=None) -> int:
         return 0
     model_dirs = models(args)
     ks = {task: choose_k(task, args, model_dirs)["k"] for task in args.tasks}
+    if "k-heldout" in args.stages:  # k again, on placements the evaluated cells never start from
+        for task in args.tasks:
+            choose_k(task, args, model_dirs, seed=args.k_seed)
+    if "ceiling" in args.stages:
+        for task in args.tasks:
+            for suffix, options in (("cem1", dict(iterations=1)), ("cem3", dict(iterations=3)),
+                                    ("mppi", dict(planner="mppi"))):
+                record_ceiling(f"{task}__oracle__{suffix}", settings_for(task, "oracle", ks[task], args, model_dirs,
+                                                                         **options), args, model_dirs)
     stages = {
         "cem1": [(task, reward, "cem1", dict(iterations=1)) for task in args.tasks for reward in args.rewards],
         "othergoal": [(task, reward, "cem1-othergoal", dict(iterations=1, text=other_instruction(task)[1]))
@@ -281,7 +393,7 @@ def main(argv=None) -> int:
         "mppi": [(task, reward, "mppi", dict(planner="mppi")) for task in args.tasks for reward in args.rewards
                  if reward in ("oracle", "cpu-small-vipl")],
     }
-    for stage in args.stages:
+    for stage in [s for s in args.stages if s in stages]:
         for task, reward, suffix, options in stages[stage]:
             cell(f"{task}__{reward}__{suffix}", settings_for(task, reward, ks[task], args, model_dirs, **options),
                  args, model_dirs, reward)

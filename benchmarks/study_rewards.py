@@ -191,7 +191,7 @@ def main(argv: list[str] | None = None) -> int:
     if unknown:
         parser.error(f"unknown rows {sorted(unknown)}; rows: {', '.join(r.name for r in study_rows)}")
     out = args.out
-    skip = ("out", "results", "rows", "smoke", "seeds", "rescore", "retrain", "suite", "workers")
+    skip = ("out", "results", "rows", "smoke", "seeds", "rescore", "retrain", "suite", "workers", "table")
     settings = {k: v for k, v in vars(args).items() if k not in skip}
     results_dir = args.results
     # what the saved results and the generated data depend on (seeds may be added later)
@@ -203,6 +203,36 @@ def main(argv: list[str] | None = None) -> int:
         folder.mkdir(parents=True, exist_ok=True)
         (folder / "settings.json").write_text(json.dumps(settings, indent=2) + "\n")
     start = time.perf_counter()
+    if not args.table:
+        train(args, out, results_dir, study_rows)
+    results: dict[str, list[dict]] = {}
+    for path in sorted(results_dir.glob("*__seed*.json")):
+        r = json.loads(path.read_text())
+        results.setdefault(r["row"], []).append(r)
+    other_words = results_dir / "other_words.json"
+    text = table(results, study_rows) + sets_table(results, study_rows)
+    if args.suite == "six":  # the recipe is chosen on the six tasks; the ten-task suite reports it
+        text += studylib.decide(results, study_rows,
+                                json.loads(other_words.read_text()) if other_words.is_file() else None)
+    text += claims_text(results)
+    (results_dir / "study.md").write_text(text + "\n")
+    print(text)
+    compared = {label: results[name] for name, label in (("liv", "LIV"), ("clip", "CLIP"), ("vip", "VIP-I"))
+                if name in results}
+    if compared and not args.table:
+        from open_liv.plots import progress_curves
+
+        progress_curves({name: [c for run in runs for c in run["curves"]] for name, runs in compared.items()},
+                        results_dir / "study_curves.png", title=f"held-out expert episodes, {len(args.tasks)} tasks, "
+                        f"{args.steps} steps from random init (all seeds pooled)")
+    print(f"wrote {results_dir}/study.md" + (f", {results_dir}/study_curves.png" if compared and not args.table
+                                            else "") + f" ({(time.perf_counter() - start) / 60:.1f} min this run)")
+    return 0
+
+
+def train(args, out: Path, results_dir: Path, study_rows: list[studylib.Row]) -> None:
+    """Every missing (row, seed) trained and scored, seed 0 of every row first; each result saved as it
+    finishes."""
     train_data, heldout = make_data(out, args)
     if args.rescore:
         done, missing = rescore(results_dir, train_data, heldout, out, args, study_rows)
@@ -223,28 +253,49 @@ def main(argv: list[str] | None = None) -> int:
             print(f"   {row.name} seed {seed}: " + ", ".join(f"{k} {result[k]:.2f}" for k in METRICS
                                                             if result[k] is not None) + f" ({result['seconds']:.0f} s)",
                   flush=True)
-    results: dict[str, list[dict]] = {}
-    for path in sorted(results_dir.glob("*__seed*.json")):
-        r = json.loads(path.read_text())
-        results.setdefault(r["row"], []).append(r)
-    other_words = results_dir / "other_words.json"
-    text = table(results, study_rows) + sets_table(results, study_rows)
-    if args.suite == "six":  # the recipe is chosen on the six tasks; the ten-task suite reports it
-        text += studylib.decide(results, study_rows,
-                                json.loads(other_words.read_text()) if other_words.is_file() else None)
-    (results_dir / "study.md").write_text(text + "\n")
-    print(text)
-    compared = {label: results[name] for name, label in (("liv", "LIV"), ("clip", "CLIP"), ("vip", "VIP-I"))
-                if name in results}
-    if compared:
-        from open_liv.plots import progress_curves
 
-        progress_curves({name: [c for run in runs for c in run["curves"]] for name, runs in compared.items()},
-                        results_dir / "study_curves.png", title=f"held-out expert episodes, {len(args.tasks)} tasks, "
-                        f"{args.steps} steps from random init (all seeds pooled)")
-    print(f"wrote {results_dir}/study.md" + (f", {results_dir}/study_curves.png" if compared else "")
-          + f" ({(time.perf_counter() - start) / 60:.1f} min this run)")
-    return 0
+
+def episode_vocs(run: dict, key: str) -> list[float]:
+    """The per-episode VOC of a result's held-out expert episodes (test split), `key` value_text or value_image."""
+    from open_liv.metrics import voc
+
+    return [voc(c[key]) for c in run["curves"] if c["success"]]
+
+
+CLAIMS = [  # (claim, row a, row b, metric, the row the paper expects ahead)
+    ("LIV fine-tunes better than CLIP alone (InfoNCE)", "liv", "clip", "voc_text", "a"),
+    ("LIV fine-tunes better than CLIP alone (InfoNCE)", "liv", "clip", "voc_image", "a"),
+    ("LIV better than VIP-I alone (image goals)", "liv", "vip", "voc_image", "a"),
+    ("LIV better than TCN+CLIP", "liv", "tcn-0.1", "voc_text", "a"),
+    ("TCN+CLIP: alpha 0.1 trains better than 0.5", "tcn-0.1", "tcn-0.5", "voc_text", "a"),
+    ("VIP-L (weight 0.1) helps", "vipl-0.1", "liv", "voc_text", "a"),
+    ("VIP-L (weight 1, 3 negatives, temperature 0.1) helps", "best", "liv", "voc_text", "a"),
+    ("sub-clip sampling (Algorithm 1) beats whole episodes (the released code)", "liv", "liv-episode", "voc_text", "a"),
+]
+
+
+def claims_text(results: dict[str, list[dict]]) -> str:
+    """The paper's claims on the test split by the verdict rule: VOC per seed, the episodes' error paired
+    (every row is scored on the same held-out episodes)."""
+    found = []
+    for claim, a, b, metric, expect in CLAIMS:
+        if not results.get(a) or not results.get(b) or "curves" not in results[a][0]:
+            continue
+        key = "value_text" if metric == "voc_text" else "value_image"
+        runs_a, runs_b = ({r["seed"]: r for r in results[name]} for name in (a, b))
+        per_a = [episode_vocs(r, key) for r in runs_a.values()]
+        per_b = [episode_vocs(r, key) for r in runs_b.values()]
+        common = sorted(set(runs_a) & set(runs_b)) or [min(runs_a)]
+        paired = studylib.paired_error([episode_vocs(runs_a[s], key) for s in common if s in runs_a],
+                                       [episode_vocs(runs_b.get(s, runs_b[min(runs_b)]), key) for s in common])
+        ea = studylib.estimate([r[metric] for r in runs_a.values()], studylib.episode_error(per_a))
+        eb = studylib.estimate([r[metric] for r in runs_b.values()], studylib.episode_error(per_b))
+        label = "text VOC" if metric == "voc_text" else "image VOC"
+        found.append(studylib.Claim(claim, f"{a} {label}", ea, f"{b} {label}", eb, expect, ".2f", paired))
+    if not found:
+        return ""
+    return "\n".join(["", "", "The paper's claims by the verdict rule (test split, held-out expert episodes):", "",
+                      *studylib.claims_table(found), "", f"The rule: {studylib.VERDICT_RULE}"])
 
 
 if __name__ == "__main__":

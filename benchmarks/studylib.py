@@ -8,7 +8,9 @@ imports another.
   through `train_reward_row`, trained into the reward study's OUT exactly as the reward study trains them.
 - The LCBC study (study_bc.py, bc_plateau.py): its settings, encoders and demos (`parse_bc_args`,
   `bc_encoders`, `bc_demos`).
-- Results: `mean_std` (mean ± population std over seeds) and `save_json` (written atomically).
+- Results: `mean_std` (mean ± sample std over seeds, ddof 1), `save_json` (written atomically) and the one
+  verdict rule every claims table follows (`VERDICT_RULE`, `Estimate`, `rate_estimate`, `compare`,
+  `claims_table`).
 - The inference paths that encode.py and reward.py compare (`INFERENCE_PATHS`), the machine a benchmark ran
   on and a model's FLOPs (encode.py, train.py: `describe`, `count_gflop`, `machine_fraction`).
 - `factories()`: tests/factories.py (the test suite's synthetic videos and their fit), for encode.py and
@@ -218,6 +220,8 @@ def parse_reward_args(argv: list[str] | None = None, parser_out: list | None = N
                         help="only add the extra held-out sets to saved results that lack them (no training)")
     parser.add_argument("--retrain", action="store_true",
                         help="with --rescore: train again the runs whose model is gone (same row, seed and data)")
+    parser.add_argument("--table", action="store_true",
+                        help="only write study.md from the saved results (no data, no training)")
     args = parser.parse_args(argv)
     if args.retrain and not args.rescore:
         parser.error("--retrain applies with --rescore only (a plain run trains what is missing anyway)")
@@ -351,14 +355,16 @@ def _could_win(vocs: list[float], leader: dict, seeds: int = 3) -> bool:
 ENCODERS = {"untrained": "untrained", "liv": "liv", "clip": "clip", "vip": "vip", "tcn+clip": "tcn-0.1"}
 
 
-def bc_encoders(args) -> dict[str, Path]:
-    """A model directory per encoder of the LCBC study: the reward study's rows (trained when missing)."""
+def bc_encoders(args, seed: int | None = None) -> dict[str, Path]:
+    """A model directory per encoder of the LCBC study: the reward study's rows at model seed `seed`
+    (default --model-seed), trained when missing."""
+    seed = args.model_seed if seed is None else seed
     dirs = {}
     for name in args.encoders:
-        target = args.out / "encoders" / f"{ENCODERS[name]}__seed{args.model_seed}"
+        target = args.out / "encoders" / f"{ENCODERS[name]}__seed{seed}"
         if not (target / "model.safetensors").is_file():
-            print(f"== encoder {name}: the reward study's row {ENCODERS[name]!r}, seed {args.model_seed}", flush=True)
-            train_reward_row(ENCODERS[name], args.model_seed, args.reward_out, args.smoke).save_pretrained(target)
+            print(f"== encoder {name}: the reward study's row {ENCODERS[name]!r}, seed {seed}", flush=True)
+            train_reward_row(ENCODERS[name], seed, args.reward_out, args.smoke).save_pretrained(target)
         dirs[name] = target
     return dirs
 
@@ -393,6 +399,13 @@ def parse_bc_args(argv=None, description: str | None = None):
     parser.add_argument("--max-steps", type=int, default=150)
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--model-seed", type=int, default=1, help="which seed of the reward study's rows")
+    parser.add_argument("--encoder-seeds", type=int, nargs="+", default=None,
+                        help="several seeds of the reward study's rows, --seeds policies each (objectives, not models)")
+    parser.add_argument("--placements", choices=("shared", "per-policy"), default="shared",
+                        help="per-policy: each policy of a configuration on its own evaluation placements, so the "
+                             "spread between policies includes placement noise")
+    parser.add_argument("--checkpoints", choices=("all", "last"), default="all",
+                        help="the checkpoints rolled out (all: half-way and final)")
     parser.add_argument("--size", type=int, default=112)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--table", action="store_true", help="only write study.md from the saved results")
@@ -408,13 +421,131 @@ def parse_bc_args(argv=None, description: str | None = None):
 # --- results ---------------------------------------------------------------------------------------------
 
 def mean_std(values: list[float], spec: str = ".2f") -> str:
-    """Mean ± population std of the finite values, each formatted with `spec` (one value: itself; none: "-")."""
+    """Mean ± sample std (ddof 1) of the finite values, each formatted with `spec` (one value: itself; none: "-")."""
     values = [v for v in values if v is not None and np.isfinite(v)]
     if not values:
         return "-"
     if len(values) == 1:
         return f"{values[0]:{spec}}"
-    return f"{np.mean(values):{spec}} ± {np.std(values):{spec}}"
+    return f"{np.mean(values):{spec}} ± {np.std(values, ddof=1):{spec}}"
+
+
+# --- the verdict rule --------------------------------------------------------------------------------------
+
+VERDICT_RULE = (
+    "A row's estimate is the mean over its n seeds; its standard error is sqrt(s^2 / n + e^2), with s the sample "
+    "std over seeds (ddof 1) and e the evaluation set's own sampling error where every seed was scored on the same "
+    "set (placements or episodes): sqrt(p (1 - p) / m) for a success rate over m rollouts, the per-episode std over "
+    "sqrt(m) for a metric averaged over m episodes; e = 0 where each seed had its own set, whose noise is then "
+    "inside s. With one seed s is unknown and the error is e alone (marked 'one seed'). A gap d between two rows "
+    "decides a comparison when |d| > 2 sqrt(SE_a^2 + SE_b^2); otherwise it is a tie. Where both rows were scored on "
+    "the same episodes and the per-episode scores are kept (the reward study), the two e terms are replaced by one, "
+    "the e of the per-episode differences (paired). A claim is 'agree' when "
+    "decided in the paper's direction, 'disagree' when decided against it, 'inconclusive' on a tie.")
+
+
+@dataclass
+class Estimate:
+    """A row's mean over seeds and its standard error by `VERDICT_RULE`."""
+
+    mean: float
+    n: int
+    std: float | None
+    """Sample std over the seeds (ddof 1); None with one seed."""
+    shared_error: float = 0.0
+    """e: the sampling error of an evaluation set every seed shared (0 when each seed had its own)."""
+
+    @property
+    def seed_variance(self) -> float:
+        return 0.0 if self.std is None else self.std ** 2 / self.n
+
+    @property
+    def se(self) -> float:
+        return float(np.sqrt(self.seed_variance + self.shared_error ** 2))
+
+    def text(self, spec: str = ".2f") -> str:
+        spread = f" ± {self.std:{spec}}" if self.std is not None else ""
+        return f"{self.mean:{spec}}{spread} (n {self.n}{', one seed' if self.n == 1 else ''})"
+
+
+def estimate(values: list[float], shared_error: float = 0.0) -> Estimate:
+    """The estimate of per-seed values (`shared_error`: e of `VERDICT_RULE`)."""
+    values = [float(v) for v in values]
+    if not values:
+        raise ValueError("no values to estimate from")
+    std = float(np.std(values, ddof=1)) if len(values) > 1 else None
+    return Estimate(float(np.mean(values)), len(values), std, shared_error)
+
+
+def rate_estimate(rates: list[float], rollouts: int, shared: bool) -> Estimate:
+    """A success rate's estimate: per-seed rates over `rollouts` each; `shared`: every seed rolled out on the
+    same placements (so their binomial error does not average out across seeds)."""
+    p = float(np.mean(rates))
+    return estimate(rates, float(np.sqrt(p * (1 - p) / rollouts)) if shared else 0.0)
+
+
+def episode_error(per_seed_episodes: list[list[float]]) -> float:
+    """e for a metric averaged over a shared set of episodes: the per-episode std (ddof 1) over sqrt(m),
+    averaged over the seeds' sets."""
+    errors = [np.std(v, ddof=1) / np.sqrt(len(v)) for v in per_seed_episodes if len(v) > 1]
+    return float(np.mean(errors)) if errors else 0.0
+
+
+def compare(a: Estimate, b: Estimate, paired_error: float | None = None) -> tuple[float, float, str]:
+    """(d = a - b, its decision threshold 2 SE_d, 'a' | 'b' | 'tie') by `VERDICT_RULE` (`paired_error`: the
+    e of per-episode differences on a set both rows were scored on, in place of their own e terms)."""
+    d = a.mean - b.mean
+    if paired_error is None:
+        variance = a.se ** 2 + b.se ** 2
+    else:
+        variance = a.seed_variance + b.seed_variance + paired_error ** 2
+    threshold = 2.0 * float(np.sqrt(variance))
+    return d, threshold, ("a" if d > threshold else "b" if d < -threshold else "tie")
+
+
+def paired_error(per_seed_a: list[list[float]], per_seed_b: list[list[float]]) -> float:
+    """e of the per-episode differences a - b (ddof 1, over sqrt(m)), averaged over the seeds both have."""
+    errors = []
+    for a, b in zip(per_seed_a, per_seed_b):
+        diff = np.asarray(a, dtype=float) - np.asarray(b, dtype=float)
+        if len(diff) > 1:
+            errors.append(np.std(diff, ddof=1) / np.sqrt(len(diff)))
+    return float(np.mean(errors)) if errors else 0.0
+
+
+def verdict(a: Estimate, b: Estimate, expect: str = "a", paired: float | None = None) -> str:
+    """agree / disagree / inconclusive for a claim that expects row `expect` ('a' or 'b') ahead."""
+    winner = compare(a, b, paired)[2]
+    if winner == "tie":
+        return "inconclusive"
+    return "agree" if winner == expect else "disagree"
+
+
+@dataclass
+class Claim:
+    """One comparison of a claims table: `a` vs `b` on one metric, the paper expecting `expect` ahead."""
+
+    claim: str
+    a_label: str
+    a: Estimate
+    b_label: str
+    b: Estimate
+    expect: str = "a"
+    spec: str = ".2f"
+    paired_error: float | None = None
+    """e of the per-episode differences, where both rows were scored on the same episodes."""
+
+
+def claims_table(claims: list[Claim]) -> list[str]:
+    """Markdown lines: each claim with both estimates, the gap against its threshold and the verdict."""
+    out = ["| claim | A | B | A − B (threshold 2 SE) | verdict |", "|---|---|---|---|---|"]
+    for c in claims:
+        d, threshold, _ = compare(c.a, c.b, c.paired_error)
+        note = " (one seed)" if 1 in (c.a.n, c.b.n) else ""
+        out.append(f"| {c.claim} | {c.a_label}: {c.a.text(c.spec)} | {c.b_label}: {c.b.text(c.spec)} | "
+                   f"{d:+{c.spec}} (±{threshold:{c.spec}}) | **{verdict(c.a, c.b, c.expect, c.paired_error)}**"
+                   f"{note} |")
+    return out
 
 
 def save_json(path: Path, data, indent: int | None = None) -> None:

@@ -164,6 +164,21 @@ def test_bad_mujoco_gl_is_a_clear_error():
     assert "setup_system.sh" in result.stderr
 
 
+def test_an_env_renders_after_the_scripted_expert_was_loaded_first():
+    """Loading an expert imports metaworld (and so mujoco): it must pick the GL backend first, or the
+    process's first env refuses to render (the LCBC study's parent process hit this)."""
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM")}
+    code = ("from open_liv.envs.metaworld import MetaWorldEnv, expert_policy; expert_policy('button-press'); "
+            "e = MetaWorldEnv('button-press', size=16); e.reset(seed=0); print(e.render().shape); e.close()")
+    result = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=180)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert "(16, 16, 3)" in result.stdout
+
+
 def test_backend_failure_says_what_to_install(monkeypatch):
     import sys
 
@@ -301,3 +316,52 @@ def test_the_placement_seed_ranges_are_disjoint_and_each_use_stays_in_its_own():
         planning_seed(200, 0)
     with pytest.raises(ValueError, match="outside its range"):
         demo_seed("train", 1_000_000, "button-press")
+
+
+@pytest.mark.parametrize("task, sites", [("drawer-open", 1), ("door-open", 1), ("faucet-open", 2),
+                                         ("button-press", 0)])
+def test_hiding_the_goal_marker_changes_pixels_not_physics(task, sites):
+    """MetaWorld draws a green goal sphere (a cue the words should give): goal_marker=False hides those
+    sites and nothing else; the simulation, observations and rewards stay bit-equal."""
+    shown, hidden = mw.MetaWorldEnv(task, size=64), mw.MetaWorldEnv(task, size=64, goal_marker=False)
+    try:
+        assert len(mw.goal_sites(hidden.env.model)) == sites
+        obs = [env.reset(seed=11)[0] for env in (shown, hidden)]
+        np.testing.assert_array_equal(*obs)
+        action = np.array([0.3, -0.2, 0.1, 0.5])
+        steps = [env.step(action) for env in (shown, hidden)]
+        np.testing.assert_array_equal(steps[0][0], steps[1][0])
+        assert steps[0][1] == steps[1][1]
+        a, b = shown.render(), hidden.render()
+        if sites == 0:
+            np.testing.assert_array_equal(a, b)
+        else:
+            differ = np.any(a != b, axis=-1)
+            greenish = (a[..., 1].astype(int) - a[..., [0, 2]].max(axis=-1)) > 40
+            assert 0 < differ.sum() < 0.02 * differ.size  # a few pixels: the marker's
+            assert greenish[differ].mean() > 0.5 and not ((b[..., 1].astype(int) - b[..., [0, 2]].max(axis=-1))
+                                                           > 40)[differ].any()
+    finally:
+        shown.close()
+        hidden.close()
+
+
+def test_demos_record_a_hidden_goal_marker_and_bc_rolls_out_the_same_way(tmp_path):
+    from open_liv.policy import BCConfig, train_bc
+
+    config = DemoConfig(out=tmp_path / "demos", tasks=["drawer-open"], episodes=1, size=32, max_steps=150,
+                        hide_goal_marker=True, workers=1)
+    generate(config, progress=False)
+    ds = open_dataset(tmp_path / "demos")
+    assert ds.render_info["render.goal_marker"] is False
+    plain = tmp_path / "plain"
+    generate(DemoConfig(out=plain, tasks=["drawer-open"], episodes=1, size=32, max_steps=150, workers=1),
+             progress=False)
+    assert open_dataset(plain).render_info["render.goal_marker"] is True
+    hidden, marked = ds.read_frames(0, [0]), open_dataset(plain).read_frames(0, [0])
+    assert not np.array_equal(hidden, marked)  # the same placement, drawn with and without the sphere
+    run = tmp_path / "bc"
+    train_bc(BCConfig(data=tmp_path / "demos", out=run, no_image=True, steps=2, checkpoint_every=2, progress=False))
+    import json
+
+    assert json.loads((run / "policy.json").read_text())["goal_marker"] is False

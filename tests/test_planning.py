@@ -83,6 +83,116 @@ def test_mppi_noise_is_trajopts_filter():
     np.testing.assert_array_equal(mppi.mean[-2:], [[20, 21, 22, 23]] * 2)
 
 
+class _Toy:
+    """Dynamics on a toy quadratic (no simulator): 'success' at any step when a sequence's first action is
+    within 0.1 of `goal` in every dimension."""
+
+    action_dim = 2
+
+    def __init__(self, goal=0.5):
+        self.goal, self.batches = goal, []
+
+    def rollout(self, actions, render):
+        self.batches.append(actions.copy())
+        reached = np.abs(actions[:, 0] - self.goal).max(axis=1) < 0.1
+        return Finals(None, -((actions - self.goal) ** 2).sum(axis=(1, 2)), np.zeros(len(actions), bool), reached)
+
+
+class _ByReward:
+    name, needs_frames = "oracle", False
+
+    def __call__(self, finals):
+        return finals.rewards
+
+
+class _Against(_ByReward):
+    def __call__(self, finals):
+        return -finals.rewards
+
+
+from open_liv.planning.planners import Finals  # noqa: E402
+
+
+def test_cem1_candidates_and_their_ceiling_do_not_depend_on_the_reward():
+    """The first iteration samples before any score: with one iteration every reward chooses among the
+    same sequences, so `candidate_reached` (some candidate succeeds) is the ceiling of every CEM-1 cell."""
+    from open_liv.planning import CEMConfig, plan_cem
+
+    config = CEMConfig(horizon=3, population=400, iterations=1)
+    good, bad = _Toy(), _Toy()
+    a = plan_cem(good, _ByReward(), config, np.random.default_rng(3))
+    b = plan_cem(bad, _Against(), config, np.random.default_rng(3))
+    np.testing.assert_array_equal(good.batches[0], bad.batches[0])
+    reached = np.abs(good.batches[0][:, 0] - 0.5).max(axis=1) < 0.1
+    assert reached.any() and not reached.all()
+    assert a.candidate_reached is b.candidate_reached is True
+    assert not np.array_equal(a.actions, b.actions)  # the rewards pick different sequences among them
+    none = plan_cem(_Toy(goal=5.0), _ByReward(), config, np.random.default_rng(3))  # out of reach
+    assert none.candidate_reached is False
+
+
+def test_cem_select_last_and_unclipped_refits_follow_lorel():
+    """select=last executes the last iteration's argmax even where an earlier one scored higher;
+    clip_samples=False refits the elites on unclipped samples while the dynamics see clipped actions."""
+    from open_liv.planning import CEMConfig, plan_cem
+
+    class Worsening(_Toy):  # every later iteration scores lower: the best is the first iteration's
+        def rollout(self, actions, render):
+            finals = super().rollout(actions, render)
+            finals.rewards = finals.rewards - 100.0 * (len(self.batches) - 1)
+            return finals
+
+    for select in ("best", "last"):
+        dynamics = Worsening()
+        plan = plan_cem(dynamics, _ByReward(), CEMConfig(horizon=3, population=50, iterations=3, select=select),
+                        np.random.default_rng(0))
+        which = 0 if select == "best" else 2
+        scores = -((dynamics.batches[which] - 0.5) ** 2).sum(axis=(1, 2)) - 100.0 * which
+        np.testing.assert_allclose(plan.actions, dynamics.batches[which][np.argmax(scores)])
+        assert plan.score == pytest.approx(scores.max())
+
+    class FarGoal(_Toy):  # the optimum lies outside [-1, 1]: unclipped samples spread past the edge
+        def rollout(self, actions, render):
+            assert np.abs(actions).max() <= 1.0  # what is rolled out is always clipped
+            return super().rollout(actions, render)
+
+    at_edge = {}
+    for clip in (True, False):
+        dynamics = FarGoal(goal=3.0)
+        plan = plan_cem(dynamics, _ByReward(), CEMConfig(horizon=2, population=200, iterations=3, clip_samples=clip),
+                        np.random.default_rng(1))
+        assert np.abs(plan.actions).max() <= 1.0
+        at_edge[clip] = float(np.mean(dynamics.batches[2] == 1.0))
+    # unclipped elites past the edge move the Gaussian past it: more of the third iteration lands on +1
+    assert at_edge[False] > at_edge[True] + 0.1
+
+
+def test_mppi_shift_fill_mean_starts_the_new_step_from_zero():
+    from open_liv.planning import MPPI, MPPIConfig
+
+    mppi = MPPI(MPPIConfig(horizon=3, paths=2, shift_fill="mean"), action_dim=2)
+    mppi.mean = np.arange(6.0).reshape(3, 2)
+    mppi.advance()
+    np.testing.assert_array_equal(mppi.mean, [[2, 3], [4, 5], [0, 0]])
+    with pytest.raises(ValueError, match="shift fill must be repeat or mean"):
+        MPPI(MPPIConfig(shift_fill="zero"), action_dim=2)
+
+
+def test_planner_options_at_their_defaults_leave_old_plan_folders_matching(tmp_path):
+    """A folder planned before the LOREL/VIP options existed records no such keys: it must still match."""
+    from open_liv.planning import CEMConfig, MPPIConfig, PlanSettings, settings_record
+
+    base = PlanSettings(task="button-press", planner="cem", reward="oracle", steps_before_success=9, size=32)
+    record = settings_record(base, None)
+    assert set(record["cem"]) == {"horizon", "population", "elite_fraction", "iterations"}
+    lorel = settings_record(PlanSettings(task="button-press", planner="cem", reward="oracle", steps_before_success=9,
+                                         size=32, cem=CEMConfig(select="last", clip_samples=False)), None)
+    assert lorel["cem"]["select"] == "last" and lorel["cem"]["clip_samples"] is False
+    vip = settings_record(PlanSettings(task="button-press", planner="mppi", reward="oracle", steps_before_success=9,
+                                       size=32, mppi=MPPIConfig(shift_fill="mean")), None)
+    assert vip["mppi"]["shift_fill"] == "mean"
+
+
 def test_mppi_weighs_model_scores_on_the_value_scale():
     """Cosines 0.05 apart are a strong preference once scaled to S / (1 - gamma), as kappa expects."""
     from open_liv.planning import MPPI, Finals, MPPIConfig
@@ -190,6 +300,10 @@ def test_liv_plan_end_to_end_writes_and_resumes(tmp_path, capsys):
     assert summary["episodes"] == 2 and f"{summary['successes']}/2 episodes solved" in printed
     episode = json.loads((out / "episodes" / "episode_000.json").read_text())
     second = json.loads((out / "episodes" / "episode_001.json").read_text())
+    # the search's ceiling: a solved episode executed a candidate that reached success
+    assert summary["candidate_success_rate"] == np.mean([e["candidate_reached"] for e in (episode, second)])
+    assert all(e["candidate_reached"] for e in (episode, second) if e["success"])
+    assert f"search ceiling: in {summary['candidate_success_rate']:.0%} of the episodes" in printed
     assert episode["placement_seed"] != second["placement_seed"]
     assert (out / "videos" / "episode_000.gif").stat().st_size > 1000
     assert (out / "videos" / "episode_000.mp4").stat().st_size > 1000
@@ -206,6 +320,9 @@ def test_liv_plan_end_to_end_writes_and_resumes(tmp_path, capsys):
     (["--task", "button-press", "--text", "  "], "--text is empty"),
     (["--task", "button-press", "--reward", "oracle", "--text", "press it"], "--text and --goal-image go with"),
     (["--task", "button-press", "--planner", "random", "--iterations", "3"], "do not apply to --planner random"),
+    (["--task", "button-press", "--planner", "mppi", "--cem-select", "last"], "--cem-select does not apply to "
+     "--planner mppi"),
+    (["--task", "button-press", "--mppi-shift-fill", "mean"], "--mppi-shift-fill does not apply to --planner cem"),
 ])
 def test_liv_plan_refuses_bad_input(tmp_path, capsys, extra, message):
     from open_liv.cli import main
@@ -233,7 +350,7 @@ def test_a_goal_image_of_another_size_names_both_sizes(tmp_path, capsys):
 def test_the_default_warm_start_is_the_planning_studys_k_per_task():
     from pathlib import Path
 
-    from open_liv.planning import ORACLE_SUCCESS, WARM_STARTS, PlanSettings, oracle_ceiling
+    from open_liv.planning import ORACLE_SUCCESS, WARM_STARTS, PlanSettings, oracle_reference
 
     results = Path(__file__).resolve().parents[1] / "benchmarks" / "study_planning" / "k"
     for path in sorted(results.glob("*.json")):  # the library's table is the study's committed result
@@ -244,9 +361,9 @@ def test_the_default_warm_start_is_the_planning_studys_k_per_task():
     assert PlanSettings(task="drawer-open").steps_before_success == 10
     assert PlanSettings(task="window-open").steps_before_success == 10  # not measured: the old default
     assert PlanSettings(task="drawer-open", steps_before_success=5).steps_before_success == 5
-    assert oracle_ceiling("drawer-open", 15) == (15, 0.0)
-    assert oracle_ceiling("drawer-open", 20) == (15, 0.0)  # at least as hard as 15, where it solved nothing
-    assert oracle_ceiling("drawer-open", 12) is None and oracle_ceiling("window-open", 30) is None
+    assert oracle_reference("drawer-open", 15) == (15, 0.0)
+    assert oracle_reference("drawer-open", 20) == (15, 0.0)  # at least as hard as 15, where it solved nothing
+    assert oracle_reference("drawer-open", 12) is None and oracle_reference("window-open", 30) is None
 
 
 @requires_sim
@@ -257,10 +374,11 @@ def test_liv_plan_says_when_the_warm_start_is_out_of_the_oracles_reach(tmp_path,
              "--size", "32", "--videos", "0"]
     assert main([*flags, "--out", str(tmp_path / "a"), "--steps-before-success", "20"]) == 0
     out = capsys.readouterr().out
-    assert "with random actions (no reward)" in out and "none reward" not in out
-    assert "the oracle (MetaWorld's own reward" in out and "solved 0% of 20 drawer-open episodes already from 15" in out
+    assert "with random actions (no reward)" in out and "none reward" not in out and "search ceiling" not in out
+    assert "the oracle (MetaWorld's shaped reward of the final state" in out
+    assert "solved 0% of 20 drawer-open episodes already from 15" in out
     summary = json.loads((tmp_path / "a" / "summary.json").read_text())
-    assert summary["oracle_ceiling"] == {"steps_before_success": 15, "success_rate": 0.0, "episodes": 20}
+    assert summary["oracle_reference"] == {"steps_before_success": 15, "success_rate": 0.0, "episodes": 20}
     assert main([*flags, "--out", str(tmp_path / "b")]) == 0
     out = capsys.readouterr().out
     assert "warm start: 10 expert steps before success (the planning study's k" in out and "note:" not in out

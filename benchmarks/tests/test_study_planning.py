@@ -29,7 +29,14 @@ def test_planning_study_smoke_runs_every_stage_and_resumes(tmp_path, capsys):
     other = json.loads((results / "cells" / "button-press__cpu-small-vipl__cem1-othergoal.json").read_text())
     assert other["text"] == "turn the faucet on"  # the next task's instruction, not the task's own
     table = (results / "study.md").read_text()
-    assert "Random-goal control" in table and "| oracle (MetaWorld reward) |" in table
+    assert "Random-goal control" in table and "| oracle (MetaWorld's shaped reward of the final state) |" in table
+    # the search's ceiling (every candidate's success) in the oracle's cells, and k chosen on unevaluated placements
+    oracle = json.loads((results / "cells" / "button-press__oracle__cem1.json").read_text())
+    assert 0.0 <= oracle["candidate_success_rate"] <= 1.0 and oracle["candidate_success_rate"] >= oracle["success_rate"]
+    heldout = json.loads((results / "k-seed1" / "button-press.json").read_text())
+    assert heldout["study"]["seed"] == 1 and heldout["tried"]
+    assert "search ceiling: some candidate reaches success" in table and "k chosen again by the same rule" in table
+    assert "Claims by the verdict rule" in table
     gain = json.loads((results / "cells" / "button-press__untrained__cem3.json").read_text())["value_gain"]
     assert gain["solved"]["episodes"] + gain["failed"]["episodes"] == 1  # saved with the cell, not read from --out
     shutil.rmtree(tmp_path / "out" / "cells")
@@ -40,3 +47,12 @@ def test_planning_study_smoke_runs_every_stage_and_resumes(tmp_path, capsys):
     assert study.main(flags) == 0
     assert "== " not in capsys.readouterr().out
     assert {p: p.stat().st_mtime_ns for p in results.rglob("*.json")} == before
+    # a cell saved before candidates were recorded: the ceiling stage plans it again and checks it reproduces
+    path = results / "cells" / "button-press__oracle__cem1.json"
+    old = json.loads(path.read_text())
+    rate = old.pop("candidate_success_rate")
+    path.write_text(json.dumps(old))
+    assert study.main([*flags, "--stages", "ceiling"]) == 0
+    again = json.loads(path.read_text())
+    assert again["candidate_success_rate"] == rate and again["ceiling_replan"]["reproduces"] is True
+    assert "1 of 1 re-planned cells reproduce the saved successes exactly" in (results / "study.md").read_text()

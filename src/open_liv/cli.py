@@ -480,16 +480,19 @@ def plan(args) -> int:
           f"({summary['success_rate']:.0%}) with {scored_by}"
           + (f" toward \"{summary['text']}\"" if summary["text"] else "")
           + (f"; {summary['skipped']} placements skipped (the expert never succeeded)" if summary["skipped"] else ""))
-    ceiling = summary.get("oracle_ceiling")
+    if summary.get("candidate_success_rate") is not None:
+        print(f"search ceiling: in {summary['candidate_success_rate']:.0%} of the episodes some sequence the planner "
+              f"tried reached success (what a perfect scorer of the same candidates could have solved)")
+    reference = summary.get("oracle_reference")
     k = summary["steps_before_success"]
-    if ceiling is not None and ceiling["success_rate"] < 0.5:
+    if reference is not None and reference["success_rate"] < 0.5:
         from .planning import warm_start_steps
 
-        at = "from this warm start" if ceiling["steps_before_success"] == k else (
-            f"already from {ceiling['steps_before_success']} steps before success")
-        print(f"note: in the planning study the oracle (MetaWorld's own reward, one CEM plan of 200 x 20) solved "
-              f"{ceiling['success_rate']:.0%} of {ceiling['episodes']} {summary['task']} episodes {at}: "
-              f"{k} steps before success is out of reach for any reward here; the study's warm start for "
+        at = "from this warm start" if reference["steps_before_success"] == k else (
+            f"already from {reference['steps_before_success']} steps before success")
+        print(f"note: in the planning study the oracle (MetaWorld's shaped reward of the final state, one CEM plan "
+              f"of 200 x 20) solved {reference['success_rate']:.0%} of {reference['episodes']} {summary['task']} "
+              f"episodes {at}: {k} steps before success is a hard start; the study's warm start for "
               f"{summary['task']} is {warm_start_steps(summary['task'])} (the default)")
     print(f"{summary['seconds_per_episode']:.1f} s per episode (physics {split['physics']:.1f} s, rendering "
           f"{split['render']:.1f} s, reward {split['score']:.1f} s)")
@@ -570,13 +573,17 @@ class BCEvalArgs:
     videos: Optional[int] = None
     """Episodes per task filmed at the last checkpoint, successes and failures in turn (default: the first
     success and the first failure of each task, where there are both; 0: none)."""
+    placement_set: int = 0
+    """Which disjoint set of --episodes-per-task placements per task to roll out on (0, 1, ...): give each
+    policy seed its own set so that placement noise shows in the spread between seeds."""
 
 
 def bc_eval(args: BCEvalArgs) -> int:
     from .policy import evaluate_run
 
     summary = evaluate_run(args.run, episodes_per_task=args.episodes_per_task, max_steps=args.max_steps,
-                           checkpoints=args.checkpoints, tasks=args.tasks, workers=args.workers, videos=args.videos)
+                           checkpoints=args.checkpoints, tasks=args.tasks, workers=args.workers, videos=args.videos,
+                           placement_set=args.placement_set)
     steps = sorted(summary["checkpoints"], key=int)
     tasks = summary["tasks"]
     print(f"{'step':>8} " + " ".join(f"{t:>14}" for t in tasks) + f" {'mean':>6}")

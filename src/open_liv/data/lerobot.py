@@ -108,6 +108,11 @@ class LeRobotDataset(VideoDataset):
     def fps(self) -> float:
         return self._fps
 
+    @property
+    def render_info(self) -> dict:
+        """The camera feature's `info` in meta/info.json (how its frames were made, e.g. render.goal_marker)."""
+        return dict(self.info.get("features", {}).get(self.camera, {}).get("info") or {})
+
     # --- v3.0 -----------------------------------------------------------------------------------
     def _open_v3(self) -> None:
         import pyarrow as pa

@@ -68,7 +68,8 @@ class LeRobotWriter:
                  state_dim: int | None = None, action_dim: int | None = None, success: bool = False,
                  codec: str = "libx264", gop: int = 2, crf: int = 23, chunks_size: int = 1000,
                  data_file_mb: float = 100.0, video_file_mb: float = 200.0,
-                 max_episodes_per_file: int | None = None, robot_type: str | None = None):
+                 max_episodes_per_file: int | None = None, robot_type: str | None = None,
+                 video_info: dict | None = None):
         self.root = Path(root)
         if (self.root / "meta" / "info.json").exists():
             raise FileExistsError(f"{self.root}: a dataset is already there")
@@ -77,6 +78,7 @@ class LeRobotWriter:
         self.codec, self.gop, self.crf = codec, gop, crf
         self.chunks_size, self.data_file_mb, self.video_file_mb = chunks_size, data_file_mb, video_file_mb
         self.max_episodes_per_file, self.robot_type = max_episodes_per_file, robot_type
+        self.video_info = dict(video_info or {})  # extra keys of the camera feature's "info" (how it was rendered)
         self.tasks: dict[str, int] = {}
         self.episode_rows: list[dict] = []
         self.total_frames = 0
@@ -237,7 +239,7 @@ class LeRobotWriter:
                           "info": {"video.height": h, "video.width": w, "video.codec": "h264" if "264" in self.codec
                                    else self.codec, "video.pix_fmt": "yuv420p", "video.is_depth_map": False,
                                    "video.fps": self.fps, "video.channels": 3, "video.g": self.gop,
-                                   "video.crf": self.crf, "has_audio": False}}}
+                                   "video.crf": self.crf, "has_audio": False, **self.video_info}}}
         if self.state_dim:
             features["observation.state"] = {"dtype": "float32", "shape": [self.state_dim], "names": None}
         if self.action_dim:

@@ -14,6 +14,8 @@ from ..tasks import TASKS, get_task
 from .metaworld import MetaWorldEnv, expert_policy
 from .placements import demo_seed
 
+GOAL_MARKER_INFO = "render.goal_marker"  # the camera feature's info key: were MetaWorld's goal sites drawn
+
 FPS = 80  # MetaWorld's control rate: 5 physics steps of 2.5 ms per action
 
 
@@ -35,6 +37,9 @@ class DemoConfig:
     """Frame size in pixels (square)."""
     camera: str = "corner"
     """MetaWorld camera."""
+    hide_goal_marker: bool = False
+    """Render without MetaWorld's goal-site marker (a green sphere at the target: a goal cue the words
+    should give). Recorded in the dataset; `liv bc` rolls out as its demos were rendered."""
     noise: float = 0.1
     """Std of Gaussian noise added to the expert's actions."""
     split: Literal["train", "heldout"] = "train"
@@ -132,7 +137,8 @@ def task_episodes(config: DemoConfig, task_name: str) -> Iterator[tuple[str, tup
     seed = _seed(config, task.name)
     rng = np.random.default_rng(seed)
     env = MetaWorldEnv(task, size=config.size, camera=config.camera, seed=seed,
-                       mt1_seed=1 + config.seed if config.placements == "mt1" else None)
+                       mt1_seed=1 + config.seed if config.placements == "mt1" else None,
+                       goal_marker=not config.hide_goal_marker)
     expert = expert_policy(task)
     others = [t for t in TASKS.values() if t.name != task.name]
     try:
@@ -179,7 +185,8 @@ def generate(config: DemoConfig, progress: bool = True) -> DemoSummary:
     names = [get_task(t).name for item in config.tasks for t in item.split(",") if t.strip()]  # "a,b" or "a b"
     workers = min(config.workers or os.cpu_count() or 1, len(names))
     writer = LeRobotWriter(config.out, fps=FPS, camera=f"observation.images.{config.camera}", state_dim=18,
-                           action_dim=4, success=True, robot_type="sawyer")
+                           action_dim=4, success=True, robot_type="sawyer",
+                           video_info={GOAL_MARKER_INFO: not config.hide_goal_marker})
     summary = DemoSummary(expert={name: [] for name in names})
     total = len(names) * (config.episodes + config.failures)
     bar = tqdm(total=total, desc=f"demos ({workers} process{'es' if workers > 1 else ''})", unit="episode",

@@ -74,6 +74,7 @@ def select_gl_backend() -> str:
 @functools.lru_cache(maxsize=32)
 def _mt1(env_name: str, seed: int):
     """metaworld.MT1 (about 1 s: it resets an env 50 times to draw its placement list), once per process."""
+    select_gl_backend()
     import metaworld
 
     return metaworld.MT1(env_name, seed=seed)
@@ -91,6 +92,14 @@ class EnvState:
     sim_exception: bool = False  # once set, MetaWorld's step returns the last stable observation
 
 
+def goal_sites(model) -> list[int]:
+    """The ids of a MetaWorld model's goal-marker sites (named goal, goal_open, goal_close, ...)."""
+    import mujoco
+
+    return [i for i in range(model.nsite)
+            if (mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_SITE, i) or "").startswith("goal")]
+
+
 class MetaWorldEnv(gym.Env):
     """One MetaWorld v3 task as a gymnasium env whose `render()` is the upright camera frame.
 
@@ -98,12 +107,15 @@ class MetaWorldEnv(gym.Env):
     sequence of placements: use different seeds for train and held-out splits). With `mt1_seed`, the
     resets walk MetaWorld's own placement list instead, `metaworld.MT1(env_name, seed=mt1_seed)
     .train_tasks` in order (50 per task, then from the start again): a set drawn another way.
+    `goal_marker=False` makes MetaWorld's goal sites (the small green sphere at the drawer's or door's
+    target, the faucet's two) invisible: a cue in the pixels that only the words should give. MetaWorld
+    and the R3M, LOREL and VIP code draw them; physics and rewards do not depend on them.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 80}
 
     def __init__(self, task: str | Task, *, size: int = 112, camera: str = "corner", seed: int = 0,
-                 mt1_seed: int | None = None):
+                 mt1_seed: int | None = None, goal_marker: bool = True):
         select_gl_backend()
         import mujoco
 
@@ -123,6 +135,10 @@ class MetaWorldEnv(gym.Env):
         if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera) < 0:
             names = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_CAMERA, i) for i in range(model.ncam)]
             raise ValueError(f"unknown camera {camera!r}; MetaWorld cameras: {', '.join(names)}")
+        self.goal_marker = goal_marker
+        if not goal_marker:
+            for i in goal_sites(model):
+                model.site_rgba[i, 3] = 0.0  # sites never collide: only the picture changes
         model.vis.quality.offsamples = 0  # read when the GL context is made
         model.vis.global_.offwidth = max(model.vis.global_.offwidth, size)
         model.vis.global_.offheight = max(model.vis.global_.offheight, size)
@@ -200,6 +216,7 @@ def expert_policy(task: str | Task):
     """The scripted expert shipped with MetaWorld for a task."""
     import warnings
 
+    select_gl_backend()  # importing metaworld imports mujoco: an env made later in this process must still render
     from metaworld.policies import ENV_POLICY_MAP
 
     task = task if isinstance(task, Task) else get_task(task)

@@ -54,12 +54,22 @@ class PlanConfig:
     """MPPI sequences per step (K)."""
     receding: bool = False
     """CEM: plan again before every step (MPPI always does)."""
+    cem_select: Literal["best", "last"] = "best"
+    """CEM: execute the best sequence of all iterations, or the last iteration's best (LOREL's)."""
+    cem_clip_samples: bool = True
+    """CEM: clip samples to [-1, 1] before refitting; --no-cem-clip-samples refits them unclipped (LOREL's)."""
+    mppi_shift_fill: Literal["repeat", "mean"] = "repeat"
+    """MPPI: the shifted mean's new last action repeats the one before, or is the prior mean, zero (VIP's
+    default_act: mean)."""
     steps: Optional[int] = None
     """Executed steps (default: the CEM horizon; 20 for MPPI and random)."""
     size: Optional[int] = None
     """Render size (default: the model's input size; 112 with --reward oracle)."""
     camera: str = "corner"
     """MetaWorld camera (the one the model was trained on)."""
+    hide_goal_marker: bool = False
+    """Render without MetaWorld's goal-site marker (use it where the model's demos were made with
+    `liv demos metaworld --hide-goal-marker`)."""
     seed: int = 0
     """Shifts the placements and seeds the planner's noise."""
     workers: int = 1
@@ -87,9 +97,11 @@ class PlanConfig:
         if self.planner == "random" and (self.iterations != 1 or self.receding):
             raise SettingError("{} and {} do not apply to {} random", "iterations", "receding", "planner")
         defaults = PlanConfig(task=self.task, out=self.out)
-        own = {"cem": {"population", "elite_fraction", "horizon", "iterations", "receding"},
-               "mppi": {"paths", "horizon", "iterations"}, "random": set()}[self.planner]
-        foreign = [name for name in ("population", "elite_fraction", "paths", "horizon", "receding")
+        own = {"cem": {"population", "elite_fraction", "horizon", "iterations", "receding", "cem_select",
+                       "cem_clip_samples"},
+               "mppi": {"paths", "horizon", "iterations", "mppi_shift_fill"}, "random": set()}[self.planner]
+        foreign = [name for name in ("population", "elite_fraction", "paths", "horizon", "receding", "cem_select",
+                                     "cem_clip_samples", "mppi_shift_fill")
                    if name not in own and getattr(self, name) != getattr(defaults, name)]
         if foreign:
             why = {"cem": "", "mppi": " (MPPI plans again before every step; {} sets its sequences)",
@@ -123,15 +135,17 @@ class PlanConfig:
         reward = "none" if self.planner == "random" else self.reward
         size = self.size if self.size is not None else (image_size if reward == "model" and image_size else 112)
         cem = CEMConfig(horizon=20 if self.horizon is None else self.horizon, population=self.population,
-                        elite_fraction=self.elite_fraction, iterations=self.iterations)
+                        elite_fraction=self.elite_fraction, iterations=self.iterations, select=self.cem_select,
+                        clip_samples=self.cem_clip_samples)
         mppi = dataclasses.replace(MPPIConfig(), horizon=12 if self.horizon is None else self.horizon,
-                                   paths=self.paths, iterations=self.iterations)
+                                   paths=self.paths, iterations=self.iterations, shift_fill=self.mppi_shift_fill)
         settings = PlanSettings(task=self.task, planner=self.planner, reward=reward,
                                 model=ModelSpec(**{f.name: getattr(self.model, f.name)
                                                    for f in dataclasses.fields(ModelSpec)})
                                       if reward == "model" else None,
                                 text=self.text, goal_image=goal, steps_before_success=self.steps_before_success,
-                                size=size, camera=self.camera, cem=cem, mppi=mppi,
+                                size=size, camera=self.camera, hide_goal_marker=self.hide_goal_marker, cem=cem,
+                                mppi=mppi,
                                 receding=True if self.receding else None, steps=self.steps, seed=self.seed)
         try:
             settings.validate()

@@ -9,7 +9,7 @@ import numpy as np
 
 from ..jobs import atomic_write_json, check_settings, claim_folder, map_in_processes
 from .config import PlanConfig
-from .metaworld import WARM_STARTS, EpisodeRunner, PlanSettings, oracle_ceiling
+from .metaworld import WARM_STARTS, EpisodeRunner, PlanSettings, oracle_reference
 
 _runner: EpisodeRunner | None = None
 
@@ -54,6 +54,13 @@ def settings_record(settings: PlanSettings, model_id: str | None) -> dict[str, A
     for planner in ("cem", "mppi"):  # only the planner in use
         if settings.planner != planner:
             del record[planner]
+    if not record["hide_goal_marker"]:  # at its default it stays out: older folders still match
+        del record["hide_goal_marker"]
+    defaults = {"cem": {"select": "best", "clip_samples": True}, "mppi": {"shift_fill": "repeat"}}
+    for planner, options in defaults.items():  # options at their defaults stay out: older folders still match
+        for name, default in options.items():
+            if planner in record and record[planner].get(name) == default:
+                del record[planner][name]
     record["model"] = model_id if settings.reward == "model" else None
     record["goal_image"] = (None if settings.goal_image is None
                             else hashlib.sha256(np.ascontiguousarray(settings.goal_image).tobytes()).hexdigest()[:16])
@@ -137,12 +144,15 @@ def plan_to_folder(settings: PlanSettings, episodes: int, out, *, model_id: str 
                "episodes": len(played), "successes": sum(r["success"] for r in played),
                "success_rate": float(np.mean([r["success"] for r in played])) if played else None,
                "skipped": len(results) - len(played),
+               "candidate_success_rate": (float(np.mean([bool(r["candidate_reached"]) for r in played]))
+                                          if played and all(r.get("candidate_reached") is not None for r in played)
+                                          else None),
                "seconds_per_episode": float(np.mean([r["seconds"]["total"] for r in played])) if played else None,
                "seconds_split": {k: float(np.mean([r["seconds"].get(k, 0.0) for r in played]))
                                  for k in ("physics", "render", "score", "execute")} if played else {},
                "settings": record}
-    ceiling = oracle_ceiling(settings.task, settings.steps_before_success)
-    summary["oracle_ceiling"] = None if ceiling is None else {"steps_before_success": ceiling[0],
+    ceiling = oracle_reference(settings.task, settings.steps_before_success)
+    summary["oracle_reference"] = None if ceiling is None else {"steps_before_success": ceiling[0],
                                                               "success_rate": ceiling[1], "episodes": 20}
     atomic_write_json(out / "summary.json", summary)
     curves = [{"values": r["values"] if r["values"] is not None else r["env_rewards"], "success": r["success"],

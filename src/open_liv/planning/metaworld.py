@@ -63,8 +63,9 @@ def warm_start_steps(task: str) -> int:
     return WARM_STARTS.get(get_task(task).name, DEFAULT_WARM_START)
 
 
-def oracle_ceiling(task: str, steps_before_success: int) -> tuple[int, float] | None:
-    """What the oracle reached in the planning study from this warm start: (k, success rate) at this k,
+def oracle_reference(task: str, steps_before_success: int) -> tuple[int, float] | None:
+    """What the oracle (MetaWorld's shaped reward of the final state: a reference, not a ceiling, since
+    success counts any step) reached in the planning study from this warm start: (k, success rate) at this k,
     or at a smaller measured k where it already solved nothing (so this one is at least as hard); None
     when the study did not measure it."""
     from ..tasks import get_task
@@ -93,6 +94,8 @@ class PlanSettings:
     """The warm start (default: `warm_start_steps(task)`, the planning study's k for the task)."""
     size: int = 112
     camera: str = "corner"
+    hide_goal_marker: bool = False
+    """Render without MetaWorld's goal-site marker (as the model's training demos were, if they were)."""
     cem: CEMConfig = field(default_factory=CEMConfig)
     mppi: MPPIConfig = field(default_factory=MPPIConfig)
     receding: bool | None = None
@@ -153,7 +156,8 @@ class EpisodeRunner:
 
         settings.validate()
         self.settings = settings
-        self.env = MetaWorldEnv(settings.task, size=settings.size, camera=settings.camera)
+        self.env = MetaWorldEnv(settings.task, size=settings.size, camera=settings.camera,
+                                goal_marker=not settings.hide_goal_marker)
         self.scorer: Scorer | None = None
         if settings.reward == "oracle":
             self.scorer = OracleScorer()

@@ -63,6 +63,11 @@ class CEMConfig:
     population: int = 200
     elite_fraction: float = 0.1
     iterations: int = 1
+    select: Literal["best", "last"] = "best"
+    """best: the best-scoring sequence of all iterations; last: the last iteration's best (LOREL's)."""
+    clip_samples: bool = True
+    """Clip the Gaussian's samples to [-1, 1] before scoring and refitting; False fits the elites unclipped,
+    as LOREL does (the simulator clips what it executes either way)."""
 
     def validate(self) -> None:
         for name in ("horizon", "population", "iterations"):
@@ -70,6 +75,8 @@ class CEMConfig:
                 raise ValueError(f"CEM {name} must be >= 1; got {getattr(self, name)}")
         if not 0 < self.elite_fraction <= 1:
             raise ValueError(f"CEM elite fraction must be in (0, 1]; got {self.elite_fraction}")
+        if self.select not in ("best", "last"):
+            raise ValueError(f"CEM select must be best or last; got {self.select!r}")
 
 
 @dataclass
@@ -83,6 +90,9 @@ class MPPIConfig:
     beta: tuple[float, float, float] = (0.25, 0.8, 0.0)
     sigma: float = 1.0
     iterations: int = 1
+    shift_fill: Literal["repeat", "mean"] = "repeat"
+    """After each executed step the mean shifts by one: repeat its last action, or start the new last step
+    from the prior mean, zero (VIP's `default_act: mean`)."""
 
     def validate(self) -> None:
         for name in ("horizon", "paths", "iterations"):
@@ -90,6 +100,8 @@ class MPPIConfig:
                 raise ValueError(f"MPPI {name} must be >= 1; got {getattr(self, name)}")
         if self.sigma <= 0 or self.kappa <= 0:
             raise ValueError(f"MPPI sigma and kappa must be > 0; got {self.sigma}, {self.kappa}")
+        if self.shift_fill not in ("repeat", "mean"):
+            raise ValueError(f"MPPI shift fill must be repeat or mean; got {self.shift_fill!r}")
 
 
 @dataclass
@@ -100,6 +112,9 @@ class Plan:
     """Its score (for MPPI, the best sampled sequence's)."""
     iteration_scores: list[float]
     """The best score of each iteration."""
+    candidate_reached: bool = False
+    """Whether any sequence the planner rolled out reached success at some step: what a perfect scorer of
+    these candidates could have picked (the search's ceiling, whatever the reward)."""
 
 
 def plan_cem(dynamics: Dynamics, scorer: Scorer, config: CEMConfig, rng: np.random.Generator,
@@ -110,22 +125,26 @@ def plan_cem(dynamics: Dynamics, scorer: Scorer, config: CEMConfig, rng: np.rand
     shape = (config.population, config.horizon, dynamics.action_dim)
     elites = max(1, int(round(config.elite_fraction * config.population)))
     best: np.ndarray | None = None
-    best_score, per_iteration = -np.inf, []
+    best_score, per_iteration, reached = -np.inf, [], False
     mean = std = np.zeros(0)
     for iteration in range(config.iterations):
         if iteration == 0:
             actions = rng.uniform(-1.0, 1.0, size=shape)
         else:
-            actions = np.clip(mean + std * rng.standard_normal(shape), -1.0, 1.0)
-        scores = score_rollouts(scorer, dynamics.rollout(actions, render=scorer.needs_frames), seconds)
+            actions = mean + std * rng.standard_normal(shape)
+            if config.clip_samples:
+                actions = np.clip(actions, -1.0, 1.0)
+        finals = dynamics.rollout(np.clip(actions, -1.0, 1.0), render=scorer.needs_frames)
+        reached = reached or bool(np.any(finals.reached))
+        scores = score_rollouts(scorer, finals, seconds)
         order = np.argsort(scores)
         top = actions[order[-elites:]]
         mean, std = top.mean(axis=0), top.std(axis=0)
-        if scores[order[-1]] > best_score:
+        if scores[order[-1]] > best_score or config.select == "last":
             best, best_score = actions[order[-1]].copy(), float(scores[order[-1]])
         per_iteration.append(float(scores[order[-1]]))
     assert best is not None  # the first iteration's best beats -inf (scores are finite)
-    return Plan(best, best_score, per_iteration)
+    return Plan(np.clip(best, -1.0, 1.0), best_score, per_iteration, reached)
 
 
 class MPPI:
@@ -147,20 +166,23 @@ class MPPI:
     def plan(self, dynamics: Dynamics, scorer: Scorer, rng: np.random.Generator,
              seconds: dict | None = None) -> Plan:
         seconds = {} if seconds is None else seconds
-        best_score, per_iteration = -np.inf, []
+        best_score, per_iteration, reached = -np.inf, [], False
         for _ in range(self.config.iterations):
             actions = self.perturbed(rng)
-            scores = score_rollouts(scorer, dynamics.rollout(actions, render=scorer.needs_frames), seconds)
+            finals = dynamics.rollout(actions, render=scorer.needs_frames)
+            reached = reached or bool(np.any(finals.reached))
+            scores = score_rollouts(scorer, finals, seconds)
             scale = getattr(scorer, "value_scale", 1.0)
             weights = np.exp(self.config.kappa * scale * (scores - scores.max()))
             self.mean = np.tensordot(weights / weights.sum(), actions, axes=1)
             best_score = max(best_score, float(scores.max()))
             per_iteration.append(float(scores.max()))
-        return Plan(self.mean.copy(), best_score, per_iteration)
+        return Plan(self.mean.copy(), best_score, per_iteration, reached)
 
     def advance(self) -> None:
-        """After executing mean[0]: shift the mean one step, repeating its last action."""
-        self.mean = np.concatenate([self.mean[1:], self.mean[-1:]])
+        """After executing mean[0]: shift the mean one step, its new last action by `shift_fill`."""
+        fill = self.mean[-1:] if self.config.shift_fill == "repeat" else np.zeros_like(self.mean[-1:])
+        self.mean = np.concatenate([self.mean[1:], fill])
 
 
 PlannerName = Literal["cem", "mppi", "random"]

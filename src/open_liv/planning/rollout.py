@@ -106,12 +106,15 @@ class EpisodeResult:
     seconds: dict[str, float]
     frames: np.ndarray | None = None
     """(T+1,H,W,3) the start frame and each executed frame, when recorded."""
+    candidate_reached: bool | None = None
+    """Whether some sequence any plan rolled out reached success at some step (None: random actions)."""
 
     def summary(self) -> dict[str, Any]:
         return {"success": self.success, "first_success": self.first_success, "steps": len(self.actions),
                 "env_rewards": [round(r, 4) for r in self.env_rewards],
                 "values": None if self.values is None else [round(v, 5) for v in self.values],
                 "plan_scores": [round(s, 5) for s in self.plan_scores],
+                "candidate_reached": self.candidate_reached,
                 "seconds": {k: round(v, 3) for k, v in self.seconds.items()}}
 
 
@@ -139,7 +142,7 @@ def run_episode(env, scorer: Scorer | None, planner: PlannerName, rng: np.random
     model_values = isinstance(scorer, ModelScorer)
     frames = [env.render()] if (record_frames or model_values) else None
     actions, env_rewards, plan_scores = [], [], []
-    success, first = False, None
+    success, first, reached = False, None, None
     queue: list[np.ndarray] = []
     mppi_state = MPPI(mppi, dynamics.action_dim) if planner == "mppi" else None
     start = time.perf_counter()
@@ -151,6 +154,7 @@ def run_episode(env, scorer: Scorer | None, planner: PlannerName, rng: np.random
                 plan = (plan_cem(dynamics, scorer, cem, rng, seconds) if planner == "cem"
                         else mppi_state.plan(dynamics, scorer, rng, seconds))
                 plan_scores.append(plan.score)
+                reached = bool(reached) or plan.candidate_reached
                 queue = [plan.actions[0]] if receding else list(plan.actions)
         action = queue.pop(0)
         if mppi_state is not None:
@@ -178,4 +182,4 @@ def run_episode(env, scorer: Scorer | None, planner: PlannerName, rng: np.random
         seconds["curve"] = time.perf_counter() - tick
     seconds["total"] = time.perf_counter() - start
     return EpisodeResult(success, first, np.stack(actions), env_rewards, values, plan_scores, seconds,
-                         np.stack(frames) if record_frames else None)
+                         np.stack(frames) if record_frames else None, reached)

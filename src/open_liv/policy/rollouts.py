@@ -22,6 +22,9 @@ STATE_DIM = 18  # the current half of MetaWorld's stacked observation, as the de
 ACTION_DIM = 4  # MetaWorld's arm: hand xyz and gripper
 
 
+PLACEMENTS_PER_TASK = 100  # bc_eval_seeds spaces the tasks' first seeds 100 apart
+
+
 def placement_seeds(task: str, episodes: int, offset: int = 0) -> list[int]:
     """Reset seeds of a task's evaluation episodes (`envs.placements`: no demo or planning placement)."""
     return bc_eval_seeds(task, episodes, offset)
@@ -135,12 +138,14 @@ class _Share:
     videos: int | None
     progress: bool = True
     position: int = 0
+    offset: int = 0  # of the placement seeds: placement_set x episodes
 
 
 def _evaluate_tasks(share: _Share) -> dict:
     """One process's share: every checkpoint on its tasks (the encoder and envs built once)."""
     run, checkpoints, tasks, episodes = share.run, share.checkpoints, share.tasks, share.episodes
     max_steps, videos, progress, position = share.max_steps, share.videos, share.progress, share.position
+    offset = share.offset
     from tqdm.auto import tqdm
 
     from ..envs.metaworld import MetaWorldEnv
@@ -161,14 +166,15 @@ def _evaluate_tasks(share: _Share) -> dict:
                position=position, disable=not progress)
     for task in tasks:
         text = get_task(task).instruction
-        envs = [MetaWorldEnv(task, size=meta["image_size"], camera=meta["camera"]) for _ in range(episodes)]
+        envs = [MetaWorldEnv(task, size=meta["image_size"], camera=meta["camera"],
+                             goal_marker=meta.get("goal_marker", True)) for _ in range(episodes)]
         try:
             for k, checkpoint in enumerate(checkpoints):
                 policy, _, step = load_policy(Path(run), Path(checkpoint))
                 actor = PolicyActor(policy, layout, encoder)
                 last = k == len(checkpoints) - 1
                 record = episodes if last and videos != 0 else 0  # chosen once their outcomes are known
-                result = rollout_task(envs, placement_seeds(task, episodes),
+                result = rollout_task(envs, placement_seeds(task, episodes, offset),
                                       lambda f, o: actor(f, o, text), max_steps=max_steps,  # noqa: B023
                                       record=max(record, 1 if k == 0 and layout.image_dim else 0))
                 out["per_checkpoint"].setdefault(str(step), {})[task] = {
@@ -191,11 +197,13 @@ def _evaluate_tasks(share: _Share) -> dict:
 
 def evaluate_run(run: str | Path, *, episodes_per_task: int = 10, max_steps: int = 150, checkpoints: str = "all",
                  tasks: list[str] | None = None, workers: int | None = None, videos: int | None = None,
-                 progress: bool = True) -> dict:
+                 placement_set: int = 0, progress: bool = True) -> dict:
     """Roll out a run's checkpoints (`all`, `last`, or comma-separated steps) on held-out placements and
     write RUN/eval.json, success entries in RUN/metrics.jsonl, RUN/success.png and RUN/videos/: at the
     last checkpoint, per task, the first success and the first failure (`videos=None`), or N episodes
-    (`choose_videos`), named TASK_epNN_success|failure.mp4/.gif."""
+    (`choose_videos`), named TASK_epNN_success|failure.mp4/.gif. `placement_set` k rolls out on the k-th
+    disjoint set of `episodes_per_task` placements per task: give each policy seed of a study its own set,
+    so that placement noise is part of the spread between seeds."""
     import os
 
     from ..data.video import write_video
@@ -219,6 +227,10 @@ def evaluate_run(run: str | Path, *, episodes_per_task: int = 10, max_steps: int
     if episodes_per_task < 1 or max_steps < 1:
         raise SettingError("{} and {} must be >= 1; got " + literal(f"{episodes_per_task}, {max_steps}"),
                            "episodes_per_task", "max_steps")
+    if placement_set < 0 or (placement_set + 1) * episodes_per_task > PLACEMENTS_PER_TASK:
+        raise SettingError("{} x {} must stay within a task's " + literal(PLACEMENTS_PER_TASK) + " evaluation "
+                           "placements; got " + literal(f"{placement_set} x {episodes_per_task}"),
+                           "placement_set", "episodes_per_task")
     run = Path(run)
     _, meta, _ = load_policy(run)
     if meta["action_dim"] != ACTION_DIM:
@@ -245,8 +257,8 @@ def evaluate_run(run: str | Path, *, episodes_per_task: int = 10, max_steps: int
     tasks = [get_task(t).name for t in tasks]
     workers = max(1, min(workers or os.cpu_count() or 1, len(tasks)))  # default: one process per core
     shares = [tasks[i::workers] for i in range(workers)]
-    jobs = [_Share(str(run), [str(p) for p in paths], share, episodes_per_task, max_steps, videos, progress, k)
-            for k, share in enumerate(shares)]
+    jobs = [_Share(str(run), [str(p) for p in paths], share, episodes_per_task, max_steps, videos, progress, k,
+                   placement_set * episodes_per_task) for k, share in enumerate(shares)]
     parts = list(map_in_processes(_evaluate_tasks, jobs, workers=workers))
     per_checkpoint: dict[str, dict] = {}
     videos_out, cosines = {}, {}
@@ -255,7 +267,8 @@ def evaluate_run(run: str | Path, *, episodes_per_task: int = 10, max_steps: int
             per_checkpoint.setdefault(step, {}).update(results)
         videos_out.update(part["videos"])
         cosines.update(part["h264_cosine"])
-    summary = {"episodes_per_task": episodes_per_task, "max_steps": max_steps, "tasks": tasks, "checkpoints": {}}
+    summary = {"episodes_per_task": episodes_per_task, "max_steps": max_steps, "placement_set": placement_set,
+               "tasks": tasks, "checkpoints": {}}
     with open(run / "metrics.jsonl", "a") as log:
         for step in sorted(per_checkpoint, key=int):
             results = {t: per_checkpoint[step][t] for t in tasks}

@@ -351,7 +351,9 @@ def train_bc(config: BCConfig, *, resume: bool = False) -> dict:
             "action_dim": int(y.shape[1]), "frames": int(len(x)), "skipped": skipped, "embedding_key": embedding_key,
             "inputs_key": inputs_key, "encoder_weights": None if model is None else _weights(model),
             "image_size": int(dataset.read_frames(0, [0]).shape[1]),
-            "camera": str(getattr(dataset, "camera", None) or "corner").removeprefix("observation.images.")}
+            "camera": str(getattr(dataset, "camera", None) or "corner").removeprefix("observation.images."),
+            # rollouts render as the demos were: a dataset that does not say showed MetaWorld's goal marker
+            "goal_marker": bool(getattr(dataset, "render_info", {}).get("render.goal_marker", True))}
     from ..jobs import atomic_write_text
 
     atomic_write_text(meta_file, json.dumps(meta, indent=2) + "\n")
