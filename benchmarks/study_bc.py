@@ -77,6 +77,8 @@ def study_settings(args) -> dict:
     if args.encoder_seeds is not None:  # the multi-seed design (absent from the first study's records)
         settings.update(encoder_seeds=args.encoder_seeds, placements=args.placements, checkpoints=args.checkpoints)
         del settings["model_seed"]
+    if args.hide_goal_marker:
+        settings["hide_goal_marker"] = True
     return settings
 
 
@@ -104,7 +106,7 @@ def expert_ceiling(args) -> dict:
     rates = {}
     for task in args.tasks:
         expert = expert_policy(task)
-        envs = [MetaWorldEnv(task, size=args.size) for _ in range(args.episodes)]
+        envs = [MetaWorldEnv(task, size=args.size, goal_marker=not args.hide_goal_marker) for _ in range(args.episodes)]
         result = rollout_task(envs, placement_seeds(task, args.episodes),
                               lambda frames, obs: np.stack([expert.get_action(o) for o in obs]),  # noqa: B023
                               max_steps=args.max_steps)

@@ -191,8 +191,11 @@ def main(argv: list[str] | None = None) -> int:
     if unknown:
         parser.error(f"unknown rows {sorted(unknown)}; rows: {', '.join(r.name for r in study_rows)}")
     out = args.out
-    skip = ("out", "results", "rows", "smoke", "seeds", "rescore", "retrain", "suite", "workers", "table")
+    skip = ("out", "results", "rows", "smoke", "seeds", "rescore", "retrain", "suite", "workers", "table",
+            "hide_goal_marker")
     settings = {k: v for k, v in vars(args).items() if k not in skip}
+    if args.hide_goal_marker:  # absent at its default: the studies saved before it existed still match
+        settings["hide_goal_marker"] = True
     results_dir = args.results
     # what the saved results and the generated data depend on (seeds may be added later)
     for folder, flag in ((results_dir, "--results"), (out, "--out")):

@@ -143,7 +143,8 @@ def make_set(out: Path, name: str, args, **settings) -> Path:
     if not done.exists():
         if target.exists():
             shutil.rmtree(target)
-        generate(DemoConfig(out=target, tasks=args.tasks, size=args.size, workers=args.workers, **settings),
+        generate(DemoConfig(out=target, tasks=args.tasks, size=args.size, workers=args.workers,
+                            hide_goal_marker=getattr(args, "hide_goal_marker", False), **settings),
                  progress=not args.smoke)
         done.write_text("")
     return target
@@ -184,11 +185,12 @@ def train_row(row: Row, seed: int, train_data: Path, out: Path, args):
     return create_model(result.final), result.step
 
 
-def train_reward_row(row_name: str, seed: int, reward_out: Path, smoke: bool):
+def train_reward_row(row_name: str, seed: int, reward_out: Path, smoke: bool, hide_goal_marker: bool = False):
     """The model of the reward study's row `row_name` for `seed`, as the reward study trains it: in its OUT
     `reward_out` (continued if killed, reused if finished), on its training split (generated there once),
-    with its settings (its --smoke ones with `smoke`)."""
-    args = parse_reward_args(["--out", str(reward_out)] + (["--smoke"] if smoke else []))
+    with its settings (its --smoke ones with `smoke`; without MetaWorld's goal marker with `hide_goal_marker`)."""
+    args = parse_reward_args(["--out", str(reward_out)] + (["--smoke"] if smoke else [])
+                             + (["--hide-goal-marker"] if hide_goal_marker else []))
     model, _ = train_row({r.name: r for r in rows(3)}[row_name], seed, train_split(reward_out, args), reward_out, args)
     return model
 
@@ -222,6 +224,8 @@ def parse_reward_args(argv: list[str] | None = None, parser_out: list | None = N
                         help="with --rescore: train again the runs whose model is gone (same row, seed and data)")
     parser.add_argument("--table", action="store_true",
                         help="only write study.md from the saved results (no data, no training)")
+    parser.add_argument("--hide-goal-marker", action="store_true",
+                        help="every split rendered without MetaWorld's goal sites (give its own --out and --results)")
     args = parser.parse_args(argv)
     if args.retrain and not args.rescore:
         parser.error("--retrain applies with --rescore only (a plain run trains what is missing anyway)")
@@ -364,7 +368,8 @@ def bc_encoders(args, seed: int | None = None) -> dict[str, Path]:
         target = args.out / "encoders" / f"{ENCODERS[name]}__seed{seed}"
         if not (target / "model.safetensors").is_file():
             print(f"== encoder {name}: the reward study's row {ENCODERS[name]!r}, seed {seed}", flush=True)
-            train_reward_row(ENCODERS[name], seed, args.reward_out, args.smoke).save_pretrained(target)
+            train_reward_row(ENCODERS[name], seed, args.reward_out, args.smoke,
+                             args.hide_goal_marker).save_pretrained(target)
         dirs[name] = target
     return dirs
 
@@ -379,7 +384,7 @@ def bc_demos(args) -> Path:
     if not (target / ".complete").exists():
         shutil.rmtree(target, ignore_errors=True)
         generate(DemoConfig(out=target, tasks=args.tasks, episodes=args.demos, size=args.size, split="train",
-                            workers=args.workers), progress=not args.smoke)
+                            workers=args.workers, hide_goal_marker=args.hide_goal_marker), progress=not args.smoke)
         (target / ".complete").write_text("")
     return target
 
@@ -406,6 +411,9 @@ def parse_bc_args(argv=None, description: str | None = None):
                              "spread between policies includes placement noise")
     parser.add_argument("--checkpoints", choices=("all", "last"), default="all",
                         help="the checkpoints rolled out (all: half-way and final)")
+    parser.add_argument("--hide-goal-marker", action="store_true",
+                        help="demos, encoders (give a --reward-out of its own) and rollouts without MetaWorld's goal "
+                             "sites")
     parser.add_argument("--size", type=int, default=112)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--table", action="store_true", help="only write study.md from the saved results")
