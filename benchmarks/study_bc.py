@@ -55,6 +55,10 @@ def run_policy(config: dict, seed: int, data: Path, encoder_dir: Path | None, ar
     if not done:  # a killed or differently configured training starts over: a policy trains in minutes
         shutil.rmtree(run, ignore_errors=True)
         train_bc(wanted)
+    if json.loads((run / "policy.json").read_text()).get("goal_marker", True) == args.hide_goal_marker:
+        raise RuntimeError(f"{run} was trained on demos {'with' if args.hide_goal_marker else 'without'} MetaWorld's "
+                           f"goal marker, this study runs {'without' if args.hide_goal_marker else 'with'} it; give "
+                           f"the study its own --out")
     trained = time.perf_counter() - start
     summary = evaluate_run(run, episodes_per_task=args.episodes, max_steps=args.max_steps, workers=args.workers,
                            checkpoints=args.checkpoints, videos=1 if seed == 0 else 0, placement_set=placement_set,
@@ -77,6 +81,9 @@ def study_settings(args) -> dict:
     if args.encoder_seeds is not None:  # the multi-seed design (absent from the first study's records)
         settings.update(encoder_seeds=args.encoder_seeds, placements=args.placements, checkpoints=args.checkpoints)
         del settings["model_seed"]
+    for name, default in (("placements", "shared"), ("checkpoints", "all")):  # recorded whenever not the default
+        if getattr(args, name) != default:
+            settings[name] = getattr(args, name)
     if args.hide_goal_marker:
         settings["hide_goal_marker"] = True
     return settings
@@ -119,8 +126,9 @@ def expert_ceiling(args) -> dict:
 
 
 def shared_placements(runs: list[dict]) -> bool:
-    """Whether a row's policies were rolled out on the same placements (the first study's design)."""
-    return len({r.get("placement_set", 0) for r in runs}) < len(runs)
+    """Whether a row's policies were rolled out on the same placements (the first study's design; one
+    policy's placements are shared by all the row has)."""
+    return len(runs) == 1 or len({r.get("placement_set", 0) for r in runs}) < len(runs)
 
 
 def row_estimate(runs: list[dict]) -> studylib.Estimate:

@@ -228,9 +228,8 @@ def row_estimate(results: dict, reward: str, suffix: str, tasks: list[str]) -> s
     return studylib.rate_estimate([sum(r["successes"] for r in found) / episodes], episodes, shared=True)
 
 
-def claims(results: dict) -> list[studylib.Claim]:
-    """The planning section's readings, each a comparison by the verdict rule."""
-    tasks = sorted({r["task"] for r in results.values() if "task" in r and r["cell"].count("__") == 2})
+def claims(results: dict, tasks: list[str]) -> list[studylib.Claim]:
+    """The planning section's readings over `tasks`, each a comparison by the verdict rule."""
     out = []
 
     def add(claim, a, b, expect="a"):
@@ -322,7 +321,7 @@ def tables(args) -> str:
                   f"recorded: {sum(r['reproduces'] for r in replans)} of {len(replans)} re-planned cells reproduce "
                   "the saved successes exactly."]
     lines += value_gains(results, args, "cem3")
-    found = claims(results)
+    found = claims(results, args.tasks)
     if found:
         lines += ["", "Claims by the verdict rule (one model seed per reward: the error is the episodes' binomial "
                   "one alone, seed noise is not measured):", "", *studylib.claims_table(found), "",
@@ -358,6 +357,8 @@ def parse_args(argv=None):
     parser.add_argument("--smoke", action="store_true",
                         help="1 task, 1 episode, 3 rewards, one k, small plans, 32 px, 1 worker")
     args = parser.parse_args(argv)
+    if args.k_seed == args.seed:
+        parser.error(f"--k-seed {args.k_seed} is --seed: k would be chosen on the evaluated placements again")
     args.k_candidates = K_CANDIDATES
     if args.smoke:
         args.tasks, args.episodes, args.population, args.horizon = ["button-press"], 1, 16, 6

@@ -202,7 +202,7 @@ def main(argv: list[str] | None = None) -> int:
         saved = folder / "settings.json"
         if saved.exists() and json.loads(saved.read_text()) != settings:
             parser.error(f"{folder} holds a study with other settings ({saved}); pick another {flag}")
-    for folder in (results_dir, out):
+    for folder in (results_dir,) if args.table else (results_dir, out):
         folder.mkdir(parents=True, exist_ok=True)
         (folder / "settings.json").write_text(json.dumps(settings, indent=2) + "\n")
     start = time.perf_counter()

@@ -191,6 +191,10 @@ def train_reward_row(row_name: str, seed: int, reward_out: Path, smoke: bool, hi
     with its settings (its --smoke ones with `smoke`; without MetaWorld's goal marker with `hide_goal_marker`)."""
     args = parse_reward_args(["--out", str(reward_out)] + (["--smoke"] if smoke else [])
                              + (["--hide-goal-marker"] if hide_goal_marker else []))
+    recorded = reward_out / "settings.json"
+    if recorded.is_file() and json.loads(recorded.read_text()).get("hide_goal_marker", False) != hide_goal_marker:
+        raise ValueError(f"{reward_out} holds the reward study {'with' if hide_goal_marker else 'without'} MetaWorld's "
+                         f"goal marker ({recorded}); give a --reward-out of its own")
     model, _ = train_row({r.name: r for r in rows(3)}[row_name], seed, train_split(reward_out, args), reward_out, args)
     return model
 
@@ -365,7 +369,7 @@ def bc_encoders(args, seed: int | None = None) -> dict[str, Path]:
     seed = args.model_seed if seed is None else seed
     dirs = {}
     for name in args.encoders:
-        target = args.out / "encoders" / f"{ENCODERS[name]}__seed{seed}"
+        target = args.out / "encoders" / f"{ENCODERS[name]}__seed{seed}{'-nomarker' if args.hide_goal_marker else ''}"
         if not (target / "model.safetensors").is_file():
             print(f"== encoder {name}: the reward study's row {ENCODERS[name]!r}, seed {seed}", flush=True)
             train_reward_row(ENCODERS[name], seed, args.reward_out, args.smoke,
@@ -380,7 +384,8 @@ def bc_demos(args) -> Path:
 
     from open_liv.envs.demos import DemoConfig, generate
 
-    target = args.out / "data" / f"train{args.demos}-{args.size}px-{zlib.crc32(' '.join(args.tasks).encode()):08x}"
+    target = args.out / "data" / (f"train{args.demos}-{args.size}px-{zlib.crc32(' '.join(args.tasks).encode()):08x}"
+                                  + ("-nomarker" if args.hide_goal_marker else ""))
     if not (target / ".complete").exists():
         shutil.rmtree(target, ignore_errors=True)
         generate(DemoConfig(out=target, tasks=args.tasks, episodes=args.demos, size=args.size, split="train",
@@ -443,13 +448,16 @@ def mean_std(values: list[float], spec: str = ".2f") -> str:
 VERDICT_RULE = (
     "A row's estimate is the mean over its n seeds; its standard error is sqrt(s^2 / n + e^2), with s the sample "
     "std over seeds (ddof 1) and e the evaluation set's own sampling error where every seed was scored on the same "
-    "set (placements or episodes): sqrt(p (1 - p) / m) for a success rate over m rollouts, the per-episode std over "
-    "sqrt(m) for a metric averaged over m episodes; e = 0 where each seed had its own set, whose noise is then "
+    "set (placements or episodes): for a success rate over m rollouts the binomial error with Agresti-Coull's "
+    "p~ = (successes + 2) / (m + 4), sqrt(p~ (1 - p~) / (m + 4)) (never 0 at 0 or 100 %), and for a metric averaged "
+    "over m episodes the per-episode std over sqrt(m); e = 0 where each seed had its own set, whose noise is then "
     "inside s. With one seed s is unknown and the error is e alone (marked 'one seed'). A gap d between two rows "
-    "decides a comparison when |d| > 2 sqrt(SE_a^2 + SE_b^2); otherwise it is a tie. Where both rows were scored on "
-    "the same episodes and the per-episode scores are kept (the reward study), the two e terms are replaced by one, "
-    "the e of the per-episode differences (paired). A claim is 'agree' when "
-    "decided in the paper's direction, 'disagree' when decided against it, 'inconclusive' on a tie.")
+    "decides a comparison when |d| > t * sqrt(SE_a^2 + SE_b^2), t the two-sided 95 % quantile of Student's t with "
+    "Welch-Satterthwaite degrees of freedom (the s terms count n - 1 each, the e terms as known: 1.96 when only e "
+    "terms remain); otherwise it is a tie. Where both rows were scored on the same episodes and the per-episode "
+    "scores are kept (the reward study), the two e terms are replaced by one, the e of the per-episode differences "
+    "(paired). A claim is 'agree' when decided in the paper's direction, 'disagree' when decided against it, "
+    "'inconclusive' on a tie.")
 
 
 @dataclass
@@ -487,9 +495,11 @@ def estimate(values: list[float], shared_error: float = 0.0) -> Estimate:
 
 def rate_estimate(rates: list[float], rollouts: int, shared: bool) -> Estimate:
     """A success rate's estimate: per-seed rates over `rollouts` each; `shared`: every seed rolled out on the
-    same placements (so their binomial error does not average out across seeds)."""
-    p = float(np.mean(rates))
-    return estimate(rates, float(np.sqrt(p * (1 - p) / rollouts)) if shared else 0.0)
+    same placements (so their binomial error does not average out across seeds; always so for one seed)."""
+    if not shared and len(rates) > 1:
+        return estimate(rates)
+    p = (float(np.mean(rates)) * rollouts + 2.0) / (rollouts + 4.0)  # Agresti-Coull
+    return estimate(rates, float(np.sqrt(p * (1 - p) / (rollouts + 4.0))))
 
 
 def episode_error(per_seed_episodes: list[list[float]]) -> float:
@@ -499,15 +509,26 @@ def episode_error(per_seed_episodes: list[list[float]]) -> float:
     return float(np.mean(errors)) if errors else 0.0
 
 
+def critical_t(a: Estimate, b: Estimate, variance: float) -> float:
+    """The two-sided 95 % Student's t quantile at the Welch-Satterthwaite degrees of freedom of `variance`
+    (its seed terms have n - 1 each; its sampling terms count as known)."""
+    from scipy.stats import t
+
+    seeds = [(e.seed_variance, e.n - 1) for e in (a, b) if e.n > 1]
+    spread = sum(v ** 2 / df for v, df in seeds)
+    df = variance ** 2 / spread if spread > 0 else np.inf
+    return float(t.ppf(0.975, df))
+
+
 def compare(a: Estimate, b: Estimate, paired_error: float | None = None) -> tuple[float, float, str]:
-    """(d = a - b, its decision threshold 2 SE_d, 'a' | 'b' | 'tie') by `VERDICT_RULE` (`paired_error`: the
+    """(d = a - b, its decision threshold t SE_d, 'a' | 'b' | 'tie') by `VERDICT_RULE` (`paired_error`: the
     e of per-episode differences on a set both rows were scored on, in place of their own e terms)."""
     d = a.mean - b.mean
     if paired_error is None:
         variance = a.se ** 2 + b.se ** 2
     else:
         variance = a.seed_variance + b.seed_variance + paired_error ** 2
-    threshold = 2.0 * float(np.sqrt(variance))
+    threshold = critical_t(a, b, variance) * float(np.sqrt(variance)) if variance > 0 else 0.0
     return d, threshold, ("a" if d > threshold else "b" if d < -threshold else "tie")
 
 
@@ -546,7 +567,7 @@ class Claim:
 
 def claims_table(claims: list[Claim]) -> list[str]:
     """Markdown lines: each claim with both estimates, the gap against its threshold and the verdict."""
-    out = ["| claim | A | B | A − B (threshold 2 SE) | verdict |", "|---|---|---|---|---|"]
+    out = ["| claim | A | B | A − B (threshold t SE) | verdict |", "|---|---|---|---|---|"]
     for c in claims:
         d, threshold, _ = compare(c.a, c.b, c.paired_error)
         note = " (one seed)" if 1 in (c.a.n, c.b.n) else ""

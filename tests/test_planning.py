@@ -95,7 +95,8 @@ class _Toy:
     def rollout(self, actions, render):
         self.batches.append(actions.copy())
         reached = np.abs(actions[:, 0] - self.goal).max(axis=1) < 0.1
-        return Finals(None, -((actions - self.goal) ** 2).sum(axis=(1, 2)), np.zeros(len(actions), bool), reached)
+        return Finals(None, -((actions - self.goal) ** 2).sum(axis=(1, 2)), np.zeros(len(actions), bool), reached,
+                      np.where(reached, 0, -1))
 
 
 class _ByReward:
@@ -125,10 +126,10 @@ def test_cem1_candidates_and_their_ceiling_do_not_depend_on_the_reward():
     np.testing.assert_array_equal(good.batches[0], bad.batches[0])
     reached = np.abs(good.batches[0][:, 0] - 0.5).max(axis=1) < 0.1
     assert reached.any() and not reached.all()
-    assert a.candidate_reached is b.candidate_reached is True
+    assert a.earliest_success == b.earliest_success == 0
     assert not np.array_equal(a.actions, b.actions)  # the rewards pick different sequences among them
     none = plan_cem(_Toy(goal=5.0), _ByReward(), config, np.random.default_rng(3))  # out of reach
-    assert none.candidate_reached is False
+    assert none.earliest_success is None
 
 
 def test_cem_select_last_and_unclipped_refits_follow_lorel():
@@ -273,6 +274,29 @@ def test_oracle_cem_solves_an_easy_warm_start_where_random_actions_fail(env):
     assert all(solved) and not any(random_solved)
 
 
+def test_the_ceiling_counts_only_the_steps_an_episode_has_left(env):
+    """A receding planner imagines past the episode's end: a candidate that succeeds there is no success
+    the episode could have had. From 5 expert steps before success, the oracle's candidates succeed within
+    their 12 imagined steps, but one executed step cannot reach it."""
+    from open_liv.planning import MPPIConfig, OracleScorer, run_episode, warm_start
+    from open_liv.planning.planners import MPPI
+    from open_liv.planning.rollout import SimulatorDynamics
+
+    assert warm_start(env, 0, 5) is not None
+    start = env.get_state()
+    imagined = MPPI(MPPIConfig(horizon=12, paths=32), 4).plan(SimulatorDynamics(env), OracleScorer(),
+                                                              np.random.default_rng(0))
+    assert imagined.earliest_success is not None and imagined.earliest_success >= 1
+    env.set_state(start)
+    one = run_episode(env, OracleScorer(), "mppi", np.random.default_rng(0), mppi=MPPIConfig(horizon=12, paths=32),
+                      steps=1)
+    assert not one.success and one.candidate_reached is False
+    env.set_state(start)
+    full = run_episode(env, OracleScorer(), "mppi", np.random.default_rng(0), mppi=MPPIConfig(horizon=12, paths=32),
+                       steps=12)
+    assert full.candidate_reached is True and (full.candidate_reached or not full.success)
+
+
 def test_mppi_runs_receding_horizon_with_a_model_reward(env, tiny_rn):
     """A model scorer with MPPI: one plan per executed step, and a value per frame for the curve."""
     from open_liv.planning import ModelScorer, MPPIConfig, run_episode, warm_start
@@ -323,6 +347,8 @@ def test_liv_plan_end_to_end_writes_and_resumes(tmp_path, capsys):
     (["--task", "button-press", "--planner", "mppi", "--cem-select", "last"], "--cem-select does not apply to "
      "--planner mppi"),
     (["--task", "button-press", "--mppi-shift-fill", "mean"], "--mppi-shift-fill does not apply to --planner cem"),
+    (["--task", "button-press", "--cem-select", "last"], "--cem-select acts from the second CEM iteration on; give "
+     "--iterations 2 or more"),
 ])
 def test_liv_plan_refuses_bad_input(tmp_path, capsys, extra, message):
     from open_liv.cli import main

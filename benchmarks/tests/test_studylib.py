@@ -17,8 +17,10 @@ def test_a_gap_decides_only_past_twice_the_combined_standard_error():
     b = studylib.estimate([0.5, 0.6, 0.7])
     assert a.std == pytest.approx(0.1) and a.se == pytest.approx(0.1 / math.sqrt(3))
     d, threshold, winner = studylib.compare(a, b)
-    assert d == pytest.approx(0.3) and threshold == pytest.approx(2 * math.sqrt(2 * 0.01 / 3)) and winner == "a"
-    close = studylib.estimate([0.8, 0.85, 0.9])  # d 0.05 against a threshold of about 0.13: a tie
+    # Welch-Satterthwaite: (2 v)^2 / (2 v^2 / 2) = 4 degrees of freedom; t(0.975, 4) = 2.7764
+    assert d == pytest.approx(0.3) and threshold == pytest.approx(2.7764 * math.sqrt(2 * 0.01 / 3), rel=1e-4)
+    assert winner == "a"
+    close = studylib.estimate([0.8, 0.85, 0.9])  # d 0.05 against a threshold of about 0.2: a tie
     assert studylib.compare(close, a)[2] == "tie"
     assert studylib.verdict(a, b) == "agree" and studylib.verdict(b, a) == "disagree"
     assert studylib.verdict(close, a) == "inconclusive" and studylib.verdict(a, b, expect="b") == "disagree"
@@ -27,13 +29,19 @@ def test_a_gap_decides_only_past_twice_the_combined_standard_error():
 def test_shared_placements_add_the_binomial_error_and_own_placements_do_not():
     rates = [0.73, 0.93, 0.93]
     shared = studylib.rate_estimate(rates, rollouts=60, shared=True)
-    p = np.mean(rates)
-    assert shared.shared_error == pytest.approx(math.sqrt(p * (1 - p) / 60))
-    assert shared.se == pytest.approx(math.sqrt(np.var(rates, ddof=1) / 3 + p * (1 - p) / 60))
+    p = (np.mean(rates) * 60 + 2) / 64  # Agresti-Coull
+    assert shared.shared_error == pytest.approx(math.sqrt(p * (1 - p) / 64))
+    assert shared.se == pytest.approx(math.sqrt(np.var(rates, ddof=1) / 3 + p * (1 - p) / 64))
     own = studylib.rate_estimate(rates, rollouts=60, shared=False)
     assert own.shared_error == 0.0 and own.se == pytest.approx(math.sqrt(np.var(rates, ddof=1) / 3))
-    one = studylib.rate_estimate([0.22], rollouts=100, shared=True)  # one model seed: the binomial error alone
-    assert one.std is None and one.se == pytest.approx(math.sqrt(0.22 * 0.78 / 100)) and "one seed" in one.text(".0%")
+    for shared_set in (True, False):  # one seed: the binomial error alone, placements shared or not
+        one = studylib.rate_estimate([0.22], rollouts=100, shared=shared_set)
+        assert one.std is None and one.se == pytest.approx(math.sqrt(0.2308 * 0.7692 / 104), rel=1e-3)
+    assert "one seed" in one.text(".0%")
+    perfect = studylib.rate_estimate([1.0], rollouts=100, shared=True)  # never a zero error at 100 %
+    assert perfect.se == pytest.approx(math.sqrt((102 / 104) * (2 / 104) / 104))
+    d, threshold, _ = studylib.compare(perfect, studylib.rate_estimate([0.96], 100, shared=True))
+    assert threshold == pytest.approx(1.96 * math.sqrt(perfect.se ** 2 + (98 / 104) * (6 / 104) / 104), rel=1e-3)
 
 
 def test_the_issues_lcbc_example_is_a_tie_under_the_rule():

@@ -19,7 +19,7 @@ _EXPORTS = {
     "config": ["PlanConfig"],
     "job": ["plan_episodes", "plan_model_id", "plan_to_folder", "run_plan", "settings_record"],
     "metaworld": ["DEFAULT_WARM_START", "ORACLE_SUCCESS", "WARM_STARTS", "EpisodeRunner", "PlanSettings",
-                  "oracle_reference", "warm_start", "warm_start_steps"],
+                  "oracle_ceiling", "oracle_reference", "warm_start", "warm_start_steps"],
     "planners": ["MPPI", "CEMConfig", "Dynamics", "Finals", "MPPIConfig", "Plan", "PlannerName", "Scorer", "plan_cem",
                  "score_rollouts"],
     "rollout": ["EpisodeResult", "ModelScorer", "OracleScorer", "SimulatorDynamics", "run_episode"],

@@ -108,6 +108,11 @@ class PlanConfig:
                    "random": " (random actions, no search)"}[self.planner]
             raise SettingError("{} do" + ("es" if len(foreign) == 1 else "") + " not apply to {} " + self.planner
                                + why, foreign, "planner", *(["paths"] if self.planner == "mppi" else []))
+        lorel = [name for name in ("cem_select", "cem_clip_samples")
+                 if getattr(self, name) != getattr(defaults, name)]
+        if self.planner == "cem" and self.iterations == 1 and lorel:
+            raise SettingError("{} act" + ("s" if len(lorel) == 1 else "") + " from the second CEM iteration on; give "
+                               "{} 2 or more", lorel, "iterations")
         for name in ("horizon", "steps", "size", "workers", "episodes"):
             value = getattr(self, name)
             if value is not None and value < 1:

@@ -77,6 +77,9 @@ def oracle_reference(task: str, steps_before_success: int) -> tuple[int, float] 
     return (max(hopeless), 0.0) if hopeless else None
 
 
+oracle_ceiling = oracle_reference  # its name before 2026-12-17 (the oracle is no ceiling: success counts any step)
+
+
 @dataclass
 class PlanSettings:
     """Everything a worker process needs to plan episodes of one task (picklable)."""

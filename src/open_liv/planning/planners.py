@@ -25,6 +25,16 @@ class Finals:
     """(N,) MetaWorld's success flag of each final state."""
     reached: np.ndarray
     """(N,) the success flag at any step of the rollout."""
+    first_success: np.ndarray | None = None
+    """(N,) the step of each rollout's first success, -1 for none (None: not tracked; `reached` counts)."""
+
+    def earliest_success(self) -> int | None:
+        """The earliest step at which some rollout succeeded (None: none did)."""
+        if not np.any(self.reached):
+            return None
+        if self.first_success is None:
+            return 0
+        return int(self.first_success[self.first_success >= 0].min())
 
 
 class Scorer(Protocol):
@@ -112,9 +122,14 @@ class Plan:
     """Its score (for MPPI, the best sampled sequence's)."""
     iteration_scores: list[float]
     """The best score of each iteration."""
-    candidate_reached: bool = False
-    """Whether any sequence the planner rolled out reached success at some step: what a perfect scorer of
-    these candidates could have picked (the search's ceiling, whatever the reward)."""
+    earliest_success: int | None = None
+    """The earliest step at which some sequence the planner rolled out reached success (None: none did):
+    what a perfect scorer of these candidates could have picked (the search's ceiling, whatever the reward),
+    counted by the caller against the steps an episode has left."""
+
+
+def _earliest(a: int | None, b: int | None) -> int | None:
+    return b if a is None else a if b is None else min(a, b)
 
 
 def plan_cem(dynamics: Dynamics, scorer: Scorer, config: CEMConfig, rng: np.random.Generator,
@@ -125,7 +140,7 @@ def plan_cem(dynamics: Dynamics, scorer: Scorer, config: CEMConfig, rng: np.rand
     shape = (config.population, config.horizon, dynamics.action_dim)
     elites = max(1, int(round(config.elite_fraction * config.population)))
     best: np.ndarray | None = None
-    best_score, per_iteration, reached = -np.inf, [], False
+    best_score, per_iteration, earliest = -np.inf, [], None
     mean = std = np.zeros(0)
     for iteration in range(config.iterations):
         if iteration == 0:
@@ -135,7 +150,7 @@ def plan_cem(dynamics: Dynamics, scorer: Scorer, config: CEMConfig, rng: np.rand
             if config.clip_samples:
                 actions = np.clip(actions, -1.0, 1.0)
         finals = dynamics.rollout(np.clip(actions, -1.0, 1.0), render=scorer.needs_frames)
-        reached = reached or bool(np.any(finals.reached))
+        earliest = _earliest(earliest, finals.earliest_success())
         scores = score_rollouts(scorer, finals, seconds)
         order = np.argsort(scores)
         top = actions[order[-elites:]]
@@ -144,7 +159,7 @@ def plan_cem(dynamics: Dynamics, scorer: Scorer, config: CEMConfig, rng: np.rand
             best, best_score = actions[order[-1]].copy(), float(scores[order[-1]])
         per_iteration.append(float(scores[order[-1]]))
     assert best is not None  # the first iteration's best beats -inf (scores are finite)
-    return Plan(np.clip(best, -1.0, 1.0), best_score, per_iteration, reached)
+    return Plan(np.clip(best, -1.0, 1.0), best_score, per_iteration, earliest)
 
 
 class MPPI:
@@ -166,18 +181,18 @@ class MPPI:
     def plan(self, dynamics: Dynamics, scorer: Scorer, rng: np.random.Generator,
              seconds: dict | None = None) -> Plan:
         seconds = {} if seconds is None else seconds
-        best_score, per_iteration, reached = -np.inf, [], False
+        best_score, per_iteration, earliest = -np.inf, [], None
         for _ in range(self.config.iterations):
             actions = self.perturbed(rng)
             finals = dynamics.rollout(actions, render=scorer.needs_frames)
-            reached = reached or bool(np.any(finals.reached))
+            earliest = _earliest(earliest, finals.earliest_success())
             scores = score_rollouts(scorer, finals, seconds)
             scale = getattr(scorer, "value_scale", 1.0)
             weights = np.exp(self.config.kappa * scale * (scores - scores.max()))
             self.mean = np.tensordot(weights / weights.sum(), actions, axes=1)
             best_score = max(best_score, float(scores.max()))
             per_iteration.append(float(scores.max()))
-        return Plan(self.mean.copy(), best_score, per_iteration, reached)
+        return Plan(self.mean.copy(), best_score, per_iteration, earliest)
 
     def advance(self) -> None:
         """After executing mean[0]: shift the mean one step, its new last action by `shift_fill`."""

@@ -67,13 +67,15 @@ class SimulatorDynamics:
         n = len(actions)
         frames, rewards = [], np.zeros(n)
         success, reached = np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
+        first = np.full(n, -1, dtype=np.int64)
         try:
             for i, sequence in enumerate(actions):
                 tick = time.perf_counter()
                 env.set_state(start)
-                for action in sequence:
+                for t, action in enumerate(sequence):
                     _, reward, _, truncated, info = env.step(action)
-                    reached[i] |= bool(info["success"])
+                    if info["success"] and not reached[i]:
+                        reached[i], first[i] = True, t
                     if truncated:  # the episode's step limit: MetaWorld refuses further steps
                         break
                 rewards[i], success[i] = reward, bool(info["success"])
@@ -85,7 +87,7 @@ class SimulatorDynamics:
         finally:
             env.set_state(start)
         self.sequences += n
-        return Finals(np.stack(frames) if render else None, rewards, success, reached)
+        return Finals(np.stack(frames) if render else None, rewards, success, reached, first)
 
 
 
@@ -107,7 +109,9 @@ class EpisodeResult:
     frames: np.ndarray | None = None
     """(T+1,H,W,3) the start frame and each executed frame, when recorded."""
     candidate_reached: bool | None = None
-    """Whether some sequence any plan rolled out reached success at some step (None: random actions)."""
+    """The search's ceiling for this episode: some sequence a plan rolled out reached success within the
+    steps the episode had left when it was planned, or the episode succeeded (MPPI executes a weighted
+    mean no candidate equals); None for random actions."""
 
     def summary(self) -> dict[str, Any]:
         return {"success": self.success, "first_success": self.first_success, "steps": len(self.actions),
@@ -154,7 +158,7 @@ def run_episode(env, scorer: Scorer | None, planner: PlannerName, rng: np.random
                 plan = (plan_cem(dynamics, scorer, cem, rng, seconds) if planner == "cem"
                         else mppi_state.plan(dynamics, scorer, rng, seconds))
                 plan_scores.append(plan.score)
-                reached = bool(reached) or plan.candidate_reached
+                reached = bool(reached) or (plan.earliest_success is not None and plan.earliest_success < steps - t)
                 queue = [plan.actions[0]] if receding else list(plan.actions)
         action = queue.pop(0)
         if mppi_state is not None:
@@ -173,6 +177,8 @@ def run_episode(env, scorer: Scorer | None, planner: PlannerName, rng: np.random
             success, first = True, t
         if (success and stop_at_success) or truncated:
             break
+    if reached is not None:
+        reached = reached or success
     seconds["physics"] = dynamics.seconds["physics"]
     seconds["render"] = dynamics.seconds["render"]
     values = None
