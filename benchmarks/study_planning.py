@@ -1,5 +1,7 @@
-"""The planning study: LIV rewards for model-based planning in MetaWorld (the paper's planning section,
-LOREL's protocol on the true simulator instead of LOREL's learned SV2P video model).
+"""The planning study: LIV rewards for model-based planning in MetaWorld (the paper's planning section):
+LOREL's CEM settings, but on the true simulator instead of the paper's learned SV2P video model, in
+one-object MetaWorld v3 scenes instead of LOREL's shared tabletop, and from expert warm starts LOREL does
+not have (RESULTS.md lists every departure).
 
 Each episode starts from the scripted expert's state k steps before its first success on a held-out
 placement (seeds no demo split uses). One open-loop CEM plan of 20 actions (200 sequences, top 10 %
@@ -17,7 +19,11 @@ Stages, each saved as it finishes (a rerun skips finished work; episodes are sav
   3. The random-goal control: CEM-1 under another task's instruction (success on the intended task
      must fall).
   4. MPPI with a receding horizon for the oracle and the best learned reward (cpu-small-vipl).
-  5. CEM-3 for every reward (a stronger optimiser exploits weak rewards; the longest stage, last).
+  5. CEM-3 for every reward (a stronger optimiser exploits weak rewards; the longest stage).
+  6. k-heldout: k chosen again by the same rule on --k-seed's placements, which no evaluated cell uses.
+  7. ceiling: the oracle's cells with every candidate's success recorded (`candidate_success_rate`): at
+     CEM-1 the candidates do not depend on the reward, so that is every CEM-1 cell's ceiling. A cell saved
+     before candidates were recorded is planned again and must reproduce its saved successes.
 The learned rewards are the reward study's rows (benchmarks/study_rewards.py), trained by this script
 into the reward study's OUT when their model is missing (about 12 min each, studylib.train_reward_row),
 the same models the reward study scores. Writes RESULTS/study.md (the tables) beside the per-cell JSON files.
