@@ -49,7 +49,8 @@ def reward_lines(shown: list[dict], hidden: list[dict]) -> list[str]:
         a = studylib.estimate([r[metric] for r in shown], studylib.episode_error([episode_vocs(r, key) for r in shown]))
         b = studylib.estimate([r[metric] for r in hidden],
                               studylib.episode_error([episode_vocs(r, key) for r in hidden]))
-        claims.append(studylib.Claim(f"the marker changes LIV's {metric.replace('_', ' ')}", "drawn", a, "hidden", b,
+        label = "text VOC" if metric == "voc_text" else "image VOC"
+        claims.append(studylib.Claim(f"the drawn marker raises LIV's {label} (a goal cue)", "drawn", a, "hidden", b,
                                      "a", ".2f", paired))
     return lines + ["", *studylib.claims_table(claims)]
 
@@ -63,12 +64,13 @@ def bc_lines(shown: list[dict], hidden: list[dict]) -> list[str]:
         a = [r for r in shown if r["config"] == config]
         b = [r for r in hidden if r["config"] == config]
         if a and b:
-            claims.append(studylib.Claim(f"the marker changes LCBC success ({config.replace('__', ', ')})", "drawn",
+            what = config.replace("__", ", ")
+            claims.append(studylib.Claim(f"the drawn marker raises LCBC success ({what})", "drawn",
                                          study_bc.row_estimate(a), "hidden", study_bc.row_estimate(b), "a", ".0%"))
     none_a = [r for r in shown if r["config"] == "none__onehot"]
     none_b = [r for r in hidden if r["config"] == "none__onehot"]
     if none_a and none_b:
-        claims.append(studylib.Claim("no image: the marker cannot matter (a control)", "drawn",
+        claims.append(studylib.Claim("no image: the marker cannot matter (a control of the two runs)", "drawn",
                                      study_bc.row_estimate(none_a), "hidden", study_bc.row_estimate(none_b), "a",
                                      ".0%"))
     return lines + studylib.claims_table(claims)
@@ -102,8 +104,8 @@ def main() -> int:
                              f"{keep(hidden_b[0])}")
         out += ["", "LCBC study, encoder seed 1 (each drawn or hidden encoder trained on its own renders), each policy "
                 "on its own placements:", "", *bc_lines(shown_b, hidden_b)]
-    out += ["", "A difference decided either way says the marker matters; the verdict column reads 'agree' when "
-            "the drawn marker scores higher."]
+    out += ["", "By the verdict rule: 'agree' when the drawn marker scores decidedly higher, 'disagree' when "
+            "decidedly lower, 'inconclusive' when the gap is inside the spread."]
     text = "\n".join(out) + "\n"
     target = HERE / "study_rewards" / "no-marker" / "compare.md"
     target.parent.mkdir(parents=True, exist_ok=True)
