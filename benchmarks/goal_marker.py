@@ -67,8 +67,9 @@ def bc_lines(shown: list[dict], hidden: list[dict]) -> list[str]:
             what = config.replace("__", ", ")
             claims.append(studylib.Claim(f"the drawn marker raises LCBC success ({what})", "drawn",
                                          study_bc.row_estimate(a), "hidden", study_bc.row_estimate(b), "a", ".0%"))
-    none_a = [r for r in shown if r["config"] == "none__onehot"]
     none_b = [r for r in hidden if r["config"] == "none__onehot"]
+    # the same policy seeds on the same placement sets: a policy without images must come out the same
+    none_a = [r for r in shown if r["config"] == "none__onehot" and r["seed"] in {b["seed"] for b in none_b}]
     if none_a and none_b:
         claims.append(studylib.Claim("no image: the marker cannot matter (a control of the two runs)", "drawn",
                                      study_bc.row_estimate(none_a), "hidden", study_bc.row_estimate(none_b), "a",
