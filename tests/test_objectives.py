@@ -255,3 +255,44 @@ def test_liv_loss_with_a_tcn_term_adds_tcn_weight_times_tcn():
     assert "loss/tcn" in terms.metrics()
     with pytest.raises(ValueError, match="tcn0, tcn1, tcn2"):
         objectives.liv_loss(e0=e0, eg=eg, et=et, et1=et1, etext=etext, text_emb=text, tcn_weight=0.25)
+
+
+def test_progress_loss_matches_hand_computation():
+    e_start, e_end, text = embeddings(3, seed=21)
+    texts = ["open", "close", "open", "press", "close", "press"]
+    got = objectives.progress_loss(e_start=e_start, e_end=e_end, text_emb=text, texts=texts, temperature=0.1)
+    total = 0.0
+    for i in range(B):
+        rise = [(cos(e_end[i], text[j]) - cos(e_start[i], text[j])) / 0.1 for j in range(B)]
+        kept = [rise[j] for j in range(B) if j == i or texts[j] != texts[i]]  # own caption's others left out
+        total += math.log(sum(math.exp(x) for x in kept)) - rise[i]
+    assert got.item() == pytest.approx(total / B, abs=1e-5)
+    # one caption: nothing to contrast
+    alone = objectives.progress_loss(e_start=e_start, e_end=e_end, text_emb=text, texts=["open"] * B)
+    assert alone.item() == 0.0
+    with pytest.raises(ValueError, match="temperature must be > 0"):
+        objectives.progress_loss(e_start=e_start, e_end=e_end, text_emb=text, texts=texts, temperature=0)
+
+
+def test_progress_loss_rewards_the_own_texts_direction():
+    # two tasks over the same two states in opposite order: only the text can say which way is progress
+    a, b = torch.tensor([[1.0, 0.0]]), torch.tensor([[0.0, 1.0]])
+    e_start, e_end = torch.cat([a, b]), torch.cat([b, a])  # task 0 goes a -> b, task 1 goes b -> a
+    right = torch.cat([b, a])  # each text points at its task's end state
+    wrong = torch.cat([a, b])
+    kw = dict(e_start=e_start, e_end=e_end, texts=["open", "close"])
+    assert objectives.progress_loss(text_emb=right, **kw) < objectives.progress_loss(text_emb=wrong, **kw)
+
+
+def test_liv_loss_with_several_transitions_per_sample_repeats_start_and_goal():
+    e0, eg, etext, text, *window = embeddings(8, seed=5)  # window: frames t .. t+3 of each sample
+    et, et1 = torch.cat(window[:-1]), torch.cat(window[1:])
+    terms = objectives.liv_loss(e0=e0, eg=eg, et=et, et1=et1, etext=etext, text_emb=text, lang_weight=1.0)
+    repeat = dict(e0=e0.repeat(3, 1), et=et, et1=et1)
+    assert terms.vip_image.item() == pytest.approx(objectives.vip_loss(eg=eg.repeat(3, 1), **repeat).item(), abs=1e-6)
+    assert terms.vip_text.item() == pytest.approx(objectives.vip_loss(eg=text.repeat(3, 1), **repeat).item(), abs=1e-6)
+    hand = (1 - GAMMA) * sum(-V(e0[i], eg[i]) for i in range(B)) / B + log_mean_exp(
+        [V(window[k][i], eg[i]) - GAMMA * V(window[k + 1][i], eg[i]) + 1 for k in range(3) for i in range(B)])
+    assert terms.vip_image.item() == pytest.approx(hand, abs=1e-4)
+    with pytest.raises(ValueError, match="not a multiple of the batch"):
+        objectives.liv_loss(e0=e0, eg=eg, et=et[:-1], et1=et1[:-1], etext=etext, text_emb=text)

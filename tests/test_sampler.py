@@ -233,3 +233,32 @@ def test_frame_cache_gives_the_same_samples(tmp_path):
     tiny_budget = LIVSampler(ds, SamplerConfig(image_size=256, cache_mb=1))  # 24 frames x 192 KiB > 1 MiB
     take(tiny_budget, 2)
     assert tiny_budget._cache is None
+
+
+def _original_subclip(n, rng, alpha=0.95):
+    """The sub-clip rule as it was before transitions per sample could be more than one."""
+    start = int(rng.integers(0, n - 2))
+    goal = int(rng.integers(start + 1, n))
+    t = int(rng.integers(start, goal))
+    return [start, goal, t, t + 1, int(rng.integers(max(int(alpha * n) - 1, 0), n))]
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_one_transition_per_sample_is_the_original_rule_draw_for_draw(seed):
+    assert draw_indices(17, "subclip", np.random.default_rng(seed)).tolist() == _original_subclip(
+        17, np.random.default_rng(seed))
+
+
+@pytest.mark.parametrize("rule", ["subclip", "episode"])
+def test_several_transitions_are_consecutive_frames_inside_the_clip(rule):
+    rng = np.random.default_rng(3)
+    for _ in range(2000):
+        idx = draw_indices(9, rule, rng, pairs=4)
+        o0, og, ot, ot1, otext, *rest = idx.tolist()
+        window = [ot, ot1, *rest]
+        assert window == list(range(ot, ot + 5))
+        assert o0 <= ot and window[-1] <= og <= 8 and otext <= 8
+    with pytest.raises(ValueError, match="4 transition\\(s\\) needs at least 6 frames; got 5"):
+        draw_indices(5, "subclip", rng, pairs=4)
+    with pytest.raises(ValueError, match="pairs must be >= 1"):
+        draw_indices(9, "subclip", rng, pairs=0)

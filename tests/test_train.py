@@ -13,6 +13,7 @@ import torch.multiprocessing as mp
 from open_liv import objectives
 from open_liv.cli import main
 from open_liv.data import DatasetError
+from open_liv.model import create_model
 from open_liv.training import (
     TrainConfig,
     batch_loss,
@@ -387,3 +388,46 @@ def test_a_tcn_term_on_the_liv_objective(dataset, tmp_path):
         config_for(dataset, tmp_path / "x", tcn_weight=-1.0).validate()
     with pytest.raises(ValueError, match="tcn\\+clip mixes it with tcn_alpha"):
         config_for(dataset, tmp_path / "x", objective="tcn+clip", tcn_weight=0.5).validate()
+
+
+def test_several_transitions_and_the_progress_term_are_logged_as_computed_by_hand(dataset, tmp_path):
+    config = config_for(dataset, tmp_path / "run", steps=1, objective="liv", vip_pairs=3, progress_weight=0.5)
+    logged = json.loads((train(config).run / "metrics.jsonl").read_text().splitlines()[0])
+    model = build_model(config, torch.device("cpu"))
+    stream = iter(build_sampler(config.data, config, model.image_size, setup_distributed(), config.seed))
+    batch = torch.utils.data.default_collate([next(stream) for _ in range(config.batch_size)])
+    assert batch["frames"].shape[1] == 7  # o0, og, ot, ot1, otext, ot2, ot3
+    with torch.no_grad():
+        z = model.encode_image(batch["frames"].flatten(0, 1)).view(config.batch_size, 7, -1).unbind(1)
+        text = model.encode_text(list(batch["text"]))
+    o0, og, ot, ot1, otext, ot2, ot3 = z
+    vip = objectives.vip_loss(e0=o0.repeat(3, 1), eg=og.repeat(3, 1), et=torch.cat([ot, ot1, ot2]),
+                              et1=torch.cat([ot1, ot2, ot3]))
+    progress = objectives.progress_loss(e_start=o0, e_end=otext, text_emb=text, texts=list(batch["text"]))
+    infonce = objectives.infonce_loss(otext, text)
+    assert logged["loss/vip_image"] == pytest.approx(vip.item(), abs=1e-5)
+    assert logged["loss/progress"] == pytest.approx(progress.item(), abs=1e-5)
+    assert logged["loss/total"] == pytest.approx(infonce.item() + vip.item() + 0.5 * progress.item(), abs=1e-4)
+
+
+def test_a_smaller_input_size_trains_saves_and_reloads(dataset, tmp_path):
+    result = train(config_for(dataset, tmp_path / "run", steps=1, image_size=64))
+    model = create_model(result.final)
+    assert model.image_size == 64
+    assert model.encode_image(torch.zeros(2, 3, 64, 64, dtype=torch.uint8)).shape == (2, 256)
+    with pytest.raises(ValueError, match="its own input size"):
+        create_model(result.final, image_size=96)
+    with pytest.raises(ValueError, match="multiple of 16"):
+        create_model("tiny-rn", image_size=70)
+
+
+@pytest.mark.parametrize("change, message", [
+    (dict(image_size=64, init="liv"), "--init liv brings weights of their own size"),
+    (dict(vip_pairs=0), "vip_pairs must be >= 1"),
+    (dict(vip_pairs=2, objective="clip"), "objective clip has no VIP term"),
+    (dict(progress_weight=-1.0), "progress_weight must be >= 0"),
+    (dict(progress_weight=1.0, objective="tcn+clip"), "not tcn\\+clip"),
+])
+def test_settings_that_cannot_apply_are_refused(dataset, tmp_path, change, message):
+    with pytest.raises(ValueError, match=message):
+        config_for(dataset, tmp_path / "x", **change).validate()

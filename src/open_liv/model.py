@@ -92,8 +92,15 @@ class ModelConfig:
     gamma: float = DEFAULT_GAMMA
 
     @classmethod
-    def from_arch(cls, arch: str, gamma: float = DEFAULT_GAMMA) -> "ModelConfig":
-        return cls(arch=arch, open_clip=architecture_config(arch), gamma=gamma)
+    def from_arch(cls, arch: str, gamma: float = DEFAULT_GAMMA, image_size: int | None = None) -> "ModelConfig":
+        """The architecture's config; `image_size` replaces its input size (a ResNet's attention pool
+        and a ViT's position table are sized from it, so weights of another size do not load)."""
+        cfg = architecture_config(arch)
+        if image_size is not None:
+            if image_size < 32 or image_size % 16:
+                raise ValueError(f"image_size must be a multiple of 16 and at least 32; got {image_size}")
+            cfg["vision_cfg"]["image_size"] = image_size
+        return cls(arch=arch, open_clip=cfg, gamma=gamma)
 
     @property
     def image_size(self) -> int:
@@ -436,15 +443,20 @@ def create_model(
     allow_torchscript: bool = False,
     gamma: float = DEFAULT_GAMMA,
     backend: str = "auto",
+    image_size: int | None = None,
 ) -> LIVModel:
     """Build a model by architecture name, or load a `save_pretrained` directory.
 
     `pretrained` loads weights into an architecture: a released LIV `model.pt`, a LIV training
     snapshot, an OpenAI CLIP file, an open_clip state dict or a safetensors file; or a tag
     (`"liv"`, `"openai"`) fetched into the cache. TorchScript files need `allow_torchscript=True`.
-    `backend` picks the inference engine (see `LIVModel`). The model is returned in eval mode.
+    `backend` picks the inference engine (see `LIVModel`); `image_size` builds an architecture at another
+    input size (not with a model directory, whose size is its own). The model is returned in eval mode.
     """
     if is_model_directory(name_or_path):
+        if image_size is not None:
+            raise ValueError(f"{name_or_path} is a model directory with its own input size; it cannot take "
+                             f"image_size={image_size}")
         if pretrained is not None:
             raise ValueError(f"{name_or_path} is a model directory; it cannot take pretrained={pretrained!r}")
         directory = Path(name_or_path)
@@ -457,7 +469,7 @@ def create_model(
                              f"to load a weights file pass it as --pretrained {name_or_path} with --model ARCH "
                              f"(Python: create_model(ARCH, pretrained={str(name_or_path)!r}))")
         arch = str(name_or_path)
-        config = ModelConfig.from_arch(arch, gamma=gamma)
+        config = ModelConfig.from_arch(arch, gamma=gamma, image_size=image_size)
         model = LIVModel(config, precision="fp32")
         if pretrained is None:
             state = None

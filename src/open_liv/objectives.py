@@ -16,7 +16,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-__all__ = ["vip_loss", "infonce_loss", "liv_loss", "tcn_loss", "tcn_clip_loss", "LossTerms", "value"]
+__all__ = ["vip_loss", "infonce_loss", "progress_loss", "liv_loss", "tcn_loss", "tcn_clip_loss", "LossTerms",
+           "value"]
 
 
 def _full_precision(fn):
@@ -138,6 +139,28 @@ def infonce_loss(
     return (F.cross_entropy(logits, labels) + F.cross_entropy(logits.T, labels)) / 2
 
 
+@_full_precision
+def progress_loss(*, e_start: Tensor, e_end: Tensor, text_emb: Tensor, texts: Sequence[str] | Tensor,
+                  temperature: float = 0.1) -> Tensor:
+    """The progress term (open-liv's, not the paper's): InfoNCE over texts of the value's rise.
+
+    For sample i and each sample j's text, rise_ij = cos(e_end_i, text_j) − cos(e_start_i, text_j);
+    cross-entropy of rise_i / temperature with j = i the positive and the samples of another caption
+    the negatives (those sharing i's caption are left out). Drawer-open and drawer-close share their
+    states in opposite order, so only this asks the words for the direction. With one caption in the
+    batch there is nothing to contrast and the term is 0.
+    """
+    batch = _check_batch({"e_start": e_start, "e_end": e_end, "text_emb": text_emb})
+    if temperature <= 0:
+        raise ValueError(f"temperature must be > 0; got {temperature}")
+    b = F.normalize(text_emb.float(), dim=-1)
+    rise = F.normalize(e_end.float(), dim=-1) @ b.T - F.normalize(e_start.float(), dim=-1) @ b.T
+    ids = _text_ids(texts, batch, rise.device)
+    same = (ids[:, None] == ids[None, :]) & ~torch.eye(batch, dtype=torch.bool, device=rise.device)
+    logits = (rise / temperature).masked_fill(same, float("-inf"))
+    return F.cross_entropy(logits, torch.arange(batch, device=rise.device))
+
+
 @dataclass
 class LossTerms:
     """A total loss and its named parts (None where a term was not computed)."""
@@ -147,6 +170,7 @@ class LossTerms:
     vip_image: Tensor | None = None
     vip_text: Tensor | None = None
     tcn: Tensor | None = None
+    progress: Tensor | None = None
 
     def metrics(self) -> dict[str, float]:
         """Plain floats named as the training logs name them (`loss/total`, `loss/vip_image`, ...)."""
@@ -175,14 +199,27 @@ def liv_loss(
     tcn0: Tensor | None = None,
     tcn1: Tensor | None = None,
     tcn2: Tensor | None = None,
+    progress_weight: float = 0.0,
+    progress_temperature: float = 0.1,
 ) -> LossTerms:
     """LIV = clip_weight·InfoNCE(etext, text) + vision_weight·VIP(goal eg) + lang_weight·VIP(goal text)
-    [+ tcn_weight·TCN(tcn0 < tcn1 < tcn2), 3 negatives, computed after the VIP terms' negatives].
+    [+ tcn_weight·TCN(tcn0 < tcn1 < tcn2), 3 negatives, computed after the VIP terms' negatives]
+    [+ progress_weight·progress(e0 → etext, over `texts`)].
 
     Keywords name the embeddings of the sampler's frame stack (o0, og, ot, ot1, otext) and of the
     sample's text. Fine-tuning uses weights
-    (1, 1, 0); pre-training (1, 1, 1) with 3 negatives. Terms with weight 0 are not computed.
+    (1, 1, 0); pre-training (1, 1, 1) with 3 negatives. Terms with weight 0 are not computed. For m
+    transitions per sample, et and et1 hold B·m rows (transition k of every sample, then k+1) and e0,
+    eg B rows: they are repeated to match.
     """
+    if et.shape[0] != e0.shape[0]:
+        pairs, rem = divmod(et.shape[0], e0.shape[0])
+        if rem:
+            raise ValueError(f"et has {et.shape[0]} rows, not a multiple of the batch ({e0.shape[0]})")
+        vip_e0, vip_eg = e0.repeat(pairs, 1), eg.repeat(pairs, 1)
+        vip_text = None if text_emb is None else text_emb.repeat(pairs, 1)
+    else:
+        vip_e0, vip_eg, vip_text = e0, eg, text_emb
     total = torch.zeros((), device=e0.device)
     terms = LossTerms(total=total)
     if clip_weight:
@@ -190,18 +227,24 @@ def liv_loss(
                                      mask_duplicate_texts=mask_duplicate_texts)
         total = total + clip_weight * terms.infonce
     if vision_weight:
-        terms.vip_image = vip_loss(e0=e0, eg=eg, et=et, et1=et1, gamma=gamma, num_negatives=num_negatives,
-                                   generator=generator)
+        terms.vip_image = vip_loss(e0=vip_e0, eg=vip_eg, et=et, et1=et1, gamma=gamma,
+                                   num_negatives=num_negatives, generator=generator)
         total = total + vision_weight * terms.vip_image
     if lang_weight:
-        terms.vip_text = vip_loss(e0=e0, eg=text_emb, et=et, et1=et1, gamma=gamma, num_negatives=num_negatives,
-                                  generator=generator)
+        terms.vip_text = vip_loss(e0=vip_e0, eg=vip_text, et=et, et1=et1, gamma=gamma,
+                                  num_negatives=num_negatives, generator=generator)
         total = total + lang_weight * terms.vip_text
     if tcn_weight:
         if tcn0 is None or tcn1 is None or tcn2 is None:
             raise ValueError("tcn_weight needs the TCN triplet's embeddings tcn0, tcn1, tcn2")
         terms.tcn = tcn_loss(tcn0=tcn0, tcn1=tcn1, tcn2=tcn2, num_negatives=3, generator=generator)
         total = total + tcn_weight * terms.tcn
+    if progress_weight:
+        if text_emb is None or texts is None:
+            raise ValueError("progress_weight needs the samples' text embeddings and their texts (strings or ids)")
+        terms.progress = progress_loss(e_start=e0, e_end=etext, text_emb=text_emb, texts=texts,
+                                       temperature=progress_temperature)
+        total = total + progress_weight * terms.progress
     terms.total = total
     return terms
 

@@ -26,9 +26,11 @@ STACK_ORDER = ("o0", "og", "ot", "ot1", "otext")
 TCN_ORDER = ("tcn0", "tcn1", "tcn2")
 
 
-def frame_roles(tcn: bool = False) -> tuple[str, ...]:
-    """The names of a sample's frames, in the order of its `frames` stack (the losses take them by name)."""
-    return STACK_ORDER + TCN_ORDER if tcn else STACK_ORDER
+def frame_roles(tcn: bool = False, pairs: int = 1) -> tuple[str, ...]:
+    """The names of a sample's frames, in the order of its `frames` stack (the losses take them by name):
+    with `pairs` = m > 1, frames t+2 ... t+m follow the text frame as ot2 ... otm."""
+    extra = tuple(f"ot{k}" for k in range(2, pairs + 1))
+    return STACK_ORDER + extra + (TCN_ORDER if tcn else ())
 Sampling = Literal["auto", "episode", "subclip"]
 Augment = Literal["none", "rctraj", "metaworld"]
 # Formats whose episodes are clips around one narrated action: the original drew sub-clips there
@@ -36,26 +38,32 @@ Augment = Literal["none", "rctraj", "metaworld"]
 CLIP_FORMATS = ("epic-kitchens",)
 
 
-def draw_indices(n: int, rule: str, rng: np.random.Generator, text_alpha: float = 0.95) -> np.ndarray:
-    """Frame indices [o0, og, ot, ot1, otext] of one sample from an episode of `n` frames.
+def draw_indices(n: int, rule: str, rng: np.random.Generator, text_alpha: float = 0.95,
+                 pairs: int = 1) -> np.ndarray:
+    """Frame indices [o0, og, ot, ot1, otext] of one sample from an episode of `n` frames, then
+    [ot2, ..., otm] with `pairs` = m > 1 (frames t+2 ... t+m: m consecutive transitions).
 
-    `subclip` (EPIC-style clips): start ∈ [0, n−3], goal ∈ [start+1, n−1], t ∈ [start, goal−1],
-    t1 = t+1, text frame ∈ [⌊text_alpha·n⌋−1, n−1]. `episode`: start = 0, goal = text frame = n−1,
-    t ∈ [0, n−2], t1 = t+1.
+    `subclip` (EPIC-style clips): start ∈ [0, n−m−2], goal ∈ [start+m, n−1], t ∈ [start, goal−m],
+    t1 = t+1, text frame ∈ [⌊text_alpha·n⌋−1, n−1] (m = 1: the original's rule, draw for draw).
+    `episode`: start = 0, goal = text frame = n−1, t ∈ [0, n−1−m], t1 = t+1.
     """
+    if pairs < 1:
+        raise ValueError(f"pairs must be >= 1; got {pairs}")
+    window = np.arange(2, pairs + 1)
     if rule == "subclip":
-        if n < 3:
-            raise ValueError(f"sub-clip sampling needs at least 3 frames; got {n}")
-        start = int(rng.integers(0, n - 2))
-        goal = int(rng.integers(start + 1, n))
-        t = int(rng.integers(start, goal))
+        if n < pairs + 2:
+            raise ValueError(f"sub-clip sampling with {pairs} transition(s) needs at least {pairs + 2} frames; got {n}")
+        start = int(rng.integers(0, n - 1 - pairs))
+        goal = int(rng.integers(start + pairs, n))
+        t = int(rng.integers(start, goal - pairs + 1))
         text = int(rng.integers(max(math.floor(text_alpha * n) - 1, 0), n))
-        return np.array([start, goal, t, t + 1, text])
+        return np.array([start, goal, t, t + 1, text, *(t + window)])
     if rule == "episode":
-        if n < 2:
-            raise ValueError(f"whole-episode sampling needs at least 2 frames; got {n}")
-        t = int(rng.integers(0, n - 1))
-        return np.array([0, n - 1, t, t + 1, n - 1])
+        if n < pairs + 1:
+            raise ValueError(f"whole-episode sampling with {pairs} transition(s) needs at least {pairs + 1} frames; "
+                             f"got {n}")
+        t = int(rng.integers(0, n - pairs))
+        return np.array([0, n - 1, t, t + 1, n - 1, *(t + window)])
     raise ValueError(f"unknown sampling rule {rule!r} (episode, subclip)")
 
 
@@ -134,6 +142,8 @@ class SamplerConfig:
     """Sub-clips draw the text frame from the last (1 − text_alpha) of the episode."""
     tcn: bool = False
     """Also draw three sorted, distinct frames t0 < t1 < t2 (for TCN objectives)."""
+    pairs: int = 1
+    """Consecutive transitions per sample: frames t ... t+pairs (see `draw_indices`)."""
     augment: Augment = "none"
     """`rctraj` (one RandomResizedCrop for all frames), `metaworld` (jitter + affine per frame), `none`."""
     seed: int = 0
@@ -162,7 +172,8 @@ class LIVSampler(IterableDataset):
             self.rule = "subclip" if dataset.format in CLIP_FORMATS else "episode"
         self.rank, self.world_size = rank, world_size
         self.skipped: dict[int, str] = {}
-        need = 3 if (self.rule == "subclip" or self.config.tcn) else 2
+        pairs = self.config.pairs
+        need = max(pairs + 2 if self.rule == "subclip" else pairs + 1, 3 if self.config.tcn else 0)
         bad = {p.episode: str(p) for p in dataset.problems if p.episode is not None}
         for ep in dataset.episodes:
             if ep.length < need and ep.index not in bad:
@@ -181,7 +192,7 @@ class LIVSampler(IterableDataset):
     @property
     def roles(self) -> tuple[str, ...]:
         """The names of the frames of a sample's `frames` stack, in order."""
-        return frame_roles(self.config.tcn)
+        return frame_roles(self.config.tcn, self.config.pairs)
 
     def _skip(self, episode: int, why: str) -> None:
         if episode not in self.skipped:
@@ -227,7 +238,7 @@ class LIVSampler(IterableDataset):
     def sample(self, episode: int, rng: np.random.Generator) -> dict:
         """One sample of `episode` (raises DatasetError if its frames cannot be read)."""
         n = self.dataset.episodes[episode].length
-        idx = draw_indices(n, self.rule, rng, self.config.text_alpha)
+        idx = draw_indices(n, self.rule, rng, self.config.text_alpha, self.config.pairs)
         if self.config.tcn:
             idx = np.concatenate([idx, draw_tcn_indices(n, rng)])
         if self._cache is not None:

@@ -29,6 +29,9 @@ class TrainConfig:
     """Initial weights: none (random), a released LIV model.pt / OpenAI CLIP file / open_clip file, a
     model directory, a `liv train` checkpoint (RUN/checkpoints/step_*.pt), or the tags liv (released LIV
     RN50) / openai. Presets: finetune starts from liv, pretrain from openai."""
+    image_size: Optional[int] = None
+    """Input size of a model built from --arch (default the architecture's: 112 for the tiny ones); frames
+    are resized to it. Only with --init none: weights carry their own size."""
     allow_torchscript: bool = False
     """Allow a TorchScript --init file (OpenAI's CLIP downloads); unpickling runs code."""
     objective: Objective = "liv"
@@ -55,6 +58,15 @@ class TrainConfig:
     sub-clips for EPIC-KITCHENS, whole episodes for every other format."""
     text_alpha: float = 0.95
     """Sub-clips draw the text frame from the last (1 - text_alpha) of the episode."""
+    vip_pairs: int = 1
+    """Consecutive transitions per sample in the VIP terms: frames t, t+1, ..., t+vip_pairs of the
+    sub-clip are encoded once and every consecutive pair is a transition (1: the paper's one per sample)."""
+    progress_weight: float = 0.0
+    """Add progress_weight x the progress term (departs from the paper): over the batch's task texts, the
+    value's rise from the sample's start frame to its text frame must be largest under its own text
+    (InfoNCE over texts, temperature progress_temperature). It is what tells drawer-open from drawer-close."""
+    progress_temperature: float = 0.1
+    """The progress term's temperature on cosine differences."""
     tcn_alpha: float = 0.5
     """tcn+clip mix."""
     tcn_weight: float = 0.0
@@ -145,6 +157,18 @@ class TrainConfig:
         if self.tcn_weight and self.objective == "tcn+clip":
             raise SettingError("{} adds TCN to a LIV-family objective; tcn+clip mixes it with {}", "tcn_weight",
                                "tcn_alpha")
+        if self.image_size is not None and self.init != "none":
+            raise SettingError("{} builds a model from --arch at another input size; --init " + str(self.init)
+                               + " brings weights of their own size (leave {} out)", "image_size", "image_size")
+        if self.vip_pairs < 1:
+            raise SettingError("{} must be >= 1; got " + str(self.vip_pairs), "vip_pairs")
+        if self.vip_pairs > 1 and not self.weights()[1] and not self.weights()[2]:
+            raise SettingError("{} sets the VIP term's transitions per sample; objective " + self.objective
+                               + " has no VIP term", "vip_pairs")
+        if self.progress_weight < 0:
+            raise SettingError("{} must be >= 0; got " + str(self.progress_weight), "progress_weight")
+        if self.progress_weight and self.objective == "tcn+clip":
+            raise SettingError("{} adds to a LIV-family objective, not tcn+clip", "progress_weight")
         if self.minutes is not None and not self.minutes > 0:
             raise SettingError("{} must be > 0; got " + str(self.minutes), "minutes")
 

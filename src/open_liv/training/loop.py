@@ -63,7 +63,7 @@ def batch_loss(model: nn.Module, batch: dict, config: TrainConfig, step: int,
     live = model.module if hasattr(model, "module") else model
     collect = gather if distributed else (lambda x: x)
     frames = batch["frames"]  # (B, K, 3, S, S) uint8, the K frames named by frame_roles
-    roles = frame_roles(tcn=config.uses_tcn())
+    roles = frame_roles(tcn=config.uses_tcn(), pairs=config.vip_pairs)
     b, k = frames.shape[:2]
     if k != len(roles):
         raise ValueError(f"a batch of {k} frames per sample does not match the objective's frame stack {roles}")
@@ -74,7 +74,8 @@ def batch_loss(model: nn.Module, batch: dict, config: TrainConfig, step: int,
     text = None
     if z_unique is not None:
         text = collect(z_unique[torch.tensor([unique.index(c) for c in captions], device=z_unique.device)])
-    ids = collect(text_ids(captions, z_image.device)) if config.mask_duplicate_texts else None
+    need_ids = config.mask_duplicate_texts or config.progress_weight
+    ids = collect(text_ids(captions, z_image.device)) if need_ids else None
     generator = step_generator(config, step)
     temperature = _temperature(live, config)
     if config.objective == "tcn+clip":
@@ -85,11 +86,14 @@ def batch_loss(model: nn.Module, batch: dict, config: TrainConfig, step: int,
                                         generator=generator)
     clip_w, vision_w, lang_w = config.weights()
     tcn = {k: e[k] for k in ("tcn0", "tcn1", "tcn2")} if config.tcn_weight else {}
-    return objectives.liv_loss(e0=e["o0"], eg=e["og"], et=e["ot"], et1=e["ot1"], etext=e["otext"], text_emb=text,
+    window = [e["ot"], e["ot1"], *(e[f"ot{k}"] for k in range(2, config.vip_pairs + 1))]
+    et, et1 = torch.cat(window[:-1]), torch.cat(window[1:])
+    return objectives.liv_loss(e0=e["o0"], eg=e["og"], et=et, et1=et1, etext=e["otext"], text_emb=text,
                                clip_weight=clip_w, vision_weight=vision_w, lang_weight=lang_w, gamma=config.gamma,
                                num_negatives=config.num_negatives, temperature=temperature, texts=ids,
                                mask_duplicate_texts=config.mask_duplicate_texts, generator=generator,
-                               tcn_weight=config.tcn_weight, **tcn)
+                               tcn_weight=config.tcn_weight, progress_weight=config.progress_weight,
+                               progress_temperature=config.progress_temperature, **tcn)
 
 
 def build_model(config: TrainConfig, device: torch.device, *, load_init: bool = True) -> LIVModel:
@@ -106,7 +110,8 @@ def build_model(config: TrainConfig, device: torch.device, *, load_init: bool = 
         pretrained = None if config.init == "none" or not load_init else config.init
         try:
             model = create_model(config.arch, pretrained=pretrained, precision=config.precision, device=device,
-                                 allow_torchscript=config.allow_torchscript, gamma=config.gamma)
+                                 allow_torchscript=config.allow_torchscript, gamma=config.gamma,
+                                 image_size=config.image_size)
         except CheckpointError as e:
             if config.init not in ("liv", "openai"):
                 raise
@@ -143,7 +148,7 @@ def build_optimizer(model: nn.Module, config: TrainConfig) -> torch.optim.Optimi
 def build_sampler(path: Path, config: TrainConfig, image_size: int, d: Dist, seed: int) -> LIVSampler:
     dataset = open_dataset(path, camera=config.camera, frame_offset=config.frame_offset)
     sampler_config = SamplerConfig(image_size=image_size, sampling=config.sampling, text_alpha=config.text_alpha,
-                                   tcn=config.uses_tcn(), augment=config.augment, seed=seed,
+                                   tcn=config.uses_tcn(), pairs=config.vip_pairs, augment=config.augment, seed=seed,
                                    skip_bad=config.skip_bad, cache_mb=config.cache_mb)
     return LIVSampler(dataset, sampler_config, rank=d.rank, world_size=d.world)
 
