@@ -56,11 +56,12 @@ SCREEN_RECIPES = ("liv-progress", "liv-64-progress", "liv-64", "liv-pairs4", "li
 
 # The decision rule, fixed on 2026-12-17 at 19:40 UTC before any result of this study (the LIV compute
 # curve's first stage was training; liv-b64 joined the screen at 19:55, before any screen result): among
-# the recipes scored at the screen budget (seed 0), eligible are those whose validation goal accuracy >= 0.97, other-words VOC <= 0.0 and success AUC >= 0.98 (at two
-# decimals; random-action and other-expert failures); the eligible one with the highest validation text
-# VOC gets seeds 1 and 2. It replaces LIV as the `cpu-small` preset when, over its 3 seeds, it meets the
-# same constraints on the means and beats LIV's validation text VOC (3 seeds, 600 steps) by the verdict
-# rule (studylib.compare, seed spread only: the screen's seeds are its error); otherwise LIV stays.
+# the recipes scored at the screen budget (seed 0), eligible are those whose validation goal accuracy
+# >= 0.97, other-words VOC <= 0.0 and success AUC >= 0.98 (at two decimals; random-action and
+# other-expert failures); the eligible one with the highest validation text VOC gets seeds 1 and 2. It
+# replaces LIV as the `cpu-small` preset when, over its 3 seeds, it meets the same constraints on the
+# means and beats LIV's validation text VOC (3 seeds, 600 steps) by the verdict rule (studylib.compare,
+# seed spread only: the screen's seeds are its error); otherwise LIV stays.
 CONSTRAINTS = {"goal_accuracy": (">=", 0.97), "voc_other_text": ("<=", 0.0), "success_auc": (">=", 0.975)}
 SETS = ("test", "validation", "mt1")
 METRICS = ("voc_text", "voc_image", "goal_accuracy", "success_auc", "voc_other_text")
