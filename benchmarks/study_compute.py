@@ -48,17 +48,20 @@ RECIPES: dict[str, tuple[str, dict]] = {
     "liv-64-progress": ("LIV + progress term 1, 64 px", {"progress_weight": 1.0, "image_size": 64}),
     # VIP-L's rise under the own text, the progress term against its blindness to the words
     "vipl-progress": ("cpu-small-vipl + progress term 1", {**studylib.CPU_SMALL, "progress_weight": 1.0}),
+    "vipl-progress5": ("cpu-small-vipl + progress term 5", {**studylib.CPU_SMALL, "progress_weight": 5.0}),
     # batch against steps: twice the batch, about half the steps in the same time
     "liv-b64": ("LIV, batch 64", {"batch_size": 64}),
 }
 
 # The screen's budget: the quiet-machine training seconds of LIV's 600 steps (the reward study's budget,
 # where LIV has 3 seeds: validation text VOC 0.70 +- 0.03). Every lever is run at that many seconds.
-SCREEN_RECIPES = ("liv-progress", "liv-64-progress", "liv-64", "liv-pairs4", "liv-b64", "vipl-progress")
+SCREEN_RECIPES = ("liv-progress", "liv-64-progress", "liv-64", "liv-pairs4", "liv-b64", "vipl-progress",
+                  "vipl-progress5")
 
 # The decision rule, fixed on 2026-12-17 at 19:40 UTC before any result of this study (the LIV compute
 # curve's first stage was training; liv-b64 joined the screen at 19:55 and vipl-progress at 20:14, before
-# any screen result): among
+# any screen result; at 20:35, with liv-progress and vipl-progress scored, vipl-progress5 joined and
+# liv-64-progress left, unrun, as liv-progress had fallen below LIV): among
 # the recipes scored at the screen budget (seed 0), eligible are those whose validation goal accuracy
 # >= 0.97, other-words VOC <= 0.0 and success AUC >= 0.98 (at two decimals; random-action and
 # other-expert failures); the eligible one with the highest validation text VOC gets seeds 1 and 2. It
