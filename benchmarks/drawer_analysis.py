@@ -48,7 +48,8 @@ def analyse(model, dataset) -> dict:
         task = out.setdefault(ep.text, {"episodes": 0, "voc": {}, "curves": {}})
         task["episodes"] += 1
         for name, c in curves.items():
-            for part, sl in (("whole", slice(None)), ("first half", slice(0, half)), ("second half", slice(half, None))):
+            parts = (("whole", slice(None)), ("first half", slice(0, half)), ("second half", slice(half, None)))
+            for part, sl in parts:
                 task["voc"].setdefault(name, {}).setdefault(part, []).append(voc(c[sl]))
             grid = np.interp(np.linspace(0, 1, 50), np.linspace(0, 1, len(c)), c)
             task["curves"].setdefault(name, []).append(grid)
@@ -102,8 +103,9 @@ def main(argv=None) -> int:
             parser.error(f"--models takes NAME=MODEL_DIR; got {item!r}")
         results[name] = analyse(create_model(directory), dataset)
         for text, task in results[name].items():
-            print(f"{name}, {text}: " + "; ".join(f"{c} " + " / ".join(f"{v:+.2f}" for v in parts.values())
-                                                  for c, parts in task["voc"].items()) + " (whole / first / second half)")
+            vocs = "; ".join(f"{c} " + " / ".join(f"{v:+.2f}" for v in parts.values())
+                             for c, parts in task["voc"].items())
+            print(f"{name}, {text}: {vocs} (whole / first / second half)")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     studylib.save_json(args.out.with_suffix(".json"), {"data": str(args.data), "results": results}, indent=1)
     plot(results, args.out.with_suffix(".png"))
