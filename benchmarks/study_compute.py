@@ -68,6 +68,12 @@ SCREEN_RECIPES = ("liv-progress", "liv-64-progress", "liv-64", "liv-pairs4", "li
 # replaces LIV as the `cpu-small` preset when, over its 3 seeds, it meets the same constraints on the
 # means and beats LIV's validation text VOC (3 seeds, 600 steps) by the verdict rule (studylib.compare,
 # seed spread only: the screen's seeds are its error); otherwise LIV stays.
+# Amended at 20:50 UTC, after liv-64's seed 0 (eligible, the leader so far) and before its seeds 1-2 and
+# any quality measured on the AVX2 path: a leader that ties LIV by that rule, meets the constraints on
+# its means and takes at most 2/3 of LIV's step time on the AVX2 path (so an AVX2 machine trains at
+# least 1.5x LIV's steps in the same minutes) becomes the preset too: the same quality where bf16 is
+# native, more steps where it is not.
+AVX2_STEP_RATIO = 2 / 3
 CONSTRAINTS = {"goal_accuracy": (">=", 0.97), "voc_other_text": ("<=", 0.0), "success_auc": (">=", 0.975)}
 SETS = ("test", "validation", "mt1")
 METRICS = ("voc_text", "voc_image", "goal_accuracy", "success_auc", "voc_other_text")
@@ -326,9 +332,11 @@ def meets(scores: dict) -> list[str]:
     return failed
 
 
-def decide(results: list[dict], timing: dict, liv: list[dict] | None = None) -> tuple[str | None, str, list[str]]:
+def decide(results: list[dict], timing: dict, liv: list[dict] | None = None,
+           avx2: dict | None = None) -> tuple[str | None, str, list[str]]:
     """The rule above on the saved results: (the screen's leader or None, the preset's recipe, the table);
-    `liv`: the baseline's runs (default: the reward study's LIV at 600 steps)."""
+    `liv`: the baseline's runs (default: the reward study's LIV at 600 steps); `avx2`: step times on the
+    AVX2 path (for the amendment)."""
     screened = [r for r in results if r.get("screen")]
     budget = screened[0]["screen"] if screened else 600 * timing["liv"]
     liv = [r for r in reward_study("liv") if r["steps"] == 600] if liv is None else liv
@@ -365,7 +373,10 @@ def decide(results: list[dict], timing: dict, liv: list[dict] | None = None) -> 
                          f"{studylib.mean_std([r['sets']['validation']['voc_text'] for r in liv])}: gap {gap:+.2f}, "
                          f"threshold {threshold:.2f}, {verdict}; constraints on the means: "
                          f"{'met' if not failed else 'fails ' + ', '.join(failed)}.")
-            if word == "a" and not failed:
+            ratio = (avx2[leader] / avx2["liv"]) if avx2 and leader in avx2 and "liv" in avx2 else None
+            if ratio is not None:
+                lines.append(f"On the AVX2 path its step takes {ratio:.2f} of LIV's.")
+            if not failed and (word == "a" or (word == "tie" and ratio is not None and ratio <= AVX2_STEP_RATIO)):
                 preset = leader
         else:
             lines.append(f"{leader} has {len(runs)} of 3 seeds: no decision yet.")
@@ -383,6 +394,8 @@ def main(argv=None) -> int:
         timing = json.loads((args.results / "step_seconds.json").read_text())[machine_key()]
         print(decide(load(args.results), timing)[0] or "none")
         return 0
+    avx2 = next((t for kind, t in json.loads((args.results / "step_seconds.json").read_text()).items()
+                 if kind.endswith("AVX2 fp32")), None) if (args.results / "step_seconds.json").is_file() else None
     if not args.table:
         run_stages(args)
     timings = json.loads((args.results / "step_seconds.json").read_text())
@@ -392,7 +405,7 @@ def main(argv=None) -> int:
         print("no step times for this machine (run --time): no tables")
         return 0
     text = ["Validation set:", "", *curve_table(results, here), "", "mt1:", "", *curve_table(results, here, "mt1"),
-            "", *decide(load(args.results), here)[2],
+            "", *decide(load(args.results), here, avx2=avx2)[2],
             "", f"Step times (s per step, quiet machine): {json.dumps(timings)}", f"platform: {platform.platform()}"]
     (args.results / "study.md").write_text("\n".join(text) + "\n")
     figure(results, {kind.split(" / ")[-1]: t for kind, t in timings.items()}, args.results / "compute.png")

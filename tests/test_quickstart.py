@@ -102,11 +102,10 @@ def test_untrained_model_is_the_training_runs_initialisation():
 
     import torch
 
-    from open_liv.model import create_model
+    from open_liv.quickstart import untrained_model
     from open_liv.training import PRESETS, build_model
 
     trained_init = build_model(dataclasses.replace(PRESETS["cpu-small"], data=Path("x"), seed=3), torch.device("cpu"))
-    torch.manual_seed(3)  # what the quickstart's evaluation does
-    untrained = create_model("tiny-rn")
+    untrained = untrained_model("tiny-rn", 3)  # what the quickstart's evaluation compares with
     a, b = trained_init.clip.state_dict(), untrained.clip.state_dict()
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)

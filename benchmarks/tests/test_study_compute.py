@@ -60,5 +60,8 @@ def test_the_decision_rule_on_made_up_scores():
     assert preset == "liv-progress"  # 0.82 +- 0.02 against LIV's 0.70 +- 0.04: ahead by the verdict rule
     close = blind + [run("liv-progress", 1, 600, 0.60), run("liv-progress", 2, 600, 0.70)]
     assert study.decide(close, timing, liv)[1] == "liv"  # 0.70 +- 0.10: a tie keeps LIV
+    # ... unless its step is at most 2/3 of LIV's on the AVX2 path (the amendment)
+    assert study.decide(close, timing, liv, avx2={"liv": 2.0, "liv-progress": 1.0})[1] == "liv-progress"
+    assert study.decide(close, timing, liv, avx2={"liv": 2.0, "liv-progress": 1.5})[1] == "liv"
     failing = blind + [run("liv-progress", 1, 600, 0.82, goal=0.9), run("liv-progress", 2, 600, 0.84, goal=0.9)]
     assert study.decide(failing, timing, liv)[1] == "liv"  # its mean goal accuracy 0.93 < 0.97

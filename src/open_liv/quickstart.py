@@ -173,7 +173,10 @@ def run_quickstart(config: QuickstartConfig, say: Callable[[str], None] = print)
           f"{config.heldout_failures} {config.failure_kind} failure) episodes, unseen placements",
           demos("heldout", config.heldout_episodes, config.heldout_failures))
     train_info: dict = {}
-    stage(3, "train", f"training {config.arch} from scratch (cpu-small recipe: LIV, sub-clips, Adam 1e-4): "
+    from .training import PRESETS
+
+    recipe = recipe_summary(PRESETS["cpu-small"])
+    stage(3, "train", f"training {config.arch} from scratch (cpu-small recipe: {recipe}): "
           f"{config.steps} steps or {config.minutes:g} min", lambda: train_info.update(
               _train(config)))
     metrics: dict = {}
@@ -209,9 +212,29 @@ def _train(config: QuickstartConfig) -> dict:
     return {"steps": result.step, "seconds": result.seconds, "out_of_time": result.out_of_time}
 
 
-def _evaluate(config: QuickstartConfig) -> dict:
+def untrained_model(arch: str, seed: int):
+    """The training run's initialisation: `arch` at the `cpu-small` recipe's input size, from `seed`."""
     import torch
 
+    from .model import create_model
+    from .training import PRESETS
+
+    torch.manual_seed(seed)
+    return create_model(arch, image_size=PRESETS["cpu-small"].image_size)
+
+
+def recipe_summary(preset) -> str:
+    """The `cpu-small` recipe in a few words, for the training stage's line."""
+    parts = [{"liv": "LIV", "liv+vipl": "LIV + VIP-L"}.get(preset.objective, preset.objective), "sub-clips",
+             f"Adam {preset.lr:g}"]
+    if preset.progress_weight:
+        parts.append(f"progress term {preset.progress_weight:g}")
+    if preset.image_size:
+        parts.append(f"{preset.image_size} px")
+    return ", ".join(parts)
+
+
+def _evaluate(config: QuickstartConfig) -> dict:
     from .data import open_dataset
     from .evaluation import evaluate_dataset, save_evaluation
     from .model import create_model
@@ -221,8 +244,7 @@ def _evaluate(config: QuickstartConfig) -> dict:
     out = config.out
     dataset = open_dataset(out / "data" / "heldout")
     paraphrases = {t.instruction: t.paraphrases for t in TASKS.values()}
-    torch.manual_seed(config.seed)  # the untrained model is the training run's initialisation
-    models = {"untrained": create_model(config.arch), "trained": create_model(out / "train" / "final")}
+    models = {"untrained": untrained_model(config.arch, config.seed), "trained": create_model(out / "train" / "final")}
     results = {}
     for name, model in models.items():
         result = evaluate_dataset(model, dataset, paraphrases=paraphrases, progress=config.progress)
