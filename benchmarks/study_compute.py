@@ -87,6 +87,8 @@ def parse_args(argv=None):
                         help="stages as quiet-machine training seconds instead of --steps (from --time's step "
                              "seconds on this machine)")
     parser.add_argument("--screen", action="store_true", help="one stage: the screen's budget (LIV's 600 steps' time)")
+    parser.add_argument("--minutes", type=float, default=None,
+                        help="one run per recipe on this wall-clock budget, on this process's numerics path")
     parser.add_argument("--seeds", nargs="+", type=int, default=[0])
     parser.add_argument("--reward-out", type=Path, default=Path("runs/study"),
                         help="the reward study's OUT: its data (generated there once if missing)")
@@ -191,6 +193,59 @@ def score(model, args) -> dict:
     return sets
 
 
+def run_budget(args) -> None:
+    """One run per recipe and seed on a wall-clock budget (`--minutes`, as the quickstart trains: at most
+    the steps the recipe makes in the screen's time on the first timed machine), on whatever numerics path
+    this process runs (e.g. the AVX2 path under ONEDNN_MAX_CPU_ISA=AVX2 ATEN_CPU_CAPABILITY=avx2)."""
+    import torch
+
+    from open_liv.model import create_model, fast_dtype, numerics_path
+    from open_liv.training import checkpoint_paths, resume_config, train
+
+    path_name = numerics_path(torch.device("cpu"), fast_dtype(torch.device("cpu"))).replace(" ", "-")
+    timings = json.loads((args.results / "step_seconds.json").read_text())
+    first = next(iter(timings.values()))
+    for seed in args.seeds:
+        for recipe in args.recipes:
+            tag = f"{recipe}__seed{seed}__{args.minutes:g}min-{path_name}"
+            path = args.results / f"{tag}.json"
+            if path.exists():
+                continue
+            cap = round(600 * first["liv"] / first[recipe])
+            run = args.out / tag
+            print(f"== {recipe} seed {seed}: {args.minutes:g} min on {path_name} (at most {cap} steps)", flush=True)
+            if checkpoint_paths(run):
+                config = resume_config(run, progress=sys.stderr.isatty())
+            else:
+                config = config_for(recipe, seed, cap, run, args)
+                config.minutes, config.checkpoint_every = args.minutes, 100
+            result = train(config)
+            if result.interrupted:
+                raise SystemExit(f"interrupted at step {result.step}: the same command continues {run}")
+            sets = score(create_model(result.final), args)
+            studylib.save_json(path, {"recipe": recipe, "label": RECIPES[recipe][0], "seed": seed, "steps": result.step,
+                                      "minutes": args.minutes, "train_seconds": round(result.seconds, 1),
+                                      "numerics": path_name, "machine": machine_key(),
+                                      "overrides": RECIPES[recipe][1], "sets": sets}, indent=1)
+            t = sets["test"]
+            print(f"   {result.step} steps in {result.seconds / 60:.1f} min; test: text VOC {t['voc_text']:.2f}, image "
+                  f"{t['voc_image']:.2f}, goal acc. {t['goal_accuracy']:.2f}, success AUC {t['success_auc']:.2f}",
+                  flush=True)
+
+
+def budget_table(results: Path) -> list[str]:
+    """The budget runs: steps reached and the test split's quickstart metrics."""
+    runs = [json.loads(p.read_text()) for p in sorted(results.glob("*min-*.json"))]
+    lines = ["| recipe | seed | numerics | steps in budget | text VOC | image VOC | goal acc. | success AUC | "
+             "validation text VOC |", "|---|---|---|---|---|---|---|---|---|"]
+    for r in runs:
+        t, v = r["sets"]["test"], r["sets"]["validation"]
+        lines.append(f"| {r['label']} | {r['seed']} | {r['numerics']} | {r['steps']} ({r['minutes']:g} min) | "
+                     f"{t['voc_text']:.2f} | {t['voc_image']:.2f} | {t['goal_accuracy']:.2f} | "
+                     f"{t['success_auc']:.2f} | {v['voc_text']:.2f} |")
+    return lines if runs else []
+
+
 def run_stages(args) -> None:
     from open_liv.model import create_model
     from open_liv.training import checkpoint_paths, resume_config, train
@@ -230,7 +285,7 @@ def run_stages(args) -> None:
 
 
 def load(results: Path) -> list[dict]:
-    return [json.loads(p.read_text()) for p in sorted(results.glob("*__seed*__*.json"))]
+    return [json.loads(p.read_text()) for p in sorted(results.glob("*__seed*__*.json")) if "min-" not in p.name]
 
 
 def reward_study(recipe: str = "liv") -> list[dict]:
@@ -396,7 +451,9 @@ def main(argv=None) -> int:
         return 0
     avx2 = next((t for kind, t in json.loads((args.results / "step_seconds.json").read_text()).items()
                  if kind.endswith("AVX2 fp32")), None) if (args.results / "step_seconds.json").is_file() else None
-    if not args.table:
+    if args.minutes is not None and not args.table:
+        run_budget(args)
+    elif not args.table:
         run_stages(args)
     timings = json.loads((args.results / "step_seconds.json").read_text())
     here = timings.get(machine_key(), {})
@@ -405,7 +462,8 @@ def main(argv=None) -> int:
         print("no step times for this machine (run --time): no tables")
         return 0
     text = ["Validation set:", "", *curve_table(results, here), "", "mt1:", "", *curve_table(results, here, "mt1"),
-            "", *decide(load(args.results), here, avx2=avx2)[2],
+            "", *decide(load(args.results), here, avx2=avx2)[2], "", "Budget runs (test split):", "",
+            *budget_table(args.results),
             "", f"Step times (s per step, quiet machine): {json.dumps(timings)}", f"platform: {platform.platform()}"]
     (args.results / "study.md").write_text("\n".join(text) + "\n")
     figure(results, {kind.split(" / ")[-1]: t for kind, t in timings.items()}, args.results / "compute.png")

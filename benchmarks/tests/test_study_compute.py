@@ -36,6 +36,12 @@ def test_smoke_study_times_trains_in_stages_and_resumes(tmp_path, capsys):
     assert "== " not in out and "| LIV (InfoNCE + VIP-I) | 2 | 1 |" in out
     assert {p: p.stat().st_mtime_ns for p in (tmp_path / "results").glob("*__seed*.json")} == before
     assert (tmp_path / "results" / "compute.png").stat().st_size > 1000
+    # a wall-clock budget, as the quickstart trains: stopped by the minutes, not the step cap
+    assert study.main([*flags, "--recipes", "liv", "--minutes", "0.05"]) == 0
+    (budget,) = (tmp_path / "results").glob("liv__seed0__0.05min-*.json")
+    run = json.loads(budget.read_text())
+    assert 0 < run["steps"] < 600 and run["train_seconds"] >= 3 and set(run["sets"]) == {"test", "validation", "mt1"}
+    assert "Budget runs (test split)" in capsys.readouterr().out
     with pytest.raises(SystemExit):
         study.main([*flags, "--recipes", "liv", "--steps", "2", "1"])  # stages must increase
     with pytest.raises(SystemExit):
