@@ -49,6 +49,7 @@ RECIPES: dict[str, tuple[str, dict]] = {
     # VIP-L's rise under the own text, the progress term against its blindness to the words
     "vipl-progress": ("cpu-small-vipl + progress term 1", {**studylib.CPU_SMALL, "progress_weight": 1.0}),
     "vipl-progress5": ("cpu-small-vipl + progress term 5", {**studylib.CPU_SMALL, "progress_weight": 5.0}),
+    "vipl-progress20": ("cpu-small-vipl + progress term 20", {**studylib.CPU_SMALL, "progress_weight": 20.0}),
     # batch against steps: twice the batch, about half the steps in the same time
     "liv-b64": ("LIV, batch 64", {"batch_size": 64}),
 }
@@ -56,12 +57,13 @@ RECIPES: dict[str, tuple[str, dict]] = {
 # The screen's budget: the quiet-machine training seconds of LIV's 600 steps (the reward study's budget,
 # where LIV has 3 seeds: validation text VOC 0.70 +- 0.03). Every lever is run at that many seconds.
 SCREEN_RECIPES = ("liv-progress", "liv-64-progress", "liv-64", "liv-pairs4", "liv-b64", "vipl-progress",
-                  "vipl-progress5")
+                  "vipl-progress5", "vipl-progress20")
 
 # The decision rule, fixed on 2026-12-17 at 19:40 UTC before any result of this study (the LIV compute
 # curve's first stage was training; liv-b64 joined the screen at 19:55 and vipl-progress at 20:14, before
 # any screen result; at 20:35, with liv-progress and vipl-progress scored, vipl-progress5 joined and
-# liv-64-progress left, unrun, as liv-progress had fallen below LIV): among
+# liv-64-progress left, unrun, as liv-progress had fallen below LIV; at 21:06, every other lever scored,
+# vipl-progress20 joined, since the other-words VOC fell with the weight, 0.87 / 0.62 / 0.37 at 0 / 1 / 5): among
 # the recipes scored at the screen budget (seed 0), eligible are those whose validation goal accuracy
 # >= 0.97, other-words VOC <= 0.0 and success AUC >= 0.98 (at two decimals; random-action and
 # other-expert failures); the eligible one with the highest validation text VOC gets seeds 1 and 2. It
@@ -342,16 +344,20 @@ def curve_table(results: list[dict], timing: dict, set_name: str = "validation")
 
 
 def figure(results: list[dict], timings: dict[str, dict], path: Path) -> None:
-    """Validation text VOC and the worst task's against quiet training seconds, one line per recipe and
-    CPU kind (solid: the first timing, dashed: the others; the same runs, placed by each kind's step time)."""
+    """Validation text VOC and the worst task's against quiet training minutes, one colour per recipe;
+    circles and solid lines: the first CPU kind timed, squares and dashed lines: the others (the same
+    runs, placed by each kind's step time)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
+    from matplotlib.ticker import NullFormatter, ScalarFormatter
 
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), sharex=True)
-    colours = dict(zip(RECIPES, plt.rcParams["axes.prop_cycle"].by_key()["color"] * 2))
-    for k, (kind, timing) in enumerate(timings.items()):
+    fig, axes = plt.subplots(1, 2, figsize=(13, 4.6), sharex=True)
+    colours = dict(zip(RECIPES, plt.get_cmap("tab10").colors + plt.get_cmap("Dark2").colors))
+    shown: dict[str, str] = {}
+    for k, timing in enumerate(timings.values()):
         for recipe in RECIPES:
             runs = [r for r in results if r["recipe"] == recipe]
             if not runs or recipe not in timing:
@@ -360,19 +366,27 @@ def figure(results: list[dict], timings: dict[str, dict], path: Path) -> None:
             for ax, get in zip(axes, (lambda v: v["voc_text"], lambda v: min(v["voc_per_task"].values()))):
                 ys = [np.mean([get(r["sets"]["validation"]) for r in runs if r["steps"] == s]) for s in steps]
                 ax.plot([s * timing[recipe] / 60 for s in steps], ys, "o-" if k == 0 else "s--",
-                        color=colours[recipe], label=f"{RECIPES[recipe][0]} ({kind})", alpha=1 if k == 0 else 0.6)
+                        color=colours[recipe], alpha=1 if k == 0 else 0.55, ms=6)
+            shown[recipe] = RECIPES[recipe][0]
     for ax, title in zip(axes, ("validation text VOC", "worst task's text VOC (validation)")):
         ax.set_xscale("log")
+        ax.xaxis.set_major_formatter(ScalarFormatter())
+        ax.xaxis.set_minor_formatter(NullFormatter())
+        ax.set_xticks([5, 10, 20, 40])
         ax.set_xlabel("training time on a quiet 2-core CPU (min)")
-        ax.set_title(title)
+        ax.set_title(title, fontsize=10)
         ax.axvline(10, color="grey", lw=0.8, ls=":")
         ax.grid(alpha=0.3)
     axes[0].axhline(0.85, color="grey", lw=0.8, ls="--")
     axes[1].axhline(0.5, color="grey", lw=0.8, ls="--")
-    axes[1].legend(fontsize=7, loc="lower right")
-    fig.suptitle("Reward quality per CPU-second (mean over seeds; goal lines dashed, the 10-minute budget dotted)",
-                 fontsize=10)
-    fig.tight_layout()
+    kinds = list(timings)
+    handles = [Line2D([], [], color=colours[r], lw=3, label=label) for r, label in shown.items()]
+    handles += [Line2D([], [], color="k", marker="o", ls="-", label=kinds[0])]
+    handles += [Line2D([], [], color="k", marker="s", ls="--", alpha=0.55, label=kind) for kind in kinds[1:]]
+    fig.legend(handles=handles, loc="center right", fontsize=8, frameon=False)
+    fig.suptitle("Reward quality per CPU-minute (mean over seeds; the issue's goals dashed, the 10-minute "
+                 "budget dotted)", fontsize=10)
+    fig.tight_layout(rect=(0, 0, 0.78, 1))
     fig.savefig(path, dpi=110)
     plt.close(fig)
 

@@ -109,3 +109,24 @@ def test_untrained_model_is_the_training_runs_initialisation():
     untrained = untrained_model("tiny-rn", 3)  # what the quickstart's evaluation compares with
     a, b = trained_init.clip.state_dict(), untrained.clip.state_dict()
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_another_input_size_is_the_training_runs_too_and_stays_out_of_old_folders(tmp_path):
+    import dataclasses
+    from pathlib import Path
+
+    import torch
+
+    from open_liv.quickstart import untrained_model
+    from open_liv.training import PRESETS, build_model
+
+    init = build_model(dataclasses.replace(PRESETS["cpu-small"], data=Path("x"), seed=3, image_size=64),
+                       torch.device("cpu"))
+    untrained = untrained_model("tiny-rn", 3, image_size=64)
+    assert untrained.image_size == 64
+    a, b = init.clip.state_dict(), untrained.clip.state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert "image_size" not in QuickstartConfig(out=tmp_path).identity()  # folders made before it still match
+    assert QuickstartConfig(out=tmp_path, image_size=64).identity()["image_size"] == 64
+    with pytest.raises(ValueError, match="image_size must be a multiple of 16"):
+        QuickstartConfig(out=tmp_path, image_size=70).validate()

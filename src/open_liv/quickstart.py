@@ -15,7 +15,7 @@ import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Literal
+from typing import Callable, Literal, Optional
 
 from .jobs import SettingError, atomic_write_json, mismatch_message
 from .tasks import DEFAULT_TASKS
@@ -49,6 +49,10 @@ class QuickstartConfig:
     """Frame size in pixels."""
     arch: str = "tiny-rn"
     """Architecture (see `liv models`), random initialisation."""
+    image_size: Optional[int] = None
+    """Model input size (default the recipe's: 112 px for tiny-rn). 64 makes each step about 2x cheaper:
+    on a CPU without native bf16 (AVX2) it trains twice the steps in the budget (benchmarks/RESULTS.md,
+    "Reward per CPU-second")."""
     steps: int = 600
     """Training steps (at most)."""
     minutes: float = 10.0
@@ -68,6 +72,8 @@ class QuickstartConfig:
         d["tasks"] = self.task_names()
         for k in ("out", "workers", "progress"):
             d.pop(k)
+        if d["image_size"] is None:  # absent at its default: quickstart folders made before it still match
+            d.pop("image_size")
         return d
 
     def task_names(self) -> list[str]:
@@ -85,6 +91,8 @@ class QuickstartConfig:
                 raise SettingError("{} must be >= 1", name)
         if not self.minutes > 0:
             raise SettingError("{} must be > 0; got " + str(self.minutes), "minutes")
+        if self.image_size is not None and (self.image_size < 32 or self.image_size % 16):
+            raise SettingError("{} must be a multiple of 16 and at least 32; got " + str(self.image_size), "image_size")
 
 
 @dataclass
@@ -175,7 +183,8 @@ def run_quickstart(config: QuickstartConfig, say: Callable[[str], None] = print)
     train_info: dict = {}
     from .training import PRESETS
 
-    recipe = recipe_summary(PRESETS["cpu-small"])
+    recipe = recipe_summary(dataclasses.replace(PRESETS["cpu-small"],
+                                                image_size=config.image_size or PRESETS["cpu-small"].image_size))
     stage(3, "train", f"training {config.arch} from scratch (cpu-small recipe: {recipe}): "
           f"{config.steps} steps or {config.minutes:g} min", lambda: train_info.update(
               _train(config)))
@@ -205,22 +214,24 @@ def _train(config: QuickstartConfig) -> dict:
             shutil.rmtree(run)  # started but no checkpoint yet: nothing to keep
         train_config = dataclasses.replace(
             PRESETS["cpu-small"], data=config.out / "data" / "train", eval_data=config.out / "data" / "heldout",
-            out=run, arch=config.arch, steps=config.steps, minutes=config.minutes, batch_size=config.batch_size,
+            out=run, arch=config.arch, image_size=config.image_size or PRESETS["cpu-small"].image_size,
+            steps=config.steps, minutes=config.minutes, batch_size=config.batch_size,
             seed=config.seed, eval_metrics=False, eval_every=max(config.steps // 6, 1),
             checkpoint_every=max(config.steps // 6, 1), keep_checkpoints=1, progress=config.progress)
     result = train(train_config)
     return {"steps": result.step, "seconds": result.seconds, "out_of_time": result.out_of_time}
 
 
-def untrained_model(arch: str, seed: int):
-    """The training run's initialisation: `arch` at the `cpu-small` recipe's input size, from `seed`."""
+def untrained_model(arch: str, seed: int, image_size: int | None = None):
+    """The training run's initialisation: `arch` at `image_size` (default the `cpu-small` recipe's input
+    size), from `seed`."""
     import torch
 
     from .model import create_model
     from .training import PRESETS
 
     torch.manual_seed(seed)
-    return create_model(arch, image_size=PRESETS["cpu-small"].image_size)
+    return create_model(arch, image_size=image_size or PRESETS["cpu-small"].image_size)
 
 
 def recipe_summary(preset) -> str:
@@ -244,7 +255,8 @@ def _evaluate(config: QuickstartConfig) -> dict:
     out = config.out
     dataset = open_dataset(out / "data" / "heldout")
     paraphrases = {t.instruction: t.paraphrases for t in TASKS.values()}
-    models = {"untrained": untrained_model(config.arch, config.seed), "trained": create_model(out / "train" / "final")}
+    models = {"untrained": untrained_model(config.arch, config.seed, config.image_size),
+              "trained": create_model(out / "train" / "final")}
     results = {}
     for name, model in models.items():
         result = evaluate_dataset(model, dataset, paraphrases=paraphrases, progress=config.progress)
