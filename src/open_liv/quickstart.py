@@ -50,9 +50,8 @@ class QuickstartConfig:
     arch: str = "tiny-rn"
     """Architecture (see `liv models`), random initialisation."""
     image_size: Optional[int] = None
-    """Model input size (default the recipe's: 112 px for tiny-rn). 64 makes each step about 2x cheaper:
-    on a CPU without native bf16 (AVX2) it trains twice the steps in the budget (benchmarks/RESULTS.md,
-    "Reward per CPU-second")."""
+    """Model input size (default the recipe's: 112 px for tiny-rn). 64 makes each step about 2x cheaper,
+    more steps in the budget but not a better reward (benchmarks/RESULTS.md, "Reward per CPU-second")."""
     steps: int = 600
     """Training steps (at most)."""
     minutes: float = 10.0
