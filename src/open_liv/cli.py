@@ -740,7 +740,7 @@ def _dispatch(commands: dict, argv: list[str], prog: str):
     if prog == "liv":
         from .quickstart import QuickstartConfig
 
-        commands = {**commands, "quickstart": (QuickstartConfig, quickstart),
+        commands = {**commands, "quickstart": (optional_flags(QuickstartConfig), quickstart),
                     **({"train": (_train_args(), train_command)} if argv and argv[0] == "train" else {})}
     unknown = _unknown(commands, argv, prog)
     if unknown:
