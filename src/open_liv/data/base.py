@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import abc
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
@@ -94,16 +95,79 @@ class VideoDataset(abc.ABC):
         """Decode sorted, distinct frame indices of one episode."""
 
 
+def resolve_inside(root: Path, path: Path, what: str = "") -> Path:
+    """`path` (as the reader forms it, `root / relative`: absolute, or relative to the working folder as
+    `root` is) with every link resolved; a DatasetError when that lies outside `root` (links resolved
+    too). The one rule for every file a dataset names: like tar and rsync, a reader never follows a
+    template, a `..` or a link out of the tree it was given. `what` says where the path came from (e.g.
+    "episode 3, data_path in meta/info.json")."""
+    real_root = Path(root).resolve()
+    real = Path(path).resolve()
+    if not real.is_relative_to(real_root):
+        where = f" ({what})" if what else ""
+        raise DatasetError(f"{path}{where} resolves to {real}, outside the dataset root {real_root}; datasets are "
+                           f"read only inside their root: copy the files in")
+    return real
+
+
+# Pillow modes whose samples have no agreed range (32-bit int from TIFF, float): scaling them would be a guess.
+_UNSCALED_MODES = {"I": "32-bit integer", "F": "32-bit float"}
+# Formats whose mode "I" holds 16-bit samples (0..65535): 16-bit grey PNG in older Pillow, 16-bit PGM/PPM.
+_SIXTEEN_BIT_I_FORMATS = ("PNG", "PPM")
+
+
+def _to_rgb(image, path: Path, where: str) -> np.ndarray:
+    """uint8 (H,W,3) pixels of an open PIL image, whatever its mode; `where` ends an error's message."""
+    mode = image.mode
+    if mode.startswith("I;16") or (mode == "I" and image.format in _SIXTEEN_BIT_I_FORMATS):
+        # 16-bit grey: keep the high byte (65535 -> 255); convert("RGB") would clip everything over 255 to white
+        grey = (np.clip(np.asarray(image, dtype=np.int64), 0, 65535) >> 8).astype(np.uint8)
+        return np.repeat(grey[..., None], 3, axis=-1)
+    if mode in _UNSCALED_MODES:
+        raise DatasetError(f"{path}: image mode {mode!r} ({_UNSCALED_MODES[mode]}) has no known range to scale to "
+                           f"8 bits{where}; save it as 8-bit (or 16-bit) RGB or greyscale")
+    if mode in ("RGBA", "LA", "PA", "RGBa", "La") or "transparency" in image.info:
+        # composite onto black: a transparent pixel contributes nothing, as with premultiplied alpha; going
+        # through RGBA also reads a palette's transparency without Pillow's warning
+        try:
+            rgba = np.asarray(image.convert("RGBA"), dtype=np.uint16)
+        except ValueError as e:
+            raise DatasetError(f"{path}: image mode {mode!r} cannot be read as RGB ({e}){where}; "
+                               f"save it as RGB(A)") from e
+        return ((rgba[..., :3] * rgba[..., 3:] + 127) // 255).astype(np.uint8)  # exact where alpha is 255
+    try:
+        return np.asarray(image.convert("RGB"))
+    except ValueError as e:
+        raise DatasetError(f"{path}: image mode {mode!r} cannot be read as RGB ({e}){where}; save it as RGB") from e
+
+
 def read_image(path: Path, episode: int | None = None) -> np.ndarray:
-    """An image file as uint8 (H,W,3); a missing or corrupt file is a DatasetError naming it."""
+    """An image file as uint8 (H,W,3); a missing, corrupt or unreadable file is a DatasetError naming it.
+
+    16-bit grey is scaled to 8 bits (65535 -> 255); 32-bit integer and float images are refused by mode;
+    transparent pixels (alpha, or a palette's or colour key's transparency) are composited onto black;
+    other modes (1, L, P, CMYK, YCbCr, ...) are converted. An image over Pillow's decompression-bomb limit
+    (2 x Image.MAX_IMAGE_PIXELS) is refused with its size; one over the warning limit is read, without the warning.
+    """
+    import warnings
+
     from PIL import Image, UnidentifiedImageError
 
+    where = f" (episode {episode})" if episode is not None else ""
     try:
-        with Image.open(path) as image:
-            return np.asarray(image.convert("RGB"))
+        with warnings.catch_warnings():
+            # Pillow only warns between 1x and 2x its limit, and refuses above: read those, quietly, also
+            # where warnings are errors
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            with Image.open(path) as image:
+                return _to_rgb(image, path, where)
     except FileNotFoundError as e:
-        raise DatasetError(f"{path}: frame file missing"
-                           + (f" (episode {episode})" if episode is not None else "")) from e
+        raise DatasetError(f"{path}: frame file missing{where}") from e
+    except Image.DecompressionBombError as e:
+        # Pillow gives the size only in its message ("Image size (N pixels) exceeds limit of M pixels, ...")
+        found = re.search(r"\((\d+) pixels\)", str(e))
+        size = f"{int(found.group(1)):,} pixels" if found else "too many pixels"
+        raise DatasetError(f"{path}: {size}, over Pillow's decompression-bomb limit of "
+                           f"{2 * Image.MAX_IMAGE_PIXELS:,}{where}; downscale it (a few megapixels is plenty)") from e
     except (UnidentifiedImageError, OSError, SyntaxError) as e:
-        raise DatasetError(f"{path}: corrupt image ({e})"
-                           + (f" (episode {episode})" if episode is not None else "")) from e
+        raise DatasetError(f"{path}: corrupt image ({e}){where}") from e

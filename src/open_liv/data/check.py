@@ -17,7 +17,7 @@ import numpy as np
 from . import open_dataset
 from .base import DatasetError, Problem, VideoDataset
 from .folders import EpicKitchensDataset, ManifestDataset
-from .lerobot import LeRobotDataset
+from .lerobot import FIELD_COLUMNS, LeRobotDataset
 from .video import probe
 
 MIN_FRAMES = 3  # what sub-clip sampling (and TCN) needs
@@ -193,6 +193,30 @@ def _video_rates(dataset: LeRobotDataset, report: CheckReport) -> None:
                                            str(path), ep.index))
 
 
+def _non_finite_fields(dataset: VideoDataset, report: CheckReport) -> None:
+    """NaN or inf in an episode's action or state: behaviour cloning and the relabelled rewards would
+    train on it, and nothing downstream says where it came from."""
+    lerobot = isinstance(dataset, LeRobotDataset)
+    columns = {name: column for column, name in FIELD_COLUMNS.items()} if lerobot else {}  # name its own column
+    for ep in dataset.episodes:
+        for name in ("action", "state"):
+            values = ep.fields.get(name)
+            if values is None or not len(values):
+                continue
+            try:
+                values = np.asarray(values, dtype=np.float64).reshape(len(values), -1)
+            except (TypeError, ValueError):  # ragged or not numbers: not ours to judge here
+                continue
+            bad = ~np.isfinite(values)
+            if bad.any():
+                frame = int(bad.any(axis=1).argmax())
+                value = values[frame][bad[frame]][0]
+                path = dataset.data_paths[ep.index] if lerobot else ep.source
+                report.problems.append(Problem(f"{columns.get(name, name)} is {value} at frame {frame} "
+                                               f"({int(bad.any(axis=1).sum())} frame(s) affected); repair or drop "
+                                               f"the episode", str(path), ep.index))
+
+
 def check_dataset(path: str | Path, *, format: str | None = None, camera: str | None = None,
                   frame_offset: int = 0, samples: int = 20, seed: int = 0, sample: int | None = None,
                   progress: bool = False) -> CheckReport:
@@ -241,6 +265,7 @@ def check_dataset(path: str | Path, *, format: str | None = None, camera: str | 
     if isinstance(dataset, LeRobotDataset):
         _video_rates(dataset, report)
     _decode(dataset, report, whole, progress)
+    _non_finite_fields(dataset, report)
 
     usable = [ep for ep in dataset.episodes if ep.length >= MIN_FRAMES and ep.index not in
               {p.episode for p in report.problems}]

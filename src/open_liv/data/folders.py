@@ -10,7 +10,7 @@ from typing import Iterator
 
 import numpy as np
 
-from .base import DatasetError, Episode, Problem, VideoDataset, read_image
+from .base import DatasetError, Episode, Problem, VideoDataset, read_image, resolve_inside
 from .video import VideoInfo, decode_indices, probe
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
@@ -163,6 +163,10 @@ class PlainVideoDataset(VideoDataset):
                 video = self.root / row["video"]
             except (json.JSONDecodeError, KeyError, TypeError) as e:
                 raise DatasetError(f"{annotations}: line {i + 1}: expected JSON with a `video` key ({e})") from None
+            try:
+                resolve_inside(self.root, video)
+            except DatasetError as e:
+                raise DatasetError(f"{annotations}: line {i + 1}: {e}") from None
             info = None
             try:
                 info = probe(video)

@@ -9,18 +9,27 @@ mp4 per episode, listed in `meta/episodes.jsonl`.
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from .base import DatasetError, Episode, Problem, VideoDataset
+from .base import DatasetError, Episode, Problem, VideoDataset, resolve_inside
 from .video import decode_at_times
 
 TOLERANCE_S = 1e-4
 # Per-frame columns kept as episode fields, by the name the rest of open-liv uses.
 FIELD_COLUMNS = {"action": "action", "observation.state": "state", "next.success": "success", "index": "index",
                  "next.reward": "reward"}
+# The fields each path template of meta/info.json may use, by version.
+TEMPLATE_FIELDS = {"v3": {"data_path": ("chunk_index", "file_index"),
+                          "video_path": ("video_key", "chunk_index", "file_index")},
+                   "v2": {"data_path": ("episode_chunk", "episode_index"),
+                          "video_path": ("episode_chunk", "video_key", "episode_index")}}
+# What each row of meta/episodes/*/*.parquet (v3.0) must hold, {key} being videos/<camera>.
+V3_EPISODE_COLUMNS = ("episode_index", "length", "data/chunk_index", "data/file_index", "{key}/chunk_index",
+                      "{key}/file_index", "{key}/from_timestamp")
 
 
 def _read_json(path: Path) -> Any:
@@ -30,6 +39,59 @@ def _read_json(path: Path) -> Any:
         raise DatasetError(f"{path}: missing") from e
     except json.JSONDecodeError as e:
         raise DatasetError(f"{path}: not valid JSON ({e})") from e
+
+
+def _read_jsonl(path: Path, needed: tuple[str, ...]) -> list[tuple[int, dict]]:
+    """(line number, object) of each non-blank line; each object must hold the keys `needed`."""
+    try:
+        text = path.read_text()
+    except FileNotFoundError as e:
+        raise DatasetError(f"{path}: missing") from e
+    rows = []
+    for n, line in enumerate(text.splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError as e:
+            raise DatasetError(f"{path}: line {n}: not valid JSON ({e.msg}); the file may be cut short") from None
+        if not isinstance(row, dict):
+            raise DatasetError(f"{path}: line {n}: expected a JSON object with {', '.join(needed)}")
+        missing = [k for k in needed if row.get(k) is None]
+        if missing:
+            raise DatasetError(f"{path}: line {n}: missing {', '.join(missing)} (each line needs {', '.join(needed)})")
+        rows.append((n, row))
+    return rows
+
+
+def _as_int(value: Any, where: str, name: str) -> int:
+    """A count or an index of the metadata (an integer, a whole float, or digits as a string)."""
+    if isinstance(value, (int, np.integer)) and not isinstance(value, bool):  # bool is an int to Python
+        return int(value)
+    if isinstance(value, (float, np.floating)) and float(value).is_integer():
+        return int(value)
+    if isinstance(value, str) and value.strip().lstrip("-").isdigit():
+        return int(value)
+    raise DatasetError(f"{where}: {name} {value!r} is not an integer")
+
+
+def _as_float(value: Any, where: str, name: str) -> float:
+    try:
+        out = float(value)
+    except (TypeError, ValueError):
+        out = math.nan
+    if isinstance(value, bool) or not math.isfinite(out):
+        raise DatasetError(f"{where}: {name} {value!r} is not a finite number")
+    return out
+
+
+def _listed_tasks(value: Any, where: str) -> list[str]:
+    """An episode's `tasks` (a list of strings, or absent); a lone string would read as its letters."""
+    if value is None:
+        return []
+    if not isinstance(value, (list, tuple)) or not all(isinstance(t, str) for t in value):
+        raise DatasetError(f"{where}: tasks {value!r} must be a list of strings")
+    return list(value)
 
 
 def _read_parquet(path: Path, columns: list[str] | None = None):
@@ -73,13 +135,31 @@ class LeRobotDataset(VideoDataset):
 
     def __init__(self, root: str | Path, camera: str | None = None):
         super().__init__(root)
-        self.info = _read_json(self.root / "meta" / "info.json")
+        self._inside: set[Path] = set()  # paths found inside the root already (v3 files hold many episodes)
+        info_path = self._path("meta/info.json")
+        self.info = _read_json(info_path)
+        if not isinstance(self.info, dict):
+            raise DatasetError(f"{info_path}: expected a JSON object (codebase_version, fps, features, "
+                               f"data_path, video_path); got {type(self.info).__name__}")
         self.version = str(self.info.get("codebase_version", ""))
         if not (self.version.startswith("v3") or self.version.startswith("v2")):
-            raise DatasetError(f"{self.root / 'meta/info.json'}: unsupported codebase_version {self.version!r} "
+            raise DatasetError(f"{info_path}: unsupported codebase_version {self.version!r} "
                                f"(v3.0 and v2.1 are read)")
         self.format = f"lerobot-{self.version}"
+        self._templates = {}
+        for key in ("data_path", "video_path"):
+            template = self.info.get(key)
+            if not isinstance(template, str) or not template:
+                raise DatasetError(f"{info_path}: no `{key}` path template (a string using "
+                                   f"{', '.join('{' + f + '}' for f in TEMPLATE_FIELDS[self.version[:2]][key])})")
+            self._templates[key] = template
         features = self.info.get("features", {})
+        if not isinstance(features, dict):
+            raise DatasetError(f"{info_path}: `features` must be an object of name -> feature; got "
+                               f"{type(features).__name__}")
+        for k, f in features.items():
+            if not isinstance(f, dict):
+                raise DatasetError(f"{info_path}: feature {k!r} must be an object (dtype, shape, ...); got {f!r}")
         self.cameras = [k for k, f in features.items() if f.get("dtype") == "video"]
         if not self.cameras:
             raise DatasetError(f"{self.root}: no video feature in meta/info.json (image features are not read)")
@@ -89,10 +169,18 @@ class LeRobotDataset(VideoDataset):
             raise DatasetError(f"{self.root}: unknown camera key {camera!r}; this dataset has "
                                f"{', '.join(self.cameras)}")
         self.camera = camera
-        self._fps = float(self.info.get("fps") or 0)
-        if self._fps <= 0:
-            raise DatasetError(f"{self.root / 'meta/info.json'}: fps missing or not positive")
+        fps = self.info.get("fps")
+        try:
+            self._fps = float(fps) if not isinstance(fps, bool) else math.nan
+        except (TypeError, ValueError):
+            self._fps = math.nan
+        if not (math.isfinite(self._fps) and self._fps > 0):
+            raise DatasetError(f"{info_path}: fps {fps!r} is not a positive number; give the frames per second, "
+                               f"e.g. \"fps\": 30")
+        self._bad_timing: dict[int, str] = {}  # episode -> why its frames cannot be located in its mp4
         self._video_paths: list[Path] = []
+        self.data_paths: list[Path] = []
+        """The data parquet of each episode (as its template names it; files repeat for episodes they share)."""
         self._video_offsets: list[float] = []
         self._timestamps: list[np.ndarray] = []
         self._frame_tasks: list[np.ndarray] = []
@@ -111,36 +199,69 @@ class LeRobotDataset(VideoDataset):
     @property
     def render_info(self) -> dict:
         """The camera feature's `info` in meta/info.json (how its frames were made, e.g. render.goal_marker)."""
-        return dict(self.info.get("features", {}).get(self.camera, {}).get("info") or {})
+        info = self.info["features"][self.camera].get("info")
+        return dict(info) if isinstance(info, dict) else {}
+
+    def _path(self, relative: str | Path, what: str = "") -> Path:
+        """root / `relative` (a file the dataset names), checked to lie inside the root, links resolved."""
+        path = self.root / relative
+        if path not in self._inside:
+            resolve_inside(self.root, path, what)
+            self._inside.add(path)
+        return path
+
+    def _template_path(self, key: str, episode: int, **values) -> Path:
+        """The file that template `key` of meta/info.json (data_path, video_path) names for `episode`, checked
+        to lie inside the root; str.format errors (`{0}`, `{camera}`, a bad format spec) name the template."""
+        template, fields = self._templates[key], TEMPLATE_FIELDS[self.version[:2]][key]
+        try:
+            relative = template.format(**values)
+        except (KeyError, IndexError, ValueError, AttributeError, TypeError) as e:
+            usable = ", ".join("{" + f + "}" for f in fields)
+            raise DatasetError(f"{self.root / 'meta/info.json'}: {key} {template!r} cannot be filled "
+                               f"({type(e).__name__}: {e}); it may use {usable}") from None
+        return self._path(relative, f"episode {episode}, {key} in meta/info.json")
 
     # --- v3.0 -----------------------------------------------------------------------------------
     def _open_v3(self) -> None:
-        import pyarrow as pa
-
-        meta = self.root / "meta"
-        self.tasks = _tasks_v3(meta / "tasks.parquet")
+        meta = self._path("meta")
+        self.tasks = _tasks_v3(self._path("meta/tasks.parquet"))
         episode_files = sorted((meta / "episodes").glob("*/*.parquet"))
         if not episode_files:
             raise DatasetError(f"{meta / 'episodes'}: no episode parquet files")
-        table = pa.concat_tables([_read_parquet(p) for p in episode_files], promote_options="default")
-        rows = sorted(table.to_pylist(), key=lambda r: r["episode_index"])
         key = f"videos/{self.camera}"
+        needed = [c.format(key=key) for c in V3_EPISODE_COLUMNS]
+        rows: list[tuple[Path, dict]] = []
+        for path in episode_files:
+            table = _read_parquet(self._path(path.relative_to(self.root)))
+            missing = [c for c in needed if c not in table.column_names]
+            if missing and table.num_rows:  # a dataset closed without episodes writes a file without columns
+                raise DatasetError(f"{path}: missing columns {missing} (LeRobot v3.0 episode metadata needs "
+                                   f"{', '.join(needed)})")
+            for row in table.to_pylist():
+                empty = [c for c in needed if row[c] is None]
+                if empty:
+                    raise DatasetError(f"{path}: episode {row['episode_index']}: no value for {', '.join(empty)}")
+                rows.append((path, row))
+        rows.sort(key=lambda r: _as_int(r[1]["episode_index"], str(r[0]), "episode_index"))
         data_cache: dict[Path, dict[int, dict[str, np.ndarray]]] = {}
-        for row in rows:
+        for path, row in rows:
             ep = int(row["episode_index"])
-            data_path = self.root / self.info["data_path"].format(chunk_index=row["data/chunk_index"],
-                                                                  file_index=row["data/file_index"])
+            where = f"{path}: episode {ep}"
+            num = {c: _as_int(row[c], where, c) for c in needed if not c.endswith("from_timestamp")}
+            data_path = self._template_path("data_path", ep, chunk_index=num["data/chunk_index"],
+                                            file_index=num["data/file_index"])
             if data_path not in data_cache:
                 data_cache = {data_path: self._data_by_episode(data_path)}  # files hold episodes in order
             columns = data_cache[data_path].get(ep)
-            video_path = self.root / self.info["video_path"].format(
-                video_key=self.camera, chunk_index=row[f"{key}/chunk_index"], file_index=row[f"{key}/file_index"])
-            self._add_episode(ep, int(row["length"]), columns, data_path, video_path,
-                              float(row[f"{key}/from_timestamp"]), list(row.get("tasks") or []),
-                              row.get("open_liv/kind"))
+            video_path = self._template_path("video_path", ep, video_key=self.camera,
+                                             chunk_index=num[f"{key}/chunk_index"], file_index=num[f"{key}/file_index"])
+            from_ts = _as_float(row[f"{key}/from_timestamp"], where, f"{key}/from_timestamp")
+            self._add_episode(ep, num["length"], columns, data_path, video_path, from_ts,
+                              _listed_tasks(row.get("tasks"), where), row.get("open_liv/kind"))
             to_ts = row.get(f"{key}/to_timestamp")
-            if to_ts is not None and columns is not None and len(columns["timestamp"]):
-                last = float(row[f"{key}/from_timestamp"]) + float(columns["timestamp"][-1])
+            if to_ts is not None and columns is not None and len(columns["timestamp"]) and ep not in self._bad_timing:
+                last = from_ts + float(columns["timestamp"][-1])
                 if last > float(to_ts) + TOLERANCE_S:
                     self.problems.append(Problem(f"last frame at {last:.4f} s lies past to_timestamp {to_ts:.4f} s",
                                                  str(video_path), ep))
@@ -167,26 +288,27 @@ class LeRobotDataset(VideoDataset):
 
     # --- v2.1 -----------------------------------------------------------------------------------
     def _open_v2(self) -> None:
-        meta = self.root / "meta"
-        tasks = [json.loads(line) for line in self._lines(meta / "tasks.jsonl")]
-        self.tasks = [t["task"] for t in sorted(tasks, key=lambda t: t["task_index"])]
-        chunks_size = int(self.info.get("chunks_size", 1000))
-        for line in self._lines(meta / "episodes.jsonl"):
-            row = json.loads(line)
-            ep = int(row["episode_index"])
+        tasks_path, episodes_path = self._path("meta/tasks.jsonl"), self._path("meta/episodes.jsonl")
+        tasks = []
+        for n, row in _read_jsonl(tasks_path, ("task_index", "task")):
+            if not isinstance(row["task"], str):
+                raise DatasetError(f"{tasks_path}: line {n}: task {row['task']!r} is not a string")
+            tasks.append((_as_int(row["task_index"], f"{tasks_path}: line {n}", "task_index"), row["task"]))
+        self.tasks = [task for _, task in sorted(tasks, key=lambda t: t[0])]
+        info_path = self.root / "meta/info.json"
+        chunks_size = _as_int(self.info.get("chunks_size", 1000), str(info_path), "chunks_size")
+        if chunks_size <= 0:
+            raise DatasetError(f"{info_path}: chunks_size {chunks_size} must be positive (LeRobot writes 1000)")
+        for n, row in _read_jsonl(episodes_path, ("episode_index", "length")):
+            where = f"{episodes_path}: line {n}"
+            ep = _as_int(row["episode_index"], where, "episode_index")
             chunk = ep // chunks_size
-            data_path = self.root / self.info["data_path"].format(episode_chunk=chunk, episode_index=ep)
-            video_path = self.root / self.info["video_path"].format(episode_chunk=chunk, video_key=self.camera,
-                                                                    episode_index=ep)
+            data_path = self._template_path("data_path", ep, episode_chunk=chunk, episode_index=ep)
+            video_path = self._template_path("video_path", ep, episode_chunk=chunk, video_key=self.camera,
+                                             episode_index=ep)
             columns = self._data_by_episode(data_path).get(ep)
-            self._add_episode(ep, int(row["length"]), columns, data_path, video_path, 0.0, list(row.get("tasks") or []))
-
-    @staticmethod
-    def _lines(path: Path) -> list[str]:
-        try:
-            return [line for line in path.read_text().splitlines() if line.strip()]
-        except FileNotFoundError as e:
-            raise DatasetError(f"{path}: missing") from e
+            self._add_episode(ep, _as_int(row["length"], where, "length"), columns, data_path, video_path, 0.0,
+                              _listed_tasks(row.get("tasks"), where))
 
     # --- shared ---------------------------------------------------------------------------------
     def _add_episode(self, ep: int, length: int, columns: dict | None, data_path: Path, video_path: Path,
@@ -204,7 +326,19 @@ class LeRobotDataset(VideoDataset):
             length = min(length, len(columns["timestamp"]))
         timestamps = np.asarray(columns["timestamp"], dtype=np.float64)[:length]
         expected = np.arange(length) / self._fps
-        if length and np.abs(timestamps - expected).max() > TOLERANCE_S:
+        # a frame's picture is the mp4 frame at its timestamp: a timestamp that is not a number, or that does not
+        # come after the one before, locates no frame (decoding needs times in order); reads of it are refused
+        not_finite = np.flatnonzero(~np.isfinite(timestamps))
+        going_back = np.flatnonzero(np.diff(timestamps) <= 0) + 1
+        if len(not_finite):
+            self._bad_timing[ep] = f"timestamp is {timestamps[not_finite[0]]} at frame {not_finite[0]}"
+        elif len(going_back):
+            k = going_back[0]
+            self._bad_timing[ep] = (f"timestamps do not increase: frame {k} at {timestamps[k]:.4f} s after "
+                                    f"{timestamps[k - 1]:.4f} s")
+        if ep in self._bad_timing:
+            self.problems.append(Problem(self._bad_timing[ep], str(data_path), ep))
+        elif length and np.abs(timestamps - expected).max() > TOLERANCE_S:
             worst = int(np.abs(timestamps - expected).argmax())
             self.problems.append(Problem(f"timestamps do not match fps {self._fps:g}: frame {worst} at "
                                          f"{timestamps[worst]:.4f} s, expected {expected[worst]:.4f} s",
@@ -225,6 +359,7 @@ class LeRobotDataset(VideoDataset):
         fields = {name: np.asarray(columns[col])[:length] for col, name in FIELD_COLUMNS.items() if col in columns}
         self.episodes.append(Episode(ep, length, text, source, fields, kind))
         self._video_paths.append(video_path)
+        self.data_paths.append(data_path)
         self._video_offsets.append(offset)
         self._timestamps.append(timestamps)
         self._frame_tasks.append(task_ids)
@@ -241,6 +376,9 @@ class LeRobotDataset(VideoDataset):
         return self._video_paths[episode]
 
     def _read_unique(self, episode: int, indices: list[int]) -> list[np.ndarray]:
+        if episode in self._bad_timing:
+            raise DatasetError(f"{self.data_paths[episode]}: episode {episode}: {self._bad_timing[episode]}; "
+                               f"fix the data parquet's timestamps (frame k at k / fps)")
         times = [self.video_time(episode, i) for i in indices]
         try:
             return decode_at_times(self._video_paths[episode], times, TOLERANCE_S)
