@@ -17,8 +17,11 @@ EPIC clip, with models whose values rise along it: tiny-rn fitted end to end (`t
 fit_to_video), RN50 with its attention-pool head and text tower fitted on frozen random features.
 
 Every row also gives GFLOP/s (frames/s x the tower's GFLOP per frame, counted by torch's flop counter)
-and its fraction of the machine's peak for the numerics that path ran (fp32, or bf16 where the CPU runs it
-natively); `benchmarks/studylib.py` says how the peak is computed.
+and its share of the machine's nominal-clock peak for the numerics that path ran (fp32, or bf16 where the
+CPU runs it natively); `benchmarks/studylib.py` says how the peak is computed. That peak takes the clock
+from /proc/cpuinfo, which in a VM is the nominal clock (an EPYC VM says 2.45 GHz): cores that boost above
+it can pass "100 %", which is then no share of anything. Such a row says "clock above nominal" and gives
+the ratio to the nominal-clock peak, not a percentage; the clock is not measured.
 
     python benchmarks/encode.py                                  # the table in RESULTS.md
     python benchmarks/encode.py --arch tiny-rn --batch 16 --seconds 2 --paths fp32 openvino
@@ -39,12 +42,32 @@ from pathlib import Path
 import numpy as np
 import studylib
 import torch
-from studylib import count_gflop, describe, machine_fraction
+from studylib import clock_ghz, count_gflop, describe, peak_gflops
 
 import open_liv
 
 SHARED_FRAMES = Path(__file__).resolve().parents[2] / "shared" / "data" / "epic_open_microwave"
 PATHS = studylib.INFERENCE_PATHS  # path -> (precision, backend)
+
+
+def of_nominal_peak(gflops: float, dtype: str) -> str:
+    """`gflops` as a share of the nominal-clock peak of `dtype`'s path ("?" where the peak is unknown). Above
+    the peak the cores ran faster than the nominal clock: flagged, with the ratio, never as "112 %"."""
+    peak = peak_gflops(dtype)
+    if not peak:
+        return "?"
+    if gflops > peak:
+        return f"clock above nominal ({gflops / peak:.2f}x the nominal-clock peak)"
+    return f"{100 * gflops / peak:.1f} %"
+
+
+def peak_line() -> str:
+    """How the peak the shares are of is made, with the clock it assumes."""
+    ghz = clock_ghz()
+    clock = f"{ghz:.2f} GHz" if ghz else "? GHz"
+    return (f"share of the nominal-clock peak (threads x {clock}, the /proc/cpuinfo clock, x FLOP per cycle of "
+            f"the numerics); cores can run above that clock, and a path that passes the peak says "
+            f"'clock above nominal' instead of a share")
 
 
 def timed(model, frames, seconds: float) -> float:
@@ -93,7 +116,8 @@ def bench(arch: str, batches: list[int], paths: list[str], seconds: float, round
             rows.append({"arch": arch, "image_size": runs[path][0]["image_size"], "batch": batch, "path": path,
                          "frames_per_s": round(fps, 1), "vs_fp32": round(fps / fp32, 2) if fp32 else None,
                          "first_call_s": runs[path][0]["first_call_s"], "dtype": runs[path][0]["dtype"],
-                         "gflops": round(gflops, 1), "of_peak": machine_fraction(gflops, runs[path][0]["dtype"])})
+                         "gflops": round(gflops, 1),
+                         "of_nominal_peak": of_nominal_peak(gflops, runs[path][0]["dtype"])})
             print(json.dumps(rows[-1]), flush=True)
     return rows
 
@@ -188,7 +212,8 @@ def main() -> None:
     finally:
         shutil.rmtree(cache, ignore_errors=True)
     if args.json:
-        args.json.write_text(json.dumps({"machine": machine, "throughput": throughput, "error": errors}, indent=2))
+        args.json.write_text(json.dumps({"machine": machine, "peak": peak_line(), "throughput": throughput,
+                                         "error": errors}, indent=2))
     print(f"\n| arch | px | batch | {' | '.join(args.paths)} |\n|---|---|---|" + "---|" * len(args.paths))
     for arch in args.arch:
         for batch in args.batch:
@@ -197,13 +222,14 @@ def main() -> None:
             print(f"| {arch} | {size} | {batch} | " + " | ".join(
                 f"{cells[p]['frames_per_s']}" + (f" ({cells[p]['vs_fp32']}x)" if cells[p]["vs_fp32"] else "")
                 for p in args.paths) + " |")
-    print("\nGFLOP/s and fraction of the peak of the numerics each path ran:")
+    print(f"\nGFLOP/s and {peak_line()}:")
     print(f"| arch | batch | {' | '.join(args.paths)} |\n|---|---|" + "---|" * len(args.paths))
     for arch in args.arch:
         for batch in args.batch:
             cells = {r["path"]: r for r in throughput if r["arch"] == arch and r["batch"] == batch}
             print(f"| {arch} | {batch} | " + " | ".join(
-                f"{cells[p]['gflops']} ({cells[p]['dtype']}, {cells[p]['of_peak']})" for p in args.paths) + " |")
+                f"{cells[p]['gflops']} ({cells[p]['dtype']}, {cells[p]['of_nominal_peak']})" for p in args.paths)
+                + " |")
     print("\nfirst call (s): " + "; ".join(f"{r['arch']} b{r['batch']} {r['path']} {r['first_call_s']}"
                                            for r in throughput if r["path"] != "fp32"))
     if errors:

@@ -51,7 +51,8 @@ def test_bc_train_refuses_the_folder_of_another_command(tmp_path, actions2d, cap
         assert message in _err(capsys)
     assert (run / "checkpoints" / "step_00000004.pt").read_bytes() == b"a liv train checkpoint"
     assert len((run / "metrics.jsonl").read_text().splitlines()) == 2
-    assert main(["reward", "--video", str(tmp_path / "x.mp4"), "--text", "a", "--out", str(run)]) == 1
+    assert main(["reward", "--model", "tiny-rn",
+                 "--video", str(tmp_path / "x.mp4"), "--text", "a", "--out", str(run)]) == 1
     assert "is not empty" in _err(capsys)
 
 
@@ -60,14 +61,15 @@ def test_an_output_folder_made_by_one_command_is_refused_by_another(tmp_path, ac
     assert main(["bc", "train", "--out", str(run), "--data", str(actions2d), *BC, "--steps", "2",
                  "--checkpoint-every", "2"]) == 0
     capsys.readouterr()
-    assert main(["eval-reward", "--data", str(actions2d), "--out", str(run)]) == 1
+    assert main(["eval-reward", "--model", "tiny-rn", "--data", str(actions2d), "--out", str(run)]) == 1
     assert "was made by `liv bc train`" in _err(capsys)
 
 
 def test_relabel_never_writes_into_the_dataset_it_reads(tmp_path, actions2d, capsys):
     data_file = next((actions2d / "data").rglob("*.parquet"))
     before = data_file.read_bytes()
-    assert main(["relabel", "--data", str(actions2d), "--text-from-task", "--out", str(data_file)]) == 1
+    assert main(["relabel", "--model", "tiny-rn",
+                 "--data", str(actions2d), "--text-from-task", "--out", str(data_file)]) == 1
     assert "lies inside the dataset it relabels" in _err(capsys)
     assert data_file.read_bytes() == before
 
@@ -215,7 +217,7 @@ def test_forced_bf16_that_openvino_runs_in_fp32_is_said(monkeypatch, caplog):
 
 def test_reward_fps_must_be_positive(tmp_path, capsys):
     for fps in ("-5", "0"):
-        assert main(["reward", "--video", str(tmp_path), "--text", "a", "--fps", fps,
+        assert main(["reward", "--model", "tiny-rn", "--video", str(tmp_path), "--text", "a", "--fps", fps,
                      "--out", str(tmp_path / "o")]) == 1
         assert "--fps must be > 0" in _err(capsys)
 
@@ -226,7 +228,8 @@ def test_reward_fps_below_one_still_animates(tmp_path):
     (tmp_path / "clip").mkdir()
     for i, frame in enumerate(video_frames(4, 32, 32)):
         Image.fromarray(frame).save(tmp_path / "clip" / f"{i}.png")
-    assert main(["reward", "--video", str(tmp_path / "clip"), "--text", "a", "--fps", "0.5", "--animate",
+    assert main(["reward", "--model", "tiny-rn",
+                 "--video", str(tmp_path / "clip"), "--text", "a", "--fps", "0.5", "--animate",
                  "--out", str(tmp_path / "o")]) == 0
     rows = (tmp_path / "o" / "values.csv").read_text().splitlines()
     assert rows[2].split(",")[1] == "2.0"  # frame 1 at 2 s
@@ -248,40 +251,27 @@ def test_report_text_cannot_break_the_pages_script(tmp_path):
     assert "<" not in block and json.loads(block)["episodes"][0]["task"] == nasty
 
 
-def test_report_edges_in_a_real_browser(tmp_path, capsys):
+def test_report_edges_in_a_real_browser(tmp_path, capsys, browser):
     """A 1-frame clip and a hostile text: no console error, and the player runs."""
-    from . import test_report
-
-    if test_report.CHROMIUM is None or test_report.CHROMEDRIVER is None:
-        pytest.skip("no Chromium + ChromeDriver here")
-    webdriver = pytest.importorskip("selenium.webdriver")
     from PIL import Image
-    from selenium.webdriver.chrome.service import Service
 
     (tmp_path / "one").mkdir()
     Image.fromarray(video_frames(1, 32, 32)[0]).save(tmp_path / "one" / "0.png")
-    assert main(["report", "--video", str(tmp_path / "one"), "--text", "<!--<script>", "--out",
+    assert main(["report", "--model", "tiny-rn", "--video", str(tmp_path / "one"), "--text", "<!--<script>", "--out",
                  str(tmp_path / "r.html")]) == 0
-    options = webdriver.ChromeOptions()
-    options.binary_location = test_report.CHROMIUM
-    for flag in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage"):
-        options.add_argument(flag)
-    options.set_capability("goog:loggingPrefs", {"browser": "ALL"})
-    driver = webdriver.Chrome(options=options, service=Service(test_report.CHROMEDRIVER))
-    try:
-        driver.get((tmp_path / "r.html").as_uri())
-        assert driver.execute_script("return window.report.data.episodes[0].task") == "<!--<script>"
-        assert driver.find_element("id", "frame-label").text == "frame 0 of 0–0 (1 frames)"
-        assert not [e for e in driver.get_log("browser") if e["level"] in ("SEVERE", "ERROR", "WARNING")]
-    finally:
-        driver.quit()
+    browser.get_log("browser")  # the shared browser's earlier pages: not this one's
+    browser.get((tmp_path / "r.html").as_uri())
+    assert browser.execute_script("return window.report.data.episodes[0].task") == "<!--<script>"
+    assert browser.find_element("id", "frame-label").text == "frame 0 of 0–0 (1 frames)"
+    assert not [e for e in browser.get_log("browser") if e["level"] in ("SEVERE", "ERROR", "WARNING")]
 
 
 def test_report_to_a_folder_and_of_the_current_folder(tmp_path, capsys, monkeypatch):
     from PIL import Image
 
     (tmp_path / "folder").mkdir()
-    assert main(["report", "--video", str(tmp_path), "--text", "x", "--out", str(tmp_path / "folder")]) == 1
+    assert main(["report", "--model", "tiny-rn",
+                 "--video", str(tmp_path), "--text", "x", "--out", str(tmp_path / "folder")]) == 1
     assert "is a folder; give the .html file" in _err(capsys)
     assert not list((tmp_path / "folder").iterdir()) and not list(tmp_path.glob(".*.tmp"))
     clip = tmp_path / "clip"
@@ -289,7 +279,7 @@ def test_report_to_a_folder_and_of_the_current_folder(tmp_path, capsys, monkeypa
     for i, frame in enumerate(video_frames(3, 32, 32)):
         Image.fromarray(frame).save(clip / f"{i}.png")
     monkeypatch.chdir(clip)
-    assert main(["report", "--video", ".", "--text", "x"]) == 0
+    assert main(["report", "--model", "tiny-rn", "--video", ".", "--text", "x"]) == 0
     assert (tmp_path / "clip_report.html").is_file()
 
 
@@ -428,7 +418,8 @@ def test_similarity_refuses_a_pickle_in_a_model_folder(tiny_rn, tmp_path, capsys
 
 def test_embed_batch_size_must_be_positive(tmp_path, actions2d, capsys):
     for bad in ("0", "-1"):
-        assert main(["embed", "--data", str(actions2d), "--out", str(tmp_path / "e"), "--batch-size", bad]) == 1
+        assert main(["embed", "--model", "tiny-rn",
+                     "--data", str(actions2d), "--out", str(tmp_path / "e"), "--batch-size", bad]) == 1
         assert "--batch-size must be >= 1" in _err(capsys)
     assert os.path.isdir(tmp_path / "e") is False or not any(p.name != ".open_liv_job"
                                                             for p in (tmp_path / "e").iterdir())
@@ -441,7 +432,7 @@ def test_no_output_inside_the_input_it_reads(tmp_path, actions2d, capsys):
     for i, frame in enumerate(video_frames(3, 32, 32)):
         Image.fromarray(frame).save(tmp_path / "clip" / f"{i}.png")
     # reward_curve.png inside the frame folder would be read as a frame next time
-    assert main(["reward", "--video", str(tmp_path / "clip"), "--text", "a",
+    assert main(["reward", "--model", "tiny-rn", "--video", str(tmp_path / "clip"), "--text", "a",
                  "--out", str(tmp_path / "clip" / "o")]) == 1
     assert "lies inside" in _err(capsys) and not (tmp_path / "clip" / "o").exists()
     for command in (["eval-reward"], ["embed"]):
@@ -452,7 +443,8 @@ def test_no_output_inside_the_input_it_reads(tmp_path, actions2d, capsys):
 
 
 def test_a_cut_short_evaluation_is_named_by_the_report(tmp_path, actions2d, capsys):
-    assert main(["eval-reward", "--data", str(actions2d), "--out", str(tmp_path / "e"), "--precision", "fp32"]) == 0
+    assert main(["eval-reward", "--model", "tiny-rn",
+                 "--data", str(actions2d), "--out", str(tmp_path / "e"), "--precision", "fp32"]) == 0
     curves = tmp_path / "e" / "curves.json"
     curves.write_text(curves.read_text()[:40])
     capsys.readouterr()
@@ -464,16 +456,19 @@ def test_an_output_beside_an_input_file_is_fine(tmp_path):
     from open_liv.data.video import write_video
 
     write_video(tmp_path / "clip.mp4", video_frames(4, 32, 32), 10)
-    assert main(["reward", "--video", str(tmp_path / "clip.mp4"), "--text", "a", "--out", str(tmp_path / "o")]) == 0
+    assert main(["reward", "--model", "tiny-rn",
+                 "--video", str(tmp_path / "clip.mp4"), "--text", "a", "--out", str(tmp_path / "o")]) == 0
 
 
 def test_a_claimed_folder_left_empty_is_anyones_and_dotfiles_do_not_count(tmp_path, actions2d, capsys):
     (tmp_path / "res").mkdir()
     (tmp_path / "res" / ".gitkeep").write_text("")
-    assert main(["reward", "--data", str(actions2d), "--episode", "99", "--out", str(tmp_path / "res")]) == 1
+    assert main(["reward", "--model", "tiny-rn",
+                 "--data", str(actions2d), "--episode", "99", "--out", str(tmp_path / "res")]) == 1
     assert "has 3 episodes" in _err(capsys)
     assert (tmp_path / "res" / ".open_liv_job").read_text() == "reward\n"  # claimed, nothing written
-    assert main(["eval-reward", "--data", str(actions2d), "--out", str(tmp_path / "res"), "--precision", "fp32"]) == 0
+    assert main(["eval-reward", "--model", "tiny-rn",
+                 "--data", str(actions2d), "--out", str(tmp_path / "res"), "--precision", "fp32"]) == 0
     assert (tmp_path / "res" / ".open_liv_job").read_text() == "eval-reward\n"
     assert main(["bc", "train", "--out", str(tmp_path / "typo"), "--resume"]) == 1
     assert not (tmp_path / "typo").exists()

@@ -42,7 +42,8 @@ def test_convert_reports_errors_without_traceback(tmp_path, capsys):
 
 def test_similarity_on_real_epic_frames(epic_frames, capsys):
     chosen = [str(p) for p in epic_frames[::28]]
-    assert main(["similarity", *chosen, "--text", "open microwave", "close fridge", "--precision", "fp32"]) == 0
+    assert main(["similarity", "--model", "tiny-rn",
+                 *chosen, "--text", "open microwave", "close fridge", "--precision", "fp32"]) == 0
     lines = capsys.readouterr().out.strip().splitlines()
     assert len(lines) == 1 + len(chosen)
     printed = [[float(v) for v in line.split()[-2:]] for line in lines[1:]]
@@ -76,8 +77,8 @@ def test_eval_reward_works_without_the_sim_extra(tmp_path):
     from .factories import write_lerobot_v3
 
     write_lerobot_v3(tmp_path / "d", [6, 7], ["open the drawer", "press the button"], success=[True, False])
-    result = run_python("from open_liv.cli import main; sys.exit(main(sys.argv[1:]))", "eval-reward", "--data",
-                        str(tmp_path / "d"), "--out", str(tmp_path / "e"))
+    result = run_python("from open_liv.cli import main; sys.exit(main(sys.argv[1:]))", "eval-reward",
+                        "--model", "tiny-rn", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "e"))
     assert result.returncode == 0, result.stderr
     assert (tmp_path / "e" / "metrics.json").is_file()
     demos = run_python("from open_liv.cli import main; sys.exit(main(sys.argv[1:]))", "demos", "metaworld",
@@ -91,8 +92,9 @@ def test_relabel_and_the_policy_package_work_without_the_sim_extra(tmp_path):
 
     write_lerobot_v3(tmp_path / "d", [6, 7], ["open the drawer", "press the button"], success=[True, False])
     result = run_python("import open_liv.policy, open_liv.envs.placements\n"
-                        "from open_liv.cli import main; sys.exit(main(sys.argv[1:]))", "relabel", "--data",
-                        str(tmp_path / "d"), "--text-from-task", "--out", str(tmp_path / "r.parquet"))
+                        "from open_liv.cli import main; sys.exit(main(sys.argv[1:]))", "relabel", "--model",
+                        "tiny-rn", "--data", str(tmp_path / "d"), "--text-from-task", "--out",
+                        str(tmp_path / "r.parquet"))
     assert result.returncode == 0, result.stderr
     assert (tmp_path / "r.parquet").is_file()
     help_text = run_python("from open_liv.cli import main; sys.exit(main(sys.argv[1:]))", "bc", "train", "--help")
@@ -143,7 +145,7 @@ def test_frame_offset_applies_to_epic_only(tmp_path, capsys):
     from .factories import write_manifest
 
     write_manifest(tmp_path / "m", [5, 6], ["a", "b"])
-    assert main(["eval-reward", "--data", str(tmp_path / "m"), "--frame-offset", "1",
+    assert main(["eval-reward", "--model", "tiny-rn", "--data", str(tmp_path / "m"), "--frame-offset", "1",
                  "--out", str(tmp_path / "e")]) == 1
     assert "frame_offset= applies to EPIC-KITCHENS datasets only" in capsys.readouterr().err
 

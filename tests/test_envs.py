@@ -361,7 +361,8 @@ def test_demos_record_a_hidden_goal_marker_and_bc_rolls_out_the_same_way(tmp_pat
     hidden, marked = ds.read_frames(0, [0]), open_dataset(plain).read_frames(0, [0])
     assert not np.array_equal(hidden, marked)  # the same placement, drawn with and without the sphere
     run = tmp_path / "bc"
-    train_bc(BCConfig(data=tmp_path / "demos", out=run, no_image=True, steps=2, checkpoint_every=2, progress=False))
+    train_bc(BCConfig(data=tmp_path / "demos", out=run, no_image=True, steps=2, checkpoint_every=2, progress=False,
+                      encoder={"model": "tiny-rn"}))
     import json
 
     assert json.loads((run / "policy.json").read_text())["goal_marker"] is False

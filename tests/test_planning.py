@@ -364,12 +364,12 @@ def test_a_goal_image_of_another_size_names_both_sizes(tmp_path, capsys):
 
     goal = tmp_path / "goal.png"
     Image.fromarray(np.zeros((48, 64, 3), np.uint8)).save(goal)
-    assert main(["plan", "--task", "button-press", "--out", str(tmp_path / "p"), "--goal-image", str(goal),
-                 "--size", "32"]) != 0
+    assert main(["plan", "--model", "tiny-rn", "--task", "button-press", "--out", str(tmp_path / "p"),
+                 "--goal-image", str(goal), "--size", "32"]) != 0
     err = capsys.readouterr().err
     assert str(goal) in err and "64x48 px" in err and "32x32 px" in err
-    assert main(["plan", "--task", "button-press", "--out", str(tmp_path / "p"), "--goal-image", str(goal),
-                 "--text", "press the button"]) != 0
+    assert main(["plan", "--model", "tiny-rn", "--task", "button-press", "--out", str(tmp_path / "p"),
+                 "--goal-image", str(goal), "--text", "press the button"]) != 0
     assert "give one goal" in capsys.readouterr().err
 
 

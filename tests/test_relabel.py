@@ -137,13 +137,15 @@ def test_bad_input_gets_clear_errors(tiny_rn, tmp_path):
 def test_cli_relabel(tmp_path, capsys):
     write_manifest(tmp_path / "data", LENGTHS, TEXTS)
     out = tmp_path / "labels" / "r.parquet"
-    assert main(["relabel", "--data", str(tmp_path / "data"), "--text-from-task", "--out", str(out)]) == 0
+    assert main(["relabel", "--model", "tiny-rn",
+                 "--data", str(tmp_path / "data"), "--text-from-task", "--out", str(out)]) == 0
     printed = capsys.readouterr().out
     assert f"wrote {out}: {sum(LENGTHS) - 3} transitions of 3 episodes ({sum(LENGTHS)} frames" in printed
     assert pq.read_table(out).num_rows == sum(LENGTHS)
     frames = video_frames(4, 32, 32)
     np.savez(tmp_path / "b.npz", obs=frames, episode=np.zeros(4, int))
-    assert main(["relabel", "--data", str(tmp_path / "b.npz"), "--text", "push", "--frame-offset", "1",
+    assert main(["relabel", "--model", "tiny-rn",
+                 "--data", str(tmp_path / "b.npz"), "--text", "push", "--frame-offset", "1",
                  "--out", str(out)]) == 1
     assert "--camera and --frame-offset apply to datasets" in capsys.readouterr().err
 
@@ -166,9 +168,10 @@ def test_liv_reward_and_liv_relabel_give_the_same_rows_on_a_lerobot_episode(tiny
     (write_lerobot_v3 if version == "v3.0" else write_lerobot_v21)(tmp_path / "ds", lengths, tasks)
     tiny_rn.save_pretrained(tmp_path / "model")
     model = ["--model", str(tmp_path / "model"), "--precision", "fp32"]
-    assert main(["relabel", "--data", str(tmp_path / "ds"), "--text-from-task", "--units", "value",
+    assert main(["relabel", "--model", "tiny-rn",
+                 "--data", str(tmp_path / "ds"), "--text-from-task", "--units", "value",
                  "--out", str(tmp_path / "r.parquet"), *model]) == 0
-    assert main(["reward", "--data", str(tmp_path / "ds"), "--episode", "1", "--units", "value",
+    assert main(["reward", "--model", "tiny-rn", "--data", str(tmp_path / "ds"), "--episode", "1", "--units", "value",
                  "--out", str(tmp_path / "one"), *model]) == 0
     assert 'goal: the episode\'s own instruction "press the button"' in capsys.readouterr().out
     with open(tmp_path / "one" / "values.csv") as f:
@@ -220,7 +223,8 @@ def test_relabel_into_a_new_lerobot_dataset(tiny_rn, tmp_path, version):
     assert info["codebase_version"] == version
     assert info["features"]["next.reward"] == {"dtype": "float32", "shape": [1], "names": None}
     stats = json.loads((tmp_path / "new" / "meta" / "stats.json").read_text())
-    assert stats["action"] == {"min": [0.0], "max": [2.0]} and stats["next.reward"]["count"] == [sum(lengths) - 3]
+    assert stats["action"] == {"min": [0.0], "max": [2.0]} and stats["next.reward"]["count"] == [sum(lengths)]
+    assert set(stats["next.reward"]) == {"min", "max", "mean", "std", "count", "q01", "q10", "q50", "q90", "q99"}
     source, new = open_dataset(tmp_path / "ds"), open_dataset(tmp_path / "new")
     assert not new.problems and [e.length for e in new.episodes] == lengths
     from open_liv.data.check import check_dataset
@@ -229,13 +233,14 @@ def test_relabel_into_a_new_lerobot_dataset(tiny_rn, tmp_path, version):
     side = pq.read_table(tmp_path / "r.parquet").to_pydict()
     for k, ep in enumerate(new.episodes):
         rewards = ep.fields["reward"]
-        assert np.isnan(rewards[-1])
+        assert rewards[-1] == 0.0 and np.isfinite(rewards).all()  # the last frame starts no transition
         expected = [r for e, r in zip(side["episode_index"], side["next.reward"]) if e == k]
         np.testing.assert_array_equal(rewards[:-1], np.array(expected[:-1], np.float32))
         np.testing.assert_array_equal(new.read_frames(k, range(ep.length)), source.read_frames(k, range(ep.length)))
     for video in (tmp_path / "ds" / "videos").rglob("*.mp4"):
         copy = tmp_path / "new" / video.relative_to(tmp_path / "ds")
-        assert copy.is_symlink() or os.stat(copy).st_ino == os.stat(video).st_ino  # linked, not copied
+        assert not copy.is_symlink() and os.stat(copy).st_ino != os.stat(video).st_ino  # copied: independent
+        assert copy.read_bytes() == video.read_bytes()
     data_file = next((tmp_path / "new" / "data").rglob("*.parquet"))
     assert reward_metadata(data_file)["goal"] == {"kind": "text", "text": "open the drawer", "image": None,
                                                   "image_sha256": None}

@@ -15,9 +15,6 @@ from open_liv.report import MAX_FRAMES, kept_frames
 
 from .factories import video_frames, write_lerobot_v3
 
-CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser") or shutil.which("google-chrome")
-CHROMEDRIVER = shutil.which("chromedriver")
-
 
 def test_kept_frames_rule():
     assert kept_frames(10) == list(range(10))
@@ -31,7 +28,8 @@ def evaluation(tmp_path_factory):
     lengths = [12, 9, 80, 10]  # episode 2 is longer than MAX_FRAMES: the page keeps 64 of its frames
     write_lerobot_v3(root / "data", lengths, ["open the drawer", "press the button"] * 2,
                      success=[True, True, True, False], max_episodes_per_file=None)
-    assert main(["eval-reward", "--data", str(root / "data"), "--out", str(root / "eval"), "--precision",
+    assert main(["eval-reward", "--model", "tiny-rn",
+                 "--data", str(root / "data"), "--out", str(root / "eval"), "--precision",
                  "fp32"]) == 0
     assert main(["report", "--eval", str(root / "eval")]) == 0
     return root
@@ -60,7 +58,7 @@ def test_report_errors(evaluation, tmp_path, capsys):
     err = capsys.readouterr().err
     assert "cannot be read" in err and "gone: no such file or folder" in err and "--data" in err
     assert main(["report", "--eval", str(moved), "--data", str(evaluation / "data")]) == 0
-    assert main(["report", "--video", str(tmp_path / "x.mp4")]) == 1
+    assert main(["report", "--model", "tiny-rn", "--video", str(tmp_path / "x.mp4")]) == 1
     assert "give a goal" in capsys.readouterr().err
 
 
@@ -71,7 +69,8 @@ def test_report_from_a_video(tmp_path):
     for i, frame in enumerate(video_frames(20, 64, 80)):
         Image.fromarray(frame).save(tmp_path / "clip" / f"{i}.png")
     Image.fromarray(video_frames(20, 64, 80)[-1]).save(tmp_path / "goal.png")
-    assert main(["report", "--video", str(tmp_path / "clip"), "--text", "move the block", "--goal-image",
+    assert main(["report", "--model", "tiny-rn",
+                 "--video", str(tmp_path / "clip"), "--text", "move the block", "--goal-image",
                  str(tmp_path / "goal.png"), "--out", str(tmp_path / "r.html")]) == 0
     page = (tmp_path / "r.html").read_text()
     data = json.loads(page.split("<script id='report-data' type='application/json'>")[1].split("</script>")[0])
@@ -81,33 +80,12 @@ def test_report_from_a_video(tmp_path):
     assert episode["series"][1]["values"][-1] == pytest.approx(1.0, abs=1e-4)  # the last frame is the goal
 
 
-@pytest.fixture(scope="module")
-def browser():
-    if CHROMIUM is None or CHROMEDRIVER is None:
-        if os.environ.get("CI") == "true":
-            pytest.fail("CI=true but Chromium/ChromeDriver are missing: scripts/setup_system.sh installs them")
-        pytest.skip("no Chromium + ChromeDriver here (Debian: apt-get install chromium chromium-driver, or run "
-                    "scripts/setup_system.sh as root)")
-    webdriver = pytest.importorskip("selenium.webdriver")
-    options = webdriver.ChromeOptions()
-    options.binary_location = CHROMIUM
-    for flag in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage", "--no-first-run",
-                 "--disable-background-networking", "--disable-component-update", "--disable-sync",
-                 "--window-size=1280,1000"):
-        options.add_argument(flag)
-    options.set_capability("goog:loggingPrefs", {"browser": "ALL"})
-    from selenium.webdriver.chrome.service import Service
-
-    driver = webdriver.Chrome(options=options, service=Service(CHROMEDRIVER))
-    yield driver
-    driver.quit()
-
-
 def test_the_page_in_a_real_browser(evaluation, browser, tmp_path):
     from selenium.webdriver.common.by import By
     from selenium.webdriver.common.keys import Keys
 
     page = evaluation / "eval" / "report.html"
+    browser.get_log("browser")  # the shared browser's earlier pages: not this one's
     browser.get(page.as_uri())
     errors = [e for e in browser.get_log("browser") if e["level"] in ("SEVERE", "ERROR")]
     assert not errors, errors
@@ -195,7 +173,8 @@ def test_failed_episodes_image_goal_is_a_success_of_their_task(evaluation):
 def test_a_failure_without_a_successful_episode_of_its_task_has_no_image_curve(tmp_path):
     write_lerobot_v3(tmp_path / "d", [6, 7], ["open the drawer", "press the button"], success=[True, False],
                      kinds=["expert", "random"])
-    assert main(["eval-reward", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "e"), "--precision",
+    assert main(["eval-reward", "--model", "tiny-rn",
+                 "--data", str(tmp_path / "d"), "--out", str(tmp_path / "e"), "--precision",
                  "fp32"]) == 0
     assert main(["report", "--eval", str(tmp_path / "e")]) == 0
     page = (tmp_path / "e" / "report.html").read_text()
@@ -208,10 +187,12 @@ def test_report_of_a_dataset_episode_in_a_real_browser(browser, tmp_path, capsys
     from selenium.webdriver.common.by import By
 
     write_lerobot_v3(tmp_path / "d", [6, 9, 7], ["open the drawer", "press the button", "open the drawer"])
-    assert main(["report", "--data", str(tmp_path / "d"), "--episode", "7", "--out", str(tmp_path / "r.html")]) == 1
+    assert main(["report", "--model", "tiny-rn",
+                 "--data", str(tmp_path / "d"), "--episode", "7", "--out", str(tmp_path / "r.html")]) == 1
     err = capsys.readouterr().err
     assert "--episode 7: " in err and "has 3 episodes (0..2)" in err
-    assert main(["report", "--data", str(tmp_path / "d"), "--episode", "1", "--out", str(tmp_path / "r.html"),
+    assert main(["report", "--model", "tiny-rn",
+                 "--data", str(tmp_path / "d"), "--episode", "1", "--out", str(tmp_path / "r.html"),
                  "--precision", "fp32"]) == 0
     browser.get((tmp_path / "r.html").as_uri())
     assert not [e for e in browser.get_log("browser") if e["level"] in ("SEVERE", "ERROR")]

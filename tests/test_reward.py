@@ -94,7 +94,7 @@ def test_clear_errors(model, tmp_path):
         RewardModel(model, image=np.zeros((32, 32), dtype=np.uint8))
     bad = tmp_path / "broken.mp4"
     bad.write_bytes(b"\x00" * 64)
-    code = main(["reward", "--video", str(bad), "--text", "push", "--out", str(tmp_path / "o")])
+    code = main(["reward", "--model", "tiny-rn", "--video", str(bad), "--text", "push", "--out", str(tmp_path / "o")])
     assert code == 1
 
 
@@ -104,7 +104,8 @@ def test_cli_reward_writes_everything(tmp_path, capsys):
     from PIL import Image
 
     Image.fromarray(frames[-1]).save(tmp_path / "goal.png")
-    code = main(["reward", "--video", str(tmp_path / "clip.mp4"), "--text", "move the block right",
+    code = main(["reward", "--model", "tiny-rn",
+                 "--video", str(tmp_path / "clip.mp4"), "--text", "move the block right",
                  "--goal-image", str(tmp_path / "goal.png"), "--out", str(tmp_path / "out"), "--animate"])
     assert code == 0
     names = sorted(p.name for p in (tmp_path / "out").iterdir())
@@ -125,7 +126,7 @@ def test_cli_reward_writes_everything(tmp_path, capsys):
 
 
 def test_cli_reward_on_the_epic_frames(tmp_path, epic_frames):
-    code = main(["reward", "--video", str(epic_frames[0].parent), "--text", "open microwave",
+    code = main(["reward", "--model", "tiny-rn", "--video", str(epic_frames[0].parent), "--text", "open microwave",
                  "--out", str(tmp_path / "epic")])
     assert code == 0
     assert len((tmp_path / "epic" / "values.csv").read_text().splitlines()) == 58
@@ -135,7 +136,7 @@ def test_eval_reward_on_a_dataset_with_failures(tmp_path, capsys):
     write_lerobot_v3(tmp_path / "d", [8, 9, 8, 7, 9, 8], ["open the drawer", "open the drawer", "press the button",
                                                           "press the button", "open the drawer", "press the button"],
                      success=[True, True, True, True, False, False])
-    code = main(["eval-reward", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "e")])
+    code = main(["eval-reward", "--model", "tiny-rn", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "e")])
     assert code == 0
     metrics = json.loads((tmp_path / "e" / "metrics.json").read_text())
     for key in ("voc_text", "voc_image", "voc_per_task", "goal_accuracy", "correct_minus_random", "success_auc",
@@ -181,7 +182,7 @@ def test_embed_writes_parquet(tmp_path):
     import pyarrow.parquet as pq
 
     write_lerobot_v3(tmp_path / "d", [5, 6], ["a", "b"])
-    assert main(["embed", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "emb")]) == 0
+    assert main(["embed", "--model", "tiny-rn", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "emb")]) == 0
     frames = pq.read_table(tmp_path / "emb" / "frames.parquet")
     episodes = pq.read_table(tmp_path / "emb" / "episodes.parquet")
     assert frames.num_rows == 11 and len(frames.column("embedding")[0]) == 256
@@ -241,7 +242,8 @@ def test_a_frame_folder_of_mixed_sizes_names_the_first_odd_file(tmp_path, capsys
     for i, frame in enumerate(video_frames(4, 32, 48)):
         Image.fromarray(frame).save(tmp_path / "clip" / f"frame_{i}.jpg")
     Image.fromarray(video_frames(1, 40, 48)[0]).save(tmp_path / "clip" / "frame_2.jpg")
-    assert main(["reward", "--video", str(tmp_path / "clip"), "--text", "push", "--out", str(tmp_path / "o")]) == 1
+    assert main(["reward", "--model", "tiny-rn",
+                 "--video", str(tmp_path / "clip"), "--text", "push", "--out", str(tmp_path / "o")]) == 1
     err = capsys.readouterr().err
     assert "frame_2.jpg: frame of size 48x40" in err and "48x32" in err
 
@@ -249,7 +251,7 @@ def test_a_frame_folder_of_mixed_sizes_names_the_first_odd_file(tmp_path, capsys
 def test_one_goal_text_has_no_goal_accuracy(tmp_path, capsys):
     """An untrained model scored 1.0 on one task: with fewer than two goals the metric is absent."""
     write_lerobot_v3(tmp_path / "d", [8, 9, 8], ["open the drawer"] * 3, success=[True, True, False])
-    assert main(["eval-reward", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "e")]) == 0
+    assert main(["eval-reward", "--model", "tiny-rn", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "e")]) == 0
     metrics = json.loads((tmp_path / "e" / "metrics.json").read_text())
     assert metrics["goal_accuracy"] is None and metrics["correct_minus_random"] is None
     assert metrics["paraphrase_goal_accuracy"] is None  # the paraphrases of one task have no rivals either
@@ -261,7 +263,7 @@ def test_one_goal_text_has_no_goal_accuracy(tmp_path, capsys):
 
 def test_no_success_labels_leaves_success_metrics_out(tmp_path, capsys):
     write_lerobot_v3(tmp_path / "d", [8, 9, 8, 7], ["open the drawer", "press the button"] * 2)
-    assert main(["eval-reward", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "e")]) == 0
+    assert main(["eval-reward", "--model", "tiny-rn", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "e")]) == 0
     metrics = json.loads((tmp_path / "e" / "metrics.json").read_text())
     assert "success_auc" not in metrics and "successful_episodes" not in metrics
     assert metrics["goal_accuracy"] is not None and metrics["episodes"] == 4
@@ -273,7 +275,7 @@ def test_no_success_labels_leaves_success_metrics_out(tmp_path, capsys):
 def test_an_auc_with_one_class_is_null_with_the_reason(tmp_path, capsys):
     write_lerobot_v3(tmp_path / "d", [8, 9, 8, 7], ["open the drawer", "press the button"] * 2,
                      success=[True, True, True, True])
-    assert main(["eval-reward", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "e")]) == 0
+    assert main(["eval-reward", "--model", "tiny-rn", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "e")]) == 0
     metrics = json.loads((tmp_path / "e" / "metrics.json").read_text())
     assert metrics["success_auc"] is None and "success AUC: no failed episodes" in metrics["notes"]
     assert "note: success AUC: no failed episodes" in capsys.readouterr().out
@@ -284,7 +286,7 @@ def test_embed_leaves_no_partial_file_on_error(tmp_path, capsys):
 
     write_manifest(tmp_path / "m", [5, 6, 5], ["a", "b", "c"])
     (tmp_path / "m" / "video_2" / "3.png").write_bytes(b"broken")
-    assert main(["embed", "--data", str(tmp_path / "m"), "--out", str(tmp_path / "emb")]) == 1
+    assert main(["embed", "--model", "tiny-rn", "--data", str(tmp_path / "m"), "--out", str(tmp_path / "emb")]) == 1
     assert "video_2/3.png: corrupt image" in capsys.readouterr().err
     assert [p.name for p in (tmp_path / "emb").iterdir()] == [".open_liv_job"]  # no partial parquet
 
@@ -315,7 +317,7 @@ def test_success_auc_per_failure_kind(tmp_path, capsys):
     write_lerobot_v3(tmp_path / "d", [8, 9, 8, 7, 9, 8], ["open the drawer"] * 3 + ["press the button"] * 3,
                      success=[True, False, False, True, False, False], kinds=kinds)
     assert [e.kind for e in open_liv.data.open_dataset(tmp_path / "d").episodes] == kinds
-    assert main(["eval-reward", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "e")]) == 0
+    assert main(["eval-reward", "--model", "tiny-rn", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "e")]) == 0
     metrics = json.loads((tmp_path / "e" / "metrics.json").read_text())
     curves = json.loads((tmp_path / "e" / "curves.json").read_text())
     for kind in ("random", "other-expert"):

@@ -324,7 +324,8 @@ def reward(args: RewardArgs) -> int:
     clip, text, goal = _clip_and_goal(args, "reward")
     model = args.weights.load()
     summary = score_video(model, clip, args.out, text=text, goal_image=goal, goal_image_path=args.goal_image,
-                          units=args.units, fps=args.fps, animate=args.animate, model_name=args.weights.model)
+                          units=args.units, fps=args.fps, animate=args.animate,
+                          model_name=args.weights.describe())
     for n, v in summary["values"].items():
         print(f"{n:>5} goal: value {v[0]:+.4f} -> {v[-1]:+.4f} over {len(v)} frames, "
               f"summed reward {sum(summary['rewards'][n]):+.4f}")
@@ -364,7 +365,9 @@ def eval_reward(args: EvalRewardArgs) -> int:
     result = evaluate_dataset(model, dataset, paraphrases=paraphrases)
     save_evaluation(result, dataset, args.out, source={"data": str(args.data.resolve()), "camera": args.read.camera,
                                                        "frame_offset": args.read.frame_offset,
-                                                       "image_size": model.image_size})
+                                                       "image_size": model.image_size,
+                                                       "model": args.weights.name(),
+                                                       "random_weights": args.weights.random_init()})
     print("\n".join(format_evaluation(result)))
     print(f"wrote {args.out}/metrics.json, curves.json" + (", confusion.png" if "confusion" in result else "")
           + ", curve_*.png")
@@ -419,7 +422,16 @@ class RelabelArgs:
     """The .parquet file to write (unfinished work waits in OUT.parts/)."""
     into: Optional[Path] = None
     """LeRobot datasets: a new dataset folder, a copy of --data (same version) with the reward as the
-    feature next.reward (NaN on each episode's last frame); videos are linked, not copied."""
+    feature next.reward and the feature next.done (True on each episode's last frame) where the source
+    has none. The copy is independent of the source: videos are copied (a copy-on-write reflink where
+    the file system has one, e.g. btrfs or XFS), links inside the dataset stay links, links out of it are
+    refused."""
+    last_frame: Literal["zero", "nan"] = "zero"
+    """With --into: next.reward on each episode's last frame, which starts no transition: zero (every row
+    finite, as LeRobot's checker wants) or nan (open-liv's output before)."""
+    link_videos: bool = False
+    """With --into: hard-link the videos instead of copying them (no extra space, same file system only).
+    Editing a video of the new dataset in place (ffmpeg -y, an editor) then edits the source's too."""
     weights: Model = field(default_factory=ModelArgs)
     text_from_task: bool = False
     """The goal of each episode is its own instruction (the dataset's text, the buffer's task)."""
@@ -451,7 +463,8 @@ def relabel(args: RelabelArgs) -> int:
     result = relabel_dataset(model, args.data, args.out, into=args.into, text=args.text,
                              text_from_task=args.text_from_task, goal_image=goal, goal_image_path=args.goal_image,
                              units=args.units, batch_size=args.batch_size, camera=args.read.camera,
-                             frame_offset=args.read.frame_offset)
+                             frame_offset=args.read.frame_offset, last_frame=args.last_frame,
+                             link_videos=args.link_videos)
     wrote = " and ".join(str(p) for p in (result["file"], result["dataset"]) if p is not None)
     this_run = result["frames_this_run"]
     print(f"wrote {wrote}: {result['transitions']} transitions of {result['episodes']} episodes "
@@ -459,6 +472,10 @@ def relabel(args: RelabelArgs) -> int:
                                              f"{this_run / max(result['seconds'], 1e-9):.0f} "
                                              f"frames/s" if this_run < result["frames"] else
                                              f"{this_run / max(result['seconds'], 1e-9):.0f} frames/s") + ")")
+    if result["videos"] is not None:
+        placed = ", ".join(f"{n} {how}" for how, n in result["videos"].items() if n) or "none"
+        print(f"videos of {args.into}: {placed}" + ("" if args.link_videos else " (independent of the source)")
+              + f"; next.reward on each episode's last frame: {args.last_frame}")
     return 0
 
 
@@ -629,14 +646,27 @@ class ReportArgs:
     report_episode_N.html in the working folder with --episode)."""
 
 
+def _evaluated_datasets(folder: Path) -> list[Path]:
+    """The datasets an evaluation folder (eval-reward's, or a quickstart's eval/<model>/) records it read."""
+    found = []
+    for metrics in [folder / "metrics.json", *sorted(folder.glob("eval/*/metrics.json"))]:
+        try:
+            data = json.loads(metrics.read_text()).get("source", {}).get("data")
+        except (OSError, ValueError, AttributeError):
+            continue
+        if data:
+            found.append(Path(data))
+    return found
+
+
 def report(args: ReportArgs) -> int:
-    from .jobs import writable_dir
+    from .jobs import OutputError, refuse_inputs, writable_dir
     from .report import report_from_evaluation, report_from_video
 
     if args.out is not None and args.out.is_dir():
         raise ValueError(f"--out {args.out} is a folder; give the .html file to write")
-    if args.out is not None:
-        writable_dir(args.out.parent)
+    if args.out is not None and args.out.suffix.lower() not in (".html", ".htm"):
+        raise ValueError(f"--out {args.out}: give an .html file to write (the report is one HTML page)")
     sources = [name for name, given in (("--eval", args.eval), ("--video", args.video),
                                         ("--episode", args.episode)) if given is not None]
     if len(sources) != 1:
@@ -647,9 +677,11 @@ def report(args: ReportArgs) -> int:
             raise ValueError("--text and --goal-image go with --video or --episode; an evaluation has its own goals")
         if args.read.given():
             raise ValueError("--camera and --frame-offset go with --data --episode; an evaluation records its own")
-        path = report_from_evaluation(args.eval, args.out, data=args.data)
+        out = args.out if args.out is not None else args.eval / "report.html"
+        refuse_inputs(out, [args.data, *_evaluated_datasets(args.eval)], "report")
+        writable_dir(out.parent)
+        path = report_from_evaluation(args.eval, out, data=args.data)
     else:
-        clip, text, goal = _clip_and_goal(args, "report")
         if args.out is not None:
             out = args.out
         elif args.video is not None:
@@ -657,7 +689,15 @@ def report(args: ReportArgs) -> int:
             out = video.with_name(f"{video.stem}_report.html")
         else:
             out = Path(f"report_episode_{args.episode}.html")
-        path = report_from_video(args.weights.load(), clip, out, text=text, goal_image=goal)
+        try:
+            refuse_inputs(out, [args.video, args.data, args.goal_image], "report")
+        except OutputError as e:
+            raise OutputError(f"{e}" + ("" if args.out is not None else " (the default --out, in the working folder "
+                                        "or beside the video): give --out elsewhere")) from None
+        writable_dir(out.parent)
+        clip, text, goal = _clip_and_goal(args, "report")
+        path = report_from_video(args.weights.load(), clip, out, text=text, goal_image=goal,
+                                 model_name=args.weights.name(), random_weights=args.weights.random_init())
     print(f"wrote {path} ({path.stat().st_size / 2**20:.1f} MB; open it in a browser, no server needed)")
     return 0
 
@@ -807,7 +847,29 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("liv: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # `liv models | head -1`: the reader has gone; the rest of the output has no one to read it
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # and no second error at exit's flush
+        return 141
+    finally:
+        from .jobs import release_folders
+
+        release_folders()
+
+
+def console() -> int:
+    """The console script: `main`, with stdout flushed here, where a reader that has gone is still caught."""
+    import os
+
+    status = main()
+    try:
+        sys.stdout.flush()
+    except BrokenPipeError:
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
+    return status
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(console())

@@ -9,19 +9,22 @@ from __future__ import annotations
 
 import csv
 import json
+import logging
 from pathlib import Path
 from typing import Any, Iterator, Sequence
 
 import numpy as np
 import torch
 
-from .jobs import atomic_path, atomic_write_json, atomic_write_text
+from .jobs import atomic_path, atomic_write_text, naming_disk_full, output_file
 from .metrics import goal_confusion, roc_auc, voc
 from .reward import RewardModel, encode_frames, inference
 
+log = logging.getLogger(__name__)
+
 # The scalar metrics of an evaluation, in the order reports print them.
-SCALARS = ("episodes", "successful_episodes", "voc_text", "voc_other_text", "voc_image", "goal_accuracy",
-           "correct_minus_random",
+SCALARS = ("episodes", "skipped_episodes", "successful_episodes", "voc_text", "voc_other_text", "voc_image",
+           "goal_accuracy", "correct_minus_random",
            "success_auc", "success_auc_summed_reward", "paraphrase_goal_accuracy", "paraphrase_voc_text")
 
 
@@ -44,21 +47,32 @@ def evaluate_dataset(model, dataset, *, paraphrases: dict[str, Sequence[str]] | 
     success labels), with the reason in `result["notes"]`: goal accuracy with fewer than two goals,
     an AUC without both successful and failed episodes. Episodes without success labels count as
     successful demonstrations.
+
+    An episode without frames has nothing to score: it is skipped, logged by number, counted in
+    `result["skipped_episodes"]` (their numbers in `result["episodes_without_frames"]` and the notes),
+    and the metrics are those of the dataset without it (`episodes` counts the episodes scored).
     """
     from tqdm.auto import tqdm
 
     if not dataset.episodes:
         raise ValueError(f"{dataset.root}: the dataset has no episodes to evaluate")
-    texts = sorted({ep.text for ep in dataset.episodes})
+    empty = [ep.index for ep in dataset.episodes if ep.length == 0]
+    episodes = [ep for ep in dataset.episodes if ep.length > 0]
+    if not episodes:
+        raise ValueError(f"{dataset.root}: no episode has frames ({_no_frames(empty)}); nothing to evaluate")
+    texts = sorted({ep.text for ep in episodes})
     notes: list[str] = []
+    if empty:
+        notes.append(f"{_no_frames(empty)}: skipped ({len(empty)} of {len(dataset.episodes)} episodes)")
+        log.warning("eval-reward: %s", notes[-1])
     with inference(model):
         text_emb = model.encode_text(texts)
         paraphrases = {t: list(ps) for t, ps in (paraphrases or {}).items() if t in texts}
         para_texts = sorted({p for ps in paraphrases.values() for p in ps})
         para_emb = model.encode_text(para_texts) if para_texts else None
-    image_goals = _task_goal_images(model, dataset) if any(ep.success is False for ep in dataset.episodes) else {}
+    image_goals = _task_goal_images(model, dataset) if any(ep.success is False for ep in episodes) else {}
     rows = []
-    for ep in tqdm(dataset.episodes, desc="eval-reward", unit="episode", disable=not progress):
+    for ep in tqdm(episodes, desc="eval-reward", unit="episode", disable=not progress):
         z = encode_frames(model, dataset.read_frames(ep.index, range(ep.length)), batch_size)
         with torch.inference_mode():
             to_texts = model.similarity(z[:, None], text_emb[None]).cpu().numpy()  # (T, goals)
@@ -84,7 +98,8 @@ def evaluate_dataset(model, dataset, *, paraphrases: dict[str, Sequence[str]] | 
     ok = [r for r in rows if r["success"]]
     per_task = {t: float(np.mean([voc(r["values"][:, r["goal"]]) for r in ok if r["text"] == t]))
                 for t in texts if any(r["text"] == t for r in ok)}
-    result: dict = {"episodes": len(rows), "goals": texts,
+    skipped = {"skipped_episodes": len(empty), "episodes_without_frames": empty} if empty else {}
+    result: dict = {"episodes": len(rows), **skipped, "goals": texts,
                     "voc_text": _mean([voc(r["values"][:, r["goal"]]) for r in ok]),
                     "voc_image": _mean([voc(r["image"]) for r in ok]), "voc_per_task": per_task}
     if labelled:
@@ -149,13 +164,20 @@ def _task_goal_images(model, dataset) -> dict[str, tuple[int, torch.Tensor]]:
     image goal a failed episode of that task is scored against."""
     firsts: dict[str, int] = {}
     for ep in dataset.episodes:
-        if ep.success is not False and ep.text not in firsts:
+        if ep.length > 0 and ep.success is not False and ep.text not in firsts:
             firsts[ep.text] = ep.index
     frames = [dataset.read_frames(i, [dataset.episodes[i].length - 1])[0] for i in firsts.values()]  # by position
     if not frames:
         return {}
     z = encode_frames(model, np.stack(frames))
     return {text: (i, z[k:k + 1]) for k, (text, i) in enumerate(firsts.items())}
+
+
+def _no_frames(indices: Sequence[int], limit: int = 20) -> str:
+    """"episode 3 has no frames", "episodes 3, 7 have no frames" (the first `limit` numbers, then how many more)."""
+    shown = ", ".join(str(i) for i in indices[:limit]) + (f" and {len(indices) - limit} more"
+                                                          if len(indices) > limit else "")
+    return f"episode {shown} has no frames" if len(indices) == 1 else f"episodes {shown} have no frames"
 
 
 def _failure_auc(rows: list[dict], texts: list[str], kind: str) -> float | None:
@@ -236,7 +258,7 @@ def score_video(model, clip, out: str | Path, *, text: str | None = None, goal_i
     fps = clip.fps or fps
     out.mkdir(parents=True, exist_ok=True)
     names = list(values)
-    with atomic_path(out / "values.csv") as tmp, open(tmp, "w", newline="") as f:
+    with output_file(out / "values.csv") as tmp, open(tmp, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["frame", "time_s"] + [f"value_{n}" for n in names] + [f"next.reward_{n}" for n in names])
         for t in range(len(frames)):
@@ -249,7 +271,7 @@ def score_video(model, clip, out: str | Path, *, text: str | None = None, goal_i
                "reward_convention": REWARD_CONVENTION,
                "values": {n: v.tolist() for n, v in values.items()},
                "rewards": {n: r.tolist() for n, r in rewards.items()}}
-    atomic_write_json(out / "values.json", summary, indent=1)
+    atomic_write_text(out / "values.json", json.dumps(summary, indent=1) + "\n")
     thumbs = [frames[i] for i in np.linspace(0, len(frames) - 1, min(6, len(frames))).astype(int)]
     labels = {"text": f'text goal: "{text}"', "image": "image goal"}
     reward_curve(values, thumbs, out / "reward_curve.png", labels=labels, title=clip.name)
@@ -271,7 +293,8 @@ def episode_embeddings(model, dataset, *, batch_size: int = 64, progress: bool =
 def embed_dataset(model, dataset, out: str | Path, *, batch_size: int = 64, progress: bool = True) -> dict:
     """`liv embed`: per-frame image embeddings (frames.parquet: episode, frame, embedding) and per-episode
     text embeddings (episodes.parquet: episode, text, embedding) of a dataset. Each file is written to a
-    temporary name and renamed when complete, so an error never leaves a partial file behind."""
+    temporary name and renamed when complete, so an error never leaves a partial file behind; a full
+    disk is a `jobs.DiskFullError` naming the file."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -282,10 +305,12 @@ def embed_dataset(model, dataset, out: str | Path, *, batch_size: int = 64, prog
         return pa.FixedSizeListArray.from_arrays(pa.array(z.ravel()), z.shape[1])
 
     frames_total = 0
-    with atomic_path(out / "frames.parquet") as tmp, atomic_path(out / "episodes.parquet") as episodes_tmp:
+    frames_path, episodes_path = out / "frames.parquet", out / "episodes.parquet"
+    # both renamed at the end (neither file without the other); a full disk names the file being written
+    with atomic_path(frames_path) as tmp, atomic_path(episodes_path) as episodes_tmp:
         schema = pa.schema([("episode", pa.int64()), ("frame", pa.int64()),
                             ("embedding", pa.list_(pa.float32(), model.embed_dim))])
-        with pq.ParquetWriter(tmp, schema) as writer:
+        with naming_disk_full(frames_path), pq.ParquetWriter(tmp, schema) as writer:
             for ep, z in episode_embeddings(model, dataset, batch_size=batch_size, progress=progress):
                 writer.write_table(pa.table({"episode": pa.array([ep.index] * len(z), pa.int64()),
                                              "frame": pa.array(range(len(z)), pa.int64()),
@@ -293,8 +318,9 @@ def embed_dataset(model, dataset, out: str | Path, *, batch_size: int = 64, prog
                 frames_total += len(z)
         with inference(model):
             texts = model.encode_text([ep.text for ep in dataset.episodes]).cpu().numpy()
-        pq.write_table(pa.table({"episode": [ep.index for ep in dataset.episodes],
-                                 "text": [ep.text for ep in dataset.episodes], "embedding": vectors(texts)}),
-                       episodes_tmp)
+        with naming_disk_full(episodes_path):
+            pq.write_table(pa.table({"episode": [ep.index for ep in dataset.episodes],
+                                     "text": [ep.text for ep in dataset.episodes], "embedding": vectors(texts)}),
+                           episodes_tmp)
     return {"frames": frames_total, "episodes": len(dataset), "embed_dim": model.embed_dim,
-            "files": [out / "frames.parquet", out / "episodes.parquet"]}
+            "files": [frames_path, episodes_path]}

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import os
 import shutil
 import tempfile
@@ -39,6 +40,110 @@ def writable_dir(path: str | os.PathLike, flag: str = "--out") -> Path:
 MARKER = ".open_liv_job"
 """The file in an output folder that names the command that made it."""
 
+LOCK = ".open_liv.lock"
+"""The file in an output folder that its writer holds locked (flock) for its life: pid, command, start."""
+
+log = logging.getLogger("open_liv")
+
+
+class FolderBusy(OutputError):
+    """Another live process writes the folder; the message names its pid and command."""
+
+
+class FolderLock:
+    """One process's hold on an output folder (see `lock_folder`); `release()` or a `with` block ends it."""
+
+    def __init__(self, folder: Path, fd: int):
+        self.folder, self.fd, self.count = folder, fd, 1
+
+    def release(self) -> None:
+        self.count -= 1
+        if self.count > 0 or self.fd < 0:
+            return
+        _held.pop(self.folder, None)
+        with contextlib.suppress(OSError):
+            os.unlink(self.folder / LOCK)  # a clean end leaves no lock file behind (a kill -9 leaves its record)
+        os.close(self.fd)  # closing the descriptor drops the flock
+        self.fd = -1
+
+    def __enter__(self) -> "FolderLock":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+
+_held: dict[Path, FolderLock] = {}
+
+
+def _holder(fd: int) -> dict:
+    os.lseek(fd, 0, os.SEEK_SET)
+    try:
+        record = json.loads(os.read(fd, 65536) or b"{}")
+    except ValueError:
+        return {}
+    return record if isinstance(record, dict) else {}
+
+
+def _alive(pid: Any) -> bool:
+    try:
+        os.kill(int(pid), 0)
+    except (ProcessLookupError, ValueError, TypeError):
+        return False
+    except PermissionError:  # someone else's live process
+        return True
+    return True
+
+
+def lock_folder(path: str | os.PathLike, command: str, flag: str = "--out") -> FolderLock:
+    """Hold `path` (created when missing) as the one folder `liv <command>` writes, until `release()` or
+    the process ends (a kill -9 included: the kernel drops the flock). A second writer, of any command,
+    is refused at once with the holder's pid and command; a lock left by a dead process is taken over
+    with a line that says so. Taking a folder this process holds already just counts up."""
+    import fcntl
+    import sys
+    import time
+
+    folder = writable_dir(path, flag).resolve()
+    if folder in _held:
+        _held[folder].count += 1
+        return _held[folder]
+    while True:
+        fd = os.open(folder / LOCK, os.O_RDWR | os.O_CREAT, 0o666 & ~_umask())
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            holder = _holder(fd)
+            os.close(fd)
+            who = (f"pid {holder.get('pid', '?')} (`liv {holder.get('command', '?')}`, started "
+                   f"{holder.get('started', '?')})") if holder else "another process"
+            raise FolderBusy(f"{flag} {path} is being written by {who}; wait for it to finish, or pick another "
+                             f"{flag} (one writer per folder)") from None
+        try:  # a holder that released (and unlinked) the file while we opened it: lock the new file instead
+            if os.stat(folder / LOCK).st_ino == os.fstat(fd).st_ino:
+                break
+        except FileNotFoundError:
+            pass
+        os.close(fd)
+    previous = _holder(fd)
+    if previous.get("pid") is not None and int(previous.get("pid", -1)) != os.getpid():
+        state = "no longer running" if not _alive(previous["pid"]) else "its lock released"
+        log.info("%s: taking over the lock left by pid %s (`liv %s`, started %s), %s", path, previous["pid"],
+                 previous.get("command", "?"), previous.get("started", "?"), state)
+    record = {"pid": os.getpid(), "command": command, "argv": sys.argv[1:],
+              "started": time.strftime("%Y-%m-%d %H:%M:%S")}
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, (json.dumps(record) + "\n").encode(), 0)
+    _held[folder] = lock = FolderLock(folder, fd)
+    return lock
+
+
+def release_folders() -> None:
+    """Release every folder this process holds (the end of a command run in-process)."""
+    for lock in list(_held.values()):
+        lock.count = 1
+        lock.release()
+
 
 def is_inside(path: Path, folder: Path) -> bool:
     """`path` is `folder` or lies somewhere under it (links resolved)."""
@@ -46,21 +151,30 @@ def is_inside(path: Path, folder: Path) -> bool:
     return path == folder or folder in path.parents
 
 
+def refuse_inputs(path: str | os.PathLike, inputs: Iterable, command: str, flag: str = "--out") -> None:
+    """Refuse an output `path` that is one of `inputs` (files the command reads) or lies inside one of
+    them (a dataset, a frame folder: no output goes into what is read), links resolved."""
+    for given in inputs:
+        if given is None or not Path(given).exists():
+            continue
+        given = Path(given)
+        if given.is_dir() and is_inside(Path(path), given):
+            raise OutputError(f"{flag} {path} lies inside {given}, which `liv {command}` reads; write it "
+                              f"elsewhere (no command writes into its own input)")
+        if not given.is_dir() and Path(path).resolve() == given.resolve():
+            raise OutputError(f"{flag} {path} is {given}, which `liv {command}` reads; writing it would destroy "
+                              f"the input: pick another {flag}")
+
+
 def claim_folder(path: str | os.PathLike, command: str, flag: str = "--out", *,
                  own_files: tuple[str, ...] = (), inputs: tuple = ()) -> Path:
     """`path` as the output folder of `liv <command>`: created when missing, reused when that command made
     it. A folder another command made (its marker names it), or a non-empty one without a marker, is
-    refused, so no command writes into another's folder or over files it did not make. `own_files`:
+    refused, so no command writes into another's folder or over files it did not make; the folder is
+    locked for the command's life (`lock_folder`). `own_files`:
     files by which a folder this command wrote before markers existed is recognised (and adopted).
     `inputs`: the folders (or files) the command reads; the output may not lie inside one."""
-    for given in inputs:
-        if given is not None and Path(given).exists():
-            # a folder input (a dataset, frame folder) holds no output; a file input is only not overwritten
-            inside = is_inside(Path(path), Path(given)) if Path(given).is_dir() else (
-                Path(path).resolve() == Path(given).resolve())
-            if inside:
-                raise OutputError(f"{flag} {path} lies inside {given}, which `liv {command}` reads; write it "
-                                  f"elsewhere (no command writes into its own input)")
+    refuse_inputs(path, inputs, command, flag)
     path = writable_dir(path, flag)
     marker = path / MARKER
     entries = sorted(p.name for p in path.iterdir() if not p.name.startswith("."))  # not .gitkeep, .DS_Store
@@ -70,11 +184,13 @@ def claim_folder(path: str | os.PathLike, command: str, flag: str = "--out", *,
             raise OutputError(f"{flag} {path} was made by `liv {made_by}`; `liv {command}` writes only into a new "
                               f"folder or one of its own: pick another {flag}")
         if made_by == command:
+            lock_folder(path, command, flag)
             return path
     elif entries and not (own_files and any((path / name).exists() for name in own_files)):
         shown = ", ".join(entries[:5]) + (", ..." if len(entries) > 5 else "")
         raise OutputError(f"{flag} {path} is not empty ({shown}) and was not made by `liv {command}`; pick a new or "
                           f"empty folder (no command writes over files it did not make)")
+    lock_folder(path, command, flag)  # held for the command's life (release_folders, or the process's end)
     marker.write_text(command + "\n")
     return path
 
@@ -102,9 +218,56 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
         Path(tmp).unlink(missing_ok=True)
 
 
+class DiskFullError(OSError, RuntimeError):
+    """An output not written for want of space (ENOSPC, EDQUOT); the message names the file (also in
+    `path`) and what to do. An OSError (with the original errno) and a RuntimeError, so that the CLI
+    prints it as one line."""
+
+    path: Path | None = None
+
+
+_DISK_FULL_TEXTS = ("no space left on device", "disk quota exceeded")  # pyarrow raises OSError without an errno
+
+
+def is_disk_full(error: BaseException) -> bool:
+    """`error` says the disk (or the user's quota) is full: by its errno, or by its words."""
+    import errno
+
+    return isinstance(error, OSError) and (error.errno in (errno.ENOSPC, errno.EDQUOT)
+                                           or any(t in str(error).lower() for t in _DISK_FULL_TEXTS))
+
+
+@contextlib.contextmanager
+def naming_disk_full(path: str | os.PathLike, then: str = "free some space and run the command again "
+                                                         "(finished work is kept)") -> Iterator[None]:
+    """Inside the block, a full disk or quota becomes a DiskFullError naming `path` and `then` (what to
+    do), not the writing library's words; write through `atomic_path`, so that no cut-short file is left."""
+    import errno
+
+    try:
+        yield
+    except OSError as e:
+        if isinstance(e, DiskFullError) or not is_disk_full(e):
+            raise
+        what = "the disk quota is exceeded" if e.errno == errno.EDQUOT else "the disk is full"
+        full = DiskFullError(f"{path}: {what} ({e.strerror or e}) while writing it; nothing cut short was left: "
+                             f"{then}")
+        full.errno, full.path = e.errno or errno.ENOSPC, Path(path)  # (strerror stays unset: it would replace
+        raise full from e                                            # the message in str())
+
+
+@contextlib.contextmanager
+def output_file(path: str | os.PathLike) -> Iterator[Path]:
+    """`atomic_path` that also names a full disk (`naming_disk_full`): a temporary path to write `path`
+    with any library, renamed onto it when complete. The temporary name ends in ".tmp": give writers the
+    format."""
+    with naming_disk_full(path), atomic_path(path) as tmp:
+        yield tmp
+
+
 def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
-    """Write `text` to `path` atomically (see `atomic_path`)."""
-    with atomic_path(path) as tmp:
+    """Write `text` to `path` atomically (see `output_file`)."""
+    with output_file(path) as tmp:
         tmp.write_text(text)
     return Path(path)
 

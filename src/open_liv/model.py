@@ -415,7 +415,19 @@ def _read_model_config(directory: Path) -> ModelConfig:
                          f"(written by save_pretrained / `liv convert`); this one has {sorted(raw)}")
     if isinstance(gamma, bool) or not isinstance(gamma, (int, float)) or not 0.0 <= gamma < 1.0:
         raise ValueError(f"{path}: gamma must be a number in [0, 1) (the value is S / (1 - gamma)); got {gamma!r}")
+    if arch in list_models() and _shape_of(block) != _shape_of(ModelConfig.from_arch(arch).open_clip):
+        matches = [a for a in list_models() if _shape_of(ModelConfig.from_arch(a).open_clip) == _shape_of(block)]
+        raise ValueError(f"{path}: says arch {arch!r}, but its open_clip block is not {arch}'s"
+                         + (f" (it is {matches[0]}'s)" if matches else "") + "; the name is what records and "
+                         f"metadata report, so fix `arch` in {path} (or save the model again with save_pretrained)")
     return ModelConfig(arch=arch, open_clip=block, gamma=float(gamma))
+
+
+def _shape_of(block: dict) -> str:
+    """An open_clip block without its input size (an architecture may be built at another size)."""
+    block = json.loads(json.dumps(block))
+    block.get("vision_cfg", {}).pop("image_size", None)
+    return json.dumps(block, sort_keys=True)
 
 
 def expected_shapes(config: ModelConfig) -> dict[str, torch.Size]:

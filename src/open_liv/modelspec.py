@@ -4,18 +4,24 @@ must refuse a rerun with another model (plan folders, relabel parts, embedding c
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal, Optional
+
+RANDOM_INIT_SEED = 0
+"""The seed of an architecture's random weights when no weights are given: the same baseline every time."""
 
 
 @dataclass
 class ModelSpec:
     """The model: an architecture at random init, the same with a weights file, or a model directory."""
 
-    model: str = "tiny-rn"
-    """An architecture name (see `liv models`; random weights unless --pretrained) or a model directory."""
+    model: Optional[str] = None
+    """A model directory (`liv train`'s RUN/final, `liv convert`'s output), or an architecture name (see
+    `liv models`) with --pretrained weights; an architecture alone is random weights (a baseline: its
+    values mean nothing)."""
     pretrained: Optional[str] = None
     """Weights for the architecture: a released LIV model.pt, an OpenAI CLIP / open_clip file, a
     `liv train` checkpoint (RUN/checkpoints/step_*.pt), or the tags liv / openai."""
@@ -29,14 +35,45 @@ class ModelSpec:
     strict_text: bool = False
     """Refuse texts longer than the 77-token context instead of warning and cutting them."""
 
-    def load(self):
-        """The LIVModel this spec names (`create_model` with its settings)."""
+    def load(self, seed: int | None = None):
+        """The LIVModel this spec names (`create_model` with its settings). An architecture without weights
+        is said to be random, and built from `seed` (default RANDOM_INIT_SEED: the same random model every
+        time) without touching the caller's random stream; `seed=-1` draws from the caller's stream."""
+        import logging
+
+        import torch
+
+        from .jobs import SettingError
         from .model import create_model
 
-        model = create_model(self.model, pretrained=self.pretrained, allow_torchscript=self.allow_torchscript,
-                             precision=self.precision, backend=self.backend)
+        if self.model is None or not str(self.model).strip():
+            raise SettingError("give the model: {} DIR (a trained model: RUN/final, `liv convert`'s output), or {} "
+                               "ARCH {} WEIGHTS; {} ARCH alone scores with random weights (a baseline)", "model",
+                               "model", "pretrained", "model")
+        seed = RANDOM_INIT_SEED if seed is None else seed
+        with contextlib.ExitStack() as scope:
+            if seed >= 0:
+                scope.enter_context(torch.random.fork_rng(devices=[]))
+                torch.manual_seed(seed)
+            model = create_model(self.model, pretrained=self.pretrained, allow_torchscript=self.allow_torchscript,
+                                 precision=self.precision, backend=self.backend)
         model.strict_text = self.strict_text
+        if self.random_init():
+            logging.getLogger("open_liv").warning(
+                "model %s: random weights (%s; no --pretrained), so its values are meaningless: a baseline "
+                "only", self.model, f"seed {seed}" if seed >= 0 else "the run's seed")
         return model
+
+    def name(self) -> str:
+        """The model as the user named it: its directory or file, or the architecture (with its weights)."""
+        return "no model" if self.model is None else self.model + (f" with {self.pretrained}" if self.pretrained
+                                                                    else "")
+
+    def describe(self) -> str:
+        """What the model is, in words: its directory or file, or the architecture with random weights."""
+        if self.random_init():
+            return f"{self.model}, random weights (seed {RANDOM_INIT_SEED}): values are meaningless"
+        return self.name()
 
     def fingerprint(self, model=None) -> dict[str, Any]:
         """`model_fingerprint` of the model this spec loads (pass `model` when it is loaded already)."""
@@ -44,11 +81,11 @@ class ModelSpec:
 
     def random_init(self) -> bool:
         """An architecture name without weights (not a model directory or file)."""
-        return not Path(self.model).exists() and not self.pretrained
+        return self.model is not None and not Path(self.model).exists() and not self.pretrained
 
     def resolved(self) -> "ModelSpec":
         """The same spec with a model directory or file named by its absolute path (valid from any folder)."""
-        if Path(self.model).exists():
+        if self.model is not None and Path(self.model).exists():
             return dataclasses.replace(self, model=str(Path(self.model).resolve()))
         return self
 

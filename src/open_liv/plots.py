@@ -1,4 +1,8 @@
-"""Figures: reward curves in the paper's style (PNG, animated GIF) and goal-confusion heat-maps."""
+"""Figures: reward curves in the paper's style (PNG, animated GIF) and goal-confusion heat-maps.
+
+Every file is written through `output_file`: to a temporary name renamed when complete, so an error
+(a full disk, a kill) never leaves a cut-short figure, and a full disk is one message naming the file.
+"""
 
 from __future__ import annotations
 
@@ -7,9 +11,18 @@ from typing import Sequence
 
 import numpy as np
 
+from .jobs import output_file
 from .metrics import mean_progress_curve
 
 COLOURS = {"text": "tab:blue", "image": "tab:orange"}
+
+
+def _savefig(fig, path: str | Path, **kwargs) -> Path:
+    """`fig.savefig` through `output_file`, in the format `path`'s suffix names."""
+    path = Path(path)
+    with output_file(path) as tmp:
+        fig.savefig(tmp, format=path.suffix.lstrip(".").lower() or "png", **kwargs)
+    return path
 
 
 def _pyplot():
@@ -43,8 +56,10 @@ def reward_curve(values: dict[str, np.ndarray], thumbnails: Sequence[np.ndarray]
     ax.legend(loc="best", fontsize=8)
     if title:
         fig.suptitle(title)
-    fig.savefig(path, dpi=100, bbox_inches="tight")
-    plt.close(fig)
+    try:
+        _savefig(fig, path, dpi=100, bbox_inches="tight")
+    finally:
+        plt.close(fig)
     return Path(path)
 
 
@@ -76,8 +91,16 @@ def reward_animation(values: dict[str, np.ndarray], frames: np.ndarray, path: st
             line.set_data(np.arange(t + 1), -np.asarray(values[name][:t + 1]))
         return [image, *lines.values()]
 
-    FuncAnimation(fig, draw, frames=len(shown), blit=False).save(str(path), writer=PillowWriter(fps=fps))
-    plt.close(fig)
+    class GifWriter(PillowWriter):  # the GIF format said: the temporary file's name has no .gif
+        def finish(self):
+            self._frames[0].save(self.outfile, format="GIF", save_all=True, append_images=self._frames[1:],
+                                 duration=int(1000 / self.fps), loop=0)
+
+    try:
+        with output_file(path) as tmp:
+            FuncAnimation(fig, draw, frames=len(shown), blit=False).save(str(tmp), writer=GifWriter(fps=fps))
+    finally:
+        plt.close(fig)
     return Path(path)
 
 
@@ -98,8 +121,10 @@ def confusion_heatmap(matrix: np.ndarray, goals: Sequence[str], path: str | Path
     fig.colorbar(im, ax=ax, fraction=0.046)
     if title:
         ax.set_title(title)
-    fig.savefig(path, dpi=100, bbox_inches="tight")
-    plt.close(fig)
+    try:
+        _savefig(fig, path, dpi=100, bbox_inches="tight")
+    finally:
+        plt.close(fig)
     return Path(path)
 
 
@@ -121,8 +146,10 @@ def progress_curves(curves: dict[str, Sequence[dict]], path: str | Path, *, titl
     if title:
         fig.suptitle(title, fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=90, bbox_inches="tight")
-    plt.close(fig)
+    try:
+        _savefig(fig, path, dpi=90, bbox_inches="tight")
+    finally:
+        plt.close(fig)
     return Path(path)
 
 
@@ -152,7 +179,9 @@ def write_gif(frames: np.ndarray, path: str | Path, *, fps: int = 10) -> Path:
     from PIL import Image
 
     images = [Image.fromarray(f) for f in np.asarray(frames)]
-    images[0].save(path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0, optimize=True)
+    with output_file(path) as tmp:
+        images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0,
+                       optimize=True)
     return Path(path)
 
 
@@ -174,8 +203,10 @@ def episode_values(curves: Sequence[dict], path: str | Path, *, title: str = "",
     ax.legend(loc="best", fontsize=8)
     if title:
         ax.set_title(title, fontsize=9)
-    fig.savefig(path, dpi=100, bbox_inches="tight")
-    plt.close(fig)
+    try:
+        _savefig(fig, path, dpi=100, bbox_inches="tight")
+    finally:
+        plt.close(fig)
     return Path(path)
 
 
@@ -195,6 +226,8 @@ def success_curves(curves: dict[str, Sequence[tuple[int, float]]], path: str | P
     ax.legend(loc="best", fontsize=7, ncol=2)
     if title:
         ax.set_title(title, fontsize=9)
-    fig.savefig(path, dpi=100, bbox_inches="tight")
-    plt.close(fig)
+    try:
+        _savefig(fig, path, dpi=100, bbox_inches="tight")
+    finally:
+        plt.close(fig)
     return Path(path)

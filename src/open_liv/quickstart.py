@@ -9,6 +9,7 @@ settings continues where the first stopped, and one with other settings is refus
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import shutil
@@ -17,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Literal, Optional
 
-from .jobs import SettingError, atomic_write_json, mismatch_message
+from .jobs import LOCK, SettingError, atomic_write_json, mismatch_message
 from .tasks import DEFAULT_TASKS
 
 TABLE_METRICS = (("voc_text", "VOC (text goal)"), ("voc_other_text", "VOC, other tasks' text"),
@@ -90,8 +91,12 @@ class QuickstartConfig:
                 raise SettingError("{} must be >= 1", name)
         if not self.minutes > 0:
             raise SettingError("{} must be > 0; got " + str(self.minutes), "minutes")
-        if self.image_size is not None and (self.image_size < 32 or self.image_size % 16):
-            raise SettingError("{} must be a multiple of 16 and at least 32; got " + str(self.image_size), "image_size")
+        from .training.config import MAX_IMAGE_SIZE
+
+        if self.image_size is not None and (self.image_size < 32 or self.image_size % 16
+                                            or self.image_size > MAX_IMAGE_SIZE):
+            raise SettingError("{} must be a multiple of 16 from 32 to " + f"{MAX_IMAGE_SIZE}; got {self.image_size}",
+                               "image_size")
 
 
 @dataclass
@@ -120,7 +125,7 @@ class _State:
                                                        "or pick another --out"))
             self.done = dict(saved.get("done", {}))
             self.resumed = True
-        elif config.out.exists() and any(config.out.iterdir()):
+        elif config.out.exists() and any(p.name != LOCK for p in config.out.iterdir()):
             raise FileExistsError(f"{config.out} exists and is not a quickstart folder (no quickstart.json); "
                                   f"pick another --out")
 
@@ -134,14 +139,21 @@ class _State:
 
 
 def run_quickstart(config: QuickstartConfig, say: Callable[[str], None] = print) -> QuickstartResult:
-    """Run (or continue) the quickstart in `config.out`; `say` prints each stage's progress."""
-    from .jobs import writable_dir
+    """Run (or continue) the quickstart in `config.out`; `say` prints each stage's progress. The folder
+    is locked for the run's life: a second quickstart into it is refused at once."""
+    with contextlib.ExitStack() as hold:
+        return _run_locked(config, say, hold)
+
+
+def _run_locked(config: QuickstartConfig, say: Callable[[str], None], hold: contextlib.ExitStack) -> QuickstartResult:
+    from .jobs import lock_folder, writable_dir
 
     config.validate()
     if config.out.exists() and not config.out.is_dir():
         raise FileExistsError(f"--out {config.out} is a file; pick a folder")
     state = _State(config)
     writable_dir(config.out)
+    hold.enter_context(lock_folder(config.out, "quickstart"))
     state.save()
     out = config.out
     tasks = config.task_names()

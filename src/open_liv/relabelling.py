@@ -24,8 +24,10 @@ written as a new dataset of its own version with `next.reward` as a feature (`wr
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
+import logging
 import os
 import shutil
 import time
@@ -36,7 +38,16 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from .jobs import SettingError, atomic_folder, atomic_path, check_settings, is_inside, literal
+from .jobs import (
+    SettingError,
+    atomic_folder,
+    check_settings,
+    is_inside,
+    literal,
+    lock_folder,
+    naming_disk_full,
+    output_file,
+)
 from .reward import DEFAULT_BATCH, encode_frames, inference
 
 CHUNK_FRAMES = 1024  # frames of one episode per chunk, and of consecutive chunks encoded together
@@ -44,6 +55,10 @@ PART_FRAMES = 16384  # frames per parquet part (the unit of resumption)
 _MANIFEST = "manifest.json"
 METADATA_KEY = b"open_liv"
 IMAGE_GOAL = "\x00image"  # the goal key of an image goal (no text is this)
+LAST_FRAME = {"zero": "next.reward 0 on each episode's last frame (no transition starts there), next.done True",
+              "nan": "next.reward NaN on each episode's last frame, as open-liv wrote before (LeRobot's checker "
+                     "fails NaN)"}
+log = logging.getLogger("open_liv")
 
 
 
@@ -253,14 +268,24 @@ def relabel_dataset(model, source: str | os.PathLike | Any, out: str | os.PathLi
                     into: str | os.PathLike | None = None, text: str | None = None, text_from_task: bool = False,
                     goal_image: Any = None, goal_image_path: str | os.PathLike | None = None,
                     units: str = "similarity", batch_size: int = DEFAULT_BATCH, progress: bool = True,
-                    camera: str | None = None, frame_offset: int = 0) -> dict:
+                    camera: str | None = None, frame_offset: int = 0, last_frame: str = "zero",
+                    link_videos: bool = False) -> dict:
     """Per-transition rewards of every episode of `source` (a dataset path or object, or a replay-buffer
     .npz) toward its own instruction (`text_from_task`), one `text` or one `goal_image` (uint8 H,W,3),
-    written to the parquet file `out` and/or, for a LeRobot source, as a new dataset `into`.
+    written to the parquet file `out` and/or, for a LeRobot source, as a new dataset `into`
+    (`write_rewarded_dataset`: `last_frame` and `link_videos` as there).
 
-    Resumes a killed run of the same settings; refuses to mix parts of other settings.
-    Returns {"frames", "transitions", "episodes", "seconds", "file", "dataset"}.
+    Resumes a killed run of the same settings; refuses to mix parts of other settings, and a second
+    run on the same output while one is running (the parts folder is locked).
+    Returns {"frames", "transitions", "episodes", "seconds", "file", "dataset", "videos"}.
     """
+    with contextlib.ExitStack() as hold:
+        return _relabel(model, source, out, into, text, text_from_task, goal_image, goal_image_path, units,
+                        batch_size, progress, camera, frame_offset, last_frame, link_videos, hold)
+
+
+def _relabel(model, source, out, into, text, text_from_task, goal_image, goal_image_path, units, batch_size,
+             progress, camera, frame_offset, last_frame, link_videos, hold: contextlib.ExitStack) -> dict:
     import pyarrow as pa
     import pyarrow.parquet as pq
     from tqdm.auto import tqdm
@@ -274,6 +299,12 @@ def relabel_dataset(model, source: str | os.PathLike | Any, out: str | os.PathLi
         raise SettingError("{} is empty; the goal needs words", "text")
     if units not in ("similarity", "value"):
         raise ValueError(f"units must be 'similarity' or 'value'; got {units!r}")
+    if last_frame not in LAST_FRAME:
+        raise SettingError("{} must be one of " + ", ".join(LAST_FRAME) + "; got " + literal(repr(last_frame)),
+                           "last_frame")
+    if into is None and (last_frame != "zero" or link_videos):
+        raise SettingError("{} and {} shape the dataset {} writes; the {} file marks a last frame with null and "
+                           "has no videos", ["last_frame", "link_videos"], "into", "into", "out")
     if batch_size < 1:
         raise SettingError("{} must be >= 1; got " + literal(batch_size), "batch_size")
     if out is None and into is None:
@@ -303,17 +334,27 @@ def relabel_dataset(model, source: str | os.PathLike | Any, out: str | os.PathLi
         raise SettingError("{} " + literal(out) + " is the replay buffer it relabels; pick another file", "out")
     if into is not None:
         into = Path(into)
+        if not into.resolve().name or str(into) in ("", "."):
+            raise SettingError("{} " + literal(repr(str(into))) + " names no new folder (an empty path reads as the "
+                               "current folder); give a new folder for the rewarded dataset", "into")
         if not native:
             kind = "a replay buffer" if is_buffer else "a " + reader.dataset.format + " dataset"
             raise SettingError("{} writes a LeRobot dataset with the reward as a feature; " + literal(source_path)
                                + " is " + literal(kind) + ": use {} FILE.parquet", "into", "out")
         if into.exists() and (not into.is_dir() or any(into.iterdir())):
-            raise SettingError("{} " + literal(into) + " already exists; give a new folder for the rewarded "
-                               "dataset", "into")
+            shown = literal(into)
+            leftover = into.with_name(into.name + ".rewards.parquet.parts")
+            done = (into / "meta" / "info.json").is_file() and "next.reward" in into.joinpath(
+                "meta", "info.json").read_text()
+            if out is None and done and (leftover / _MANIFEST).is_file():
+                shutil.rmtree(leftover)  # a run stopped between writing the dataset and its clean-up
+                shown += " (written by an earlier run, stopped before its clean-up: its parts folder is now removed)"
+            raise SettingError("{} " + shown + " already exists; give a new folder for the rewarded dataset",
+                               "into")
         if out is not None and is_inside(out, into):
             raise SettingError("{} " + literal(out) + " lies inside {} " + literal(into) + "; the new dataset "
                                "holds only the dataset's own files: write the parquet elsewhere", "out", "into")
-        _check_rewardable(reader)
+        _check_rewardable(reader, into, link_videos)
     if len(reader.lengths) == 0:
         raise ValueError(f"{source_path}: no episodes to relabel")
     if goal_image is not None:
@@ -328,16 +369,18 @@ def relabel_dataset(model, source: str | os.PathLike | Any, out: str | os.PathLi
         image_sha = hashlib.sha256(goal_image.tobytes() + str(goal_image.shape).encode()).hexdigest()[:24]
 
     target = out if out is not None else into.with_name(into.name + ".rewards.parquet")
+    flag = "out" if out is not None else "into"
     parts_dir = target.with_name(target.name + ".parts")
     fingerprint = _fingerprint(model, source_path, reader, keys, text=text, image=image_sha, units=units,
                                camera=camera, frame_offset=frame_offset)
     manifest = parts_dir / _MANIFEST
-    if parts_dir.exists() and not manifest.is_file():
+    existed = parts_dir.exists()
+    hold.enter_context(lock_folder(parts_dir, "relabel", "--" + flag))  # one relabelling per output
+    if existed and not manifest.is_file():
         raise SettingError(literal(parts_dir) + " holds no " + _MANIFEST + ", so its parts cannot be matched to "
-                           "these settings; remove the folder to start over, or pick another {}", "out")
-    parts_dir.mkdir(parents=True, exist_ok=True)
+                           "these settings; remove the folder to start over, or pick another {}", flag)
     check_settings(manifest, fingerprint, holds="an unfinished relabelling",
-                   remedy="run it again with its settings, remove the folder to start over, or pick another --out")
+                   remedy=f"run it again with its settings, remove the folder to start over, or pick another --{flag}")
 
     scale = 1.0 / (1.0 - model.gamma) if units == "value" else 1.0
     with inference(model):
@@ -400,25 +443,29 @@ def relabel_dataset(model, source: str | os.PathLike | Any, out: str | os.PathLi
         table = pa.table({name: (pa.array(np.concatenate(v), pa.int64()) if name in int_columns
                                  else pa.array(v, schema.field(name).type)) for name, v in columns.items()},
                          schema=schema)
-        with atomic_path(parts_dir / f"part-{k:05d}.parquet") as tmp:
+        with output_file(parts_dir / f"part-{k:05d}.parquet") as tmp:
             pq.write_table(table, tmp)
     bar.close()
     rewards_table = pa.concat_tables([pq.read_table(parts_dir / f"part-{k:05d}.parquet", schema=schema)
                                       for k in range(len(parts))])
     if out is not None:
-        with atomic_path(out) as tmp:
+        with output_file(out) as tmp:
             pq.write_table(rewards_table, tmp)
+    videos = None
     if into is not None:
-        write_rewarded_dataset(reader.dataset, rewards_table, into, metadata)
+        with naming_disk_full(into):
+            videos = write_rewarded_dataset(reader.dataset, rewards_table, into, metadata, last_frame=last_frame,
+                                            link_videos=link_videos)
     shutil.rmtree(parts_dir)
-    return {"frames": total, "transitions": total - len(reader.lengths), "episodes": len(reader.lengths),
-            "frames_this_run": total - done, "seconds": time.perf_counter() - start_time, "file": out,
-            "dataset": into}
+    return {"frames": total, "transitions": int(sum(max(int(n) - 1, 0) for n in reader.lengths)),
+            "episodes": len(reader.lengths), "frames_this_run": total - done,
+            "seconds": time.perf_counter() - start_time, "file": out, "dataset": into, "videos": videos}
 
 
-def _check_rewardable(reader: "DatasetSource") -> None:
+def _check_rewardable(reader: "DatasetSource", into: Path, link_videos: bool) -> None:
     """Before any encoding: a LeRobot dataset that can take a next.reward feature, every data row of
-    which is a frame the relabelling scores (once)."""
+    which is a frame the relabelling scores (once), whose tree copies safely (`dataset_tree`), and
+    whose videos can be hard-linked at `into` when that is asked."""
     import pyarrow.parquet as pq
 
     dataset = reader.dataset
@@ -429,108 +476,196 @@ def _check_rewardable(reader: "DatasetSource") -> None:
     if len(np.unique(scored)) != len(scored):
         raise SettingError(literal(dataset.root) + ": the `index` column repeats values across episodes, so "
                            "rewards cannot be joined back row by row; {} needs one index per frame", "into")
-    for path in sorted((Path(dataset.root) / "data").rglob("*.parquet")):
+    files, _ = dataset_tree(Path(dataset.root))
+    for path in data_files(dataset):
+        names = pq.read_schema(path).names
+        if "index" not in names:
+            raise SettingError(literal(path) + ": no `index` column (the global frame number LeRobot writes), so "
+                               "rewards cannot be joined to its rows; {} needs it (has " + literal(", ".join(names))
+                               + ")", "into")
         rows = pq.read_table(path, columns=["index"]).column("index").to_numpy()
         missing = rows[~np.isin(rows, scored)]
         if len(missing):
             raise SettingError(literal(path) + f": row index {int(missing[0])} belongs to no frame the dataset's "
                                "metadata lists (`liv data check " + literal(dataset.root) + "` shows what "
                                "disagrees); {} needs them to agree", "into")
+    if link_videos:
+        parent = into.resolve().parent
+        while not parent.exists():
+            parent = parent.parent
+        if os.stat(parent).st_dev != os.stat(dataset.root).st_dev:
+            raise SettingError(literal(into) + " lies on another file system than " + literal(dataset.root)
+                               + ", so its videos cannot be hard-linked; leave out {} to copy them", "link_videos")
 
 
-def _link(src: Path, dst: Path) -> None:
-    """A hard link where the file system allows it, else a symbolic link: videos are never copied."""
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    try:
-        os.link(src, dst)
-    except OSError:
-        os.symlink(src.resolve(), dst)
+def data_files(dataset) -> list[Path]:
+    """The data parquet files a LeRobot dataset's episodes name (each once, in order), links resolved."""
+    return list(dict.fromkeys(Path(p).resolve() for p in dataset.data_paths))
 
 
-def _stats(values: np.ndarray) -> dict:
-    """LeRobot's per-feature statistics of a 1-d feature, over its finite values."""
-    finite = values[np.isfinite(values)].astype(np.float64)
-    if not len(finite):
-        return {"min": [0.0], "max": [0.0], "mean": [0.0], "std": [0.0], "count": [0]}
-    return {"min": [float(finite.min())], "max": [float(finite.max())], "mean": [float(finite.mean())],
-            "std": [float(finite.std())], "count": [int(len(finite))]}
+def dataset_tree(root: Path) -> tuple[list[Path], list[tuple[Path, str]]]:
+    """A dataset's files and links, as `write_rewarded_dataset` copies them: every regular file (paths
+    relative to `root`, links not followed; hidden trees such as .git left out) and every link with
+    where it points, made relative. A link that leads out of the root, or nowhere, is refused, so no
+    file from outside a dataset ends up in its copy (an archiver's rule)."""
+    root = root.resolve()
+    files, links = [], []
+    for folder, dirs, names in os.walk(root):  # os.walk does not follow links to folders
+        here = Path(folder)
+        dirs[:] = sorted(d for d in dirs if not d.startswith("."))
+        for name in sorted(names) + [d for d in dirs if (here / d).is_symlink()]:
+            path = here / name
+            if name.startswith("."):
+                continue
+            rel = path.relative_to(root)
+            if path.is_symlink():
+                target = path.resolve()
+                if not target.exists():
+                    raise SettingError(literal(path) + " is a link to " + literal(os.readlink(path)) + ", which does "
+                                       "not exist; fix or remove the link before {}", "into")
+                if target != root and root not in target.parents:
+                    raise SettingError(literal(path) + " is a link to " + literal(target) + ", outside the dataset "
+                                       + literal(root) + "; {} copies only the dataset's own files: copy that file "
+                                       "into the dataset, or remove the link", "into")
+                links.append((rel, os.path.relpath(target, path.parent)))
+            elif path.is_file():
+                files.append(rel)
+    dirs_linked = {rel for rel, _ in links}
+    files = [f for f in files if not any(parent in dirs_linked for parent in f.parents)]
+    return files, links
 
 
-def write_rewarded_dataset(dataset, rewards, into: str | os.PathLike, metadata: dict) -> Path:
-    """A copy of LeRobot dataset `dataset` at `into`, of its own version, with the per-frame feature
-    `next.reward` (float32; NaN on each episode's last frame, which starts no transition): data files
-    gain the column (and `metadata` in their schema), meta/info.json the feature, stats files its
-    statistics where the source has them; videos are linked, not copied. Written under a temporary
-    name and renamed when complete."""
+FICLONE = 0x40049409  # Linux's ioctl that shares a file's blocks copy-on-write (btrfs, XFS with reflink, bcachefs)
+
+
+def copy_file(src: Path, dst: Path) -> str:
+    """`src` copied to `dst` (metadata too): a copy-on-write reflink where the file system has one, else
+    a byte copy; either way independent of `src`. Returns "reflink" or "copy"."""
+    import fcntl
+
+    with open(src, "rb") as source, open(dst, "wb") as target:
+        try:
+            fcntl.ioctl(target.fileno(), FICLONE, source.fileno())
+            how = "reflink"
+        except OSError:
+            how = "copy"
+    if how == "copy":
+        shutil.copyfile(src, dst)
+    shutil.copystat(src, dst)
+    return how
+
+
+def write_rewarded_dataset(dataset, rewards, into: str | os.PathLike, metadata: dict, *, last_frame: str = "zero",
+                           link_videos: bool = False) -> dict:
+    """A copy of LeRobot dataset `dataset` at `into`, of its own version, with the per-frame features
+    `next.reward` (float32) and, where the source has none, `next.done` (True on each episode's last
+    frame). An episode's last frame starts no transition: its reward is 0 with `last_frame="zero"` (the
+    default; every row finite, as LeRobot's checker wants) or NaN with "nan". Every data file the
+    episodes name is rewritten wherever it lies in the root; every other file is copied (a reflink
+    where the file system has one); links inside the root stay links. The copy is independent of the
+    source; `link_videos` hard-links the videos instead (editing one in place then edits the source's:
+    said at run time). Stats files gain the new features' statistics (LeRobot's keys, quantiles
+    included). Written under a temporary name and renamed when complete. Returns how the videos were
+    placed: {"reflink": n, "copy": n, "hard link": n}."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    root, into = Path(dataset.root), Path(into)
+    from .data.stats import aggregate, to_json, vector_stats
+
+    root, into = Path(dataset.root).resolve(), Path(into)
+    fill = 0.0 if last_frame == "zero" else np.nan
     index = rewards.column("index").to_numpy()
     values = rewards.column("next.reward").to_numpy(zero_copy_only=False).astype(np.float32)  # null -> NaN
+    lengths = np.array([ep.length for ep in dataset.episodes])
+    episode_of = rewards.column("episode_index").to_numpy()
+    last = rewards.column("frame_index").to_numpy() == lengths[episode_of] - 1  # it starts no transition
+    values = np.where(last, np.float32(fill), values)
     by_index = dict(zip(index.tolist(), values.tolist()))
     if len(by_index) != len(index):
         raise ValueError(f"{root}: the `index` column repeats values; rewards cannot be joined back row by row")
-    episode_of = rewards.column("episode_index").to_numpy()
-    order = np.argsort(episode_of, kind="stable")  # each episode's rewards, found once, not by a scan per episode
+    done_of = dict(zip(index.tolist(), last.tolist()))
+    add_done = "next.done" not in dataset.info.get("features", {})
+    order = np.argsort(episode_of, kind="stable")  # each episode's rows, found once, not by a scan per episode
     bounds = np.r_[0, np.flatnonzero(np.diff(episode_of[order])) + 1, len(order)]
-    per_episode_values = {int(episode_of[order[a]]): values[order[a:b]] for a, b in zip(bounds[:-1], bounds[1:])}
-    empty = np.zeros(0, np.float32)
+    episodes = {int(episode_of[order[a]]): order[a:b] for a, b in zip(bounds[:-1], bounds[1:])}
+    new = {"next.reward": values} | ({"next.done": last.astype(np.float64)} if add_done else {})
+    per_episode = {name: {e: vector_stats(column[rows]) for e, rows in episodes.items()}
+                   for name, column in new.items()}
+    empty = vector_stats(np.zeros((0, 1)))
+    metadata = {**metadata, "last_frame": last_frame, "last_frame_means": LAST_FRAME[last_frame],
+                "done_column": "next.done" if add_done else None}
+    files, links = dataset_tree(root)
+    rewritten = {p.relative_to(root) for p in data_files(dataset)}
+    videos = set()
+    for ep in range(len(dataset.episodes)):
+        with contextlib.suppress(ValueError):
+            videos.add(Path(dataset.video_path(ep)).resolve().relative_to(root))
+    placed = {"reflink": 0, "copy": 0, "hard link": 0}
     with atomic_folder(into) as tmp:
-        for path in sorted(root.rglob("*")):
-            rel = path.relative_to(root)
-            dst = tmp / rel
-            if path.is_dir() or any(part.startswith(".") for part in rel.parts):
-                continue  # no hidden trees (.git with its LFS copies, caches): the dataset's own files only
-            if rel.parts[0] == "videos":
-                _link(path, dst)
-            elif rel.parts[0] == "data" and path.suffix == ".parquet":
-                table = pq.read_table(path)
+        for rel in files:
+            src, dst = root / rel, tmp / rel
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            if rel in rewritten:
+                table = pq.read_table(src)
                 if "next.reward" in table.column_names:
-                    raise ValueError(f"{path}: the dataset already has a next.reward column; relabel a dataset "
+                    raise ValueError(f"{src}: the dataset already has a next.reward column; relabel a dataset "
                                      f"without one")
                 rows = table.column("index").to_numpy()
                 missing = [int(i) for i in rows if int(i) not in by_index]
                 if missing:
-                    raise ValueError(f"{path}: row index {missing[0]} has no reward (the dataset changed while "
+                    raise ValueError(f"{src}: row index {missing[0]} has no reward (the dataset changed while "
                                      f"it was relabelled?)")
-                column = pa.array(np.array([by_index[int(i)] for i in rows], np.float32), pa.float32())
-                table = table.append_column("next.reward", column)
+                table = table.append_column("next.reward", pa.array(np.array([by_index[int(i)] for i in rows],
+                                                                             np.float32), pa.float32()))
+                if add_done:
+                    table = table.append_column("next.done", pa.array([bool(done_of[int(i)]) for i in rows],
+                                                                      pa.bool_()))
                 meta = dict(table.schema.metadata or {})
                 meta[METADATA_KEY] = json.dumps(metadata).encode()
-                dst.parent.mkdir(parents=True, exist_ok=True)
                 pq.write_table(table.replace_schema_metadata(meta), dst)
+            elif rel in videos and link_videos:
+                os.link(src, dst)
+                placed["hard link"] += 1
             else:
-                dst.parent.mkdir(parents=True, exist_ok=True)
-                shutil.copy2(path, dst)
+                how = copy_file(src, dst)
+                if rel in videos:
+                    placed[how] += 1
+        for rel, target in links:
+            (tmp / rel).parent.mkdir(parents=True, exist_ok=True)
+            os.symlink(target, tmp / rel)
         info_path = tmp / "meta" / "info.json"
         info = json.loads(info_path.read_text())
         info["features"]["next.reward"] = {"dtype": "float32", "shape": [1], "names": None}
+        if add_done:
+            info["features"]["next.done"] = {"dtype": "bool", "shape": [1], "names": None}
         info_path.write_text(json.dumps(info, indent=4) + "\n")
+        totals = {name: to_json(aggregate(list(per.values()))) for name, per in per_episode.items()}
         stats_path = tmp / "meta" / "stats.json"
-        if stats_path.is_file():
-            stats = json.loads(stats_path.read_text())
-            stats["next.reward"] = _stats(values)
-            stats_path.write_text(json.dumps(stats, indent=4) + "\n")
+        stats = json.loads(stats_path.read_text()) if stats_path.is_file() else {}
+        stats_path.write_text(json.dumps({**stats, **totals}, indent=4) + "\n")
         episode_stats = tmp / "meta" / "episodes_stats.jsonl"  # v2.1
         if episode_stats.is_file():
             lines = []
             for line in episode_stats.read_text().splitlines():
                 if line.strip():
                     row = json.loads(line)
-                    row.setdefault("stats", {})["next.reward"] = _stats(
-                        per_episode_values.get(int(row["episode_index"]), empty))
+                    e = int(row["episode_index"])
+                    row.setdefault("stats", {}).update({name: to_json(per.get(e, empty))
+                                                        for name, per in per_episode.items()})
                     lines.append(json.dumps(row))
             episode_stats.write_text("\n".join(lines) + "\n")
         for path in sorted((tmp / "meta" / "episodes").glob("*/*.parquet")):  # v3.0: per-episode stats columns
             table = pq.read_table(path)
             if not any(name.startswith("stats/") for name in table.column_names):
                 continue
-            per_episode = [_stats(per_episode_values.get(int(e), empty))
-                           for e in table.column("episode_index").to_pylist()]
-            for key in ("min", "max", "mean", "std", "count"):
-                kind = pa.int64() if key == "count" else pa.float64()
-                table = table.append_column(f"stats/next.reward/{key}",
-                                            pa.array([s[key] for s in per_episode], pa.list_(kind)))
+            rows = [int(e) for e in table.column("episode_index").to_pylist()]
+            for name, per in per_episode.items():
+                for key in empty:
+                    kind = pa.int64() if key == "count" else pa.float64()
+                    table = table.append_column(f"stats/{name}/{key}", pa.array(
+                        [np.asarray(per.get(e, empty)[key]).ravel().tolist() for e in rows], pa.list_(kind)))
             pq.write_table(table, path)
-    return into
+    if link_videos:
+        log.warning("%s: its %d videos are hard links to %s's: editing one in place (ffmpeg -y, an editor) edits the "
+                    "source's too", into, placed["hard link"], root)
+    return placed

@@ -143,11 +143,23 @@ def _episode_json(ep: EpisodeView, image_size: int | None) -> dict:
                                                        "values": [round(float(v), 5) for v in ep.reward.values]}}
 
 
+def _model_line(model_name: str | None, random_weights: bool) -> str:
+    """The line under the title that names the model (empty when neither is known)."""
+    if not model_name and not random_weights:
+        return ""
+    shown = html.escape(model_name or "an architecture")
+    warning = " <span class='warning'>(random weights — values are meaningless)</span>" if random_weights else ""
+    return f"<p class='model'>model: <b>{shown}</b>{warning}</p>"
+
+
 def write_report(path: str | Path, episodes: Sequence[EpisodeView], *, title: str,
                  metrics: dict[str, dict] | None = None, confusion: tuple | None = None,
-                 image_size: int | None = None, subtitle: str = "") -> Path:
-    """Write the page to `path` (atomically) and return it. `metrics`: {model: evaluate_dataset result};
-    `confusion`: (matrix, goals, title); frames are resized to `image_size` (the model's input size)."""
+                 image_size: int | None = None, subtitle: str = "", model_name: str | None = None,
+                 random_weights: bool = False) -> Path:
+    """Write the page to `path` (atomically; a full disk is a `jobs.DiskFullError` naming it) and return
+    it. `metrics`: {model: evaluate_dataset result}; `confusion`: (matrix, goals, title); frames are
+    resized to `image_size` (the model's input size). `model_name` is shown under the title, with a
+    warning when `random_weights`."""
     if not episodes:
         raise ValueError("a report needs at least one episode")
     models = [s.label for s in episodes[0].series]
@@ -159,14 +171,16 @@ def write_report(path: str | Path, episodes: Sequence[EpisodeView], *, title: st
         rows.append(f"<tr class='episode' data-index='{i}' tabindex='0'><td>{html.escape(ep.name)}</td>"
                     f"<td>{html.escape(ep.task)}</td><td class='flag'>{flag}</td>{vocs}</tr>")
     voc_head = "".join(f"<th>VOC text, {html.escape(m)}</th>" for m in voc_models)
-    data = {"title": title, "episodes": [_episode_json(ep, image_size) for ep in episodes], "models": models}
+    data = {"title": title, "episodes": [_episode_json(ep, image_size) for ep in episodes], "models": models,
+            "model": model_name, "random_weights": bool(random_weights)}
     # no "<" at all inside the data block: "</script>", "<!--" and "<script" all change how a browser
     # parses a script element; "\u003c" is the same character to JSON
     payload = json.dumps(data).replace("<", "\\u003c")
     parts = [
         "<!doctype html><html lang='en'><head><meta charset='utf-8'>",
         f"<title>{html.escape(title)}</title><style>{_CSS}</style></head><body>",
-        f"<h1>{html.escape(title)}</h1>" + (f"<p class='subtitle'>{html.escape(subtitle)}</p>" if subtitle else ""),
+        f"<h1>{html.escape(title)}</h1>" + _model_line(model_name, random_weights)
+        + (f"<p class='subtitle'>{html.escape(subtitle)}</p>" if subtitle else ""),
         "<div class='top'>",
         f"<section id='metrics'><h2>Metrics</h2>{_metrics_table(metrics)}</section>" if metrics else "",
         f"<section id='confusion'>{_confusion_table(*confusion)}</section>" if confusion else "",
@@ -215,10 +229,13 @@ def _read_json(path: Path):
 
 
 def report_from_evaluation(folder: str | Path, out: str | Path | None = None, *, data: str | Path | None = None,
-                           progress: bool = True) -> Path:
+                           progress: bool = True, model_name: str | None = None,
+                           random_weights: bool = False) -> Path:
     """The report of an `liv eval-reward` output folder, or of a `liv quickstart` folder (its trained and
     untrained models side by side). Frames are re-read from the dataset the evaluation recorded (or
-    `data`); writes FOLDER/report.html unless `out` is given."""
+    `data`); writes FOLDER/report.html unless `out` is given. The page names `model_name` (default: the
+    model the evaluation recorded in its source, if it records one), and warns when the evaluation
+    recorded random weights or `random_weights` is given."""
     from tqdm.auto import tqdm
 
     from .data import DatasetError, open_dataset
@@ -271,17 +288,36 @@ def report_from_evaluation(folder: str | Path, out: str | Path | None = None, *,
     if "confusion" in first:
         confusion = (first["confusion"], first["goals"], f"goal confusion ({names[0]}): mean final value S(last "
                                                          f"frame, goal text)")
+    recorded = source.get("model")
+    if isinstance(recorded, dict):  # a fingerprint-like record: {"model": ..., "arch": ...}
+        recorded = recorded.get("model") or recorded.get("arch")
+    model_name = model_name or (str(recorded) if recorded else None)
+    random_weights = bool(random_weights or source.get("random_weights"))
     title = f"reward report: {folder.name}" + (f" ({' vs '.join(names)})" if len(names) > 1 else "")
     subtitle = f"{len(episodes)} episodes of {source['data']}" + (
         f", camera {source['camera']}" if source.get("camera") else "")
     return write_report(Path(out) if out else folder / "report.html", episodes, title=title, metrics=metrics,
-                        confusion=confusion, image_size=source.get("image_size"), subtitle=subtitle)
+                        confusion=confusion, image_size=source.get("image_size"), subtitle=subtitle,
+                        model_name=model_name, random_weights=random_weights)
+
+
+def _episode_success(clip) -> bool | None:
+    """The success label of the dataset episode a clip was read from (None: a video, or no labels)."""
+    from .data import open_dataset
+
+    source = clip.source
+    if source.get("data") is None or source.get("episode") is None:
+        return None
+    dataset = open_dataset(source["data"], camera=source.get("camera"), frame_offset=source.get("frame_offset", 0))
+    return dataset.episodes[int(source["episode"])].success
 
 
 def report_from_video(model, clip, out: str | Path, *, text: str | None = None,
-                      goal_image=None, units: str = "similarity") -> Path:
+                      goal_image=None, units: str = "similarity", model_name: str | None = None,
+                      random_weights: bool = False, success: bool | None = None) -> Path:
     """The report of one clip (a `data.Clip`, or a video file / frame folder path) against a text and/or
-    image goal, as `liv reward`."""
+    image goal, as `liv reward`. The page names `model_name` (with a warning when `random_weights`);
+    a dataset episode's success label is shown (read from its dataset unless `success` is given)."""
     from .data import Clip, read_clip
     from .metrics import voc
     from .reward import RewardModel, potential_rewards
@@ -296,16 +332,19 @@ def report_from_video(model, clip, out: str | Path, *, text: str | None = None,
     kept = kept_frames(len(frames))
     episode = EpisodeView(name=clip.name, task=text or "(image goal)", length=len(frames),
                           frames=[frames[i] for i in kept], kept=kept, series=series,
+                          success=_episode_success(clip) if success is None else success,
                           voc={"model": voc(values[primary])},
                           reward=Series(f"reward, {primary} goal", potential_rewards(values[primary]), "#444444"))
     return write_report(out, [episode], title=f"reward report: {clip.name}", image_size=model.image_size,
-                        subtitle=f"{len(frames)} frames; units: {units}; {REWARD_NOTE}")
+                        subtitle=f"{len(frames)} frames; units: {units}; {REWARD_NOTE}", model_name=model_name,
+                        random_weights=random_weights)
 
 
 _CSS = """
 body{font-family:system-ui,-apple-system,Segoe UI,Helvetica,Arial,sans-serif;margin:16px 24px;color:#222}
 h1{font-size:20px;margin:0 0 4px} h2{font-size:16px;margin:16px 0 8px} h3{font-size:13px;margin:4px 0}
 .subtitle{color:#666;margin:0 0 8px;font-size:13px} .top{display:flex;gap:32px;flex-wrap:wrap}
+.model{margin:0 0 4px;font-size:13px} .model .warning{color:#b00020;font-weight:600}
 table{border-collapse:collapse;font-size:12px} td,th{padding:3px 8px;border-bottom:1px solid #eee;text-align:right}
 th:first-child,td:first-child{text-align:left} .notes{font-size:12px;color:#a15c00;max-width:520px}
 .confusion td{text-align:center;min-width:44px} .confusion th.goal{writing-mode:vertical-rl;transform:rotate(180deg)}
@@ -326,7 +365,7 @@ _JS = r"""
   const img = document.getElementById('frame'), slider = document.getElementById('slider');
   const label = document.getElementById('frame-label'), playButton = document.getElementById('play');
   const charts = [document.getElementById('chart'), document.getElementById('reward-chart')];
-  const M = {left: 56, right: 170, top: 20, bottom: 22};
+  const M = {left: 56, right: 170, top: 20, bottom: 22}, MIN_LEFT = 56;  // M.left grows to fit the value labels
   let current = null, frame = 0, timer = null;
 
   function el(name, attrs, parent) {
@@ -351,12 +390,28 @@ _JS = r"""
       y: v => M.top + (1 - (v - lo) / (hi - lo)) * (h - M.top - M.bottom),
       frameAt: px => Math.max(0, Math.min(n - 1, Math.round((px - M.left) / (w - M.left - M.right) * (n - 1))))};
   }
+  function ticks(s) { return [s.lo, (s.lo + s.hi) / 2, s.hi]; }
+  function fitLeftMargin(ep, panels) {
+    // the value labels end 4 px left of the axis: room for the widest one (an untrained model's values
+    // differ in the 5th decimal: "-0.000043"), the same on every panel so they share one time axis
+    const probe = el('text', {x: 0, y: -100}, charts[0]);
+    let widest = 0;
+    for (const [svg, series] of panels) {
+      const s = scales(svg, ep.length, series.map(c => c.values));
+      for (const v of ticks(s)) {
+        probe.textContent = fmt(v, s.hi - s.lo);
+        widest = Math.max(widest, probe.getComputedTextLength());
+      }
+    }
+    charts[0].removeChild(probe);
+    M.left = Math.max(MIN_LEFT, Math.ceil(widest) + 12);
+  }
   function drawPanel(svg, ep, series, yLabel, withXLabel) {
     while (svg.firstChild) svg.removeChild(svg.firstChild);
     const s = scales(svg, ep.length, series.map(c => c.values));
     el('line', {x1: M.left, x2: s.w - M.right, y1: s.h - M.bottom, y2: s.h - M.bottom, stroke: '#999'}, svg);
     el('line', {x1: M.left, x2: M.left, y1: M.top, y2: s.h - M.bottom, stroke: '#999'}, svg);
-    for (const v of [s.lo, (s.lo + s.hi) / 2, s.hi]) {
+    for (const v of ticks(s)) {
       el('text', {x: M.left - 4, y: s.y(v) + 4, 'text-anchor': 'end'}, svg).textContent = fmt(v, s.hi - s.lo);
     }
     if (withXLabel) {
@@ -416,6 +471,7 @@ _JS = r"""
     const ep = data.episodes[index];
     document.querySelectorAll('tr.episode').forEach(r => r.classList.toggle('selected', +r.dataset.index === index));
     document.getElementById('player-title').textContent = ep.name + ': ' + ep.task;
+    fitLeftMargin(ep, [[charts[0], ep.series]].concat(ep.reward ? [[charts[1], [ep.reward]]] : []));
     const panels = [drawPanel(charts[0], ep, ep.series, 'value S', !ep.reward)];
     if (ep.reward) panels.push(drawPanel(charts[1], ep, [ep.reward], 'reward', true));
     charts[1].style.display = ep.reward ? '' : 'none';

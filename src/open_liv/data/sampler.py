@@ -17,6 +17,7 @@ import torch
 import torch.nn.functional as F
 from torch.utils.data import IterableDataset, get_worker_info
 
+from ..jobs import SettingError, literal
 from ..transforms import resize_shorter_and_crop
 from .base import DatasetError, VideoDataset
 
@@ -65,6 +66,42 @@ def draw_indices(n: int, rule: str, rng: np.random.Generator, text_alpha: float 
         t = int(rng.integers(0, n - pairs))
         return np.array([0, n - 1, t, t + 1, n - 1, *(t + window)])
     raise ValueError(f"unknown sampling rule {rule!r} (episode, subclip)")
+
+
+def frames_needed(rule: str, pairs: int = 1, tcn: bool = False) -> int:
+    """The fewest frames an episode needs for one sample (`draw_indices`, and `draw_tcn_indices` with `tcn`)."""
+    return max(pairs + 2 if rule == "subclip" else pairs + 1, 3 if tcn else 0)
+
+
+def sampling_rule(dataset: VideoDataset, sampling: str) -> str:
+    """`sampling` with auto resolved: sub-clips for the clip formats (EPIC-KITCHENS), whole episodes otherwise."""
+    if sampling == "auto":
+        return "subclip" if dataset.format in CLIP_FORMATS else "episode"
+    return sampling
+
+
+def check_pairs_fit(dataset: VideoDataset, rule: str, pairs: int, tcn: bool = False, skip_bad: bool = False, *,
+                    setting: str = "pairs", skip_setting: str = "skip_bad") -> None:
+    """Refuse `pairs` transitions per sample that the dataset's healthy episodes are too short for (those
+    long enough for one transition), with one SettingError naming `setting`, the frames it needs, the
+    shortest episode and the largest value that fits. With `skip_bad` the shorter ones may be skipped,
+    unless no episode is left."""
+    need = frames_needed(rule, pairs, tcn)
+    broken = {p.episode for p in dataset.problems if p.episode is not None}
+    healthy = [ep for ep in dataset.episodes if ep.index not in broken and ep.length >= frames_needed(rule, 1, tcn)]
+    short = [ep for ep in healthy if ep.length < need]
+    fit = len(healthy) - len(short)
+    if not short or (skip_bad and fit):
+        return
+    shortest = min(short, key=lambda ep: ep.length)
+    most = shortest.length - (frames_needed(rule, pairs) - pairs)  # the pairs the shortest episode holds
+    what = "sub-clips" if rule == "subclip" else "episodes"
+    count = f"{len(short)} of {len(healthy)} episodes are shorter" if fit else "no episode is that long"
+    raise SettingError("{} " + str(pairs) + f" needs {what} of at least {need} frames ({rule} sampling); in "
+                       + literal(dataset.root) + f" the shortest, episode {shortest.index} (" + literal(shortest.source)
+                       + f"), has {shortest.length} frames ({count}): lower " + "{}" + f" to at most {most}"
+                       + (" or skip the shorter ones with {}" if fit else ""), setting, setting,
+                       *([skip_setting] if fit else []))
 
 
 def draw_tcn_indices(n: int, rng: np.random.Generator) -> np.ndarray:
@@ -167,17 +204,18 @@ class LIVSampler(IterableDataset):
                  rank: int | None = None, world_size: int | None = None):
         self.dataset = dataset
         self.config = config or SamplerConfig()
-        self.rule = self.config.sampling
-        if self.rule == "auto":
-            self.rule = "subclip" if dataset.format in CLIP_FORMATS else "episode"
+        self.rule = sampling_rule(dataset, self.config.sampling)
         self.rank, self.world_size = rank, world_size
         self.skipped: dict[int, str] = {}
-        pairs = self.config.pairs
-        need = max(pairs + 2 if self.rule == "subclip" else pairs + 1, 3 if self.config.tcn else 0)
+        pairs, tcn = self.config.pairs, self.config.tcn
+        need, base = frames_needed(self.rule, pairs, tcn), frames_needed(self.rule, 1, tcn)
         bad = {p.episode: str(p) for p in dataset.problems if p.episode is not None}
         for ep in dataset.episodes:
             if ep.length < need and ep.index not in bad:
-                bad[ep.index] = f"episode {ep.index}: {ep.source}: {ep.length} frames, the sampler needs {need}"
+                bad[ep.index] = (f"episode {ep.index}: {ep.source}: {ep.length} frames, too short for {pairs} "
+                                 f"transitions per sample (needs {need})" if ep.length >= base else
+                                 f"episode {ep.index}: {ep.source}: {ep.length} frames, the sampler needs {need}")
+        check_pairs_fit(dataset, self.rule, pairs, tcn, self.config.skip_bad)  # healthy, only too short for pairs
         if bad and not self.config.skip_bad:
             shown = "\n  ".join(list(bad.values())[:5])
             raise DatasetError(f"{dataset.root}: {len(bad)} broken episode(s) (skip them with --skip-bad, in "

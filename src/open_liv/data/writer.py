@@ -14,6 +14,7 @@ from typing import Sequence
 import numpy as np
 
 from ..jobs import atomic_write_json
+from .stats import FrameStats, aggregate, to_json, vector_stats
 
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
@@ -88,6 +89,7 @@ class LeRobotWriter:
         self._data_episodes = 0
         self._video: _VideoFile | None = None
         self._video_episodes = 0
+        self._episode_stats: list[dict[str, dict]] = []  # per episode, per feature (meta/stats.json at close)
 
     # --- files ----------------------------------------------------------------------------------
     def _data_path(self) -> Path:
@@ -182,6 +184,14 @@ class LeRobotWriter:
             row.update({"timestamp": i / self.fps, "frame_index": i, "episode_index": episode,
                         "index": self.total_frames + i, "task_index": task_index})
             self._data_rows.append(row)
+        frame_stats = FrameStats()
+        frame_stats.update(frames)
+        columns = {"timestamp": np.arange(n) / self.fps, "frame_index": np.arange(n),
+                   "episode_index": np.full(n, episode), "index": self.total_frames + np.arange(n),
+                   "task_index": np.full(n, task_index), "observation.state": state, "action": action,
+                   "next.success": None if success is None else np.asarray(success, np.float64)}
+        self._episode_stats.append({self.camera: frame_stats.stats(), **{
+            name: vector_stats(values) for name, values in columns.items() if values is not None}})
         self.episode_rows.append({
             "episode_index": episode, "tasks": [task], "length": n,
             "data/chunk_index": self._data_loc[0], "data/file_index": self._data_loc[1],
@@ -212,6 +222,9 @@ class LeRobotWriter:
         pq.write_table(pa.Table.from_pylist(self.episode_rows), self.root / EPISODES_PATH.format(chunk_index=0,
                                                                                                   file_index=0))
         self._write_tasks(meta / "tasks.parquet")
+        features = self._episode_stats[0] if self._episode_stats else {}
+        atomic_write_json(meta / "stats.json", {name: to_json(aggregate([e[name] for e in self._episode_stats]))
+                                                for name in features}, indent=4)
         info = self._info()
         atomic_write_json(meta / "info.json", info, indent=4)  # last: a dataset without info.json is visibly unfinished
         return self.root

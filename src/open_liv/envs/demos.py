@@ -176,12 +176,20 @@ def _parallel_episodes(config: DemoConfig, names: list[str], workers: int, bar) 
 
 
 def generate(config: DemoConfig, progress: bool = True) -> DemoSummary:
-    """Write the dataset; returns per-task counts and expert success rates."""
+    """Write the dataset; returns per-task counts and expert success rates. The folder is locked while
+    it is written: a second writer is refused at once."""
+    from ..jobs import lock_folder
+
+    config.validate()
+    with lock_folder(config.out, "demos"):
+        return _generate(config, progress)
+
+
+def _generate(config: DemoConfig, progress: bool) -> DemoSummary:
     import os
 
     from tqdm.auto import tqdm
 
-    config.validate()
     names = [get_task(t).name for item in config.tasks for t in item.split(",") if t.strip()]  # "a,b" or "a b"
     workers = min(config.workers or os.cpu_count() or 1, len(names))
     writer = LeRobotWriter(config.out, fps=FPS, camera=f"observation.images.{config.camera}", state_dim=18,

@@ -44,23 +44,23 @@ class PlanConfig:
     tasks it did not measure)."""
     iterations: int = 1
     """CEM iterations (1 or 3 in the paper) or MPPI iterations per step."""
-    population: int = 200
-    """CEM sequences per iteration."""
-    elite_fraction: float = 0.1
-    """CEM elites."""
+    population: Optional[int] = None
+    """CEM sequences per iteration (default: 200)."""
+    elite_fraction: Optional[float] = None
+    """CEM elites (default: 0.1)."""
     horizon: Optional[int] = None
     """Planning horizon (default: CEM 20, MPPI 12)."""
-    paths: int = 32
-    """MPPI sequences per step (K)."""
+    paths: Optional[int] = None
+    """MPPI sequences per step (K) (default: 32)."""
     receding: bool = False
     """CEM: plan again before every step (MPPI always does)."""
-    cem_select: Literal["best", "last"] = "best"
-    """CEM: execute the best sequence of all iterations, or the last iteration's best (LOREL's)."""
+    cem_select: Optional[Literal["best", "last"]] = None
+    """CEM: execute the best sequence of all iterations (best, the default) or the last one's best (last: LOREL's)."""
     cem_clip_samples: bool = True
     """CEM: clip samples to [-1, 1] before refitting; --no-cem-clip-samples refits them unclipped (LOREL's)."""
-    mppi_shift_fill: Literal["repeat", "mean"] = "repeat"
-    """MPPI: the shifted mean's new last action repeats the one before, or is the prior mean, zero (VIP's
-    default_act: mean)."""
+    mppi_shift_fill: Optional[Literal["repeat", "mean"]] = None
+    """MPPI: the shifted mean's new last action repeats the one before (repeat, the default), or is the prior
+    mean, zero (mean: VIP's default_act)."""
     steps: Optional[int] = None
     """Executed steps (default: the CEM horizon; 20 for MPPI and random)."""
     size: Optional[int] = None
@@ -100,6 +100,7 @@ class PlanConfig:
         own = {"cem": {"population", "elite_fraction", "horizon", "iterations", "receding", "cem_select",
                        "cem_clip_samples"},
                "mppi": {"paths", "horizon", "iterations", "mppi_shift_fill"}, "random": set()}[self.planner]
+        # given = not None (a flag given at its default value too); the two on/off flags only when changed
         foreign = [name for name in ("population", "elite_fraction", "paths", "horizon", "receding", "cem_select",
                                      "cem_clip_samples", "mppi_shift_fill")
                    if name not in own and getattr(self, name) != getattr(defaults, name)]
@@ -113,10 +114,12 @@ class PlanConfig:
         if self.planner == "cem" and self.iterations == 1 and lorel:
             raise SettingError("{} act" + ("s" if len(lorel) == 1 else "") + " from the second CEM iteration on; give "
                                "{} 2 or more", lorel, "iterations")
-        for name in ("horizon", "steps", "size", "workers", "episodes"):
+        for name in ("horizon", "population", "paths", "steps", "size", "workers", "episodes"):
             value = getattr(self, name)
             if value is not None and value < 1:
                 raise SettingError("{} must be >= 1; got " + str(value), name)
+        if self.elite_fraction is not None and not 0 < self.elite_fraction <= 1:  # (nan too)
+            raise SettingError("{} must lie in (0, 1]; got " + str(self.elite_fraction), "elite_fraction")
         if self.videos < 0:
             raise SettingError("{} must be >= 0 (0: none); got " + str(self.videos), "videos")
         from ..envs.placements import planning_seed  # (imports torch: here, not when `liv --help` loads this)
@@ -126,6 +129,10 @@ class PlanConfig:
         except ValueError as e:
             raise SettingError("{} " + str(self.seed) + " with {} " + str(self.episodes) + ": " + literal(e), "seed",
                                "episodes") from None
+        if self.reward == "model" and self.planner != "random" and self.model.model is None:
+            raise SettingError("{} model scores plans with a model: give {} DIR (a trained model), or {} ARCH "
+                               "{} WEIGHTS; {} oracle plans on MetaWorld's own reward", "reward", "model", "model",
+                               "pretrained", "reward")
 
     def settings(self, image_size: int | None = None):
         """The worker-side settings (the goal image read, the planners' configs built); `image_size`: the
@@ -139,11 +146,16 @@ class PlanConfig:
             goal = read_image(self.goal_image)
         reward = "none" if self.planner == "random" else self.reward
         size = self.size if self.size is not None else (image_size if reward == "model" and image_size else 112)
-        cem = CEMConfig(horizon=20 if self.horizon is None else self.horizon, population=self.population,
-                        elite_fraction=self.elite_fraction, iterations=self.iterations, select=self.cem_select,
+        def given(value, default):  # a setting left out (None) is the planner's default
+            return default if value is None else value
+
+        cem = CEMConfig(horizon=given(self.horizon, 20), population=given(self.population, CEMConfig.population),
+                        elite_fraction=given(self.elite_fraction, CEMConfig.elite_fraction),
+                        iterations=self.iterations, select=given(self.cem_select, CEMConfig.select),
                         clip_samples=self.cem_clip_samples)
-        mppi = dataclasses.replace(MPPIConfig(), horizon=12 if self.horizon is None else self.horizon,
-                                   paths=self.paths, iterations=self.iterations, shift_fill=self.mppi_shift_fill)
+        mppi = dataclasses.replace(MPPIConfig(), horizon=given(self.horizon, 12),
+                                   paths=given(self.paths, MPPIConfig.paths), iterations=self.iterations,
+                                   shift_fill=given(self.mppi_shift_fill, MPPIConfig.shift_fill))
         settings = PlanSettings(task=self.task, planner=self.planner, reward=reward,
                                 model=ModelSpec(**{f.name: getattr(self.model, f.name)
                                                    for f in dataclasses.fields(ModelSpec)})
@@ -159,3 +171,53 @@ class PlanConfig:
                 raise ValueError(f"{self.goal_image}: {e}") from None
             raise
         return settings
+
+
+def training_render(model: ModelSpec) -> tuple[str, Path, dict] | None:
+    """(the model as given, its training dataset, that dataset's render info) of a model that a `liv train`
+    run made (RUN/final, RUN/best, or RUN/checkpoints/step_*.pt as --pretrained), where the run's
+    config.json names a dataset that is still there; None where that is not known."""
+    import json
+
+    for given, run in ((model.pretrained, lambda p: p.parents[1]), (model.model, lambda p: p.parent)):
+        if not given or not Path(given).exists():
+            continue
+        try:
+            folder = run(Path(given).resolve())
+            record = json.loads((folder / "config.json").read_text())
+            if record.get("format") != "open_liv-run" or not record.get("data"):
+                return None
+            from ..data import open_dataset  # (imports torch: only where a run's model is given)
+
+            dataset = open_dataset(record["data"], camera=record.get("camera"))
+            return given, Path(record["data"]), dict(getattr(dataset, "render_info", {}) or {})
+        except (OSError, ValueError, IndexError, TypeError):  # no run folder, or its dataset gone or unreadable
+            return None
+    return None
+
+
+def goal_marker_warning(config: PlanConfig) -> None:
+    """Say (a warning through the `open_liv` logger) where the plan renders MetaWorld's goal marker
+    otherwise than the frames the model was trained on, when the model's training data records it
+    (`liv demos metaworld` writes render.goal_marker into the camera feature's info)."""
+    import logging
+
+    if config.reward != "model" or config.planner == "random":
+        return
+    found = training_render(config.model)
+    if found is None or not isinstance(found[2].get("render.goal_marker"), bool):
+        return
+    given, data, info = found
+    shown = info["render.goal_marker"]
+    if shown == (not config.hide_goal_marker):
+        return
+    setting = f"render.goal_marker: {str(shown).lower()}"
+    if shown:
+        text = (f"--hide-goal-marker: the model {given} was trained on {data}, whose frames show MetaWorld's goal "
+                f"marker ({setting}); the plan renders without it, so its frames differ from the model's training "
+                f"frames (leave --hide-goal-marker out to render as they were)")
+    else:
+        text = (f"the model {given} was trained on {data}, whose frames hide MetaWorld's goal marker ({setting}); "
+                f"the plan renders it, so its frames differ from the model's training frames (give "
+                f"--hide-goal-marker to render as they were)")
+    logging.getLogger("open_liv").warning(text)

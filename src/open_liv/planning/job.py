@@ -8,7 +8,7 @@ from typing import Any, Callable, Iterator
 import numpy as np
 
 from ..jobs import atomic_write_json, check_settings, claim_folder, map_in_processes
-from .config import PlanConfig
+from .config import PlanConfig, goal_marker_warning
 from .metaworld import WARM_STARTS, EpisodeRunner, PlanSettings, oracle_reference
 
 _runner: EpisodeRunner | None = None
@@ -172,6 +172,7 @@ def run_plan(config: PlanConfig, *, say: Callable[[str], None] = print, progress
     from ..tasks import get_task
 
     config.validate()
+    goal_marker_warning(config)  # the model's training renders, where its run records them
     claim_folder(config.out, "plan", own_files=("settings.json",))
     select_gl_backend()
     model_id, image_size = None, None

@@ -6,6 +6,7 @@ batch, tasks split over processes. Success = MetaWorld's success flag at any ste
 from __future__ import annotations
 
 import json
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
@@ -14,7 +15,7 @@ import numpy as np
 import torch
 
 from ..envs.placements import bc_eval_seeds
-from ..jobs import SettingError, literal, map_in_processes
+from ..jobs import SettingError, literal, lock_folder, map_in_processes
 from ..modelspec import ModelSpec
 from .training import InputLayout, load_policy, policy_inputs, task_codes
 
@@ -186,13 +187,44 @@ def _evaluate_tasks(share: _Share) -> dict:
                     out["videos"][task] = [(i, result.frames[i], result.first_success[i])
                                            for i in choose_videos(result.success, videos)]
                 bar.update(episodes)
-                bar.set_postfix(step=step, success=f"{result.rate:.0%}")
+                done = out["per_checkpoint"][str(step)]  # the checkpoint's mean over the tasks done so far
+                bar.set_postfix(step=step, success=f"{np.mean([r['success'] for r in done.values()]):.0%}",
+                                tasks=f"{len(done)}/{len(tasks)}")
         finally:
             for env in envs:
                 env.close()
     bar.close()
     return out
 
+
+
+def _log_success(path: Path, records: list[dict]) -> None:
+    """Add an evaluation's success records to a run's metrics.jsonl; a checkpoint evaluated before has its
+    old record replaced, so each step has one."""
+    from ..jobs import atomic_write_text
+    from .training import read_metrics
+
+    steps = {r["step"] for r in records}
+    kept = [r for r in read_metrics(path) if not ("success/mean" in r and r.get("step") in steps)]
+    if path.is_file() and len(kept) < len(path.read_text().splitlines()):  # replaced: written anew, atomically
+        atomic_write_text(path, "".join(json.dumps(r) + "\n" for r in kept + records))
+        return
+    with open(path, "a") as log:
+        log.write("".join(json.dumps(r) + "\n" for r in records))
+
+
+def _remove_videos(folder: Path) -> int:
+    """Remove the videos an evaluation wrote (TASK_epNN_success|failure.mp4/.gif); returns how many files."""
+    import re
+
+    if not folder.is_dir():
+        return 0
+    ours = [p for p in folder.iterdir() if re.fullmatch(r".+_ep\d+_(success|failure)\.(mp4|gif)", p.name)]
+    for p in ours:
+        p.unlink()
+    if not any(folder.iterdir()):
+        folder.rmdir()
+    return len(ours)
 
 
 def evaluate_run(run: str | Path, *, episodes_per_task: int = 10, max_steps: int = 150, checkpoints: str = "all",
@@ -204,13 +236,6 @@ def evaluate_run(run: str | Path, *, episodes_per_task: int = 10, max_steps: int
     (`choose_videos`), named TASK_epNN_success|failure.mp4/.gif. `placement_set` k rolls out on the k-th
     disjoint set of `episodes_per_task` placements per task: give each policy seed of a study its own set,
     so that placement noise is part of the spread between seeds."""
-    import os
-
-    from ..data.video import write_video
-    from ..plots import captioned, write_gif
-    from ..tasks import TASKS, get_task
-    from .training import checkpoint_paths
-
     wanted = None
     if checkpoints not in ("all", "last"):
         try:
@@ -233,6 +258,20 @@ def evaluate_run(run: str | Path, *, episodes_per_task: int = 10, max_steps: int
                            "placement_set", "episodes_per_task")
     run = Path(run)
     _, meta, _ = load_policy(run)
+    with lock_folder(run, "bc eval", "--run"):  # a training or another evaluation of the run is refused meanwhile
+        return _evaluate_locked(run, meta, episodes_per_task, max_steps, checkpoints, wanted, tasks, workers,
+                                videos, placement_set, progress)
+
+
+def _evaluate_locked(run: Path, meta: dict, episodes_per_task: int, max_steps: int, checkpoints: str, wanted,
+                     tasks, workers, videos, placement_set: int, progress: bool) -> dict:
+    import os
+
+    from ..data.video import write_video
+    from ..plots import captioned, write_gif
+    from ..tasks import TASKS, get_task
+    from .training import checkpoint_paths
+
     if meta["action_dim"] != ACTION_DIM:
         raise ValueError(f"{run}: the policy acts in {meta['action_dim']} dimensions, MetaWorld's arm in "
                          f"{ACTION_DIM}; `liv bc eval` rolls out in MetaWorld, so it needs a policy trained on "
@@ -269,13 +308,14 @@ def evaluate_run(run: str | Path, *, episodes_per_task: int = 10, max_steps: int
         cosines.update(part["h264_cosine"])
     summary = {"episodes_per_task": episodes_per_task, "max_steps": max_steps, "placement_set": placement_set,
                "tasks": tasks, "checkpoints": {}}
-    with open(run / "metrics.jsonl", "a") as log:
-        for step in sorted(per_checkpoint, key=int):
-            results = {t: per_checkpoint[step][t] for t in tasks}
-            mean = float(np.mean([r["success"] for r in results.values()]))
-            summary["checkpoints"][step] = {"mean_success": mean, "per_task": results}
-            log.write(json.dumps({"step": int(step), "success/mean": mean,
-                                  **{f"success/{t}": r["success"] for t, r in results.items()}}) + "\n")
+    records = []
+    for step in sorted(per_checkpoint, key=int):
+        results = {t: per_checkpoint[step][t] for t in tasks}
+        mean = float(np.mean([r["success"] for r in results.values()]))
+        summary["checkpoints"][step] = {"mean_success": mean, "per_task": results}
+        records.append({"step": int(step), "success/mean": mean,
+                        **{f"success/{t}": r["success"] for t, r in results.items()}})
+    _log_success(run / "metrics.jsonl", records)
     steps = sorted(summary["checkpoints"], key=int)
     best = max(steps, key=lambda s: (summary["checkpoints"][s]["mean_success"], int(s)))
     summary.update(best=int(best), last=int(steps[-1]), best_mean_success=summary["checkpoints"][best]["mean_success"],
@@ -283,6 +323,11 @@ def evaluate_run(run: str | Path, *, episodes_per_task: int = 10, max_steps: int
                    h264_cosine=float(np.mean(list(cosines.values()))) if cosines else None,
                    h264_cosine_per_task=cosines)
     (run / "eval.json").write_text(json.dumps(summary, indent=2) + "\n")
+    removed = _remove_videos(run / "videos")  # they filmed the evaluation before: eval.json names this one's
+    if removed and not any(videos_out.values()):
+        logging.getLogger("open_liv").info(f"--videos 0: removed the {removed} video files of the previous "
+                                           f"evaluation from {run / 'videos'} (they filmed that evaluation's "
+                                           f"episodes, not this one's)")
     if any(videos_out.values()):
         (run / "videos").mkdir(exist_ok=True)
         summary["videos"] = []

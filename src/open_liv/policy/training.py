@@ -15,13 +15,14 @@ import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal, Optional
+from typing import Annotated, Literal, Optional
 
 import numpy as np
 import torch
+import tyro
 from torch import nn
 
-from ..jobs import SettingError, atomic_path, literal, resume_with
+from ..jobs import SettingError, literal, resume_with
 from ..modelspec import ModelSpec, model_fingerprint
 
 PROPRIO_DIMS = {"hand": 4, "none": 0}  # MetaWorld's state: hand xyz, gripper, then object poses
@@ -42,7 +43,7 @@ class BCConfig:
     """The encoder's text embedding of the instruction, or one-hot per task."""
     proprio: Literal["hand", "none"] = "hand"
     """hand: hand position and gripper (state[:4]); none: no proprioception."""
-    no_image: bool = False
+    no_image: Annotated[bool, tyro.conf.FlagCreatePairsOff] = False  # one flag, --no-image: no --no-no-image
     """Leave the image embedding out (the baseline that shows what vision adds)."""
     hidden: list[int] = field(default_factory=lambda: [256, 256])
     """MLP hidden widths (ReLU)."""
@@ -65,6 +66,8 @@ class BCConfig:
             self.encoder = ModelSpec.from_dict(self.encoder)
 
     def validate(self) -> None:
+        if not math.isfinite(self.lr):
+            raise SettingError("{} must be a finite number; got " + str(self.lr), "lr")
         if not self.lr > 0:
             raise SettingError("{} must be > 0; got " + str(self.lr), "lr")
         for name in ("batch_size", "steps", "checkpoint_every", "log_every"):
@@ -146,10 +149,10 @@ def policy_inputs(layout: InputLayout, image: np.ndarray | None, task: np.ndarra
     return np.concatenate(parts, axis=1)
 
 
-def demo_arrays(dataset, config: BCConfig, model) -> tuple[np.ndarray, np.ndarray, InputLayout, dict]:
-    """Inputs and actions of every frame of the dataset's expert episodes, and what was skipped."""
-    from .embeddings import dataset_embeddings
-
+def demo_episodes(dataset, config: BCConfig) -> tuple[list, dict]:
+    """The dataset's expert episodes that a policy imitates and what was skipped; each checked: it has
+    actions and states, and every value the policy reads (the action, the proprioceptive part of the
+    state) is finite, so a NaN or inf is named here, not found steps later as a loss blamed on --lr."""
     experts = [ep for ep in dataset.episodes if ep.kind in (None, "expert")]
     episodes = [ep for ep in experts if ep.success is not False]  # an expert that timed out is no demo
     skipped = {"not expert": len(dataset.episodes) - len(experts), "unsuccessful": len(experts) - len(episodes)}
@@ -162,6 +165,24 @@ def demo_arrays(dataset, config: BCConfig, model) -> tuple[np.ndarray, np.ndarra
             if name not in ep.fields:
                 raise ValueError(f"{dataset.root}: episode {ep.index} has no {name} (behaviour cloning needs "
                                  f"actions and states, e.g. a `liv demos metaworld` dataset)")
+        for name, read in (("action", None), ("state", PROPRIO_DIMS[config.proprio])):
+            values = np.asarray(ep.fields[name], dtype=np.float64)
+            values = values.reshape(len(values), -1)[:, :read]  # the state's object poses are never read
+            bad = np.argwhere(~np.isfinite(values))
+            if len(bad):
+                frame, column = (int(i) for i in bad[0])
+                raise ValueError(f"{dataset.root}: episode {ep.index} ({ep.source}): {name}[{column}] is "
+                                 f"{float(values[frame, column])} at frame {frame} ({len(bad)} non-finite value"
+                                 f"{'s' if len(bad) > 1 else ''} in its {name}s); behaviour cloning needs finite "
+                                 f"actions and states: fix the dataset or leave that episode out")
+    return episodes, skipped
+
+
+def demo_arrays(dataset, config: BCConfig, model) -> tuple[np.ndarray, np.ndarray, InputLayout, dict]:
+    """Inputs and actions of every frame of the dataset's expert episodes, and what was skipped."""
+    from .embeddings import dataset_embeddings
+
+    episodes, skipped = demo_episodes(dataset, config)
     image = None
     image_dim = 0
     if not config.no_image:
@@ -189,12 +210,14 @@ def checkpoint_paths(run: Path) -> list[Path]:
 def _save(run: Path, policy, optimizer, generator, step: int, window: list[float]) -> Path:
     path = run / "checkpoints" / f"step_{step:08d}.pt"
     path.parent.mkdir(parents=True, exist_ok=True)
+    from ..training.checkpoints import save_atomically  # a full disk: an error naming the file and the fix
+
     # the losses since the last log line: a resumed run logs the same mean as an uninterrupted one
-    with atomic_path(path) as tmp:
-        torch.save({"format": "open_liv-bc", "step": step, "policy": policy.state_dict(),
-                    "optimizer": optimizer.state_dict(), "generator": generator.get_state(),
-                    "window": torch.tensor(window, dtype=torch.float64)}, tmp)
-    return path
+    return save_atomically({"format": "open_liv-bc", "step": step, "policy": policy.state_dict(),
+                            "optimizer": optimizer.state_dict(), "generator": generator.get_state(),
+                            "window": torch.tensor(window, dtype=torch.float64)}, path,
+                           resume=f"liv bc train --out {run} --resume",
+                           restart=f"continue with `liv bc train --out {run} --resume` (from step 0)")
 
 
 def _load_checkpoint(path: Path) -> dict:
@@ -308,16 +331,17 @@ def train_bc(config: BCConfig, *, resume: bool = False) -> dict:
     config.validate()
     if config.data is None:
         raise SettingError("{} is required: the demo dataset to imitate", "data")
+    dataset = open_dataset(config.data, camera=config.camera)
+    demo_episodes(dataset, config)  # refused before any work: missing or non-finite actions and states
     torch.manual_seed(config.seed)
     config = dataclasses.replace(config, encoder=config.encoder.resolved())  # a model folder: found from anywhere
-    model = config.encoder.load() if (not config.no_image or config.task_encoding == "text") else None
+    model = config.encoder.load(seed=-1) if (not config.no_image or config.task_encoding == "text") else None
     if model is not None and config.encoder.random_init():
         # an architecture at random init exists only in this process: keep it, so evaluation rolls out
         # with the very weights the policy was trained on
         model.save_pretrained(run / "encoder")
         config = dataclasses.replace(config, encoder=dataclasses.replace(
             config.encoder, model=str((run / "encoder").resolve()), pretrained=None))
-    dataset = open_dataset(config.data, camera=config.camera)
     x, y, layout, skipped = demo_arrays(dataset, config, model)
     embedding_key = skipped.pop("embedding_key", None)
     inputs_key = _inputs_key(x, y, layout)

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import torch
 
-from ..jobs import atomic_path, resume_with
+from ..jobs import atomic_path, naming_disk_full, resume_with
 from ..model import LIVModel
 from ..weights import CheckpointError
 from .config import RESUMABLE, TrainConfig
@@ -20,6 +20,19 @@ def checkpoint_paths(run: Path) -> list[Path]:
     return sorted((run / "checkpoints").glob("step_*.pt"))
 
 
+def save_atomically(state: dict, path: Path, *, resume: str, restart: str = "run the same command again") -> Path:
+    """`torch.save(state)` to `path` atomically (`jobs.atomic_path`: the partial file is removed on any
+    error). A full disk or quota is a `jobs.DiskFullError` naming `path`, the checkpoint before it (never
+    written over, so intact) and `resume`, the command that continues from it (`restart` where there is
+    none yet)."""
+    previous = [p for p in sorted(path.parent.glob("step_*.pt")) if p.name < path.name]
+    then = (f"the previous checkpoint, {previous[-1]}, is intact: free some space and continue with `{resume}`"
+            if previous else f"there is no earlier checkpoint: free some space and {restart}")
+    with naming_disk_full(path, then), atomic_path(path) as tmp:
+        torch.save(state, tmp)
+    return path
+
+
 def save_checkpoint(run: Path, model: LIVModel, optimizer, config: TrainConfig, step: int, counters: dict) -> Path:
     """Atomic (temp file + rename); keeps the last `keep_checkpoints`."""
     folder = run / "checkpoints"
@@ -28,8 +41,7 @@ def save_checkpoint(run: Path, model: LIVModel, optimizer, config: TrainConfig, 
     state = {"format": "open_liv-train", "config": config.to_dict(), "step": step,
              "model": {k: v.detach().cpu() for k, v in model.clip.state_dict().items()},
              "optimizer": optimizer.state_dict(), "rng": torch.get_rng_state(), "counters": counters}
-    with atomic_path(path) as tmp:
-        torch.save(state, tmp)
+    save_atomically(state, path, resume=f"liv train --resume {run}")
     for old in checkpoint_paths(run)[:-config.keep_checkpoints]:
         old.unlink()
     return path

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import math
+import typing
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal, Optional
@@ -13,6 +15,10 @@ Objective = Literal["liv", "clip", "vip", "tcn+clip", "liv+vipl"]
 # (clip_weight, vision_weight, lang_weight) of the LIV family; DESIGN.md "LIV".
 OBJECTIVE_WEIGHTS = {"liv": (1.0, 1.0, 0.0), "clip": (1.0, 0.0, 0.0), "vip": (0.0, 1.0, 0.0),
                      "liv+vipl": (1.0, 1.0, 1.0)}
+MAX_IMAGE_SIZE = 1024
+"""The largest --image-size: over 2x the largest input of any released CLIP (448 px, RN50x64). A sample is
+5+ frames, so batch 32 at 1024 px is about 0.5 GB of uint8 frames and some 20x a 224-px model's activations
+per step; a larger size is a typo (10000 px would need hundreds of GB) rather than a setting to try."""
 
 
 @dataclass
@@ -150,13 +156,34 @@ class TrainConfig:
         for name in ("batch_size", "steps", "eval_every", "checkpoint_every", "log_every", "keep_checkpoints"):
             if getattr(self, name) < 1:
                 raise SettingError("{} must be >= 1", name)
+        hints = typing.get_type_hints(TrainConfig)
+        for f in dataclasses.fields(self):  # every float setting: nan or inf would surface steps later as a loss
+            value = getattr(self, f.name)
+            if hints[f.name] in (float, Optional[float]) and value is not None and not math.isfinite(value):
+                raise SettingError("{} must be a finite number; got " + str(value), f.name)
+        for name, strict in (("lr", True), ("temperature_value", True), ("progress_temperature", True),
+                             ("minutes", True), ("weight_decay", False), ("clip_weight", False),
+                             ("vision_weight", False), ("lang_weight", False), ("tcn_weight", False),
+                             ("progress_weight", False)):  # a weight below 0 would maximise its loss
+            value = getattr(self, name)
+            if value is not None and (value <= 0 if strict else value < 0):
+                raise SettingError("{} must be " + (">" if strict else ">=") + " 0; got " + str(value), name)
+        for name in ("text_alpha", "tcn_alpha"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise SettingError("{} must lie in [0, 1]; got " + str(getattr(self, name)), name)
         if not 0.0 <= self.gamma < 1.0:
             raise SettingError("{} must lie in [0, 1); got " + str(self.gamma), "gamma")
-        if self.tcn_weight < 0:
-            raise SettingError("{} must be >= 0; got " + str(self.tcn_weight), "tcn_weight")
         if self.tcn_weight and self.objective == "tcn+clip":
             raise SettingError("{} adds TCN to a LIV-family objective; tcn+clip mixes it with {}", "tcn_weight",
                                "tcn_alpha")
+        if self.image_size is not None:
+            if self.image_size < 32 or self.image_size % 16:  # the towers' downsampling (the model's own rule)
+                raise SettingError("{} must be a multiple of 16 and at least 32; got " + str(self.image_size),
+                                   "image_size")
+            if self.image_size > MAX_IMAGE_SIZE:
+                raise SettingError("{} must be at most " + f"{MAX_IMAGE_SIZE} (got {self.image_size}): over twice the "
+                                   "largest released CLIP input (448), and memory grows with its square; frames are "
+                                   "resized to it, so a smaller size loses little", "image_size")
         if self.image_size is not None and self.init != "none":
             raise SettingError("{} builds a model from --arch at another input size; --init " + str(self.init)
                                + " brings weights of their own size (leave {} out)", "image_size", "image_size")
@@ -165,12 +192,8 @@ class TrainConfig:
         if self.vip_pairs > 1 and not self.weights()[1] and not self.weights()[2]:
             raise SettingError("{} sets the VIP term's transitions per sample; objective " + self.objective
                                + " has no VIP term", "vip_pairs")
-        if self.progress_weight < 0:
-            raise SettingError("{} must be >= 0; got " + str(self.progress_weight), "progress_weight")
         if self.progress_weight and self.objective == "tcn+clip":
             raise SettingError("{} adds to a LIV-family objective, not tcn+clip", "progress_weight")
-        if self.minutes is not None and not self.minutes > 0:
-            raise SettingError("{} must be > 0; got " + str(self.minutes), "minutes")
 
     def to_dict(self) -> dict:
         return {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(self).items()}

@@ -6,6 +6,7 @@ step, so a resumed run continues exactly where it stopped.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
@@ -23,8 +24,9 @@ from torch import nn
 
 from .. import objectives
 from ..data import LIVSampler, SamplerConfig, frame_roles, open_dataset
+from ..data.sampler import check_pairs_fit, sampling_rule
 from ..evaluation import evaluate_dataset
-from ..jobs import SettingError, atomic_write_text, literal, writable_dir
+from ..jobs import LOCK, SettingError, atomic_write_text, literal, lock_folder, writable_dir
 from ..model import LIVModel, create_model, is_model_directory, numerics_path
 from ..reward import encode_frames, inference
 from ..weights import CheckpointError
@@ -145,8 +147,19 @@ def build_optimizer(model: nn.Module, config: TrainConfig) -> torch.optim.Optimi
         return torch.optim.Adam(params, **kwargs)
 
 
-def build_sampler(path: Path, config: TrainConfig, image_size: int, d: Dist, seed: int) -> LIVSampler:
+def open_training_dataset(path: Path, config: TrainConfig):
+    """A dataset of the run, its episodes checked against the settings (--vip-pairs) before any work."""
     dataset = open_dataset(path, camera=config.camera, frame_offset=config.frame_offset)
+    check_pairs_fit(dataset, sampling_rule(dataset, config.sampling), config.vip_pairs, config.uses_tcn(),
+                    config.skip_bad, setting="vip_pairs")
+    return dataset
+
+
+def build_sampler(path: Path, config: TrainConfig, image_size: int, d: Dist, seed: int, *,
+                  dataset=None) -> LIVSampler:
+    """The run's sampler of the dataset at `path` (or of `dataset`, that dataset opened already)."""
+    if dataset is None:
+        dataset = open_training_dataset(path, config)
     sampler_config = SamplerConfig(image_size=image_size, sampling=config.sampling, text_alpha=config.text_alpha,
                                    tcn=config.uses_tcn(), pairs=config.vip_pairs, augment=config.augment, seed=seed,
                                    skip_bad=config.skip_bad, cache_mb=config.cache_mb)
@@ -255,8 +268,9 @@ def check_new_run_folder(run: Path) -> None:
         raise FileExistsError(f"--out {run} is a file; pick a folder")
     if checkpoint_paths(run) or (run / "final").exists():
         raise FileExistsError(f"{run} already holds a run; continue it with --resume {run}, or pick another --out")
-    if run.is_dir() and any(run.iterdir()) and not is_run_folder(run):
-        shown = ", ".join(sorted(p.name for p in run.iterdir())[:5])
+    entries = sorted(p.name for p in run.iterdir() if p.name != LOCK) if run.is_dir() else []
+    if entries and not is_run_folder(run):
+        shown = ", ".join(entries[:5])
         raise FileExistsError(f"--out {run} is not empty and is not a training run ({shown}); a run writes "
                               f"config.json, checkpoints/ and final/ there: pick a new or empty folder")
 
@@ -299,7 +313,13 @@ class _Interrupt:
 
 
 def train(config: TrainConfig) -> TrainResult:
-    """Train as `config` says (resuming `config.resume` when set); returns where things went."""
+    """Train as `config` says (resuming `config.resume` when set); returns where things went. The run
+    folder is locked for the run's life: a second writer is refused at once."""
+    with contextlib.ExitStack() as hold:
+        return _train(config, hold)
+
+
+def _train(config: TrainConfig, hold: contextlib.ExitStack) -> TrainResult:
     d = setup_distributed()
     start_step, state = 0, None
     if config.resume is not None:
@@ -311,6 +331,10 @@ def train(config: TrainConfig) -> TrainResult:
         check_new_run_folder(run)
     if d.main:
         writable_dir(run)
+        hold.enter_context(lock_folder(run, "train"))
+    dataset = open_training_dataset(config.data, config)  # its episodes checked before the model is built
+    eval_dataset = (open_training_dataset(config.eval_data, config) if config.eval_data is not None and d.main
+                    else None)
     device = torch.device(f"cuda:{d.local_rank}" if torch.cuda.is_available() else "cpu")
     model = build_model(config, device, load_init=state is None)
     if d.main:  # one line, so that two machines' runs can be told apart
@@ -321,7 +345,7 @@ def train(config: TrainConfig) -> TrainResult:
     if state is not None:
         optimizer.load_state_dict(state["optimizer"])
         torch.set_rng_state(state["rng"])
-    sampler = build_sampler(config.data, config, model.image_size, d, config.seed)
+    sampler = build_sampler(config.data, config, model.image_size, d, config.seed, dataset=dataset)
     sampler.resume(start_step, config.batch_size)
     loader = torch.utils.data.DataLoader(sampler, batch_size=config.batch_size, num_workers=config.workers,
                                          persistent_workers=config.workers > 0)
@@ -335,7 +359,8 @@ def train(config: TrainConfig) -> TrainResult:
                                                       else None)
     eval_batches, curve_sampler = [], None
     if config.eval_data is not None and d.main:
-        curve_sampler = build_sampler(config.eval_data, config, model.image_size, Dist(), config.seed + 1)
+        curve_sampler = build_sampler(config.eval_data, config, model.image_size, Dist(), config.seed + 1,
+                                      dataset=eval_dataset)
         stream = iter(curve_sampler)
         eval_batches = [torch.utils.data.default_collate([next(stream) for _ in range(config.batch_size)])
                         for _ in range(config.eval_batches)]
