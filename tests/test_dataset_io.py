@@ -189,7 +189,7 @@ def test_link_videos_hard_links_and_says_edits_reach_the_source(tmp_path, tiny_r
     assert "hard links" in caplog.text and "edits the source's too" in caplog.text
     video = next((ds / "videos").rglob("*.mp4"))
     assert os.stat(video).st_ino == os.stat(tmp_path / "new" / video.relative_to(ds)).st_ino
-    with pytest.raises(ValueError, match="link_videos.*shape the dataset into writes"):
+    with pytest.raises(ValueError, match="^link_videos shapes the dataset into writes; the out file"):
         relabel_dataset(tiny_rn, ds, tmp_path / "r.parquet", text="x", link_videos=True, progress=False)
 
 
@@ -333,3 +333,13 @@ def test_a_closed_pipe_ends_quietly(tmp_path):
                           f"sys.exit(console())' models --json | true", shell=True, capture_output=True, text=True,
                           cwd=tmp_path, env={**os.environ, "PYTHONPATH": str(Path(__file__).parents[1] / "src")})
     assert "Traceback" not in proc.stderr and "BrokenPipeError" not in proc.stderr
+
+
+def test_a_folder_that_appeared_while_it_was_built_is_left_alone(tmp_path):
+    target = tmp_path / "new"
+    with pytest.raises(FileExistsError, match="appeared while this command built it"):
+        with jobs.atomic_folder(target) as tmp:
+            (tmp / "a").write_text("mine")
+            target.mkdir()  # another command's dataset, finished first
+            (target / "b").write_text("theirs")
+    assert [p.name for p in target.iterdir()] == ["b"] and not (tmp_path / ".new.tmp").exists()

@@ -95,11 +95,12 @@ def _alive(pid: Any) -> bool:
     return True
 
 
-def lock_folder(path: str | os.PathLike, command: str, flag: str = "--out") -> FolderLock:
+def lock_folder(path: str | os.PathLike, command: str, flag: str = "--out", *, shown: str | None = None) -> FolderLock:
     """Hold `path` (created when missing) as the one folder `liv <command>` writes, until `release()` or
     the process ends (a kill -9 included: the kernel drops the flock). A second writer, of any command,
     is refused at once with the holder's pid and command; a lock left by a dead process is taken over
-    with a line that says so. Taking a folder this process holds already just counts up."""
+    with a line that says so. Taking a folder this process holds already just counts up. `shown`: how
+    messages name the folder (default "FLAG PATH")."""
     import fcntl
     import sys
     import time
@@ -117,8 +118,8 @@ def lock_folder(path: str | os.PathLike, command: str, flag: str = "--out") -> F
             os.close(fd)
             who = (f"pid {holder.get('pid', '?')} (`liv {holder.get('command', '?')}`, started "
                    f"{holder.get('started', '?')})") if holder else "another process"
-            raise FolderBusy(f"{flag} {path} is being written by {who}; wait for it to finish, or pick another "
-                             f"{flag} (one writer per folder)") from None
+            raise FolderBusy(f"{shown or f'{flag} {path}'} is being written by {who}; wait for it to finish, or "
+                             f"pick another {flag} (one writer per folder)") from None
         try:  # a holder that released (and unlinked) the file while we opened it: lock the new file instead
             if os.stat(folder / LOCK).st_ino == os.fstat(fd).st_ino:
                 break
@@ -292,7 +293,14 @@ def atomic_folder(path: str | os.PathLike, *, replace: bool = False) -> Iterator
         os.chmod(tmp, 0o777 & ~_umask())  # a folder follows the umask (mkdir's mode is masked already)
         if path.is_dir() and (replace or not any(path.iterdir())):
             shutil.rmtree(path)
-        os.replace(tmp, path)
+        try:
+            os.replace(tmp, path)
+        except OSError as e:
+            if not path.exists():
+                raise
+            raise FileExistsError(f"{path} appeared while this command built it (another command wrote it "
+                                  f"meanwhile); it is left as it is and this copy is discarded: pick another "
+                                  f"folder") from e
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 

@@ -302,9 +302,10 @@ def _relabel(model, source, out, into, text, text_from_task, goal_image, goal_im
     if last_frame not in LAST_FRAME:
         raise SettingError("{} must be one of " + ", ".join(LAST_FRAME) + "; got " + literal(repr(last_frame)),
                            "last_frame")
-    if into is None and (last_frame != "zero" or link_videos):
-        raise SettingError("{} and {} shape the dataset {} writes; the {} file marks a last frame with null and "
-                           "has no videos", ["last_frame", "link_videos"], "into", "into", "out")
+    given = [name for name, on in (("last_frame", last_frame != "zero"), ("link_videos", link_videos)) if on]
+    if into is None and given:
+        raise SettingError("{} shape" + ("s" if len(given) == 1 else "") + " the dataset {} writes; the {} file marks "
+                           "each last frame with null and has no videos", given, "into", "out")
     if batch_size < 1:
         raise SettingError("{} must be >= 1; got " + literal(batch_size), "batch_size")
     if out is None and into is None:
@@ -375,7 +376,8 @@ def _relabel(model, source, out, into, text, text_from_task, goal_image, goal_im
                                camera=camera, frame_offset=frame_offset)
     manifest = parts_dir / _MANIFEST
     existed = parts_dir.exists()
-    hold.enter_context(lock_folder(parts_dir, "relabel", "--" + flag))  # one relabelling per output
+    hold.enter_context(lock_folder(parts_dir, "relabel", "--" + flag,  # one relabelling per output
+                                   shown=f"--{flag} {out if out is not None else into} (its parts folder {parts_dir})"))
     if existed and not manifest.is_file():
         raise SettingError(literal(parts_dir) + " holds no " + _MANIFEST + ", so its parts cannot be matched to "
                            "these settings; remove the folder to start over, or pick another {}", flag)
@@ -535,6 +537,7 @@ def dataset_tree(root: Path) -> tuple[list[Path], list[tuple[Path, str]]]:
     return files, links
 
 
+VIDEO_SUFFIXES = (".mp4", ".mkv", ".webm", ".mov", ".avi")
 FICLONE = 0x40049409  # Linux's ioctl that shares a file's blocks copy-on-write (btrfs, XFS with reflink, bcachefs)
 
 
@@ -596,10 +599,7 @@ def write_rewarded_dataset(dataset, rewards, into: str | os.PathLike, metadata: 
                 "done_column": "next.done" if add_done else None}
     files, links = dataset_tree(root)
     rewritten = {p.relative_to(root) for p in data_files(dataset)}
-    videos = set()
-    for ep in range(len(dataset.episodes)):
-        with contextlib.suppress(ValueError):
-            videos.add(Path(dataset.video_path(ep)).resolve().relative_to(root))
+    videos = {rel for rel in files if rel.suffix.lower() in VIDEO_SUFFIXES}  # every camera's, not only the one read
     placed = {"reflink": 0, "copy": 0, "hard link": 0}
     with atomic_folder(into) as tmp:
         for rel in files:

@@ -162,7 +162,7 @@ def read_image(path: Path, episode: int | None = None) -> np.ndarray:
             with Image.open(path) as image:
                 return _to_rgb(image, path, where)
     except FileNotFoundError as e:
-        raise DatasetError(f"{path}: frame file missing{where}") from e
+        raise DatasetError(f"{path}: {'frame file' if episode is not None else 'image file'} missing{where}") from e
     except Image.DecompressionBombError as e:
         # Pillow gives the size only in its message ("Image size (N pixels) exceeds limit of M pixels, ...")
         found = re.search(r"\((\d+) pixels\)", str(e))
