@@ -436,7 +436,8 @@ def test_no_output_inside_the_input_it_reads(tmp_path, actions2d, capsys):
                  "--out", str(tmp_path / "clip" / "o")]) == 1
     assert "lies inside" in _err(capsys) and not (tmp_path / "clip" / "o").exists()
     for command in (["eval-reward"], ["embed"]):
-        assert main([*command, "--data", str(actions2d), "--out", str(actions2d / "meta" / "x")]) == 1
+        assert main([*command, "--model", "tiny-rn", "--data", str(actions2d),
+                     "--out", str(actions2d / "meta" / "x")]) == 1
         assert "lies inside" in _err(capsys)
     assert _bc(["--out", str(actions2d / "bc"), "--data", str(actions2d), *BC, "--steps", "2"]) == 1
     assert "lies inside" in _err(capsys) and not (actions2d / "bc").exists()

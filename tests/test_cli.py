@@ -126,6 +126,7 @@ def test_output_folders_are_checked_before_any_work(tmp_path, capsys):
     (tmp_path / "file").write_text("x")
     for command in (["eval-reward", "--data", str(tmp_path / "d")], ["embed", "--data", str(tmp_path / "d")],
                     ["reward", "--video", str(tmp_path / "missing.mp4"), "--text", "push"]):
+        command = [*command, "--model", "tiny-rn"]
         assert main([*command, "--out", str(tmp_path / "file")]) == 1
         assert "--out " + str(tmp_path / "file") + ": is a file" in capsys.readouterr().err
         assert main([*command, "--out", "/proc/open-liv-no-such/out"]) == 1

@@ -343,3 +343,42 @@ def test_a_folder_that_appeared_while_it_was_built_is_left_alone(tmp_path):
             target.mkdir()  # another command's dataset, finished first
             (target / "b").write_text("theirs")
     assert [p.name for p in target.iterdir()] == ["b"] and not (tmp_path / ".new.tmp").exists()
+
+
+def test_a_lock_whose_record_cannot_be_written_is_let_go(tmp_path, monkeypatch):
+    import errno
+
+    def full(*args):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(os, "pwrite", full)
+    with pytest.raises(jobs.DiskFullError, match=r"\.open_liv\.lock: the disk is full"):
+        jobs.lock_folder(tmp_path / "run", "train")
+    monkeypatch.undo()
+    with jobs.lock_folder(tmp_path / "run", "train"):  # not "busy": the failed attempt kept no lock
+        pass
+
+
+def test_a_folder_removed_and_made_anew_is_locked_anew(tmp_path):
+    import shutil
+
+    first = jobs.lock_folder(tmp_path / "run", "reward")
+    shutil.rmtree(tmp_path / "run")
+    second = jobs.lock_folder(tmp_path / "run", "reward")
+    assert second is not first
+    probe = subprocess.run([sys.executable, "-c", "import sys; from open_liv.jobs import lock_folder; "
+                            "lock_folder(sys.argv[1], 'reward')", str(tmp_path / "run")],
+                           capture_output=True, text=True)
+    assert probe.returncode != 0 and "is being written by pid" in probe.stderr
+    first.release()  # the old hold leaves the new holder's lock file alone
+    assert (tmp_path / "run" / jobs.LOCK).exists()
+    second.release()
+    assert not (tmp_path / "run" / jobs.LOCK).exists()
+
+
+def test_a_claim_for_a_library_call_ends_with_it(tmp_path):
+    with jobs.claimed_folder(tmp_path / "p", "plan"):
+        assert (tmp_path / "p" / jobs.LOCK).exists()
+    assert not (tmp_path / "p" / jobs.LOCK).exists()
+    with jobs.lock_folder(tmp_path / "p", "plan"):  # free for the next command
+        pass

@@ -117,7 +117,7 @@ def test_progress_weight_nan_is_refused_by_its_flag_not_blamed_on_lr(dataset, tm
     (dict(clip_weight=-1.0), "^clip_weight must be >= 0; got -1.0$"),
     (dict(text_alpha=1.5), r"^text_alpha must lie in \[0, 1\]; got 1.5$"),
     (dict(tcn_alpha=-0.5, objective="tcn+clip"), r"^tcn_alpha must lie in \[0, 1\]; got -0.5$"),
-    (dict(progress_temperature=0.0), "^progress_temperature must be > 0; got 0.0$"),
+    (dict(progress_weight=1.0, progress_temperature=0.0), "^progress_temperature must be > 0; got 0.0$"),
     (dict(temperature="fixed", temperature_value=0.0), "^temperature_value must be > 0; got 0.0$"),
     (dict(image_size=10000), r"^image_size must be at most 1024 \(got 10000\)"),
     (dict(image_size=16), "^image_size must be a multiple of 16 and at least 32; got 16$"),
@@ -306,7 +306,7 @@ def test_liv_plan_says_the_goal_marker_mismatch_before_planning(tmp_path, tiny_r
         raise Stop
 
     run, _ = _run_with_model(tmp_path, tiny_rn, True)
-    monkeypatch.setattr(job, "claim_folder", stop)
+    monkeypatch.setattr(job, "claimed_folder", stop)
     with caplog.at_level(logging.WARNING, logger="open_liv"), pytest.raises(Stop):
         job.run_plan(PlanConfig(task="button-press", out=tmp_path / "p", model=ModelSpec(model=str(run / "final")),
                                 hide_goal_marker=True))

@@ -136,17 +136,13 @@ class SimilarityArgs:
 
 
 def similarity(args: SimilarityArgs) -> int:
-    import numpy as np
     import torch
-    from PIL import Image
 
+    from .data.base import read_image
+
+    args.weights.check()
+    frames = [read_image(path) for path in args.images]  # every PIL mode by its range (16-bit grey scaled)
     model = args.weights.load()
-    frames = []
-    for path in args.images:
-        try:
-            frames.append(np.asarray(Image.open(path).convert("RGB")))
-        except (OSError, ValueError) as e:
-            raise SystemExit(f"liv similarity: cannot read image {path}: {e}") from None
     with torch.inference_mode():
         s = model.similarity(model.encode_image(frames)[:, None], model.encode_text(args.text)[None])
     width = max(len(str(p)) for p in args.images)
@@ -320,6 +316,7 @@ def reward(args: RewardArgs) -> int:
 
     if args.fps <= 0:
         raise ValueError(f"--fps must be > 0 (frames per second of a frame folder); got {args.fps:g}")
+    args.weights.check()
     claim_folder(args.out, "reward", own_files=("values.csv",), inputs=(args.video, args.data))
     clip, text, goal = _clip_and_goal(args, "reward")
     model = args.weights.load()
@@ -354,6 +351,7 @@ def eval_reward(args: EvalRewardArgs) -> int:
     from .evaluation import evaluate_dataset, format_evaluation, save_evaluation
     from .jobs import claim_folder
 
+    args.weights.check()
     claim_folder(args.out, "eval-reward", own_files=("metrics.json",), inputs=(args.data,))
     dataset = open_dataset(args.data, camera=args.read.camera, frame_offset=args.read.frame_offset)
     model = args.weights.load()
@@ -397,6 +395,7 @@ def embed(args: EmbedArgs) -> int:
 
     if args.batch_size < 1:
         raise ValueError(f"--batch-size must be >= 1; got {args.batch_size}")
+    args.weights.check()
     claim_folder(args.out, "embed", own_files=("frames.parquet",), inputs=(args.data,))
     dataset = open_dataset(args.data, camera=args.read.camera, frame_offset=args.read.frame_offset)
     model = args.weights.load()
@@ -455,6 +454,7 @@ def relabel(args: RelabelArgs) -> int:
         raise ValueError("--camera and --frame-offset apply to datasets, not to a replay-buffer .npz")
     if args.out is None and args.into is None:
         raise ValueError("give where to write: --out FILE.parquet, --into NEW_DATASET, or both")
+    args.weights.check()
     for target in (args.out, args.into):
         if target is not None:
             writable_dir(target.parent, "--out" if target == args.out else "--into")
@@ -682,6 +682,7 @@ def report(args: ReportArgs) -> int:
         writable_dir(out.parent)
         path = report_from_evaluation(args.eval, out, data=args.data)
     else:
+        args.weights.check()
         if args.out is not None:
             out = args.out
         elif args.video is not None:

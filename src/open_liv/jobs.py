@@ -60,9 +60,11 @@ class FolderLock:
         self.count -= 1
         if self.count > 0 or self.fd < 0:
             return
-        _held.pop(self.folder, None)
+        if _held.get(self.folder) is self:
+            del _held[self.folder]
         with contextlib.suppress(OSError):
-            os.unlink(self.folder / LOCK)  # a clean end leaves no lock file behind (a kill -9 leaves its record)
+            if _same_file(self.folder / LOCK, self.fd):  # not a newer holder's (the folder made anew meanwhile)
+                os.unlink(self.folder / LOCK)  # a clean end leaves no lock file behind (a kill -9 leaves its record)
         os.close(self.fd)  # closing the descriptor drops the flock
         self.fd = -1
 
@@ -74,6 +76,13 @@ class FolderLock:
 
 
 _held: dict[Path, FolderLock] = {}
+
+
+def _same_file(path: Path, fd: int) -> bool:
+    try:
+        return os.stat(path).st_ino == os.fstat(fd).st_ino
+    except FileNotFoundError:
+        return False
 
 
 def _holder(fd: int) -> dict:
@@ -101,19 +110,24 @@ def lock_folder(path: str | os.PathLike, command: str, flag: str = "--out", *, s
     is refused at once with the holder's pid and command; a lock left by a dead process is taken over
     with a line that says so. Taking a folder this process holds already just counts up. `shown`: how
     messages name the folder (default "FLAG PATH")."""
+    import errno
     import fcntl
-    import sys
-    import time
 
     folder = writable_dir(path, flag).resolve()
     if folder in _held:
-        _held[folder].count += 1
-        return _held[folder]
+        if _same_file(folder / LOCK, _held[folder].fd):
+            _held[folder].count += 1
+            return _held[folder]
+        _held.pop(folder)  # the folder was removed and made anew: that old hold guards nothing
     while True:
         fd = os.open(folder / LOCK, os.O_RDWR | os.O_CREAT, 0o666 & ~_umask())
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
+        except OSError as e:
+            if e.errno not in (errno.EWOULDBLOCK, errno.EAGAIN):  # no locks on this file system (NFS without lockd)
+                os.close(fd)
+                raise OutputError(f"{flag} {path}: cannot lock {LOCK} there ({e.strerror}); this file system gives "
+                                  f"no locks, so pick a folder on a local disk") from None
             holder = _holder(fd)
             os.close(fd)
             who = (f"pid {holder.get('pid', '?')} (`liv {holder.get('command', '?')}`, started "
@@ -126,6 +140,17 @@ def lock_folder(path: str | os.PathLike, command: str, flag: str = "--out", *, s
         except FileNotFoundError:
             pass
         os.close(fd)
+    try:
+        return _take(fd, folder, path, command)
+    except BaseException:
+        os.close(fd)  # a record that cannot be written (a full disk): the lock goes with the descriptor
+        raise
+
+
+def _take(fd: int, folder: Path, path: str | os.PathLike, command: str) -> FolderLock:
+    import sys
+    import time
+
     previous = _holder(fd)
     if previous.get("pid") is not None and int(previous.get("pid", -1)) != os.getpid():
         state = "no longer running" if not _alive(previous["pid"]) else "its lock released"
@@ -133,8 +158,9 @@ def lock_folder(path: str | os.PathLike, command: str, flag: str = "--out", *, s
                  previous.get("command", "?"), previous.get("started", "?"), state)
     record = {"pid": os.getpid(), "command": command, "argv": sys.argv[1:],
               "started": time.strftime("%Y-%m-%d %H:%M:%S")}
-    os.ftruncate(fd, 0)
-    os.pwrite(fd, (json.dumps(record) + "\n").encode(), 0)
+    with naming_disk_full(folder / LOCK):
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, (json.dumps(record) + "\n").encode(), 0)
     _held[folder] = lock = FolderLock(folder, fd)
     return lock
 
@@ -165,6 +191,18 @@ def refuse_inputs(path: str | os.PathLike, inputs: Iterable, command: str, flag:
         if not given.is_dir() and Path(path).resolve() == given.resolve():
             raise OutputError(f"{flag} {path} is {given}, which `liv {command}` reads; writing it would destroy "
                               f"the input: pick another {flag}")
+
+
+@contextlib.contextmanager
+def claimed_folder(path: str | os.PathLike, command: str, flag: str = "--out", **kwargs) -> Iterator[Path]:
+    """`claim_folder` whose lock ends with the block (a library call's life, not the process's)."""
+    claimed = claim_folder(path, command, flag, **kwargs)
+    try:
+        yield claimed
+    finally:
+        lock = _held.get(claimed.resolve())
+        if lock is not None:
+            lock.release()
 
 
 def claim_folder(path: str | os.PathLike, command: str, flag: str = "--out", *,

@@ -43,18 +43,14 @@ class ModelSpec:
 
         import torch
 
-        from .jobs import SettingError
         from .model import create_model
 
-        if self.model is None or not str(self.model).strip():
-            raise SettingError("give the model: {} DIR (a trained model: RUN/final, `liv convert`'s output), or {} "
-                               "ARCH {} WEIGHTS; {} ARCH alone scores with random weights (a baseline)", "model",
-                               "model", "pretrained", "model")
+        self.check()
         seed = RANDOM_INIT_SEED if seed is None else seed
         with contextlib.ExitStack() as scope:
-            if seed >= 0:
+            if seed >= 0:  # random init runs on the CPU: its generator only, the caller's CUDA state untouched
                 scope.enter_context(torch.random.fork_rng(devices=[]))
-                torch.manual_seed(seed)
+                torch.default_generator.manual_seed(seed)
             model = create_model(self.model, pretrained=self.pretrained, allow_torchscript=self.allow_torchscript,
                                  precision=self.precision, backend=self.backend)
         model.strict_text = self.strict_text
@@ -63,6 +59,15 @@ class ModelSpec:
                 "model %s: random weights (%s; no --pretrained), so its values are meaningless: a baseline "
                 "only", self.model, f"seed {seed}" if seed >= 0 else "the run's seed")
         return model
+
+    def check(self) -> None:
+        """A SettingError unless a model is named (before a command claims its folder or reads anything)."""
+        from .jobs import SettingError
+
+        if self.model is None or not str(self.model).strip():
+            raise SettingError("give the model: {} DIR (a trained model: RUN/final, `liv convert`'s output), or {} "
+                               "ARCH {} WEIGHTS; {} ARCH alone scores with random weights (a baseline)", "model",
+                               "model", "pretrained", "model")
 
     def name(self) -> str:
         """The model as the user named it: its directory or file, or the architecture (with its weights)."""

@@ -344,11 +344,7 @@ def _relabel(model, source, out, into, text, text_from_task, goal_image, goal_im
                                + " is " + literal(kind) + ": use {} FILE.parquet", "into", "out")
         if into.exists() and (not into.is_dir() or any(into.iterdir())):
             shown = literal(into)
-            leftover = into.with_name(into.name + ".rewards.parquet.parts")
-            done = (into / "meta" / "info.json").is_file() and "next.reward" in into.joinpath(
-                "meta", "info.json").read_text()
-            if out is None and done and (leftover / _MANIFEST).is_file():
-                shutil.rmtree(leftover)  # a run stopped between writing the dataset and its clean-up
+            if out is None and _remove_leftover_parts(into, source_path):
                 shown += " (written by an earlier run, stopped before its clean-up: its parts folder is now removed)"
             raise SettingError("{} " + shown + " already exists; give a new folder for the rewarded dataset",
                                "into")
@@ -462,6 +458,26 @@ def _relabel(model, source, out, into, text, text_from_task, goal_image, goal_im
     return {"frames": total, "transitions": int(sum(max(int(n) - 1, 0) for n in reader.lengths)),
             "episodes": len(reader.lengths), "frames_this_run": total - done,
             "seconds": time.perf_counter() - start_time, "file": out, "dataset": into, "videos": videos}
+
+
+def _remove_leftover_parts(into: Path, source_path: Path) -> bool:
+    """Remove the parts folder a run left when it was stopped after writing `into` (the rewarded dataset of
+    `source_path`) and before its clean-up; True when it did. A parts folder that is in use, or that
+    belongs to other work, is kept."""
+    from .data import open_dataset
+
+    leftover = into.with_name(into.name + ".rewards.parquet.parts")
+    if not (leftover / _MANIFEST).is_file():
+        return False
+    try:
+        written = reward_metadata(data_files(open_dataset(into))[0])["source"]["path"]
+        with lock_folder(leftover, "relabel", "--into"):
+            if written != str(source_path.resolve()):
+                return False
+            shutil.rmtree(leftover)
+    except (ValueError, OSError, IndexError, KeyError):  # not ours, unreadable, or in use: keep it
+        return False
+    return True
 
 
 def _check_rewardable(reader: "DatasetSource", into: Path, link_videos: bool) -> None:

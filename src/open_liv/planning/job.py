@@ -7,7 +7,7 @@ from typing import Any, Callable, Iterator
 
 import numpy as np
 
-from ..jobs import atomic_write_json, check_settings, claim_folder, map_in_processes
+from ..jobs import atomic_write_json, check_settings, claimed_folder, map_in_processes
 from .config import PlanConfig, goal_marker_warning
 from .metaworld import WARM_STARTS, EpisodeRunner, PlanSettings, oracle_reference
 
@@ -168,12 +168,16 @@ def plan_to_folder(settings: PlanSettings, episodes: int, out, *, model_id: str 
 def run_plan(config: PlanConfig, *, say: Callable[[str], None] = print, progress: bool = True) -> dict[str, Any]:
     """`liv plan`: validate, claim OUT, load the model once (its engine converted here, not in every
     worker), plan and write the folder (`plan_to_folder`); returns its summary."""
+    config.validate()
+    goal_marker_warning(config)  # the model's training renders, where its run records them
+    with claimed_folder(config.out, "plan", own_files=("settings.json",)):  # locked while it is planned
+        return _plan_claimed(config, say, progress)
+
+
+def _plan_claimed(config: PlanConfig, say: Callable[[str], None], progress: bool) -> dict[str, Any]:
     from ..envs.metaworld import select_gl_backend
     from ..tasks import get_task
 
-    config.validate()
-    goal_marker_warning(config)  # the model's training renders, where its run records them
-    claim_folder(config.out, "plan", own_files=("settings.json",))
     select_gl_backend()
     model_id, image_size = None, None
     if config.planner != "random" and config.reward == "model":

@@ -161,10 +161,13 @@ class TrainConfig:
             value = getattr(self, f.name)
             if hints[f.name] in (float, Optional[float]) and value is not None and not math.isfinite(value):
                 raise SettingError("{} must be a finite number; got " + str(value), f.name)
+        used = {"temperature_value": self.temperature != "none", "progress_temperature": bool(self.progress_weight)}
         for name, strict in (("lr", True), ("temperature_value", True), ("progress_temperature", True),
                              ("minutes", True), ("weight_decay", False), ("clip_weight", False),
                              ("vision_weight", False), ("lang_weight", False), ("tcn_weight", False),
                              ("progress_weight", False)):  # a weight below 0 would maximise its loss
+            if not used.get(name, True):
+                continue  # a setting its run does not use (an old run's record may hold anything there)
             value = getattr(self, name)
             if value is not None and (value <= 0 if strict else value < 0):
                 raise SettingError("{} must be " + (">" if strict else ">=") + " 0; got " + str(value), name)
