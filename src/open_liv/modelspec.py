@@ -46,6 +46,7 @@ class ModelSpec:
         from .model import create_model
 
         self.check()
+        assert self.model is not None  # (checked: for the type checker)
         seed = RANDOM_INIT_SEED if seed is None else seed
         with contextlib.ExitStack() as scope:
             if seed >= 0:  # random init runs on the CPU: its generator only, the caller's CUDA state untouched
