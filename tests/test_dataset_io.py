@@ -204,6 +204,18 @@ def test_a_link_out_of_the_source_is_refused_and_nothing_is_copied(tmp_path, tin
     assert not (tmp_path / "new").exists() and not list(tmp_path.glob("*.parts"))
 
 
+def test_a_link_loop_or_a_dangling_link_is_refused_by_name(tmp_path, tiny_rn):
+    ds = _dataset(tmp_path / "ds")
+    (ds / "a").symlink_to("b")
+    (ds / "b").symlink_to("a")
+    with pytest.raises(ValueError, match="/a is a link that loops back on itself"):
+        relabel_dataset(tiny_rn, ds, into=tmp_path / "new", text="x", progress=False)
+    (ds / "a").unlink()
+    with pytest.raises(ValueError, match="/b is a link to a, which does not exist"):
+        relabel_dataset(tiny_rn, ds, into=tmp_path / "new", text="x", progress=False)
+    assert not (tmp_path / "new").exists()
+
+
 def test_links_inside_the_source_stay_links_in_the_new_dataset(tmp_path, tiny_rn):
     ds = _dataset(tmp_path / "ds")
     (ds / "docs").mkdir()

@@ -171,8 +171,8 @@ def test_a_non_finite_demo_value_names_the_dataset_episode_column_and_frame(tmp_
     data = _demos(tmp_path / "ds", **planted)
     episode, frame, component, value = planted[column]
     run = tmp_path / "run"
-    assert main(["bc", "train", "--out", str(run), "--data", str(data), "--task-encoding", "onehot", "--hidden", "8",
-                 "--steps", "4", "--checkpoint-every", "2"]) == 1
+    assert main(["bc", "train", "--model", "tiny-rn", "--out", str(run), "--data", str(data), "--task-encoding",
+                 "onehot", "--hidden", "8", "--steps", "4", "--checkpoint-every", "2"]) == 1
     err = _err(capsys)
     assert f"{data}: episode {episode} " in err and f"{column}[{component}] is {value} at frame {frame}" in err
     assert "--lr" not in err and "finite" in err

@@ -553,6 +553,8 @@ def bc_train(args, argv: list[str]) -> int:
     else:
         if config.data is None:
             raise ValueError("give the demo dataset: --data DS (or --resume to continue the run in --out)")
+        if not config.no_image or config.task_encoding == "text":  # the encoder is used: named before the claim
+            config.encoder.check()
         claim_folder(config.out, "bc train", own_files=("policy.json",), inputs=(config.data,))
         given |= {"data", "out", "encoder"}  # never a preset's
         result = train_bc(apply_preset(PRESETS[args.preset], {k: getattr(config, k) for k in given}))

@@ -537,7 +537,11 @@ def dataset_tree(root: Path) -> tuple[list[Path], list[tuple[Path, str]]]:
                 continue
             rel = path.relative_to(root)
             if path.is_symlink():
-                target = path.resolve()
+                try:
+                    target = path.resolve()
+                except (RuntimeError, OSError):  # Python 3.11 raises RuntimeError on a loop, later ones OSError
+                    raise SettingError(literal(path) + " is a link that loops back on itself (" + literal(
+                        os.readlink(path)) + " ...); remove it before {}", "into") from None
                 if not target.exists():
                     raise SettingError(literal(path) + " is a link to " + literal(os.readlink(path)) + ", which does "
                                        "not exist; fix or remove the link before {}", "into")

@@ -327,11 +327,12 @@ def _train(config: TrainConfig, hold: contextlib.ExitStack) -> TrainResult:
         start_step = int(state["step"])
     config.validate()
     run = config.out
+    if d.main and not (run.exists() and not run.is_dir()):  # held first: a live run is named as such
+        hold.enter_context(lock_folder(run, "train"))
     if state is None:
         check_new_run_folder(run)
     if d.main:
         writable_dir(run)
-        hold.enter_context(lock_folder(run, "train"))
     dataset = open_training_dataset(config.data, config)  # its episodes checked before the model is built
     eval_dataset = (open_training_dataset(config.eval_data, config) if config.eval_data is not None and d.main
                     else None)
