@@ -246,10 +246,12 @@ def train_command(args, argv: list[str]) -> int:
     elif preset is not None:
         config = apply_preset(PRESETS[preset], {k: getattr(config, k) for k in given})
     result = train(config)
-    if result.interrupted:
-        print(f"liv train: interrupted at step {result.step}, checkpointed; continue with: liv train --resume "
-              f"{result.run}", file=sys.stderr)
-        return 130
+    if result.stopped_by:
+        from .runs import resume_line
+
+        print(resume_line("train", result.step, result.stopped_by, f"liv train --resume {result.run}"),
+              file=sys.stderr)
+        return result.exit_code
     if result.final is None:  # not rank 0 of a torchrun job
         return 0
     print(f"trained {result.step} steps in {result.seconds / 60:.1f} min -> {result.final} (metrics: "
@@ -536,7 +538,7 @@ def _bc_train_args():
 
 
 def bc_train(args, argv: list[str]) -> int:
-    from .jobs import apply_preset, claim_folder
+    from .jobs import apply_preset
     from .policy import PRESETS, BCConfig, resume_bc, train_bc
 
     config = args.config
@@ -544,20 +546,20 @@ def bc_train(args, argv: list[str]) -> int:
     if args.resume:
         if not (config.out / "policy.json").is_file():
             raise FileNotFoundError(f"--resume: {config.out} holds no `liv bc train` run (no policy.json) to continue")
-        claim_folder(config.out, "bc train", own_files=("policy.json",))
         changes = {k: getattr(config, k) for k in given - {"encoder"}}
         changes |= {k: getattr(config.encoder, k) for k in flags_given(argv, ModelSpec)}  # named by their flags
         if "preset" in flags_given(argv, args):
             changes["preset"] = args.preset  # refused by the resume rule: the run keeps its own settings
         result = resume_bc(config.out, **changes)
     else:
-        if config.data is None:
-            raise ValueError("give the demo dataset: --data DS (or --resume to continue the run in --out)")
-        if not config.no_image or config.task_encoding == "text":  # the encoder is used: named before the claim
-            config.encoder.check()
-        claim_folder(config.out, "bc train", own_files=("policy.json",), inputs=(config.data,))
         given |= {"data", "out", "encoder"}  # never a preset's
         result = train_bc(apply_preset(PRESETS[args.preset], {k: getattr(config, k) for k in given}))
+    if result["stopped_by"]:
+        from .runs import EXIT_CODES, resume_line
+
+        print(resume_line("bc train", result["step"], result["stopped_by"], f"liv bc train --out {result['run']} "
+                          f"--resume"), file=sys.stderr)
+        return EXIT_CODES[result["stopped_by"]]
     if result["trained"] == 0:
         print(f"{result['run']} is at step {result['step']} already (its last logged loss {result['loss']:.4f}); "
               f"nothing to train: give --steps N > {result['step']} to continue it")

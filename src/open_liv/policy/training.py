@@ -22,8 +22,10 @@ import torch
 import tyro
 from torch import nn
 
-from ..jobs import SettingError, literal, resume_with
+from .. import runs
+from ..jobs import SettingError, atomic_write_json, literal
 from ..modelspec import ModelSpec, model_fingerprint
+from ..runs import checkpoint_paths, read_metrics  # noqa: F401 (checkpoint_paths: the old import path)
 
 PROPRIO_DIMS = {"hand": 4, "none": 0}  # MetaWorld's state: hand xyz, gripper, then object poses
 
@@ -202,52 +204,33 @@ def demo_arrays(dataset, config: BCConfig, model) -> tuple[np.ndarray, np.ndarra
     return policy_inputs(layout, image, task, state), actions, layout, skipped
 
 
-def checkpoint_paths(run: Path) -> list[Path]:
-    """A `liv bc train` run's checkpoint files, oldest first."""
-    return sorted((run / "checkpoints").glob("step_*.pt"))
+FORMAT = "open_liv-bc"
+WHAT = "a `liv bc train`"
 
 
 def _save(run: Path, policy, optimizer, generator, step: int, window: list[float]) -> Path:
-    path = run / "checkpoints" / f"step_{step:08d}.pt"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    from ..training.checkpoints import save_atomically  # a full disk: an error naming the file and the fix
-
     # the losses since the last log line: a resumed run logs the same mean as an uninterrupted one
-    return save_atomically({"format": "open_liv-bc", "step": step, "policy": policy.state_dict(),
-                            "optimizer": optimizer.state_dict(), "generator": generator.get_state(),
-                            "window": torch.tensor(window, dtype=torch.float64)}, path,
-                           resume=f"liv bc train --out {run} --resume",
-                           restart=f"continue with `liv bc train --out {run} --resume` (from step 0)")
+    return runs.save_checkpoint(run, step, {"format": FORMAT, "step": step, "policy": policy.state_dict(),
+                                            "optimizer": optimizer.state_dict(), "generator": generator.get_state(),
+                                            "window": torch.tensor(window, dtype=torch.float64)},
+                                resume=f"liv bc train --out {run} --resume",
+                                restart=f"continue with `liv bc train --out {run} --resume` (from step 0)")
 
 
 def _load_checkpoint(path: Path) -> dict:
     """A `liv bc train` checkpoint; anything else (a pickle of arbitrary objects, a cut-short file) is a
-    ValueError naming the file."""
-    import pickle
-    import zipfile
-
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError as e:
-        raise ValueError(f"{path}: not a `liv bc train` checkpoint: it holds pickled objects beyond tensors, "
-                         f"which are never loaded (they could run code)") from e
-    except (RuntimeError, EOFError, zipfile.BadZipFile, OSError) as e:
-        raise ValueError(f"{path}: unreadable checkpoint, cut short or corrupt ({str(e).splitlines()[0]})") from e
-    if not isinstance(state, dict) or state.get("format") != "open_liv-bc":
-        raise ValueError(f"{path}: not a `liv bc train` checkpoint")
-    return state
+    CheckpointError (a ValueError) naming the file."""
+    return runs.read_checkpoint(path, FORMAT, WHAT)
 
 
 def _last_good_checkpoint(run: Path) -> tuple[Path, dict] | None:
     """The newest readable checkpoint of a run; a cut-short newer one is reported and skipped."""
-    import logging
+    from ..weights import CheckpointError
 
-    for path in reversed(checkpoint_paths(run)):
-        try:
-            return path, _load_checkpoint(path)
-        except ValueError as e:
-            logging.getLogger("open_liv").warning(f"{e}; falling back to the checkpoint before it")
-    return None
+    try:
+        return runs.last_good_checkpoint(run, FORMAT, WHAT)
+    except CheckpointError:  # none readable: the run starts over from step 0, as before
+        return None
 
 
 def read_policy_meta(run: Path) -> dict:
@@ -259,18 +242,6 @@ def read_policy_meta(run: Path) -> dict:
         return json.loads(meta_file.read_text())
     except ValueError as e:
         raise ValueError(f"{meta_file}: unreadable ({e}); the run's settings are lost: start a new run") from e
-
-
-def read_metrics(path: Path) -> list[dict]:
-    """The records of a metrics.jsonl; a line cut short by a crash is skipped."""
-    records = []
-    if path.is_file():
-        for line in path.read_text().splitlines():
-            try:
-                records.append(json.loads(line))
-            except ValueError:
-                continue
-    return records
 
 
 def load_policy(run: Path, checkpoint: Path | None = None) -> tuple[BCPolicy, dict, int]:
@@ -303,14 +274,9 @@ def resume_bc(run: str | os.PathLike, *, steps: int | None = None, progress: boo
     if not (run / "policy.json").is_file():
         raise FileNotFoundError(f"--resume {run}: no policy.json there (nothing to continue)")
     saved = BCConfig.from_dict(read_policy_meta(run)["config"])
-    config = resume_with(saved, {**changes, **({} if steps is None else {"steps": steps})}, BC_RESUMABLE, run=run)
     found = _last_good_checkpoint(run)
-    done = 0 if found is None else int(found[1]["step"])
-    if config.steps < 1:
-        raise SettingError("{} must be >= 1; got " + str(config.steps), "steps")
-    if config.steps < done:
-        raise SettingError("{} " + f"{config.steps}: " + literal(run) + f" has trained {done} steps already; give "
-                           + "{} " + f">= {done} to continue it (a run is never cut back)", "steps", "steps")
+    config = runs.resume_settings(saved, {**changes, **({} if steps is None else {"steps": steps})}, BC_RESUMABLE,
+                                  run=run, done=0 if found is None else int(found[1]["step"]))
     return train_bc(dataclasses.replace(config, out=run, progress=progress), resume=True)
 
 
@@ -320,17 +286,27 @@ def train_bc(config: BCConfig, *, resume: bool = False) -> dict:
 
     Checkpoints are atomic; a resumed run draws the same batches as an uninterrupted one.
     """
-    from tqdm.auto import tqdm
+    config.validate()
+    if config.data is None:
+        raise SettingError("{} is required: the demo dataset to imitate (or resume the run in --out)", "data")
+    if not config.no_image or config.task_encoding == "text":  # the encoder is used: named before the claim
+        config.encoder.check()
 
+    def check_new(run: Path) -> None:
+        if (run / "policy.json").exists():
+            raise FileExistsError(f"{run} holds a policy run already; continue it with --resume or pick another "
+                                  f"--out")
+
+    with runs.claimed_run(config.out, "bc train", own_files=("policy.json",), inputs=(config.data,),
+                          check_new=None if resume else check_new):
+        return _train_bc(config, resume)
+
+
+def _train_bc(config: BCConfig, resume: bool) -> dict:
     from ..data import open_dataset
 
     run = Path(config.out)
     meta_file = run / "policy.json"
-    if not resume and meta_file.exists():
-        raise FileExistsError(f"{run} holds a policy run already; continue it with --resume or pick another --out")
-    config.validate()
-    if config.data is None:
-        raise SettingError("{} is required: the demo dataset to imitate", "data")
     dataset = open_dataset(config.data, camera=config.camera)
     demo_episodes(dataset, config)  # refused before any work: missing or non-finite actions and states
     torch.manual_seed(config.seed)
@@ -368,8 +344,7 @@ def train_bc(config: BCConfig, *, resume: bool = False) -> dict:
         generator.set_state(state["generator"])
         step = int(state["step"])
         window = [float(v) for v in state.get("window", torch.zeros(0)).tolist()]
-        for newer in [p for p in checkpoint_paths(run) if p.name > found[0].name]:  # cut short: redone
-            newer.unlink()
+        runs.drop_checkpoints_after(run, found[0])  # cut short: redone
     run.mkdir(parents=True, exist_ok=True)
     meta = {"config": config.to_dict(), "layout": {**dataclasses.asdict(layout), "dim": layout.dim},
             "action_dim": int(y.shape[1]), "frames": int(len(x)), "skipped": skipped, "embedding_key": embedding_key,
@@ -378,20 +353,20 @@ def train_bc(config: BCConfig, *, resume: bool = False) -> dict:
             "camera": str(getattr(dataset, "camera", None) or "corner").removeprefix("observation.images."),
             # rollouts render as the demos were: a dataset that does not say showed MetaWorld's goal marker
             "goal_marker": bool(getattr(dataset, "render_info", {}).get("render.goal_marker", True))}
-    from ..jobs import atomic_write_text
-
-    atomic_write_text(meta_file, json.dumps(meta, indent=2) + "\n")
-    log_file = run / "metrics.jsonl"
+    atomic_write_json(meta_file, meta)
+    log_file = run / runs.METRICS
+    if resume:  # lines past the checkpoint resumed from were lost with the kill: drop them
+        runs.truncate_metrics(log_file, step)
+    elif log_file.exists():  # a new run in a folder of ours that never reached policy.json
+        log_file.unlink()
     records = read_metrics(log_file)
-    if log_file.exists():  # lines past the checkpoint resumed from were lost with the kill: drop them
-        atomic_write_text(log_file, "".join(json.dumps(r) + "\n" for r in records if r.get("step", 0) <= step))
     xs, ys = torch.from_numpy(x), torch.from_numpy(y)
-    losses = [r["loss"] for r in records if "loss" in r and r.get("step", 0) <= step]
-    start, loss_value = time.perf_counter(), (losses[-1] if losses else math.nan)
-    bar = tqdm(total=config.steps, initial=step, desc="bc train", unit="step", disable=not config.progress)
+    losses = [r["loss"] for r in records if "loss" in r]
+    start, loss_value, start_step = time.perf_counter(), (losses[-1] if losses else math.nan), step
+    bar = runs.progress_bar(config.steps, step, "bc train", enabled=config.progress)
     policy.train()
-    with open(run / "metrics.jsonl", "a") as log:
-        while step < config.steps:
+    with runs.MetricsLog(run) as metrics, runs.Stop() as stop:
+        while step < config.steps and not stop.requested:
             index = torch.randint(len(xs), (config.batch_size,), generator=generator)
             loss = nn.functional.mse_loss(policy(xs[index]), ys[index])
             if not torch.isfinite(loss):
@@ -404,15 +379,16 @@ def train_bc(config: BCConfig, *, resume: bool = False) -> dict:
             if step % config.log_every == 0 or step == config.steps:
                 loss_value = float(np.mean(window))
                 window = []
-                log.write(json.dumps({"step": step, "loss": loss_value}) + "\n")
-                log.flush()
+                metrics.log(step, {"loss": loss_value})
                 bar.set_postfix(loss=f"{loss_value:.4f}")
-            if step % config.checkpoint_every == 0 or step == config.steps:
+            if step % config.checkpoint_every == 0 or step == config.steps or stop.requested:
                 _save(run, policy, optimizer, generator, step, window)
             bar.update(1)
+        if stop.requested:
+            bar.write(f"stopped by {stop.requested}: checkpoint of step {step} written to {run / runs.CHECKPOINTS}")
     bar.close()
     return {"run": run, "step": step, "loss": loss_value, "seconds": time.perf_counter() - start,
-            "frames": len(x), "skipped": skipped, "trained": step - (0 if found is None else int(found[1]["step"]))}
+            "frames": len(x), "skipped": skipped, "trained": step - start_step, "stopped_by": stop.requested}
 
 
 def _inputs_key(x: np.ndarray, y: np.ndarray, layout: InputLayout) -> str:

@@ -11,8 +11,6 @@ import json
 import logging
 import math
 import shutil
-import signal
-import threading
 import time
 import zlib
 from dataclasses import dataclass, field
@@ -22,15 +20,15 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
-from .. import objectives
+from .. import objectives, runs
 from ..data import LIVSampler, SamplerConfig, frame_roles, open_dataset
 from ..data.sampler import check_pairs_fit, sampling_rule
 from ..evaluation import evaluate_dataset
-from ..jobs import LOCK, SettingError, atomic_write_text, literal, lock_folder, writable_dir
+from ..jobs import SettingError, atomic_write_json, literal, writable_dir
 from ..model import LIVModel, create_model, is_model_directory, numerics_path
 from ..reward import encode_frames, inference
 from ..weights import CheckpointError
-from .checkpoints import checkpoint_paths, load_checkpoint, save_checkpoint
+from .checkpoints import load_checkpoint, save_checkpoint
 from .config import TrainConfig
 from .distributed import Dist, any_rank, gather, setup_distributed
 
@@ -166,40 +164,8 @@ def build_sampler(path: Path, config: TrainConfig, image_size: int, d: Dist, see
     return LIVSampler(dataset, sampler_config, rank=d.rank, world_size=d.world)
 
 
-class Logger:
-    """metrics.jsonl and TensorBoard on rank 0."""
-
-    def __init__(self, run: Path, enabled: bool):
-        self.enabled = enabled
-        self.tb = None
-        if enabled:
-            run.mkdir(parents=True, exist_ok=True)
-            self.file = open(run / "metrics.jsonl", "a")
-            try:
-                from torch.utils.tensorboard import SummaryWriter
-
-                self.tb = SummaryWriter(str(run / "tensorboard"))
-            except ImportError:
-                self.tb = None
-
-    def log(self, step: int, metrics: dict[str, float]) -> None:
-        if not self.enabled:
-            return
-        self.file.write(json.dumps({"step": step, **metrics}) + "\n")
-        self.file.flush()
-        if self.tb is not None:
-            for k, v in metrics.items():
-                self.tb.add_scalar(k, v, step)
-
-    def close(self) -> None:
-        if self.enabled:
-            self.file.close()
-            if self.tb is not None:
-                self.tb.close()
-
-
 @torch.no_grad()
-def evaluate(model: LIVModel, batches: list[dict], config: TrainConfig, step: int) -> dict[str, float]:
+def held_out_loss(model: LIVModel, batches: list[dict], config: TrainConfig, step: int) -> dict[str, float]:
     """The objective on fixed held-out batches, in eval mode (BatchNorm running statistics)."""
     was_training = model.training
     model.eval()
@@ -225,11 +191,17 @@ def reward_values(model: LIVModel, sampler: LIVSampler, episodes: int) -> list[d
     return out
 
 
-def reward_metrics(model: LIVModel, sampler: LIVSampler) -> dict[str, float]:
-    """The scalar reward-quality metrics of `liv eval-reward` on the held-out dataset (those it can measure)."""
-    result = evaluate_dataset(model, sampler.dataset, progress=False)
-    keys = ("voc_text", "voc_image", "goal_accuracy", "correct_minus_random", "success_auc")
-    return {k: float(result[k]) for k in keys if result.get(k) is not None}
+REWARD_METRICS = ("voc_text", "voc_image", "goal_accuracy", "correct_minus_random", "success_auc")
+
+
+def reward_evaluation(dataset) -> runs.Evaluate:
+    """The periodic evaluation `--eval-metrics` asks for: `liv eval-reward`'s scalar metrics of the
+    model on the held-out `dataset`."""
+    def evaluate(model: LIVModel, step: int) -> dict[str, float]:
+        result = evaluate_dataset(model, dataset, progress=False)
+        return {k: float(result[k]) for k in REWARD_METRICS if result.get(k) is not None}
+
+    return evaluate
 
 
 @dataclass
@@ -243,8 +215,18 @@ class TrainResult:
     """Stopped by --minutes before --steps."""
     seconds: float = 0.0
     """Training wall time in all (resumes included)."""
-    interrupted: bool = False
-    """Stopped by Ctrl-C (SIGINT): checkpointed at `step`, no final/; resume to continue."""
+    stopped_by: str | None = None
+    """"SIGINT" (Ctrl-C) or "SIGTERM" when a signal stopped it: checkpointed at `step`, no final/;
+    resume to continue."""
+
+    @property
+    def interrupted(self) -> bool:
+        return self.stopped_by is not None
+
+    @property
+    def exit_code(self) -> int:
+        """What `liv train` exits with: 0, or 130 / 143 after Ctrl-C / SIGTERM."""
+        return runs.EXIT_CODES.get(self.stopped_by or "", 0)
 
 
 RUN_FORMAT = "open_liv-run"
@@ -253,7 +235,7 @@ _RUN_KEYS = {"objective", "steps", "batch_size", "data"}  # what config.json of 
 
 def is_run_folder(folder: Path) -> bool:
     """True when `folder` was written by `train` (its config.json says so, or it holds checkpoints)."""
-    if checkpoint_paths(folder):
+    if runs.checkpoint_paths(folder):
         return True
     try:
         config = json.loads((folder / "config.json").read_text())
@@ -266,60 +248,26 @@ def check_new_run_folder(run: Path) -> None:
     """A new run goes into a missing or empty folder, or one of ours that never reached a checkpoint."""
     if run.exists() and not run.is_dir():
         raise FileExistsError(f"--out {run} is a file; pick a folder")
-    if checkpoint_paths(run) or (run / "final").exists():
+    if runs.checkpoint_paths(run) or (run / "final").exists():
         raise FileExistsError(f"{run} already holds a run; continue it with --resume {run}, or pick another --out")
-    entries = sorted(p.name for p in run.iterdir() if p.name != LOCK) if run.is_dir() else []
+    entries = sorted(p.name for p in run.iterdir() if not p.name.startswith(".")) if run.is_dir() else []
     if entries and not is_run_folder(run):
         shown = ", ".join(entries[:5])
         raise FileExistsError(f"--out {run} is not empty and is not a training run ({shown}); a run writes "
                               f"config.json, checkpoints/ and final/ there: pick a new or empty folder")
 
 
-def truncate_metrics(path: Path, step: int) -> None:
-    """Drop the records past `step` (written after the checkpoint a run resumes from), atomically."""
-    if not path.exists():
-        return
-    def before(line: str) -> bool:
-        try:
-            return json.loads(line).get("step", 0) <= step
-        except ValueError:  # a record cut short by a crash
-            return False
-
-    lines = path.read_text().splitlines(keepends=True)
-    kept = [line for line in lines if line.strip() and before(line)]
-    if len(kept) != len(lines):
-        atomic_write_text(path, "".join(kept))
-
-
-class _Interrupt:
-    """Ctrl-C (SIGINT) asks the loop to stop after the current step, with a checkpoint; a second one
-    stops at once."""
-
-    def __init__(self) -> None:
-        self.requested = False
-        self._previous = None
-        if threading.current_thread() is threading.main_thread():
-            self._previous = signal.signal(signal.SIGINT, self._handle)
-
-    def _handle(self, signum, frame) -> None:
-        if self.requested:
-            raise KeyboardInterrupt
-        self.requested = True
-
-    def restore(self) -> None:
-        if self._previous is not None:
-            signal.signal(signal.SIGINT, self._previous)
-            self._previous = None
-
-
-def train(config: TrainConfig) -> TrainResult:
+def train(config: TrainConfig, *, evaluate: runs.Evaluate | None = None) -> TrainResult:
     """Train as `config` says (resuming `config.resume` when set); returns where things went. The run
-    folder is locked for the run's life: a second writer is refused at once."""
+    folder is locked for the run's life: a second writer is refused at once. Ctrl-C or SIGTERM stops
+    it after the current step with a checkpoint (`TrainResult.stopped_by`). `evaluate(model, step)`:
+    the metrics logged at each --eval-every (default with --eval-metrics: `reward_evaluation` of
+    --eval-data)."""
     with contextlib.ExitStack() as hold:
-        return _train(config, hold)
+        return _train(config, hold, evaluate)
 
 
-def _train(config: TrainConfig, hold: contextlib.ExitStack) -> TrainResult:
+def _train(config: TrainConfig, hold: contextlib.ExitStack, evaluate: runs.Evaluate | None) -> TrainResult:
     d = setup_distributed()
     start_step, state = 0, None
     if config.resume is not None:
@@ -327,9 +275,10 @@ def _train(config: TrainConfig, hold: contextlib.ExitStack) -> TrainResult:
         start_step = int(state["step"])
     config.validate()
     run = config.out
-    if d.main and not (run.exists() and not run.is_dir()):  # held first: a live run is named as such
-        hold.enter_context(lock_folder(run, "train"))
-    if state is None:
+    if d.main and not (run.exists() and not run.is_dir()):
+        hold.enter_context(runs.claimed_run(run, "train", own_files=("config.json", runs.CHECKPOINTS),
+                                            check_new=check_new_run_folder if state is None else None))
+    elif state is None:
         check_new_run_folder(run)
     if d.main:
         writable_dir(run)
@@ -371,23 +320,22 @@ def _train(config: TrainConfig, hold: contextlib.ExitStack) -> TrainResult:
             for name in ("metrics.jsonl", "tensorboard", "curves", "best"):
                 shutil.rmtree(run / name) if (run / name).is_dir() else (run / name).unlink(missing_ok=True)
         else:
-            truncate_metrics(run / "metrics.jsonl", start_step)
-        (run / "config.json").write_text(json.dumps({"format": RUN_FORMAT, **config.to_dict()}, indent=2) + "\n")
-    logger = Logger(run, d.main)
+            runs.truncate_metrics(run / runs.METRICS, start_step)
+        atomic_write_json(run / "config.json", {"format": RUN_FORMAT, **config.to_dict()})
+    if evaluate is None and config.eval_metrics and curve_sampler is not None:
+        evaluate = reward_evaluation(curve_sampler.dataset)
+    logger = runs.MetricsLog(run, enabled=d.main, tensorboard="tensorboard")
     counters = dict(state["counters"]) if state is not None else {"nonfinite": 0}
     counters.setdefault("train_seconds", 0.0)
     budget = None if config.minutes is None else 60.0 * config.minutes
     seconds_before, loop_start = counters["train_seconds"], time.perf_counter()
     out_of_time = budget is not None and seconds_before >= budget  # a resumed run that had used its budget
     in_a_row = 0
-    from tqdm.auto import tqdm
-
-    bar = tqdm(total=config.steps, initial=start_step, desc="train", disable=not (d.main and config.progress),
-               dynamic_ncols=True)
+    bar = runs.progress_bar(config.steps, start_step, "train", enabled=d.main and config.progress)
     step, last_metrics, interrupted = start_step, {}, False
     window_start, window_samples = time.perf_counter(), 0
     batches = iter(loader)
-    interrupt = _Interrupt()
+    stop = hold.enter_context(runs.Stop())
     try:
         while step < config.steps and not out_of_time and not interrupted:
             batch = next(batches)
@@ -412,7 +360,7 @@ def _train(config: TrainConfig, hold: contextlib.ExitStack) -> TrainResult:
             window_samples += len(batch["text"]) * d.world
             counters["train_seconds"] = seconds_before + time.perf_counter() - loop_start
             out_of_time = budget is not None and any_rank(counters["train_seconds"] >= budget, d)
-            interrupted = any_rank(interrupt.requested, d)
+            interrupted = any_rank(stop.requested is not None, d)
             last = step == config.steps or out_of_time
             if step % config.log_every == 0 or last:
                 elapsed = time.perf_counter() - window_start
@@ -427,30 +375,30 @@ def _train(config: TrainConfig, hold: contextlib.ExitStack) -> TrainResult:
                 bar.set_postfix(loss=f"{terms.total.item():.3f}",
                                 sps=f"{last_metrics.get('perf/samples_per_s', 0):.1f}", refresh=False)
             if eval_batches and (step % config.eval_every == 0 or last):
-                logger.log(step, evaluate(model, eval_batches, config, step))
+                logger.log(step, held_out_loss(model, eval_batches, config, step))
                 curves = reward_values(model, curve_sampler, config.curve_episodes)
                 (run / "curves").mkdir(exist_ok=True)
-                (run / "curves" / f"step_{step:08d}.json").write_text(json.dumps(curves) + "\n")
-                if config.eval_metrics:
-                    scores = reward_metrics(model, curve_sampler)
+                atomic_write_json(run / "curves" / f"step_{step:08d}.json", curves, indent=None)
+                if evaluate is not None:
+                    scores = evaluate(model, step)
                     logger.log(step, {f"eval/{k}": v for k, v in scores.items()})
                     score = scores.get(config.best_metric)
                     if score is not None and math.isfinite(score) and score > counters.get("best", -math.inf):
                         counters["best"], counters["best_step"] = score, step
                         model.save_pretrained(run / "best")
-                        (run / "best" / "eval.json").write_text(json.dumps({"step": step, **scores}) + "\n")
+                        atomic_write_json(run / "best" / "eval.json", {"step": step, **scores}, indent=None)
             if d.main and (step % config.checkpoint_every == 0 or last or interrupted):
                 save_checkpoint(run, model, optimizer, config, step, counters)
             if interrupted:
                 if d.main:
-                    bar.write(f"interrupted (Ctrl-C): checkpoint of step {step} written to {run / 'checkpoints'}")
+                    bar.write(f"stopped by {stop.requested or 'a signal on another rank'}: checkpoint of step "
+                              f"{step} written to {run / runs.CHECKPOINTS}")
                 break
             if out_of_time:
                 if d.main:
                     bar.write(f"time budget of {config.minutes:g} min reached at step {step} of {config.steps}")
                 break
     finally:
-        interrupt.restore()
         bar.close()
         logger.close()
     final = None
@@ -459,4 +407,4 @@ def _train(config: TrainConfig, hold: contextlib.ExitStack) -> TrainResult:
     if d.world > 1:
         dist.barrier()
     return TrainResult(run, step, final, counters["nonfinite"], last_metrics, out_of_time,
-                       counters["train_seconds"], interrupted)
+                       counters["train_seconds"], (stop.requested or "SIGTERM") if interrupted else None)

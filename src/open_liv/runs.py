@@ -1,0 +1,301 @@
+"""A learner's run folder, one scaffold for `liv train` and `liv bc train` (and every learner after
+them): the folder's claim, the one resume rule and the `--steps` extension, checkpoints (atomic, one
+naming, the last good one on load), `metrics.jsonl`, Ctrl-C and SIGTERM, and the progress bar.
+
+A run folder holds `checkpoints/step_XXXXXXXX.pt` and `metrics.jsonl`, plus what the learner keeps
+beside them (its settings record, final weights, curves). A learner's loop asks `Stop.requested` after
+each step and, when set, writes a checkpoint and returns; the command prints `resume_line` and exits
+with `Stop.exit_code` (130 for Ctrl-C, 143 for SIGTERM, as a shell reports a process those signals
+ended).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import os
+import signal
+import threading
+from pathlib import Path
+from typing import Any, Callable, Iterable, Iterator
+
+from .jobs import (
+    SettingError,
+    atomic_path,
+    atomic_write_text,
+    claimed_folder,
+    literal,
+    lock_folder,
+    naming_disk_full,
+    refuse_inputs,
+    resume_with,
+)
+from .weights import CheckpointError
+
+log = logging.getLogger("open_liv")
+
+CHECKPOINTS = "checkpoints"
+METRICS = "metrics.jsonl"
+
+Evaluate = Callable[[Any, int], dict[str, float]]
+"""A periodic evaluation a job passes to a learner: (the model being trained, the step) -> metrics."""
+
+
+# --- the folder ---------------------------------------------------------------------------------------
+
+@contextlib.contextmanager
+def claimed_run(run: str | os.PathLike, command: str, *, own_files: tuple[str, ...],
+                check_new: Callable[[Path], None] | None = None, inputs: tuple = ()) -> Iterator[Path]:
+    """`run` as the folder of `liv <command>` for the block: locked first (a second writer while this
+    one lives is told its pid, not that the folder holds a run), then `check_new(run)` for a new run (the
+    learner's refusal of a folder that holds a run already), then claimed (`jobs.claimed_folder`: never
+    another command's folder nor inside an input). `own_files`: what marks a run folder this command
+    wrote before folders carried a marker (adopted, so old runs resume)."""
+    refuse_inputs(run, inputs, command)
+    with lock_folder(run, command):
+        if check_new is not None:
+            check_new(Path(run))
+        with claimed_folder(run, command, own_files=own_files) as path:
+            yield path
+
+
+def resume_settings(saved, given: dict[str, Any], resumable: Iterable[str], *, run: str | os.PathLike,
+                    done: int | None = None, steps: str = "steps"):
+    """The one resume rule (`jobs.resume_with`: only `resumable` settings may change) and the `--steps`
+    rule: a run continues to `steps` steps in all, never below the `done` it has trained."""
+    config = resume_with(saved, given, resumable, run=run)
+    total = getattr(config, steps)
+    if total < 1:
+        raise SettingError("{} must be >= 1; got " + str(total), steps)
+    if done is not None and total < done:
+        raise SettingError("{} " + f"{total}: " + literal(run) + f" has trained {done} steps already; give "
+                           + "{} " + f">= {done} to continue it (a run is never cut back)", steps, steps)
+    return config
+
+
+# --- checkpoints --------------------------------------------------------------------------------------
+
+def checkpoint_paths(run: str | os.PathLike) -> list[Path]:
+    """A run's checkpoints, oldest first."""
+    return sorted((Path(run) / CHECKPOINTS).glob("step_*.pt"))
+
+
+def checkpoint_path(run: str | os.PathLike, step: int) -> Path:
+    """Where a run's checkpoint of `step` goes (one naming for every learner)."""
+    return Path(run) / CHECKPOINTS / f"step_{step:08d}.pt"
+
+
+def checkpoint_step(path: Path) -> int:
+    return int(path.stem.split("_")[1])
+
+
+def save_atomically(state: dict, path: Path, *, resume: str, restart: str = "run the same command again") -> Path:
+    """`torch.save(state)` to `path` atomically (`jobs.atomic_path`: the partial file is removed on any
+    error). A full disk or quota is a `jobs.DiskFullError` naming `path`, the checkpoint before it (never
+    written over, so intact) and `resume`, the command that continues from it (`restart` where there is
+    none yet)."""
+    import torch
+
+    previous = [p for p in sorted(path.parent.glob("step_*.pt")) if p.name < path.name]
+    then = (f"the previous checkpoint, {previous[-1]}, is intact: free some space and continue with `{resume}`"
+            if previous else f"there is no earlier checkpoint: free some space and {restart}")
+    with naming_disk_full(path, then), atomic_path(path) as tmp:
+        torch.save(state, tmp)
+    return path
+
+
+def save_checkpoint(run: str | os.PathLike, step: int, state: dict, *, resume: str,
+                    restart: str = "run the same command again", keep: int | None = None) -> Path:
+    """Write `state` as the run's checkpoint of `step`, atomically (see `save_atomically`); keep only the
+    newest `keep` checkpoints when given."""
+    path = checkpoint_path(run, step)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    save_atomically(state, path, resume=resume, restart=restart)
+    if keep is not None:
+        for old in checkpoint_paths(run)[:-keep]:
+            old.unlink()
+    return path
+
+
+def read_checkpoint(path: str | os.PathLike, format: str, what: str) -> dict:
+    """The checkpoint at `path`, which must carry `{"format": format}`; anything else is a
+    CheckpointError naming the file: cut short or corrupt, not `what` (e.g. "a `liv bc train`"), or a
+    pickle of objects beyond tensors (never unpickled: it could run code)."""
+    import pickle
+
+    import torch
+
+    path = Path(path)
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as e:
+        raise CheckpointError(f"{path}: not {what} checkpoint: it holds pickled objects beyond tensors, which are "
+                              f"never loaded (they could run code)") from e
+    except Exception as e:  # a file cut short fails anywhere in torch.load's readers
+        raise CheckpointError(f"{path}: unreadable checkpoint, cut short or corrupt ({str(e).splitlines()[0]})") from e
+    if not isinstance(state, dict) or state.get("format") != format:
+        raise CheckpointError(f"{path}: not {what} checkpoint")
+    return state
+
+
+def last_good_checkpoint(run: str | os.PathLike, format: str, what: str, *,
+                         quiet: bool = False) -> tuple[Path, dict] | None:
+    """The newest readable checkpoint of a run and its state (None when it has none). A newer one that
+    cannot be read (a full disk, a copy cut short) is named in a warning and passed over; when every one
+    is unreadable, a CheckpointError names each."""
+    paths = checkpoint_paths(run)
+    errors = []
+    for path in reversed(paths):
+        try:
+            state = read_checkpoint(path, format, what)
+        except CheckpointError as e:
+            errors.append(str(e))
+            continue
+        if errors and not quiet:
+            log.warning("%s; falling back to the checkpoint before it, %s (step %d)", "; ".join(errors), path.name,
+                        state["step"])
+        return path, state
+    if errors:
+        raise CheckpointError(f"{run}: no readable checkpoint:\n  " + "\n  ".join(errors))
+    return None
+
+
+def drop_checkpoints_after(run: str | os.PathLike, path: Path) -> None:
+    """Remove the checkpoints newer than `path` (unreadable ones a resume passed over): the steps are redone."""
+    for newer in [p for p in checkpoint_paths(run) if p.name > path.name]:
+        newer.unlink()
+
+
+# --- metrics.jsonl ------------------------------------------------------------------------------------
+
+def read_metrics(path: str | os.PathLike) -> list[dict]:
+    """The records of a metrics.jsonl (none when it is missing); a line cut short by a crash is skipped."""
+    path = Path(path)
+    records = []
+    if path.is_file():
+        for line in path.read_text().splitlines():
+            try:
+                record = json.loads(line)
+            except ValueError:
+                continue
+            if isinstance(record, dict):
+                records.append(record)
+    return records
+
+
+def truncate_metrics(path: str | os.PathLike, step: int) -> None:
+    """Drop the records past `step` (written after the checkpoint a run resumes from) and any line cut
+    short, atomically; the records kept are left byte for byte."""
+    path = Path(path)
+    if not path.exists():
+        return
+
+    def kept(line: str) -> bool:
+        try:
+            record = json.loads(line)
+        except ValueError:
+            return False
+        return isinstance(record, dict) and record.get("step", 0) <= step
+
+    lines = path.read_text().splitlines(keepends=True)
+    good = [line if line.endswith("\n") else line + "\n" for line in lines if line.strip() and kept(line)]
+    if good != lines:
+        atomic_write_text(path, "".join(good))
+
+
+class MetricsLog:
+    """A run's metrics.jsonl, appended one record per line and flushed, so that a kill loses at most the
+    line being written (`read_metrics` skips it); TensorBoard beside it when `tensorboard` names a folder
+    and TensorBoard is installed. `enabled=False`: writes nothing (the other ranks of a torchrun job)."""
+
+    def __init__(self, run: str | os.PathLike, *, enabled: bool = True, tensorboard: str | None = None):
+        self.enabled, self.tb, self.file = enabled, None, None
+        if not enabled:
+            return
+        run = Path(run)
+        run.mkdir(parents=True, exist_ok=True)
+        self.file = open(run / METRICS, "a")
+        if tensorboard is not None:
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+
+                self.tb = SummaryWriter(str(run / tensorboard))
+            except ImportError:
+                self.tb = None
+
+    def log(self, step: int, metrics: dict[str, float]) -> None:
+        if self.file is None:
+            return
+        with naming_disk_full(self.file.name, "free some space and continue the run (--resume)"):
+            self.file.write(json.dumps({"step": step, **metrics}) + "\n")
+            self.file.flush()
+        if self.tb is not None:
+            for k, v in metrics.items():
+                self.tb.add_scalar(k, v, step)
+
+    def close(self) -> None:
+        if self.file is not None:
+            self.file.close()
+            self.file = None
+        if self.tb is not None:
+            self.tb.close()
+            self.tb = None
+
+    def __enter__(self) -> "MetricsLog":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+# --- signals ------------------------------------------------------------------------------------------
+
+EXIT_CODES = {"SIGINT": 130, "SIGTERM": 143}
+"""The exit status of a command a signal stopped (128 + the signal's number, as a shell reports it)."""
+
+
+class Stop:
+    """Ctrl-C (SIGINT) and SIGTERM (what a cluster scheduler sends before it kills a job) ask the loop
+    to stop after the current step: `requested` names the signal, and the loop writes a checkpoint and
+    returns. A second signal stops at once (KeyboardInterrupt). The handlers are installed for the `with`
+    block (from the main thread only; elsewhere signals keep their handlers) and restored after it."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self) -> None:
+        self.requested: str | None = None
+        self._previous: dict[int, Any] = {}
+
+    def _handle(self, signum, frame) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = signal.Signals(signum).name
+
+    @property
+    def exit_code(self) -> int:
+        return EXIT_CODES.get(self.requested or "", 0)
+
+    def __enter__(self) -> "Stop":
+        if threading.current_thread() is threading.main_thread():
+            for s in self.SIGNALS:
+                self._previous[s] = signal.signal(s, self._handle)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for s, previous in self._previous.items():
+            signal.signal(s, previous)
+        self._previous = {}
+
+
+def resume_line(command: str, step: int, signal_name: str, how: str) -> str:
+    """The line a stopped run prints: what stopped it, where its checkpoint is, and `how` to continue."""
+    what = "Ctrl-C" if signal_name == "SIGINT" else signal_name
+    return f"liv {command}: stopped by {what} at step {step}, checkpointed; continue with: {how}"
+
+
+def progress_bar(total: int, initial: int, desc: str, *, enabled: bool = True, unit: str = "step"):
+    """The learners' progress bar (tqdm), on stderr; off with `enabled=False` (--no-progress, other ranks)."""
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, initial=initial, desc=desc, unit=unit, disable=not enabled, dynamic_ncols=True)
