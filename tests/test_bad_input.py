@@ -516,3 +516,33 @@ def test_a_seed_past_a_placement_range_is_refused_before_anything_is_written(tmp
     assert main(["demos", "metaworld", "--out", str(tmp_path / "d"), "--tasks", "drawer-open", "--seed",
                  "2000000"]) == 1
     assert "--seed 2000000: placement seed" in capsys.readouterr().err and not (tmp_path / "d").exists()
+
+
+def test_bc_sigterm_checkpoints_says_how_to_resume_and_exits_143(tmp_path, actions2d):
+    """SIGTERM (a scheduler's notice before it kills a job) mid-run: the step is checkpointed, the resume
+    command printed, the status 143; the resumed run goes on from that step."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    import torch
+
+    from open_liv.runs import checkpoint_paths, read_metrics
+
+    run = tmp_path / "r"
+    child = subprocess.Popen([sys.executable, "-m", "open_liv", "bc", "train", "--out", str(run), "--data",
+                              str(actions2d), *BC, "--steps", "1000000", "--log-every", "1", "--checkpoint-every",
+                              "1000000", "--no-progress"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while not read_metrics(run / "metrics.jsonl") and time.time() < deadline:
+        time.sleep(0.1)
+    child.send_signal(signal.SIGTERM)
+    _, err = child.communicate(timeout=120)
+    assert child.returncode == 143, err
+    (checkpoint,) = checkpoint_paths(run)
+    step = torch.load(checkpoint, weights_only=True)["step"]
+    assert f"liv bc train: stopped by SIGTERM at step {step}, checkpointed; continue with: liv bc train --out {run} " \
+           f"--resume" in err
+    assert _bc(["--out", str(run), "--resume", "--steps", str(step + 2), "--no-progress"]) == 0
+    assert [r["step"] for r in read_metrics(run / "metrics.jsonl")][-3:] == [step, step + 1, step + 2]
