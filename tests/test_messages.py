@@ -452,9 +452,10 @@ def _disk_full_after(monkeypatch, module, calls: int):
 
 
 def test_a_full_disk_during_a_training_checkpoint_says_the_previous_one_is_intact(dataset, tmp_path, monkeypatch):
-    from open_liv.training import checkpoints, load_checkpoint, train
+    from open_liv import runs
+    from open_liv.training import load_checkpoint, train
 
-    _disk_full_after(monkeypatch, checkpoints, 1)
+    _disk_full_after(monkeypatch, runs, 1)
     config = train_config(dataset, tmp_path / "run", steps=4, checkpoint_every=2)
     with pytest.raises(RuntimeError) as info:
         train(config)
@@ -468,9 +469,10 @@ def test_a_full_disk_during_a_training_checkpoint_says_the_previous_one_is_intac
 
 
 def test_a_full_disk_during_the_first_checkpoint_says_there_is_none_to_resume(tmp_path, monkeypatch, tiny_rn):
+    from open_liv import runs
     from open_liv.training import checkpoints
 
-    _disk_full_after(monkeypatch, checkpoints, 0)
+    _disk_full_after(monkeypatch, runs, 0)
     optimizer = torch.optim.Adam([torch.nn.Parameter(torch.zeros(1))])
     with pytest.raises(RuntimeError, match=r"step_00000001.pt: the disk is full .*no earlier checkpoint"):
         checkpoints.save_checkpoint(tmp_path, tiny_rn, optimizer, TrainConfig(), 1, {})

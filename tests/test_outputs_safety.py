@@ -43,7 +43,7 @@ def _no_file_at(path: Path) -> None:
 def test_a_full_disk_while_writing_the_reward_gif_leaves_no_cut_short_gif(tiny_rn, tmp_path, monkeypatch):
     from PIL import Image
 
-    from open_liv.evaluation import score_video
+    from open_liv.scoring import score_video
 
     clip = _frame_folder(tmp_path / "clip")
     real_save = Image.Image.save
@@ -69,7 +69,7 @@ def test_a_full_disk_while_writing_the_reward_gif_leaves_no_cut_short_gif(tiny_r
 def test_the_reward_gif_is_still_a_gif(tiny_rn, tmp_path):
     from PIL import Image
 
-    from open_liv.evaluation import score_video
+    from open_liv.scoring import score_video
 
     score_video(tiny_rn, _frame_folder(tmp_path / "clip"), tmp_path / "out", text="move the block", animate=True)
     with Image.open(tmp_path / "out" / "reward_curve.gif") as gif:
@@ -248,8 +248,9 @@ def test_the_report_names_the_model_and_warns_of_random_weights(tiny_rn, tmp_pat
 
 def test_the_report_of_an_evaluation_names_the_model_it_recorded(tiny_rn, tmp_path):
     from open_liv.data import open_dataset
-    from open_liv.evaluation import evaluate_dataset, save_evaluation
+    from open_liv.evaluation import evaluate_dataset
     from open_liv.report import report_from_evaluation
+    from open_liv.scoring import save_evaluation
 
     write_lerobot_v3(tmp_path / "d", [5, 6], ["open the drawer", "press the button"], success=[True, True])
     dataset = open_dataset(tmp_path / "d")

@@ -5,62 +5,16 @@ from __future__ import annotations
 import dataclasses
 import json
 import sys
-import types
-import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Literal, Optional, Union
+from typing import Annotated, Callable, Literal, Optional
 
 import tyro
 
+from .flags import Model, Read, optional_flags
 from .modelspec import ModelSpec
 from .planning.config import PlanConfig
 from .readoptions import ReadOptions
-
-_METAVARS = {Path: "PATH", str: "STR", int: "INT", float: "FLOAT"}
-
-
-def optional_flags(cls):
-    """`cls` with its `Optional[X] = None` flags shown as `--flag X ... (optional)` in --help, not tyro's
-    `--flag {None}|X ... (default: None)`, which reads as if None were a value to type."""
-    hints = typing.get_type_hints(cls, include_extras=True)
-    annotations, defaults = {}, {}
-    for f in dataclasses.fields(cls):
-        kind = hints[f.name]
-        nested = None if f.default_factory is dataclasses.MISSING else f.default_factory()
-        if dataclasses.is_dataclass(nested) and optional_flags(type(nested)) is not type(nested):
-            sub = optional_flags(type(nested))  # a sub-config (BCConfig's encoder): its flags too
-            annotations[f.name] = sub
-            defaults[f.name] = field(default_factory=lambda sub=sub, nested=nested: sub(**{
-                g.name: getattr(nested, g.name) for g in dataclasses.fields(nested) if g.init}))
-            continue
-        if f.default is not None or typing.get_origin(kind) not in (Union, types.UnionType):
-            continue
-        inner = [a for a in typing.get_args(kind) if a is not type(None)]
-        if len(inner) != 1:
-            continue
-        if typing.get_origin(inner[0]) is Literal:
-            metavar = "{" + ",".join(map(str, typing.get_args(inner[0]))) + "}"
-        else:
-            metavar = _METAVARS.get(inner[0], getattr(inner[0], "__name__", "VALUE").upper())
-        annotations[f.name] = Annotated[kind, tyro.conf.arg(metavar=metavar, help_behavior_hint="(optional)")]
-        defaults[f.name] = None
-    if not annotations:
-        return cls
-    fields = [f.name for f in dataclasses.fields(cls) if f.init]
-
-    def __reduce__(self):  # pickles (to a worker process) as the library's own class
-        return cls, tuple(getattr(self, name) for name in fields)
-
-    namespace = {"__annotations__": annotations, **defaults, "__doc__": cls.__doc__,
-                 "__module__": cls.__module__, "__qualname__": cls.__qualname__, "__reduce__": __reduce__}
-    return dataclass(type(cls.__name__, (cls,), namespace))
-
-
-ModelArgs = optional_flags(ModelSpec)
-Model = tyro.conf.OmitArgPrefixes[ModelArgs]  # flags --model, --pretrained, ... in every command that encodes
-ReadArgs = optional_flags(ReadOptions)
-Read = tyro.conf.OmitArgPrefixes[ReadArgs]  # flags --camera, --frame-offset in every command that reads a dataset
 
 
 @optional_flags
@@ -132,7 +86,7 @@ class SimilarityArgs:
     """Image files (PNG/JPEG)."""
     text: list[str]
     """One or more text goals."""
-    weights: Model = field(default_factory=ModelArgs)
+    weights: Model = field(default_factory=ModelSpec)
 
 
 def similarity(args: SimilarityArgs) -> int:
@@ -162,7 +116,7 @@ class DataCheckArgs:
     """Dataset folder or annotation file."""
     format: Optional[str] = None
     """Override the detected format (lerobot, liv-manifest, epic-kitchens, videos)."""
-    read: Read = field(default_factory=ReadArgs)
+    read: Read = field(default_factory=ReadOptions)
     sample: Optional[int] = None
     """Fully decode only N episodes (evenly spread) and the first, middle and last frame of the rest
     (default: decode every frame of every episode)."""
@@ -261,70 +215,10 @@ def train_command(args, argv: list[str]) -> int:
     return 0
 
 
-@optional_flags
-@dataclass
-class RewardArgs:
-    """Values and rewards of a video, or of one episode of a dataset, against a text and/or image goal:
-    values.csv, values.json, reward_curve.png (embedding distance -S over frames, as the paper's figures),
-    optionally a GIF. Row t's next.reward is S(t+1) - S(t), the reward of the step from frame t to t+1
-    (empty on the last frame), as in `liv relabel` and the gym wrappers."""
+def reward(args) -> int:
+    from .scoring import reward as reward_job
 
-    out: Path
-    """Output folder."""
-    video: Optional[Path] = None
-    """An mp4/webm file or a folder of frames (in natural order: 2.png before 10.png)."""
-    data: Optional[Path] = None
-    """A dataset (any format `liv data check` reads), with --episode N: score that episode."""
-    episode: Optional[int] = None
-    """With --data: the episode to score (0-based)."""
-    read: Read = field(default_factory=ReadArgs)
-    weights: Model = field(default_factory=ModelArgs)
-    text: Optional[str] = None
-    """The text goal (with --data and no goal given: the episode's own instruction)."""
-    goal_image: Optional[Path] = None
-    """The image goal (a PNG/JPEG)."""
-    units: Literal["similarity", "value"] = "similarity"
-    """similarity (S, the default) or value (S / (1 - gamma))."""
-    animate: bool = False
-    """Also write reward_curve.gif: the video beside the growing curves."""
-    fps: float = 30.0
-    """Frame rate for the time column of frame folders (videos and datasets use their own)."""
-
-
-def _clip_and_goal(args, command: str):
-    """The frames `--video` or `--data/--episode` name, and the goal: (clip, text, goal image)."""
-    from .data import read_clip
-    from .data.base import read_image
-
-    if args.text is not None and not args.text.strip():
-        raise ValueError("--text is empty; the goal needs words")
-    if args.text is None and args.goal_image is None and args.data is None:
-        raise ValueError(f"liv {command}: give a goal: --text \"...\", --goal-image IMG, or both")
-    clip = read_clip(args.video, data=args.data, episode=args.episode, camera=args.read.camera,
-                     frame_offset=args.read.frame_offset)
-    text = args.text
-    if text is None and args.goal_image is None:
-        if not (clip.text or "").strip():
-            raise ValueError(f"{clip.name} has no instruction; give --text or --goal-image")
-        text = clip.text
-        print(f"goal: the episode's own instruction \"{text}\"")
-    goal = None if args.goal_image is None else read_image(args.goal_image)
-    return clip, text, goal
-
-
-def reward(args: RewardArgs) -> int:
-    from .evaluation import score_video
-    from .jobs import claim_folder
-
-    if args.fps <= 0:
-        raise ValueError(f"--fps must be > 0 (frames per second of a frame folder); got {args.fps:g}")
-    args.weights.check()
-    claim_folder(args.out, "reward", own_files=("values.csv",), inputs=(args.video, args.data))
-    clip, text, goal = _clip_and_goal(args, "reward")
-    model = args.weights.load()
-    summary = score_video(model, clip, args.out, text=text, goal_image=goal, goal_image_path=args.goal_image,
-                          units=args.units, fps=args.fps, animate=args.animate,
-                          model_name=args.weights.describe())
+    summary = reward_job(args)
     for n, v in summary["values"].items():
         print(f"{n:>5} goal: value {v[0]:+.4f} -> {v[-1]:+.4f} over {len(v)} frames, "
               f"summed reward {sum(summary['rewards'][n]):+.4f}")
@@ -333,75 +227,21 @@ def reward(args: RewardArgs) -> int:
     return 0
 
 
-@optional_flags
-@dataclass
-class EvalRewardArgs:
-    """Reward-quality metrics of a model on a dataset: VOC, goal confusion, success-vs-failure AUC."""
+def eval_reward(args) -> int:
+    from .evaluation import format_evaluation
+    from .scoring import eval_reward as eval_reward_job
 
-    data: Path
-    """A dataset (any format; a held-out split)."""
-    out: Path
-    """Output folder: metrics.json, curves.json, confusion.png, curve_*.png."""
-    weights: Model = field(default_factory=ModelArgs)
-    read: Read = field(default_factory=ReadArgs)
-    paraphrases: bool = True
-    """Also score the MetaWorld task table's held-out paraphrases of each instruction found in the data."""
-
-
-def eval_reward(args: EvalRewardArgs) -> int:
-    from .data import open_dataset
-    from .evaluation import evaluate_dataset, format_evaluation, save_evaluation
-    from .jobs import claim_folder
-
-    args.weights.check()
-    claim_folder(args.out, "eval-reward", own_files=("metrics.json",), inputs=(args.data,))
-    dataset = open_dataset(args.data, camera=args.read.camera, frame_offset=args.read.frame_offset)
-    model = args.weights.load()
-    paraphrases = None
-    if args.paraphrases:
-        from .tasks import TASKS  # plain data: works without the [sim] extra
-
-        paraphrases = {t.instruction: t.paraphrases for t in TASKS.values()}
-    result = evaluate_dataset(model, dataset, paraphrases=paraphrases)
-    save_evaluation(result, dataset, args.out, source={"data": str(args.data.resolve()), "camera": args.read.camera,
-                                                       "frame_offset": args.read.frame_offset,
-                                                       "image_size": model.image_size,
-                                                       "model": args.weights.name(),
-                                                       "random_weights": args.weights.random_init()})
+    result = eval_reward_job(args)
     print("\n".join(format_evaluation(result)))
     print(f"wrote {args.out}/metrics.json, curves.json" + (", confusion.png" if "confusion" in result else "")
           + ", curve_*.png")
     return 0
 
 
-@optional_flags
-@dataclass
-class EmbedArgs:
-    """Per-frame image embeddings and per-episode text embeddings of a dataset, as parquet (a frozen
-    representation for policies)."""
+def embed(args) -> int:
+    from .scoring import embed as embed_job
 
-    data: Path
-    """A dataset (any format)."""
-    out: Path
-    """Output folder: frames.parquet (episode, frame, embedding) and episodes.parquet (episode, text, embedding)."""
-    weights: Model = field(default_factory=ModelArgs)
-    read: Read = field(default_factory=ReadArgs)
-    batch_size: int = 64
-    """Frames per forward pass."""
-
-
-def embed(args: EmbedArgs) -> int:
-    from .data import open_dataset
-    from .evaluation import embed_dataset
-    from .jobs import claim_folder
-
-    if args.batch_size < 1:
-        raise ValueError(f"--batch-size must be >= 1; got {args.batch_size}")
-    args.weights.check()
-    claim_folder(args.out, "embed", own_files=("frames.parquet",), inputs=(args.data,))
-    dataset = open_dataset(args.data, camera=args.read.camera, frame_offset=args.read.frame_offset)
-    model = args.weights.load()
-    written = embed_dataset(model, dataset, args.out, batch_size=args.batch_size)
+    written = embed_job(args)
     print(f"wrote {args.out}/frames.parquet ({written['frames']} x {written['embed_dim']}) and episodes.parquet "
           f"({written['episodes']} x {written['embed_dim']})")
     return 0
@@ -433,7 +273,7 @@ class RelabelArgs:
     link_videos: bool = False
     """With --into: hard-link the videos instead of copying them (no extra space, same file system only).
     Editing a video of the new dataset in place (ffmpeg -y, an editor) then edits the source's too."""
-    weights: Model = field(default_factory=ModelArgs)
+    weights: Model = field(default_factory=ModelSpec)
     text_from_task: bool = False
     """The goal of each episode is its own instruction (the dataset's text, the buffer's task)."""
     text: Optional[str] = None
@@ -442,7 +282,7 @@ class RelabelArgs:
     """One image goal (a PNG/JPEG) for every episode instead."""
     units: Literal["similarity", "value"] = "similarity"
     """similarity: S(t+1) - S(t); value: the same divided by 1 - gamma (the paper's eq. 2)."""
-    read: Read = field(default_factory=ReadArgs)
+    read: Read = field(default_factory=ReadOptions)
     batch_size: int = 64
     """Frames per forward pass."""
 
@@ -637,10 +477,10 @@ class ReportArgs:
     where the evaluation recorded it."""
     episode: Optional[int] = None
     """With --data: the episode to score (0-based)."""
-    read: Read = field(default_factory=ReadArgs)
+    read: Read = field(default_factory=ReadOptions)
     video: Optional[Path] = None
     """An mp4/webm file or a frame folder, scored against --text and/or --goal-image."""
-    weights: Model = field(default_factory=ModelArgs)
+    weights: Model = field(default_factory=ModelSpec)
     text: Optional[str] = None
     """With --video or --episode: the text goal (with --episode and no goal: the episode's instruction)."""
     goal_image: Optional[Path] = None
@@ -666,6 +506,7 @@ def _evaluated_datasets(folder: Path) -> list[Path]:
 def report(args: ReportArgs) -> int:
     from .jobs import OutputError, refuse_inputs, writable_dir
     from .report import report_from_evaluation, report_from_video
+    from .scoring import clip_and_goal
 
     if args.out is not None and args.out.is_dir():
         raise ValueError(f"--out {args.out} is a folder; give the .html file to write")
@@ -700,7 +541,7 @@ def report(args: ReportArgs) -> int:
             raise OutputError(f"{e}" + ("" if args.out is not None else " (the default --out, in the working folder "
                                         "or beside the video): give --out elsewhere")) from None
         writable_dir(out.parent)
-        clip, text, goal = _clip_and_goal(args, "report")
+        clip, text, goal = clip_and_goal(args, "report")
         path = report_from_video(args.weights.load(), clip, out, text=text, goal_image=goal,
                                  model_name=args.weights.name(), random_weights=args.weights.random_init())
     print(f"wrote {path} ({path.stat().st_size / 2**20:.1f} MB; open it in a browser, no server needed)")
@@ -751,61 +592,107 @@ def quickstart(args) -> int:
     return 0
 
 
-_COMMANDS = {
-    "models": (ModelsArgs, models),
-    "convert": (ConvertArgs, convert),
-    "similarity": (SimilarityArgs, similarity),
-    "reward": (RewardArgs, reward),
-    "eval-reward": (EvalRewardArgs, eval_reward),
-    "embed": (EmbedArgs, embed),
-    "relabel": (RelabelArgs, relabel),
-    "report": (ReportArgs, report),
-    "plan": (tyro.conf.OmitArgPrefixes[optional_flags(PlanConfig)], plan),
-    "bc": {"train": (None, bc_train), "eval": (BCEvalArgs, bc_eval)},
-    "data": {"check": (DataCheckArgs, data_check)},
-    "demos": {"metaworld": (None, demos_metaworld)},
-    "quickstart": (None, quickstart),
+@dataclass(frozen=True)
+class Command:
+    """A `liv` subcommand: its one-line summary, and `load()`, which imports its flags' type (the
+    library's config or the command's Args) and its handler only when the command is run, so that
+    `liv --help` pays for neither torch nor the simulator. `given`: the handler is also told which
+    flags were typed (a preset or a resume applies only those)."""
+
+    summary: str
+    load: Callable[[], tuple[type, Callable]]
+    given: bool = False
+
+
+def _scoring():
+    from . import scoring
+
+    return scoring
+
+
+def _train_command():
+    return _train_args(), train_command
+
+
+def _plan_command():
+    return tyro.conf.OmitArgPrefixes[optional_flags(PlanConfig)], plan
+
+
+def _bc_train_command():
+    return _bc_train_args(), bc_train
+
+
+def _demos_command():
+    return optional_flags(_demo_config()), demos_metaworld
+
+
+def _quickstart_command():
+    from .quickstart import QuickstartConfig
+
+    return optional_flags(QuickstartConfig), quickstart
+
+
+_COMMANDS: dict[str, Command | dict[str, Command]] = {
+    "models": Command("List the model architectures with their input size, embedding width and size.",
+                      lambda: (ModelsArgs, models)),
+    "convert": Command("Convert foreign weights (LIV model.pt, OpenAI CLIP, open_clip) into a model directory.",
+                       lambda: (ConvertArgs, convert)),
+    "similarity": Command("Cosine similarity between image files and text goals.",
+                          lambda: (SimilarityArgs, similarity)),
+    "reward": Command("Values and rewards of a video or a dataset's episode against a text or image goal.",
+                      lambda: (_scoring().RewardArgs, reward)),
+    "eval-reward": Command("Reward-quality metrics of a model on a dataset: VOC, goal confusion, success AUC.",
+                           lambda: (_scoring().EvalRewardArgs, eval_reward)),
+    "embed": Command("Per-frame image and per-episode text embeddings of a dataset, as parquet.",
+                     lambda: (_scoring().EmbedArgs, embed)),
+    "relabel": Command("Per-transition rewards of every frame of a dataset or replay buffer (--out, --into).",
+                       lambda: (RelabelArgs, relabel)),
+    "report": Command("A self-contained HTML reward report of an evaluation, a video or an episode.",
+                      lambda: (ReportArgs, report)),
+    "plan": Command("Plan MetaWorld episodes with a reward (CEM/MPPI/random) from a warm start.", _plan_command),
+    "train": Command("Train a LIV model (presets: finetune, pretrain, cpu-small, cpu-small-vipl) or resume one.",
+                     _train_command, given=True),
+    "bc": {"train": Command("Behaviour cloning on frozen embeddings (the paper's LCBC).", _bc_train_command,
+                            given=True),
+           "eval": Command("Roll out a bc run's checkpoints in MetaWorld on held-out placements.",
+                           lambda: (BCEvalArgs, bc_eval))},
+    "data": {"check": Command("Validate a dataset: a summary and every problem found.",
+                              lambda: (DataCheckArgs, data_check))},
+    "demos": {"metaworld": Command("MetaWorld demonstrations (scripted experts and failures) as a LeRobot dataset.",
+                                   _demos_command)},
+    "quickstart": Command("The main job on a CPU: demos, a tiny LIV trained from scratch, rewards vs untrained.",
+                          _quickstart_command),
 }
 
 
-def _unknown(commands: dict, argv: list[str], prog: str) -> str | None:
-    """An error message when argv names no command of this level (tyro would print the help and exit 0)."""
-    names = [*commands, *(["train"] if prog == "liv" and "train" not in commands else [])]
-    if argv and not argv[0].startswith("-") and argv[0] not in names:
-        return f"{prog}: unknown command {argv[0]!r}; commands: {', '.join(names)} (see `{prog} --help`)"
-    return None
+def _usage(commands: dict, prog: str) -> str:
+    rows = []
+    for name, entry in commands.items():
+        if isinstance(entry, dict):
+            rows += [(f"{name} {sub}", cmd.summary) for sub, cmd in entry.items()]
+        else:
+            rows.append((name, entry.summary))
+    width = max(len(name) for name, _ in rows)
+    return "\n".join([f"usage: {prog} COMMAND [FLAGS]", "", "commands:",
+                      *(f"  {name:<{width}}  {summary}" for name, summary in rows), "",
+                      f"`{prog} COMMAND --help` shows a command's flags."])
 
 
-def _dispatch(commands: dict, argv: list[str], prog: str):
-    if prog == "liv demos":  # resolved late: the MetaWorld extra is optional
-        if not _unknown(commands, argv, prog):
-            commands = {"metaworld": (_demo_config(), demos_metaworld)}
-    if prog == "liv bc":  # resolved late: torch is heavy for `liv --help`
-        commands = {**commands, "train": (_bc_train_args(), bc_train)}
-    if prog == "liv":
-        from .quickstart import QuickstartConfig
-
-        commands = {**commands, "quickstart": (optional_flags(QuickstartConfig), quickstart),
-                    **({"train": (_train_args(), train_command)} if argv and argv[0] == "train" else {})}
-    unknown = _unknown(commands, argv, prog)
-    if unknown:
-        print(unknown, file=sys.stderr)
+def _resolve(commands: dict, argv: list[str], prog: str) -> tuple[Command, str, list[str]]:
+    """The command `argv` names, its full name, and the flags after it; `--help` or nothing shows the
+    commands (exit 0), a name that is none of them exits 2."""
+    if not argv or argv[0] in ("-h", "--help"):
+        print(_usage(commands, prog))
+        raise SystemExit(0)
+    name, rest = argv[0], argv[1:]
+    if name not in commands:
+        names = ", ".join(commands)
+        print(f"{prog}: unknown command {name!r}; commands: {names} (see `{prog} --help`)", file=sys.stderr)
         raise SystemExit(2)
-    if argv and argv[0] in commands and isinstance(commands[argv[0]], dict):
-        return _dispatch(commands[argv[0]], argv[1:], f"{prog} {argv[0]}")
-    flat = {name: entry[0] for name, entry in commands.items() if not isinstance(entry, dict)}
-    groups = {name: sub for name, sub in commands.items() if isinstance(sub, dict)}
-    more = [f"`{prog} {g} {n}`" for g, sub in groups.items() for n in sub] + (
-        ["`liv train`"] if prog == "liv" and "train" not in commands else [])
-    description = "more subcommands: " + ", ".join(more) if more else None
-    if flat:
-        args = tyro.extras.subcommand_cli_from_dict(flat, args=argv, prog=prog, description=description)
-    else:  # a group with no plain commands
-        args = tyro.extras.subcommand_cli_from_dict({n: e[0] for n, e in commands.items()}, args=argv, prog=prog)
-    entries = [e for e in commands.values() if not isinstance(e, dict)]
-    plain = lambda kind: typing.get_args(kind)[0] if typing.get_origin(kind) is Annotated else kind  # noqa: E731
-    handler = next(fn for kind, fn in entries if isinstance(args, plain(kind)))
-    return args, handler, argv[1:]
+    entry = commands[name]
+    if isinstance(entry, dict):
+        return _resolve(entry, rest, f"{prog} {name}")
+    return entry, f"{prog} {name}", rest
 
 
 def _show_library_messages() -> None:
@@ -838,10 +725,10 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     _show_library_messages()
     try:
-        args, handler, command_argv = _dispatch(_COMMANDS, argv, "liv")
-        if handler in (train_command, bc_train):  # a preset or a resume applies the flags that were given
-            return handler(args, command_argv)
-        return handler(args)
+        command, prog, command_argv = _resolve(_COMMANDS, argv, "liv")
+        kind, handler = command.load()
+        args = tyro.cli(kind, args=command_argv, prog=prog)
+        return handler(args, command_argv) if command.given else handler(args)
     except SettingError as e:
         print(f"liv: error: {e.with_flags()}", file=sys.stderr)
         return 1

@@ -1,24 +1,21 @@
-"""Evaluation: the inference loops over datasets and videos, and the files and figures they write.
+"""Evaluation, the pure part: a reward model's values and their quality metrics over a dataset, and
+its per-episode embeddings; nothing here writes a file (the jobs that do are in `scoring`).
 
 `evaluate_dataset` scores a reward model on a (held-out) dataset with the pure metrics of `metrics`;
-`score_video` is `liv reward`; `embed_dataset` is `liv embed`. Every loop runs the model in eval
-mode through `reward.encode_frames` and restores the caller's mode.
+`episode_embeddings` is the loop behind `liv embed` and the BC embedding cache. Every loop runs the
+model in eval mode through `reward.encode_frames` and restores the caller's mode.
 """
 
 from __future__ import annotations
 
-import csv
-import json
 import logging
-from pathlib import Path
 from typing import Any, Iterator, Sequence
 
 import numpy as np
 import torch
 
-from .jobs import atomic_path, atomic_write_text, naming_disk_full, output_file
 from .metrics import goal_confusion, roc_auc, voc
-from .reward import RewardModel, encode_frames, inference
+from .reward import encode_frames, inference
 
 log = logging.getLogger(__name__)
 
@@ -208,78 +205,6 @@ def format_evaluation(result: dict) -> list[str]:
     return lines
 
 
-def save_evaluation(result: dict, dataset, out, *, source: dict | None = None) -> list[Path]:
-    """Write an `evaluate_dataset` result: metrics.json, curves.json, confusion.png and one reward-curve
-    PNG per goal (its first successful episode, with five frames above). `source` (the dataset path,
-    camera, frame offset and the model's input size) goes into metrics.json, so `liv report` can
-    re-read the frames. Returns the paths written."""
-    from .plots import confusion_heatmap, reward_curve
-
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    curves = result.get("curves", [])
-    scalars = {k: v for k, v in result.items() if k != "curves"}
-    if source is not None:
-        scalars["source"] = source
-    paths = [out / "metrics.json", out / "curves.json"]
-    atomic_write_text(paths[1], json.dumps(curves) + "\n")
-    atomic_write_text(paths[0], json.dumps(scalars, indent=2) + "\n")  # last: the evaluation is complete
-    if "confusion" in result:
-        paths.append(confusion_heatmap(np.array(result["confusion"]), result["goals"], out / "confusion.png",
-                                       title="final value S(last frame, goal text)"))
-    for k, goal in enumerate(result["goals"]):
-        mine = [c for c in curves if c["text"] == goal and c["success"]]
-        if mine:
-            n = len(mine[0]["value_text"])
-            thumbs = dataset.read_frames(mine[0]["episode"], np.linspace(0, n - 1, 5).astype(int))
-            paths.append(reward_curve({"text": np.array(mine[0]["value_text"]),
-                                       "image": np.array(mine[0]["value_image"])}, thumbs,
-                                      out / f"curve_{k:02d}.png", title=goal))
-    return paths
-
-
-def score_video(model, clip, out: str | Path, *, text: str | None = None, goal_image: Any = None,
-                goal_image_path: str | Path | None = None, units: str = "similarity", fps: float = 30.0,
-                animate: bool = False, model_name: str = "") -> dict:
-    """`liv reward`: values and rewards of one clip (a `data.Clip`, or a video file / frame folder path)
-    against a text and/or image goal, written to OUT as values.csv, values.json, reward_curve.png (and
-    reward_curve.gif with `animate`). Rewards follow `reward.REWARD_CONVENTION`: row t of values.csv
-    holds next.reward = S(t+1) − S(t), empty on the last frame. `fps` is used when the clip has none.
-    Returns the values.json content."""
-    from .data import Clip, read_clip
-    from .plots import reward_animation, reward_curve
-    from .reward import REWARD_CONVENTION, potential_rewards
-
-    if not isinstance(clip, Clip):
-        clip = read_clip(clip)
-    out, frames = Path(out), clip.frames
-    values = RewardModel(model, text=text, image=goal_image, units=units).values_all(frames)
-    rewards = {n: potential_rewards(v) for n, v in values.items()}
-    fps = clip.fps or fps
-    out.mkdir(parents=True, exist_ok=True)
-    names = list(values)
-    with output_file(out / "values.csv") as tmp, open(tmp, "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["frame", "time_s"] + [f"value_{n}" for n in names] + [f"next.reward_{n}" for n in names])
-        for t in range(len(frames)):
-            last = t == len(frames) - 1  # no transition starts at the last frame
-            w.writerow([t, round(t / fps, 4)] + [f"{values[n][t]:.6f}" for n in names]
-                       + ["" if last else f"{rewards[n][t]:.6f}" for n in names])
-    summary = {**clip.source, "name": clip.name, "model": model_name, "units": units,
-               "gamma": float(model.gamma), "fps": fps, "text": text,
-               "goal_image": None if goal_image_path is None else str(goal_image_path),
-               "reward_convention": REWARD_CONVENTION,
-               "values": {n: v.tolist() for n, v in values.items()},
-               "rewards": {n: r.tolist() for n, r in rewards.items()}}
-    atomic_write_text(out / "values.json", json.dumps(summary, indent=1) + "\n")
-    thumbs = [frames[i] for i in np.linspace(0, len(frames) - 1, min(6, len(frames))).astype(int)]
-    labels = {"text": f'text goal: "{text}"', "image": "image goal"}
-    reward_curve(values, thumbs, out / "reward_curve.png", labels=labels, title=clip.name)
-    if animate:
-        reward_animation(values, frames, out / "reward_curve.gif", fps=max(1, round(min(fps, 15))))
-    return summary
-
-
 def episode_embeddings(model, dataset, *, batch_size: int = 64, progress: bool = True,
                        desc: str = "embed") -> Iterator[tuple[Any, np.ndarray]]:
     """Each episode of `dataset`, in order, with its frames' image embeddings ((T, D) float32, CPU):
@@ -290,37 +215,11 @@ def episode_embeddings(model, dataset, *, batch_size: int = 64, progress: bool =
         yield ep, encode_frames(model, dataset.read_frames(ep.index, range(ep.length)), batch_size).cpu().numpy()
 
 
-def embed_dataset(model, dataset, out: str | Path, *, batch_size: int = 64, progress: bool = True) -> dict:
-    """`liv embed`: per-frame image embeddings (frames.parquet: episode, frame, embedding) and per-episode
-    text embeddings (episodes.parquet: episode, text, embedding) of a dataset. Each file is written to a
-    temporary name and renamed when complete, so an error never leaves a partial file behind; a full
-    disk is a `jobs.DiskFullError` naming the file."""
-    import pyarrow as pa
-    import pyarrow.parquet as pq
+_MOVED = {"save_evaluation", "score_video", "embed_dataset"}
 
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
 
-    def vectors(z: np.ndarray):
-        return pa.FixedSizeListArray.from_arrays(pa.array(z.ravel()), z.shape[1])
-
-    frames_total = 0
-    frames_path, episodes_path = out / "frames.parquet", out / "episodes.parquet"
-    # both renamed at the end (neither file without the other); a full disk names the file being written
-    with atomic_path(frames_path) as tmp, atomic_path(episodes_path) as episodes_tmp:
-        schema = pa.schema([("episode", pa.int64()), ("frame", pa.int64()),
-                            ("embedding", pa.list_(pa.float32(), model.embed_dim))])
-        with naming_disk_full(frames_path), pq.ParquetWriter(tmp, schema) as writer:
-            for ep, z in episode_embeddings(model, dataset, batch_size=batch_size, progress=progress):
-                writer.write_table(pa.table({"episode": pa.array([ep.index] * len(z), pa.int64()),
-                                             "frame": pa.array(range(len(z)), pa.int64()),
-                                             "embedding": vectors(z)}, schema=schema))
-                frames_total += len(z)
-        with inference(model):
-            texts = model.encode_text([ep.text for ep in dataset.episodes]).cpu().numpy()
-        with naming_disk_full(episodes_path):
-            pq.write_table(pa.table({"episode": [ep.index for ep in dataset.episodes],
-                                     "text": [ep.text for ep in dataset.episodes], "embedding": vectors(texts)}),
-                           episodes_tmp)
-    return {"frames": frames_total, "episodes": len(dataset), "embed_dim": model.embed_dim,
-            "files": [frames_path, episodes_path]}
+def __getattr__(name: str):
+    if name in _MOVED:  # the part that writes files is a job now: say where it went
+        raise AttributeError(f"open_liv.evaluation.{name} moved to open_liv.scoring.{name} (the evaluation that "
+                             f"writes files and figures is a job; this module only computes)")
+    raise AttributeError(f"module 'open_liv.evaluation' has no attribute {name!r}")

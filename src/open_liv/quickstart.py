@@ -258,8 +258,9 @@ def recipe_summary(preset) -> str:
 
 def _evaluate(config: QuickstartConfig) -> dict:
     from .data import open_dataset
-    from .evaluation import evaluate_dataset, save_evaluation
+    from .evaluation import evaluate_dataset
     from .model import create_model
+    from .scoring import save_evaluation
     from .tasks import TASKS
     from .training import load_checkpoint
 

@@ -20,6 +20,8 @@ import threading
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator
 
+import torch
+
 from .jobs import (
     SettingError,
     atomic_path,
@@ -95,8 +97,6 @@ def save_atomically(state: dict, path: Path, *, resume: str, restart: str = "run
     error). A full disk or quota is a `jobs.DiskFullError` naming `path`, the checkpoint before it (never
     written over, so intact) and `resume`, the command that continues from it (`restart` where there is
     none yet)."""
-    import torch
-
     previous = [p for p in sorted(path.parent.glob("step_*.pt")) if p.name < path.name]
     then = (f"the previous checkpoint, {previous[-1]}, is intact: free some space and continue with `{resume}`"
             if previous else f"there is no earlier checkpoint: free some space and {restart}")
@@ -123,8 +123,6 @@ def read_checkpoint(path: str | os.PathLike, format: str, what: str) -> dict:
     CheckpointError naming the file: cut short or corrupt, not `what` (e.g. "a `liv bc train`"), or a
     pickle of objects beyond tensors (never unpickled: it could run code)."""
     import pickle
-
-    import torch
 
     path = Path(path)
     try:

@@ -157,9 +157,7 @@ class PlanConfig:
                                    paths=given(self.paths, MPPIConfig.paths), iterations=self.iterations,
                                    shift_fill=given(self.mppi_shift_fill, MPPIConfig.shift_fill))
         settings = PlanSettings(task=self.task, planner=self.planner, reward=reward,
-                                model=ModelSpec(**{f.name: getattr(self.model, f.name)
-                                                   for f in dataclasses.fields(ModelSpec)})
-                                      if reward == "model" else None,
+                                model=self.model if reward == "model" else None,
                                 text=self.text, goal_image=goal, steps_before_success=self.steps_before_success,
                                 size=size, camera=self.camera, hide_goal_marker=self.hide_goal_marker, cem=cem,
                                 mppi=mppi,

@@ -1,0 +1,260 @@
+"""The scoring jobs, `liv reward`, `liv eval-reward` and `liv embed`: each claims its output folder,
+loads the model, scores (with the pure loops of `evaluation`) and writes its files and figures."""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, Optional
+
+import numpy as np
+
+from .evaluation import episode_embeddings, evaluate_dataset
+from .flags import Model, Read, optional_flags
+from .jobs import SettingError, atomic_path, atomic_write_text, claim_folder, naming_disk_full, output_file
+from .modelspec import ModelSpec
+from .readoptions import ReadOptions
+from .reward import RewardModel, inference
+
+log = logging.getLogger(__name__)
+
+
+@optional_flags
+@dataclass
+class RewardArgs:
+    """Values and rewards of a video, or of one episode of a dataset, against a text and/or image goal:
+    values.csv, values.json, reward_curve.png (embedding distance -S over frames, as the paper's figures),
+    optionally a GIF. Row t's next.reward is S(t+1) - S(t), the reward of the step from frame t to t+1
+    (empty on the last frame), as in `liv relabel` and the gym wrappers."""
+
+    out: Path
+    """Output folder."""
+    video: Optional[Path] = None
+    """An mp4/webm file or a folder of frames (in natural order: 2.png before 10.png)."""
+    data: Optional[Path] = None
+    """A dataset (any format `liv data check` reads), with --episode N: score that episode."""
+    episode: Optional[int] = None
+    """With --data: the episode to score (0-based)."""
+    read: Read = field(default_factory=ReadOptions)
+    weights: Model = field(default_factory=ModelSpec)
+    text: Optional[str] = None
+    """The text goal (with --data and no goal given: the episode's own instruction)."""
+    goal_image: Optional[Path] = None
+    """The image goal (a PNG/JPEG)."""
+    units: Literal["similarity", "value"] = "similarity"
+    """similarity (S, the default) or value (S / (1 - gamma))."""
+    animate: bool = False
+    """Also write reward_curve.gif: the video beside the growing curves."""
+    fps: float = 30.0
+    """Frame rate for the time column of frame folders (videos and datasets use their own)."""
+
+
+def clip_and_goal(args, command: str):
+    """The frames `--video` or `--data/--episode` name, and the goal: (clip, text, goal image)."""
+    from .data import read_clip
+    from .data.base import read_image
+
+    if args.text is not None and not args.text.strip():
+        raise ValueError("--text is empty; the goal needs words")
+    if args.text is None and args.goal_image is None and args.data is None:
+        raise ValueError(f"liv {command}: give a goal: --text \"...\", --goal-image IMG, or both")
+    clip = read_clip(args.video, data=args.data, episode=args.episode, camera=args.read.camera,
+                     frame_offset=args.read.frame_offset)
+    text = args.text
+    if text is None and args.goal_image is None:
+        if not (clip.text or "").strip():
+            raise ValueError(f"{clip.name} has no instruction; give --text or --goal-image")
+        text = clip.text
+        print(f"goal: the episode's own instruction \"{text}\"")
+    goal = None if args.goal_image is None else read_image(args.goal_image)
+    return clip, text, goal
+
+
+@optional_flags
+@dataclass
+class EvalRewardArgs:
+    """Reward-quality metrics of a model on a dataset: VOC, goal confusion, success-vs-failure AUC."""
+
+    data: Path
+    """A dataset (any format; a held-out split)."""
+    out: Path
+    """Output folder: metrics.json, curves.json, confusion.png, curve_*.png."""
+    weights: Model = field(default_factory=ModelSpec)
+    read: Read = field(default_factory=ReadOptions)
+    paraphrases: bool = True
+    """Also score the MetaWorld task table's held-out paraphrases of each instruction found in the data."""
+
+
+@optional_flags
+@dataclass
+class EmbedArgs:
+    """Per-frame image embeddings and per-episode text embeddings of a dataset, as parquet (a frozen
+    representation for policies)."""
+
+    data: Path
+    """A dataset (any format)."""
+    out: Path
+    """Output folder: frames.parquet (episode, frame, embedding) and episodes.parquet (episode, text, embedding)."""
+    weights: Model = field(default_factory=ModelSpec)
+    read: Read = field(default_factory=ReadOptions)
+    batch_size: int = 64
+    """Frames per forward pass."""
+
+
+def reward(args: RewardArgs) -> dict:
+    """`liv reward`: claims --out, scores the clip against the goal (`score_video`); returns values.json's content."""
+    if args.fps <= 0:
+        raise ValueError(f"--fps must be > 0 (frames per second of a frame folder); got {args.fps:g}")
+    args.weights.check()
+    claim_folder(args.out, "reward", own_files=("values.csv",), inputs=(args.video, args.data))
+    clip, text, goal = clip_and_goal(args, "reward")
+    model = args.weights.load()
+    return score_video(model, clip, args.out, text=text, goal_image=goal, goal_image_path=args.goal_image,
+                       units=args.units, fps=args.fps, animate=args.animate, model_name=args.weights.describe())
+
+
+def eval_reward(args: EvalRewardArgs) -> dict:
+    """`liv eval-reward`: claims --out, evaluates the model on the dataset and saves the evaluation;
+    returns `evaluate_dataset`'s result."""
+    from .data import open_dataset
+
+    args.weights.check()
+    claim_folder(args.out, "eval-reward", own_files=("metrics.json",), inputs=(args.data,))
+    dataset = open_dataset(args.data, camera=args.read.camera, frame_offset=args.read.frame_offset)
+    model = args.weights.load()
+    paraphrases = None
+    if args.paraphrases:
+        from .tasks import TASKS  # plain data: works without the [sim] extra
+
+        paraphrases = {t.instruction: t.paraphrases for t in TASKS.values()}
+    result = evaluate_dataset(model, dataset, paraphrases=paraphrases)
+    save_evaluation(result, dataset, args.out, source={"data": str(args.data.resolve()), "camera": args.read.camera,
+                                                       "frame_offset": args.read.frame_offset,
+                                                       "image_size": model.image_size,
+                                                       "model": args.weights.name(),
+                                                       "random_weights": args.weights.random_init()})
+    return result
+
+
+def embed(args: EmbedArgs) -> dict:
+    """`liv embed`: claims --out and writes the dataset's embeddings (`embed_dataset`)."""
+    from .data import open_dataset
+
+    if args.batch_size < 1:
+        raise SettingError("{} must be >= 1; got " + str(args.batch_size), "batch_size")
+    args.weights.check()
+    claim_folder(args.out, "embed", own_files=("frames.parquet",), inputs=(args.data,))
+    dataset = open_dataset(args.data, camera=args.read.camera, frame_offset=args.read.frame_offset)
+    model = args.weights.load()
+    return embed_dataset(model, dataset, args.out, batch_size=args.batch_size)
+
+
+def save_evaluation(result: dict, dataset, out, *, source: dict | None = None) -> list[Path]:
+    """Write an `evaluate_dataset` result: metrics.json, curves.json, confusion.png and one reward-curve
+    PNG per goal (its first successful episode, with five frames above). `source` (the dataset path,
+    camera, frame offset and the model's input size) goes into metrics.json, so `liv report` can
+    re-read the frames. Returns the paths written."""
+    from .plots import confusion_heatmap, reward_curve
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    curves = result.get("curves", [])
+    scalars = {k: v for k, v in result.items() if k != "curves"}
+    if source is not None:
+        scalars["source"] = source
+    paths = [out / "metrics.json", out / "curves.json"]
+    atomic_write_text(paths[1], json.dumps(curves) + "\n")
+    atomic_write_text(paths[0], json.dumps(scalars, indent=2) + "\n")  # last: the evaluation is complete
+    if "confusion" in result:
+        paths.append(confusion_heatmap(np.array(result["confusion"]), result["goals"], out / "confusion.png",
+                                       title="final value S(last frame, goal text)"))
+    for k, goal in enumerate(result["goals"]):
+        mine = [c for c in curves if c["text"] == goal and c["success"]]
+        if mine:
+            n = len(mine[0]["value_text"])
+            thumbs = dataset.read_frames(mine[0]["episode"], np.linspace(0, n - 1, 5).astype(int))
+            paths.append(reward_curve({"text": np.array(mine[0]["value_text"]),
+                                       "image": np.array(mine[0]["value_image"])}, thumbs,
+                                      out / f"curve_{k:02d}.png", title=goal))
+    return paths
+
+
+def score_video(model, clip, out: str | Path, *, text: str | None = None, goal_image: Any = None,
+                goal_image_path: str | Path | None = None, units: str = "similarity", fps: float = 30.0,
+                animate: bool = False, model_name: str = "") -> dict:
+    """`liv reward`: values and rewards of one clip (a `data.Clip`, or a video file / frame folder path)
+    against a text and/or image goal, written to OUT as values.csv, values.json, reward_curve.png (and
+    reward_curve.gif with `animate`). Rewards follow `reward.REWARD_CONVENTION`: row t of values.csv
+    holds next.reward = S(t+1) − S(t), empty on the last frame. `fps` is used when the clip has none.
+    Returns the values.json content."""
+    from .data import Clip, read_clip
+    from .plots import reward_animation, reward_curve
+    from .reward import REWARD_CONVENTION, potential_rewards
+
+    if not isinstance(clip, Clip):
+        clip = read_clip(clip)
+    out, frames = Path(out), clip.frames
+    values = RewardModel(model, text=text, image=goal_image, units=units).values_all(frames)
+    rewards = {n: potential_rewards(v) for n, v in values.items()}
+    fps = clip.fps or fps
+    out.mkdir(parents=True, exist_ok=True)
+    names = list(values)
+    with output_file(out / "values.csv") as tmp, open(tmp, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["frame", "time_s"] + [f"value_{n}" for n in names] + [f"next.reward_{n}" for n in names])
+        for t in range(len(frames)):
+            last = t == len(frames) - 1  # no transition starts at the last frame
+            w.writerow([t, round(t / fps, 4)] + [f"{values[n][t]:.6f}" for n in names]
+                       + ["" if last else f"{rewards[n][t]:.6f}" for n in names])
+    summary = {**clip.source, "name": clip.name, "model": model_name, "units": units,
+               "gamma": float(model.gamma), "fps": fps, "text": text,
+               "goal_image": None if goal_image_path is None else str(goal_image_path),
+               "reward_convention": REWARD_CONVENTION,
+               "values": {n: v.tolist() for n, v in values.items()},
+               "rewards": {n: r.tolist() for n, r in rewards.items()}}
+    atomic_write_text(out / "values.json", json.dumps(summary, indent=1) + "\n")
+    thumbs = [frames[i] for i in np.linspace(0, len(frames) - 1, min(6, len(frames))).astype(int)]
+    labels = {"text": f'text goal: "{text}"', "image": "image goal"}
+    reward_curve(values, thumbs, out / "reward_curve.png", labels=labels, title=clip.name)
+    if animate:
+        reward_animation(values, frames, out / "reward_curve.gif", fps=max(1, round(min(fps, 15))))
+    return summary
+
+
+def embed_dataset(model, dataset, out: str | Path, *, batch_size: int = 64, progress: bool = True) -> dict:
+    """`liv embed`: per-frame image embeddings (frames.parquet: episode, frame, embedding) and per-episode
+    text embeddings (episodes.parquet: episode, text, embedding) of a dataset. Each file is written to a
+    temporary name and renamed when complete, so an error never leaves a partial file behind; a full
+    disk is a `jobs.DiskFullError` naming the file."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+
+    def vectors(z: np.ndarray):
+        return pa.FixedSizeListArray.from_arrays(pa.array(z.ravel()), z.shape[1])
+
+    frames_total = 0
+    frames_path, episodes_path = out / "frames.parquet", out / "episodes.parquet"
+    # both renamed at the end (neither file without the other); a full disk names the file being written
+    with atomic_path(frames_path) as tmp, atomic_path(episodes_path) as episodes_tmp:
+        schema = pa.schema([("episode", pa.int64()), ("frame", pa.int64()),
+                            ("embedding", pa.list_(pa.float32(), model.embed_dim))])
+        with naming_disk_full(frames_path), pq.ParquetWriter(tmp, schema) as writer:
+            for ep, z in episode_embeddings(model, dataset, batch_size=batch_size, progress=progress):
+                writer.write_table(pa.table({"episode": pa.array([ep.index] * len(z), pa.int64()),
+                                             "frame": pa.array(range(len(z)), pa.int64()),
+                                             "embedding": vectors(z)}, schema=schema))
+                frames_total += len(z)
+        with inference(model):
+            texts = model.encode_text([ep.text for ep in dataset.episodes]).cpu().numpy()
+        with naming_disk_full(episodes_path):
+            pq.write_table(pa.table({"episode": [ep.index for ep in dataset.episodes],
+                                     "text": [ep.text for ep in dataset.episodes], "embedding": vectors(texts)}),
+                           episodes_tmp)
+    return {"frames": frames_total, "episodes": len(dataset), "embed_dim": model.embed_dim,
+            "files": [frames_path, episodes_path]}
