@@ -39,7 +39,7 @@ def main(argv=None) -> int:
 
     from open_liv.data import open_dataset
     from open_liv.policy import BCConfig, load_policy, train_bc
-    from open_liv.policy.training import checkpoint_paths, demo_arrays
+    from open_liv.policy.cloning import checkpoint_paths, demo_arrays
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=40000)

@@ -22,8 +22,8 @@ TASKS = ["drawer-open", "button-press"]
 def worker(task: str, envs: int, steps: int, threads: int) -> dict:
     import open_liv
     from open_liv.envs.metaworld import MetaWorldEnv
+    from open_liv.policy.cloning import BCPolicy, InputLayout
     from open_liv.policy.rollouts import PolicyActor, placement_seeds, rollout_task
-    from open_liv.policy.training import BCPolicy, InputLayout
     from open_liv.tasks import get_task
 
     torch.set_num_threads(threads)

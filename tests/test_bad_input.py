@@ -306,7 +306,7 @@ def test_bc_checkpoints_that_are_pickles_or_cut_short(tmp_path, actions2d, capsy
 
     torch.save({"format": "open_liv-bc", "step": 6, "x": datetime.date(2026, 1, 1)},
                run / "checkpoints" / "step_00000008.pt")
-    from open_liv.policy.training import load_policy
+    from open_liv.policy.cloning import load_policy
 
     with pytest.raises(ValueError, match="step_00000008.pt: not a `liv bc train` checkpoint: it holds pickled"):
         load_policy(run, run / "checkpoints" / "step_00000008.pt")

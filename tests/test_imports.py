@@ -37,8 +37,9 @@ def test_the_core_imports_neither_the_model_from_data_nor_the_optional_parts():
         "assert 'open_liv.model' not in sys.modules and 'open_clip' not in sys.modules, 'data imports the model'\n"
         "import open_liv.training, open_liv.evaluation, open_liv.reward, open_liv.metrics, open_liv.plots\n"
         "import open_liv.runs\n"
-        "bad = [m for m in sys.modules if m.startswith(('open_liv.envs', 'open_liv.cli', 'open_liv.quickstart',\n"
-        "                                                'open_liv.scoring', 'open_liv.policy', 'open_liv.planning'))]\n"
+        "jobs = ('open_liv.envs', 'open_liv.cli', 'open_liv.quickstart', 'open_liv.scoring', 'open_liv.policy',\n"
+        "        'open_liv.planning')\n"
+        "bad = [m for m in sys.modules if m.startswith(jobs)]\n"
         "assert not bad, bad\n")
     assert result.returncode == 0, result.stderr
 

@@ -211,24 +211,24 @@ def test_bc_lr_must_be_finite():
     ("cem", dict(cem_select="best"), "cem_select acts from the second CEM iteration on; give iterations 2"),
 ])
 def test_a_plan_flag_that_cannot_apply_is_refused_even_at_its_default(tmp_path, planner, change, message):
-    from open_liv.planning import PlanConfig
+    from open_liv.planning import PlanArgs
 
     reward = "oracle" if planner == "random" else "model"
     with pytest.raises(SettingError, match=message):
-        PlanConfig(task="button-press", out=tmp_path, planner=planner, reward=reward, **change).validate()
+        PlanArgs(task="button-press", out=tmp_path, planner=planner, reward=reward, **change).validate()
 
 
 def test_the_plan_defaults_are_the_planners_own_numbers(tmp_path):
-    from open_liv.planning import CEMConfig, MPPIConfig, PlanConfig
+    from open_liv.planning import CEMConfig, MPPIConfig, PlanArgs
 
-    settings = PlanConfig(task="button-press", out=tmp_path, reward="oracle").settings()
+    settings = PlanArgs(task="button-press", out=tmp_path, reward="oracle").settings()
     assert settings.cem == CEMConfig(horizon=20, population=200, elite_fraction=0.1, iterations=1, select="best",
                                      clip_samples=True)
     assert settings.mppi == MPPIConfig(horizon=12, paths=32, iterations=1, shift_fill="repeat")
-    given = PlanConfig(task="button-press", out=tmp_path, reward="oracle", population=40, elite_fraction=0.2,
+    given = PlanArgs(task="button-press", out=tmp_path, reward="oracle", population=40, elite_fraction=0.2,
                        iterations=3, cem_select="last").settings()
     assert (given.cem.population, given.cem.elite_fraction, given.cem.select) == (40, 0.2, "last")
-    mppi = PlanConfig(task="button-press", out=tmp_path, reward="oracle", planner="mppi", paths=8,
+    mppi = PlanArgs(task="button-press", out=tmp_path, reward="oracle", planner="mppi", paths=8,
                       mppi_shift_fill="mean").settings()
     assert (mppi.mppi.paths, mppi.mppi.shift_fill) == (8, "mean")
 
@@ -269,11 +269,11 @@ def _run_with_model(root, tiny_rn, goal_marker: bool):
                                                   (False, True, False)])
 def test_a_goal_marker_unlike_the_models_training_renders_is_said(tmp_path, tiny_rn, caplog, hide, marker, warned):
     from open_liv.modelspec import ModelSpec
-    from open_liv.planning import PlanConfig
+    from open_liv.planning import PlanArgs
     from open_liv.planning.config import goal_marker_warning
 
     run, data = _run_with_model(tmp_path, tiny_rn, marker)
-    config = PlanConfig(task="button-press", out=tmp_path / "p", model=ModelSpec(model=str(run / "final")),
+    config = PlanArgs(task="button-press", out=tmp_path / "p", model=ModelSpec(model=str(run / "final")),
                         hide_goal_marker=hide)
     with caplog.at_level(logging.WARNING, logger="open_liv"):
         goal_marker_warning(config)
@@ -297,7 +297,7 @@ def test_a_goal_marker_unlike_the_models_training_renders_is_said(tmp_path, tiny
 @requires_sim
 def test_liv_plan_says_the_goal_marker_mismatch_before_planning(tmp_path, tiny_rn, caplog, monkeypatch):
     from open_liv.modelspec import ModelSpec
-    from open_liv.planning import PlanConfig, job
+    from open_liv.planning import PlanArgs, job
 
     class Stop(Exception):
         pass
@@ -308,7 +308,7 @@ def test_liv_plan_says_the_goal_marker_mismatch_before_planning(tmp_path, tiny_r
     run, _ = _run_with_model(tmp_path, tiny_rn, True)
     monkeypatch.setattr(job, "claimed_folder", stop)
     with caplog.at_level(logging.WARNING, logger="open_liv"), pytest.raises(Stop):
-        job.run_plan(PlanConfig(task="button-press", out=tmp_path / "p", model=ModelSpec(model=str(run / "final")),
+        job.run_plan(PlanArgs(task="button-press", out=tmp_path / "p", model=ModelSpec(model=str(run / "final")),
                                 hide_goal_marker=True))
     assert any("goal marker" in r.getMessage() for r in caplog.records)
 
@@ -415,7 +415,7 @@ def test_the_eval_progress_bar_ends_with_the_checkpoints_mean_success(bc_run, fa
 
 def test_bc_train_help_has_no_double_negative_and_no_image_still_works(tmp_path, capsys):
     from open_liv.policy import BCConfig
-    from open_liv.policy.training import read_policy_meta
+    from open_liv.policy.cloning import read_policy_meta
 
     with pytest.raises(SystemExit):
         main(["bc", "train", "--help"])
@@ -480,7 +480,7 @@ def test_a_full_disk_during_the_first_checkpoint_says_there_is_none_to_resume(tm
 
 
 def test_a_quota_exceeded_during_a_bc_checkpoint_names_the_file_and_how_to_resume(tmp_path, monkeypatch, capsys):
-    from open_liv.policy import training
+    from open_liv.policy import cloning as training
 
     data = _demos(tmp_path / "ds")
     run = tmp_path / "run"

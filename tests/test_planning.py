@@ -280,7 +280,7 @@ def test_the_ceiling_counts_only_the_steps_an_episode_has_left(env):
     their 12 imagined steps, but one executed step cannot reach it."""
     from open_liv.planning import MPPIConfig, OracleScorer, run_episode, warm_start
     from open_liv.planning.planners import MPPI
-    from open_liv.planning.rollout import SimulatorDynamics
+    from open_liv.planning.simulator import SimulatorDynamics
 
     assert warm_start(env, 0, 5) is not None
     start = env.get_state()

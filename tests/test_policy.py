@@ -103,7 +103,7 @@ def open_liv_copy(model):
 def test_the_policy_input_holds_no_object_state():
     """Moving the objects (state[4:]) leaves the input unchanged; moving the hand changes it."""
     from open_liv.policy import policy_inputs
-    from open_liv.policy.training import InputLayout
+    from open_liv.policy.cloning import InputLayout
 
     rng = np.random.default_rng(0)
     state = rng.normal(size=(3, 18))
@@ -127,8 +127,8 @@ def test_the_rollout_actor_ignores_object_and_goal_state():
     """What the policy acts on in MetaWorld: its 39-dim observation past the hand (objects, the previous
     frame's half, the goal) must not change the action."""
     from open_liv.policy import BCPolicy
+    from open_liv.policy.cloning import InputLayout
     from open_liv.policy.rollouts import PolicyActor
-    from open_liv.policy.training import InputLayout
 
     rng = np.random.default_rng(0)
     layout = InputLayout(0, "onehot", ["a", "b"], 2, "hand")

@@ -10,7 +10,7 @@ import open_liv
 from open_liv.cli import main
 from open_liv.data.video import write_video
 from open_liv.metrics import goal_confusion, roc_auc, voc
-from open_liv.reward import RewardModel, relabel
+from open_liv.reward import RewardModel, relabel, transition_rewards
 
 from .conftest import requires_sim
 from .factories import video_frames, write_lerobot_v3
@@ -78,7 +78,7 @@ def test_streaming_equals_one_batch(model):
 def test_relabel_equals_value_differences(model):
     frames = video_frames(9, 64, 80)
     texts = ["push", "open", "push", "open", "push", "push", "open", "open"]
-    got = relabel(model, frames[:-1], frames[1:], texts, batch_size=3)
+    got = transition_rewards(model, frames[:-1], frames[1:], texts, batch_size=3)
     expected = [RewardModel(model, text=t).values(frames[i:i + 2]) for i, t in enumerate(texts)]
     np.testing.assert_allclose(got, [e[1] - e[0] for e in expected], atol=1e-5)
 
@@ -302,7 +302,7 @@ def test_reward_functions_restore_the_callers_mode(model, tmp_path):
         eval_values = RewardModel(model, text="push").values(frames)
         assert model.training
         encode_frames(model, frames)
-        relabel(model, frames[:-1], frames[1:], ["push"] * 5)
+        transition_rewards(model, frames[:-1], frames[1:], ["push"] * 5)
         evaluate_dataset(model, open_liv.data.open_dataset(tmp_path / "d"), progress=False)
         assert model.training
     finally:
@@ -326,3 +326,9 @@ def test_success_auc_per_failure_kind(tmp_path, capsys):
                    for t in ("open the drawer", "press the button")]
         assert metrics["success_auc_by_failure_kind"][kind] == pytest.approx(np.mean(by_hand))
     assert "success_auc vs other-expert failures" in capsys.readouterr().out
+
+
+def test_relabel_is_the_old_name_of_transition_rewards():
+    import open_liv
+
+    assert relabel is transition_rewards and open_liv.relabel is open_liv.transition_rewards

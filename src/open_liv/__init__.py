@@ -11,10 +11,11 @@ import importlib
 __version__ = "0.1.0"
 
 _EXPORTS = {"CheckpointError": "weights", "LIVModel": "model", "ModelConfig": "model", "create_model": "model",
-            "list_models": "model", "RewardModel": "reward", "relabel": "reward", "encode_frames": "reward",
+            "list_models": "model", "RewardModel": "reward", "relabel": "reward", "transition_rewards": "reward",
+            "encode_frames": "reward",
             "relabel_dataset": "relabelling", "ModelSpec": "modelspec"}
 _SUBMODULES = ("data", "evaluation", "jobs", "metrics", "model", "modelspec", "objectives", "planning", "plots",
-               "relabelling", "reward", "tasks", "training", "transforms", "weights")
+               "relabelling", "reward", "runs", "scoring", "tasks", "training", "transforms", "weights")
 __all__ = sorted([*_EXPORTS, "objectives"])
 
 

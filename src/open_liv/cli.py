@@ -13,7 +13,7 @@ import tyro
 
 from .flags import Model, Read, optional_flags
 from .modelspec import ModelSpec
-from .planning.config import PlanConfig
+from .planning.config import PlanArgs
 from .readoptions import ReadOptions
 
 
@@ -615,7 +615,7 @@ def _train_command():
 
 
 def _plan_command():
-    return tyro.conf.OmitArgPrefixes[optional_flags(PlanConfig)], plan
+    return tyro.conf.OmitArgPrefixes[optional_flags(PlanArgs)], plan
 
 
 def _bc_train_command():

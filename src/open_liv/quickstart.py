@@ -109,7 +109,7 @@ class QuickstartResult:
     resumed: bool = False
 
 
-class _State:
+class QuickstartRecord:
     """OUT/quickstart.json: the settings and the finished stages (with their times)."""
 
     def __init__(self, config: QuickstartConfig):
@@ -151,7 +151,7 @@ def _run_locked(config: QuickstartConfig, say: Callable[[str], None], hold: cont
     config.validate()
     if config.out.exists() and not config.out.is_dir():
         raise FileExistsError(f"--out {config.out} is a file; pick a folder")
-    state = _State(config)
+    state = QuickstartRecord(config)
     writable_dir(config.out)
     hold.enter_context(lock_folder(config.out, "quickstart"))
     state.save()

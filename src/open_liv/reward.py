@@ -146,7 +146,7 @@ class RewardModel:
         return potential_rewards(self.values(frames))
 
 
-def relabel(model: LIVModel, frames: Any, next_frames: Any, texts: Sequence[str], *,
+def transition_rewards(model: LIVModel, frames: Any, next_frames: Any, texts: Sequence[str], *,
             units: str = "similarity", batch_size: int = DEFAULT_BATCH) -> np.ndarray:
     """Rewards S(next, text) − S(frame, text) for a batch of transitions (a dataset or replay buffer),
     each with its own instruction; each distinct text is encoded once."""
@@ -166,3 +166,8 @@ def relabel(model: LIVModel, frames: Any, next_frames: Any, texts: Sequence[str]
             nxt = model.similarity(model.encode_image(next_frames[sl]), g)
             out.append(((nxt - now) * scale).cpu().numpy())
     return np.concatenate(out)
+
+
+relabel = transition_rewards
+"""The old name of `transition_rewards` (`open_liv.relabel`): not to be confused with `relabelling`,
+the `liv relabel` job over a whole dataset."""

@@ -8,21 +8,21 @@ reward's value of its final frame toward the goal: with γ = 1 the sum of potent
 S(t+1) − S(t) telescopes to S(final) − S(start), the same ranking, so only final frames are rendered,
 and they are encoded in one batch.
 
-The package: `planners` (CEM, MPPI; any action dimension), `rollout` (the simulator's imagined rollouts,
-the scorers, one executed episode), `metaworld` (the warm-start protocol and the study's k per task)
+The package: `planners` (CEM, MPPI; any action dimension), `simulator` (the simulator's imagined rollouts,
+the scorers, one executed episode), `protocol` (the MetaWorld warm-start protocol and the study's k per task)
 and `job` (`plan_to_folder`, `liv plan`'s resumable folder).
 """
 
 import importlib
 
 _EXPORTS = {
-    "config": ["PlanConfig"],
+    "config": ["PlanArgs", "PlanConfig"],
     "job": ["plan_episodes", "plan_model_id", "plan_to_folder", "run_plan", "settings_record"],
-    "metaworld": ["DEFAULT_WARM_START", "ORACLE_SUCCESS", "WARM_STARTS", "EpisodeRunner", "PlanSettings",
-                  "oracle_ceiling", "oracle_reference", "warm_start", "warm_start_steps"],
+    "protocol": ["DEFAULT_WARM_START", "ORACLE_SUCCESS", "WARM_STARTS", "EpisodeRunner", "PlanSettings",
+                 "oracle_ceiling", "oracle_reference", "warm_start", "warm_start_steps"],
     "planners": ["MPPI", "CEMConfig", "Dynamics", "Finals", "MPPIConfig", "Plan", "PlannerName", "Scorer", "plan_cem",
                  "score_rollouts"],
-    "rollout": ["EpisodeResult", "ModelScorer", "OracleScorer", "SimulatorDynamics", "run_episode"],
+    "simulator": ["EpisodeResult", "ModelScorer", "OracleScorer", "SimulatorDynamics", "run_episode"],
 }
 _HOME = {name: module for module, names in _EXPORTS.items() for name in names}
 __all__ = sorted(_HOME)

@@ -1,4 +1,4 @@
-"""`liv plan`'s settings: `PlanConfig`, the command's flags and the library's config in one (imports
+"""`liv plan`'s settings: `PlanArgs`, the command's flags and the library's config in one (imports
 no torch, so `liv --help` stays fast); `settings()` builds the workers' `PlanSettings` from it."""
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from .planners import CEMConfig, MPPIConfig
 
 
 @dataclass
-class PlanConfig:
+class PlanArgs:
     """Plan with a reward in MetaWorld: each episode starts from the scripted expert's state some steps
     before its first success on a held-out placement; CEM (one open-loop plan, the paper's protocol) or
     MPPI (receding horizon) searches action sequences on the true simulator, scored by the reward's value
@@ -96,7 +96,7 @@ class PlanConfig:
                                    "goal_image", "reward")
         if self.planner == "random" and (self.iterations != 1 or self.receding):
             raise SettingError("{} and {} do not apply to {} random", "iterations", "receding", "planner")
-        defaults = PlanConfig(task=self.task, out=self.out)
+        defaults = PlanArgs(task=self.task, out=self.out)
         own = {"cem": {"population", "elite_fraction", "horizon", "iterations", "receding", "cem_select",
                        "cem_clip_samples"},
                "mppi": {"paths", "horizon", "iterations", "mppi_shift_fill"}, "random": set()}[self.planner]
@@ -137,7 +137,7 @@ class PlanConfig:
     def settings(self, image_size: int | None = None):
         """The worker-side settings (the goal image read, the planners' configs built); `image_size`: the
         model's input size, the default render size."""
-        from .metaworld import PlanSettings
+        from .protocol import PlanSettings
 
         goal = None
         if self.goal_image is not None:
@@ -194,7 +194,7 @@ def training_render(model: ModelSpec) -> tuple[str, Path, dict] | None:
     return None
 
 
-def goal_marker_warning(config: PlanConfig) -> None:
+def goal_marker_warning(config: PlanArgs) -> None:
     """Say (a warning through the `open_liv` logger) where the plan renders MetaWorld's goal marker
     otherwise than the frames the model was trained on, when the model's training data records it
     (`liv demos metaworld` writes render.goal_marker into the camera feature's info)."""
@@ -219,3 +219,7 @@ def goal_marker_warning(config: PlanConfig) -> None:
                 f"the plan renders it, so its frames differ from the model's training frames (give "
                 f"--hide-goal-marker to render as they were)")
     logging.getLogger("open_liv").warning(text)
+
+
+PlanConfig = PlanArgs
+"""The old name of `PlanArgs` (user code that builds `liv plan`'s flags in Python keeps working)."""

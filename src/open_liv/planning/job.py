@@ -8,8 +8,8 @@ from typing import Any, Callable, Iterator
 import numpy as np
 
 from ..jobs import atomic_write_json, check_settings, claimed_folder, map_in_processes
-from .config import PlanConfig, goal_marker_warning
-from .metaworld import WARM_STARTS, EpisodeRunner, PlanSettings, oracle_reference
+from .config import PlanArgs, goal_marker_warning
+from .protocol import WARM_STARTS, EpisodeRunner, PlanSettings, oracle_reference
 
 _runner: EpisodeRunner | None = None
 
@@ -165,7 +165,7 @@ def plan_to_folder(settings: PlanSettings, episodes: int, out, *, model_id: str 
     return summary
 
 
-def run_plan(config: PlanConfig, *, say: Callable[[str], None] = print, progress: bool = True) -> dict[str, Any]:
+def run_plan(config: PlanArgs, *, say: Callable[[str], None] = print, progress: bool = True) -> dict[str, Any]:
     """`liv plan`: validate, claim OUT, load the model once (its engine converted here, not in every
     worker), plan and write the folder (`plan_to_folder`); returns its summary."""
     config.validate()
@@ -174,7 +174,7 @@ def run_plan(config: PlanConfig, *, say: Callable[[str], None] = print, progress
         return _plan_claimed(config, say, progress)
 
 
-def _plan_claimed(config: PlanConfig, say: Callable[[str], None], progress: bool) -> dict[str, Any]:
+def _plan_claimed(config: PlanArgs, say: Callable[[str], None], progress: bool) -> dict[str, Any]:
     from ..envs.metaworld import select_gl_backend
     from ..tasks import get_task
 

@@ -17,7 +17,7 @@ import torch
 from ..envs.placements import bc_eval_seeds
 from ..jobs import SettingError, literal, lock_folder, map_in_processes
 from ..modelspec import ModelSpec
-from .training import InputLayout, load_policy, policy_inputs, task_codes
+from .cloning import InputLayout, load_policy, policy_inputs, task_codes
 
 STATE_DIM = 18  # the current half of MetaWorld's stacked observation, as the demos record it
 ACTION_DIM = 4  # MetaWorld's arm: hand xyz and gripper
@@ -128,7 +128,7 @@ def choose_videos(success: list[bool], videos: int | None) -> list[int]:
 
 
 @dataclass
-class _Share:
+class RolloutShare:
     """One process's share of `evaluate_run`: every checkpoint on some of the tasks."""
 
     run: str
@@ -142,7 +142,7 @@ class _Share:
     offset: int = 0  # of the placement seeds: placement_set x episodes
 
 
-def _evaluate_tasks(share: _Share) -> dict:
+def _evaluate_tasks(share: RolloutShare) -> dict:
     """One process's share: every checkpoint on its tasks (the encoder and envs built once)."""
     run, checkpoints, tasks, episodes = share.run, share.checkpoints, share.tasks, share.episodes
     max_steps, videos, progress, position = share.max_steps, share.videos, share.progress, share.position
@@ -202,7 +202,7 @@ def _log_success(path: Path, records: list[dict]) -> None:
     """Add an evaluation's success records to a run's metrics.jsonl; a checkpoint evaluated before has its
     old record replaced, so each step has one."""
     from ..jobs import atomic_write_text
-    from .training import read_metrics
+    from .cloning import read_metrics
 
     steps = {r["step"] for r in records}
     kept = [r for r in read_metrics(path) if not ("success/mean" in r and r.get("step") in steps)]
@@ -270,7 +270,7 @@ def _evaluate_locked(run: Path, meta: dict, episodes_per_task: int, max_steps: i
     from ..data.video import write_video
     from ..plots import captioned, write_gif
     from ..tasks import TASKS, get_task
-    from .training import checkpoint_paths
+    from .cloning import checkpoint_paths
 
     if meta["action_dim"] != ACTION_DIM:
         raise ValueError(f"{run}: the policy acts in {meta['action_dim']} dimensions, MetaWorld's arm in "
@@ -296,7 +296,7 @@ def _evaluate_locked(run: Path, meta: dict, episodes_per_task: int, max_steps: i
     tasks = [get_task(t).name for t in tasks]
     workers = max(1, min(workers or os.cpu_count() or 1, len(tasks)))  # default: one process per core
     shares = [tasks[i::workers] for i in range(workers)]
-    jobs = [_Share(str(run), [str(p) for p in paths], share, episodes_per_task, max_steps, videos, progress, k,
+    jobs = [RolloutShare(str(run), [str(p) for p in paths], share, episodes_per_task, max_steps, videos, progress, k,
                    placement_set * episodes_per_task) for k, share in enumerate(shares)]
     parts = list(map_in_processes(_evaluate_tasks, jobs, workers=workers))
     per_checkpoint: dict[str, dict] = {}

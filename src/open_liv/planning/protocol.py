@@ -11,7 +11,7 @@ import numpy as np
 from ..modelspec import ModelSpec
 from ..reward import RewardModel
 from .planners import CEMConfig, MPPIConfig, PlannerName
-from .rollout import ModelScorer, OracleScorer, Scorer, run_episode
+from .simulator import ModelScorer, OracleScorer, Scorer, run_episode
 
 
 def warm_start(env, seed: int, steps_before_success: int, *, max_steps: int = 300):
