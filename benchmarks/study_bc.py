@@ -42,7 +42,7 @@ def configs(args) -> list[dict]:
 def run_policy(config: dict, seed: int, data: Path, encoder_dir: Path | None, args, name: str,
                placement_set: int = 0) -> dict:
     from open_liv.policy import BCConfig, evaluate_run, train_bc
-    from open_liv.policy.training import checkpoint_paths
+    from open_liv.policy.cloning import checkpoint_paths
 
     run = args.out / "policies" / name
     start = time.perf_counter()
@@ -86,6 +86,8 @@ def study_settings(args) -> dict:
             settings[name] = getattr(args, name)
     if args.hide_goal_marker:
         settings["hide_goal_marker"] = True
+    if getattr(args, "image_size", None) is not None:  # absent at its default: saved results still match
+        settings["image_size"] = args.image_size
     return settings
 
 

@@ -101,6 +101,9 @@ def parse_args(argv=None):
     parser.add_argument("--table", action="store_true", help="only the tables and the figure")
     parser.add_argument("--leader", action="store_true", help="only print the screen's leader (none: nothing)")
     parser.add_argument("--smoke", action="store_true", help="the reward study's smoke data and sizes")
+    parser.add_argument("--image-size", type=int, default=None,
+                        help="model input size of a recipe that sets none (default: the arch's own, 112 px for "
+                             "tiny-rn; give an --out of its own); the tests' smoke runs use 32 px")
     args = parser.parse_args(argv)
     unknown = set(args.recipes) - set(RECIPES)
     if unknown:
@@ -117,7 +120,9 @@ def parse_args(argv=None):
         args.steps_of = {r: args.steps for r in args.recipes}
     if sorted(set(args.steps)) != args.steps or args.steps[0] < 1:
         parser.error("--steps: distinct, increasing, >= 1")
-    args.reward = studylib.parse_reward_args(["--out", str(args.reward_out)] + (["--smoke"] if args.smoke else []))
+    size = [] if args.image_size is None else ["--image-size", str(args.image_size)]
+    args.reward = studylib.parse_reward_args(["--out", str(args.reward_out)] + (["--smoke"] if args.smoke else [])
+                                             + size)
     return args
 
 
@@ -137,6 +142,8 @@ def config_for(recipe: str, seed: int, steps: int, run: Path, args):
     settings = dict(data=train_data, out=run, arch=reward.arch, steps=steps, batch_size=reward.batch_size, seed=seed,
                     checkpoint_every=600, keep_checkpoints=1, eval_data=None, progress=sys.stderr.isatty(),
                     log_every=20)
+    if reward.image_size is not None:  # --image-size; a recipe's own input size comes first
+        settings["image_size"] = reward.image_size
     return TrainConfig(**{**settings, **studylib.BASE, **RECIPES[recipe][1]})
 
 

@@ -60,14 +60,16 @@ def models(args) -> dict[str, Path]:
         row_name = REWARDS[name]
         if row_name is None:
             continue
-        target = args.out / "models" / f"{row_name}__seed{args.model_seed}"
+        target = args.out / "models" / (f"{row_name}__seed{args.model_seed}"
+                                        + ("" if args.image_size is None else f"-{args.image_size}px"))
         if not (target / "model.safetensors").is_file():
             run = args.reward_out / "runs" / f"{row_name}__seed{args.model_seed}"
             if (run / "checkpoints").is_dir() and not (run / "final" / "model.safetensors").is_file():
                 raise RuntimeError(f"{run} is a reward-study run that has not finished (it may be training now); "
                                    f"let the reward study finish it first")
             print(f"== model for {name}: the reward study's row {row_name!r}, seed {args.model_seed}", flush=True)
-            studylib.train_reward_row(row_name, args.model_seed, args.reward_out, args.smoke).save_pretrained(target)
+            studylib.train_reward_row(row_name, args.model_seed, args.reward_out, args.smoke,
+                                      image_size=args.image_size).save_pretrained(target)
         dirs[name] = target
     return dirs
 
@@ -362,6 +364,9 @@ def parse_args(argv=None):
     parser.add_argument("--table", action="store_true", help="only write study.md from the saved cells")
     parser.add_argument("--smoke", action="store_true",
                         help="1 task, 1 episode, 3 rewards, one k, small plans, 32 px, 1 worker")
+    parser.add_argument("--image-size", type=int, default=None,
+                        help="the learned rewards' model input size (default: the arch's own, 112 px for tiny-rn; "
+                             "give an --out and a --reward-out of their own); the tests' smoke runs use 32 px")
     args = parser.parse_args(argv)
     if args.k_seed == args.seed:
         parser.error(f"--k-seed {args.k_seed} is --seed: k would be chosen on the evaluated placements again")

@@ -146,7 +146,7 @@ def rescore(results_dir: Path, train_data: Path, heldout: Path, out: Path, args,
                 print(f"   retrained {path.stem}: test-split VOC text {again:.4f} (saved {result['voc_text']:.4f})")
         else:
             torch.manual_seed(result["seed"])  # the trained rows' initialisation, as run_one makes it
-            model = create_model(args.arch)
+            model = create_model(args.arch, image_size=args.image_size)
         result["sets"] = score_sets(model, out, args)
         studylib.save_json(path, result)
         done += 1
@@ -192,10 +192,12 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"unknown rows {sorted(unknown)}; rows: {', '.join(r.name for r in study_rows)}")
     out = args.out
     skip = ("out", "results", "rows", "smoke", "seeds", "rescore", "retrain", "suite", "workers", "table",
-            "hide_goal_marker")
+            "hide_goal_marker", "image_size")
     settings = {k: v for k, v in vars(args).items() if k not in skip}
     if args.hide_goal_marker:  # absent at its default: the studies saved before it existed still match
         settings["hide_goal_marker"] = True
+    if args.image_size is not None:  # the same: recorded only when given
+        settings["image_size"] = args.image_size
     results_dir = args.results
     # what the saved results and the generated data depend on (seeds may be added later)
     for folder, flag in ((results_dir, "--results"), (out, "--out")):

@@ -163,9 +163,10 @@ def train_row(row: Row, seed: int, train_data: Path, out: Path, args):
     from open_liv.model import create_model
     from open_liv.training import TrainConfig, checkpoint_paths, resume_config, train
 
+    image_size = getattr(args, "image_size", None)  # None: the arch's own input size
     if not row.trained:
         torch.manual_seed(seed)  # the trained rows' initialisation
-        return create_model(args.arch), 0
+        return create_model(args.arch, image_size=image_size), 0
     run = out / "runs" / f"{row.name}__seed{seed}"
     final = run / "final"
     if (final / "model.safetensors").is_file() and not checkpoint_paths(run):
@@ -178,19 +179,23 @@ def train_row(row: Row, seed: int, train_data: Path, out: Path, args):
         config = TrainConfig(**{**BASE, **row.overrides}, data=train_data, out=run, arch=args.arch,
                              steps=args.steps, batch_size=args.batch_size, seed=seed,
                              checkpoint_every=max(args.steps // 3, 1), keep_checkpoints=1, eval_data=None,
-                             progress=not args.smoke, log_every=max(args.steps // 20, 1))
+                             progress=not args.smoke, log_every=max(args.steps // 20, 1),
+                             **({"image_size": image_size} if image_size is not None else {}))
     result = train(config)
     if result.interrupted:  # Ctrl-C: train checkpointed the run; this run of the study ends here
         raise SystemExit(f"interrupted at step {result.step}: {run} is checkpointed; the same command continues it")
     return create_model(result.final), result.step
 
 
-def train_reward_row(row_name: str, seed: int, reward_out: Path, smoke: bool, hide_goal_marker: bool = False):
+def train_reward_row(row_name: str, seed: int, reward_out: Path, smoke: bool, hide_goal_marker: bool = False,
+                     image_size: int | None = None):
     """The model of the reward study's row `row_name` for `seed`, as the reward study trains it: in its OUT
     `reward_out` (continued if killed, reused if finished), on its training split (generated there once),
-    with its settings (its --smoke ones with `smoke`; without MetaWorld's goal marker with `hide_goal_marker`)."""
+    with its settings (its --smoke ones with `smoke`; without MetaWorld's goal marker with `hide_goal_marker`;
+    at model input size `image_size`, None: the arch's own, as the reward study's --image-size)."""
     args = parse_reward_args(["--out", str(reward_out)] + (["--smoke"] if smoke else [])
-                             + (["--hide-goal-marker"] if hide_goal_marker else []))
+                             + (["--hide-goal-marker"] if hide_goal_marker else [])
+                             + (["--image-size", str(image_size)] if image_size is not None else []))
     recorded = reward_out / "settings.json"
     if recorded.is_file() and json.loads(recorded.read_text()).get("hide_goal_marker", False) != hide_goal_marker:
         raise ValueError(f"{reward_out} holds the reward study {'with' if hide_goal_marker else 'without'} MetaWorld's "
@@ -230,6 +235,9 @@ def parse_reward_args(argv: list[str] | None = None, parser_out: list | None = N
                         help="only write study.md from the saved results (no data, no training)")
     parser.add_argument("--hide-goal-marker", action="store_true",
                         help="every split rendered without MetaWorld's goal sites (give its own --out and --results)")
+    parser.add_argument("--image-size", type=int, default=None,
+                        help="model input size of every row (default: the arch's own, 112 px for tiny-rn); the "
+                             "tests' smoke runs use 32 px to run in less time")
     args = parser.parse_args(argv)
     if args.retrain and not args.rescore:
         parser.error("--retrain applies with --rescore only (a plain run trains what is missing anyway)")
@@ -369,11 +377,13 @@ def bc_encoders(args, seed: int | None = None) -> dict[str, Path]:
     seed = args.model_seed if seed is None else seed
     dirs = {}
     for name in args.encoders:
-        target = args.out / "encoders" / f"{ENCODERS[name]}__seed{seed}{'-nomarker' if args.hide_goal_marker else ''}"
+        image_size = getattr(args, "image_size", None)
+        target = args.out / "encoders" / (f"{ENCODERS[name]}__seed{seed}{'-nomarker' if args.hide_goal_marker else ''}"
+                                          + (f"-{image_size}px" if image_size is not None else ""))
         if not (target / "model.safetensors").is_file():
             print(f"== encoder {name}: the reward study's row {ENCODERS[name]!r}, seed {seed}", flush=True)
-            train_reward_row(ENCODERS[name], seed, args.reward_out, args.smoke,
-                             args.hide_goal_marker).save_pretrained(target)
+            train_reward_row(ENCODERS[name], seed, args.reward_out, args.smoke, args.hide_goal_marker,
+                             image_size).save_pretrained(target)
         dirs[name] = target
     return dirs
 
@@ -423,6 +433,9 @@ def parse_bc_args(argv=None, description: str | None = None):
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--table", action="store_true", help="only write study.md from the saved results")
     parser.add_argument("--smoke", action="store_true", help="1 task, 1 demo, 2 encoders, 20 steps, 1 episode")
+    parser.add_argument("--image-size", type=int, default=None,
+                        help="the encoders' model input size (default: the arch's own, 112 px for tiny-rn; give a "
+                             "--reward-out of its own); the tests' smoke runs use 32 px to run in less time")
     args = parser.parse_args(argv)
     if args.smoke:
         args.tasks, args.encoders = ["button-press"], ["untrained", "liv"]

@@ -11,9 +11,11 @@ from .conftest import requires_sim
 
 pytestmark = pytest.mark.slow
 
+# --image-size 64: the model's input at 64 px, not the recipe's 112 (each step and each encoded frame about half
+# the work); the quickstart end to end all the same
 SMALL = ["--tasks", "button-press,drawer-close", "--episodes", "1", "--heldout-episodes", "1",
-         "--heldout-failures", "1", "--size", "32", "--steps", "40", "--batch-size", "8", "--minutes", "5",
-         "--workers", "1", "--no-progress"]
+         "--heldout-failures", "1", "--size", "32", "--image-size", "64", "--steps", "40", "--batch-size", "8",
+         "--minutes", "5", "--workers", "1", "--no-progress"]
 
 
 @pytest.fixture(scope="module")
@@ -47,8 +49,9 @@ def test_quickstart_writes_every_file_and_prints_the_table(first_run):
         m = metrics[model]
         assert m["episodes"] == 4 and m["successful_episodes"] == 2  # 2 tasks x (1 expert + 1 failure)
         assert all(m[key] is not None for key in ("voc_text", "voc_image", "goal_accuracy", "success_auc"))
-    # 40 steps already order the frames: image-goal VOC rose by 0.16 to 0.58 over seeds 0-4 of this setting
-    # with the cpu-small recipe (0.58 at seed 0), on 2 held-out expert episodes
+    # 40 steps already order the frames: image-goal VOC rose by 0.16 to 0.58 over seeds 0-4 of this setting at
+    # 112 px with the cpu-small recipe (0.58 at seed 0), on 2 held-out expert episodes; at 64 px, seed 0: 0.42
+    # (0.52 trained vs 0.10 untrained, AVX2 fp32)
     assert metrics["trained"]["voc_image"] > metrics["untrained"]["voc_image"] + 0.05
     assert format_table(metrics).splitlines()[0].split() == ["metric", "trained", "untrained"]
     page = (out / "report.html").read_text()
@@ -93,7 +96,7 @@ def test_refuses_a_folder_that_is_not_a_quickstart(tmp_path, capsys):
 
 def _config_kwargs(out):
     return dict(out=out, tasks=["button-press,drawer-close"], episodes=1, heldout_episodes=1, heldout_failures=1,
-                size=32, steps=40, batch_size=8, minutes=5, workers=1, progress=False)
+                size=32, image_size=64, steps=40, batch_size=8, minutes=5, workers=1, progress=False)
 
 
 def test_untrained_model_is_the_training_runs_initialisation():

@@ -85,7 +85,8 @@ def test_a_killed_run_resumes_to_the_same_file(tiny_rn, tmp_path, small_chunks, 
     with pytest.raises(KeyboardInterrupt):
         relabel_dataset(tiny_rn, tmp_path / "data", tmp_path / "r.parquet", text="push", progress=False)
     parts = tmp_path / "r.parquet.parts"
-    assert sorted(p.name for p in parts.iterdir()) == ["manifest.json", "part-00000.parquet"]  # no partial file
+    # claimed (the marker), the settings record and the finished part: no partial file
+    assert sorted(p.name for p in parts.iterdir()) == [".open_liv_job", "manifest.json", "part-00000.parquet"]
     with pytest.raises(ValueError, match="unfinished relabelling with other settings"):
         relabel_dataset(tiny_rn, tmp_path / "data", tmp_path / "r.parquet", text="open", progress=False)
     precision = tiny_rn.precision

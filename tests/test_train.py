@@ -212,8 +212,10 @@ def test_clear_errors(dataset, tmp_path):
     with pytest.raises(FileNotFoundError, match="no checkpoints to resume from"):
         resume_config(tmp_path)
     done = train(config_for(dataset, tmp_path / "done", steps=1))
-    with pytest.raises(FileExistsError, match="already holds a run; continue it with --resume"):
+    with pytest.raises(FileExistsError, match="already holds a run; continue it with resume") as info:
         train(config_for(dataset, done.run, steps=1))
+    assert info.value.with_flags() == (f"--out {done.run} already holds a run; continue it with --resume {done.run}, "
+                                       f"or pick another --out")  # as the CLI says it
 
 
 def test_cli_train_help_and_preset(dataset, tmp_path, capsys):

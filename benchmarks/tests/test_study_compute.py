@@ -9,12 +9,17 @@ import study_compute as study  # benchmarks/ is on sys.path (conftest.py)
 
 from tests.conftest import requires_sim
 
+# The smoke run's model input size (the study's --image-size; its default is tiny-rn's 112 px): a frame costs
+# about a sixth to encode, and nothing this test checks depends on the size.
+IMAGE_SIZE = ["--image-size", "32"]
+
 
 @pytest.mark.slow
 @requires_sim
-def test_smoke_study_times_trains_in_stages_and_resumes(tmp_path, capsys):
-    flags = ["--smoke", "--reward-out", str(tmp_path / "reward"), "--out", str(tmp_path / "runs"),
-             "--results", str(tmp_path / "results")]
+def test_smoke_study_times_trains_in_stages_and_resumes(tmp_path, reward_out, capsys):
+    """(The reward study's smoke demos: the session's copy, conftest.py.)"""
+    flags = ["--smoke", "--reward-out", str(reward_out), "--out", str(tmp_path / "runs"),
+             "--results", str(tmp_path / "results"), *IMAGE_SIZE]
     assert study.main([*flags, "--time", "--time-steps", "1", "--recipes", "liv"]) == 0
     timing = json.loads((tmp_path / "results" / "step_seconds.json").read_text())
     (times,) = timing.values()

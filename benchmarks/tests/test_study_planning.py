@@ -10,14 +10,19 @@ from tests.conftest import requires_sim
 
 pytestmark = requires_sim
 
+# The smoke run's model input size (the study's --image-size; its default is tiny-rn's 112 px): a frame costs
+# about a sixth to encode, and nothing this test checks depends on the size.
+IMAGE_SIZE = ["--image-size", "32"]
+
 
 @pytest.mark.slow
-def test_planning_study_smoke_runs_every_stage_and_resumes(tmp_path, capsys):
+def test_planning_study_smoke_runs_every_stage_and_resumes(tmp_path, reward_out, capsys):
     """benchmarks/study_planning.py at its --smoke size: k chosen by the rule, every stage's cells saved,
-    the tables written, and a rerun plans nothing again."""
+    the tables written, and a rerun plans nothing again. (The reward study's smoke demos: the session's copy,
+    conftest.py.)"""
     results = tmp_path / "results"
-    flags = ["--smoke", "--out", str(tmp_path / "out"), "--reward-out", str(tmp_path / "reward"),
-             "--results", str(results)]
+    flags = ["--smoke", "--out", str(tmp_path / "out"), "--reward-out", str(reward_out),
+             "--results", str(results), *IMAGE_SIZE]
     assert study.main(flags) == 0
     k = json.loads((results / "k" / "button-press.json").read_text())
     assert k["k"] == 5 and {"random", "oracle"} <= set(k["tried"][0])

@@ -12,12 +12,18 @@ import studylib
 from open_liv.quickstart import DEFAULT_TASKS
 from tests.conftest import requires_sim
 
+# The smoke run's model input size (the study's --image-size; its default is tiny-rn's 112 px): a frame costs
+# about a sixth to encode, and nothing this test checks depends on the size.
+IMAGE_SIZE = ["--image-size", "32"]
+
 
 @pytest.mark.slow
 @requires_sim
-def test_smoke_study_runs_every_row_and_resumes(tmp_path, capsys):
+def test_smoke_study_runs_every_row_and_resumes(tmp_path, reward_out, capsys):
+    """Every row trained and scored (at 32 px model input, --image-size, on the session's copy of the smoke demos:
+    conftest.py), results saved per run; a rerun skips them; --rescore and --rescore --retrain."""
     out = tmp_path / "study"
-    flags = ["--smoke", "--out", str(tmp_path / "work"), "--results", str(out)]
+    flags = ["--smoke", "--out", str(reward_out), "--results", str(out), *IMAGE_SIZE]
     assert study.main(flags) == 0
     names = [r.name for r in studylib.rows(1, smoke=True)]
     saved = sorted(p.stem for p in out.glob("*__seed*.json"))
@@ -29,7 +35,7 @@ def test_smoke_study_runs_every_row_and_resumes(tmp_path, capsys):
     assert liv["sets"]["validation"]["voc_text"] is not None
     assert set(liv["sets"]["validation"]["success_auc_by_failure_kind"]) <= {"random", "other-expert"}
     assert liv["curves"] != untrained["curves"]  # two steps from the same initialisation moved the values
-    runs = tmp_path / "work" / "runs"  # finished runs keep final/ only, not their ~240 MB checkpoints
+    runs = reward_out / "runs"  # finished runs keep final/ only, not their ~240 MB checkpoints
     assert (runs / "liv__seed0" / "final" / "model.safetensors").is_file()
     assert not list(runs.glob("*/checkpoints/*.pt"))
     table = (out / "study.md").read_text()
@@ -142,7 +148,7 @@ def test_an_interrupted_training_ends_the_study_with_how_to_continue(tmp_path, m
 
     args = study.parse_args(["--smoke", "--out", str(tmp_path / "work"), "--results", str(tmp_path / "out")])
     run = tmp_path / "work" / "runs" / "liv__seed0"
-    monkeypatch.setattr(training, "train", lambda config: training.TrainResult(run, 1, None, interrupted=True))
+    monkeypatch.setattr(training, "train", lambda config: training.TrainResult(run, 1, None, stopped_by="SIGINT"))
     rows = {r.name: r for r in studylib.rows(1, smoke=True)}
     with pytest.raises(SystemExit, match=f"interrupted at step 1: {run} is checkpointed; the same command"):
         studylib.train_row(rows["liv"], 0, tmp_path / "data", tmp_path / "work", args)

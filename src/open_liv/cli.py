@@ -247,66 +247,10 @@ def embed(args) -> int:
     return 0
 
 
-@optional_flags
-@dataclass
-class RelabelArgs:
-    """Per-transition rewards S(t+1, goal) - S(t, goal) of every frame of a dataset or a replay-buffer
-    .npz (obs, episode, task), streamed in chunks. --out writes them as parquet: for a LeRobot dataset
-    under its own keys (index, episode_index, frame_index) and LeRobot's `next.reward`, else episode,
-    frame, [row,] reward; the reward is null on each episode's last frame, and the settings (convention,
-    units, gamma, goal, model) are in the schema metadata. --into writes a LeRobot dataset as a new
-    dataset with next.reward as a feature, videos linked. A killed run continues where it stopped."""
+def relabel(args) -> int:
+    from .relabelling import relabel as relabel_job
 
-    data: Path
-    """A dataset (any format `liv data check` reads) or a replay-buffer .npz."""
-    out: Optional[Path] = None
-    """The .parquet file to write (unfinished work waits in OUT.parts/)."""
-    into: Optional[Path] = None
-    """LeRobot datasets: a new dataset folder, a copy of --data (same version) with the reward as the
-    feature next.reward and the feature next.done (True on each episode's last frame) where the source
-    has none. The copy is independent of the source: videos are copied (a copy-on-write reflink where
-    the file system has one, e.g. btrfs or XFS), links inside the dataset stay links, links out of it are
-    refused."""
-    last_frame: Literal["zero", "nan"] = "zero"
-    """With --into: next.reward on each episode's last frame, which starts no transition: zero (every row
-    finite, as LeRobot's checker wants) or nan (open-liv's output before)."""
-    link_videos: bool = False
-    """With --into: hard-link the videos instead of copying them (no extra space, same file system only).
-    Editing a video of the new dataset in place (ffmpeg -y, an editor) then edits the source's too."""
-    weights: Model = field(default_factory=ModelSpec)
-    text_from_task: bool = False
-    """The goal of each episode is its own instruction (the dataset's text, the buffer's task)."""
-    text: Optional[str] = None
-    """One text goal for every episode instead."""
-    goal_image: Optional[Path] = None
-    """One image goal (a PNG/JPEG) for every episode instead."""
-    units: Literal["similarity", "value"] = "similarity"
-    """similarity: S(t+1) - S(t); value: the same divided by 1 - gamma (the paper's eq. 2)."""
-    read: Read = field(default_factory=ReadOptions)
-    batch_size: int = 64
-    """Frames per forward pass."""
-
-
-def relabel(args: RelabelArgs) -> int:
-    from .data.base import read_image
-    from .jobs import writable_dir
-    from .relabelling import relabel_dataset
-
-    if args.data.suffix == ".npz" and args.read.given():
-        raise ValueError("--camera and --frame-offset apply to datasets, not to a replay-buffer .npz")
-    if args.out is None and args.into is None:
-        raise ValueError("give where to write: --out FILE.parquet, --into NEW_DATASET, or both")
-    args.weights.check()
-    for target in (args.out, args.into):
-        if target is not None:
-            writable_dir(target.parent, "--out" if target == args.out else "--into")
-    goal = None if args.goal_image is None else read_image(args.goal_image)
-    model = args.weights.load()
-    result = relabel_dataset(model, args.data, args.out, into=args.into, text=args.text,
-                             text_from_task=args.text_from_task, goal_image=goal, goal_image_path=args.goal_image,
-                             units=args.units, batch_size=args.batch_size, camera=args.read.camera,
-                             frame_offset=args.read.frame_offset, last_frame=args.last_frame,
-                             link_videos=args.link_videos)
+    result = relabel_job(args)
     wrote = " and ".join(str(p) for p in (result["file"], result["dataset"]) if p is not None)
     this_run = result["frames_this_run"]
     print(f"wrote {wrote}: {result['transitions']} transitions of {result['episodes']} episodes "
@@ -610,6 +554,12 @@ def _scoring():
     return scoring
 
 
+def _relabelling():
+    from . import relabelling
+
+    return relabelling
+
+
 def _train_command():
     return _train_args(), train_command
 
@@ -646,7 +596,7 @@ _COMMANDS: dict[str, Command | dict[str, Command]] = {
     "embed": Command("Per-frame image and per-episode text embeddings of a dataset, as parquet.",
                      lambda: (_scoring().EmbedArgs, embed)),
     "relabel": Command("Per-transition rewards of every frame of a dataset or replay buffer (--out, --into).",
-                       lambda: (RelabelArgs, relabel)),
+                       lambda: (_relabelling().RelabelArgs, relabel)),
     "report": Command("A self-contained HTML reward report of an evaluation, a video or an episode.",
                       lambda: (ReportArgs, report)),
     "plan": Command("Plan MetaWorld episodes with a reward (CEM/MPPI/random) from a warm start.", _plan_command),

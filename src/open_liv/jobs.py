@@ -194,15 +194,24 @@ def refuse_inputs(path: str | os.PathLike, inputs: Iterable, command: str, flag:
 
 
 @contextlib.contextmanager
-def claimed_folder(path: str | os.PathLike, command: str, flag: str = "--out", **kwargs) -> Iterator[Path]:
-    """`claim_folder` whose lock ends with the block (a library call's life, not the process's)."""
-    claimed = claim_folder(path, command, flag, **kwargs)
-    try:
-        yield claimed
-    finally:
-        lock = _held.get(claimed.resolve())
-        if lock is not None:
-            lock.release()
+def claimed_folder(path: str | os.PathLike, command: str, flag: str = "--out", *, own_files: tuple[str, ...] = (),
+                   inputs: tuple = (), check: Callable[[Path], None] | None = None,
+                   shown: str | None = None) -> Iterator[Path]:
+    """`claim_folder` for the block (a library call's life, not the process's), locked first: a second
+    writer while this one lives is told its pid, whatever the folder holds. Then `check(path)`, the
+    command's own refusal of what the folder holds (a finished run, another run's parts), then the
+    claim. `shown`: how a busy lock names the folder."""
+    refuse_inputs(path, inputs, command, flag)
+    with lock_folder(path, command, flag, shown=shown):
+        if check is not None:
+            check(Path(path))
+        claimed = claim_folder(path, command, flag, own_files=own_files)
+        try:
+            yield claimed
+        finally:
+            lock = _held.get(claimed.resolve())
+            if lock is not None:
+                lock.release()
 
 
 def claim_folder(path: str | os.PathLike, command: str, flag: str = "--out", *,
@@ -498,6 +507,22 @@ class SettingError(ValueError):
 
     def with_flags(self, flag: Callable[[str], str] | None = None) -> str:
         return self._format(flag or (lambda name: "--" + name.replace("_", "-")))
+
+
+def check_text_goal(text: str | None, setting: str = "text") -> None:
+    """A text goal, when given, has words: an empty or blank one is a SettingError naming `setting`."""
+    if text is not None and not text.strip():
+        raise SettingError("{} is empty; the goal needs words (or leave it out for the task's own instruction "
+                           "where there is one)", setting)
+
+
+class SettingFileExists(SettingError, FileExistsError):
+    """A setting names a file or folder that is there and may not be used so (a run folder that holds a
+    run already); a FileExistsError too, for callers that catch that."""
+
+
+class SettingFileMissing(SettingError, FileNotFoundError):
+    """A setting names a file or folder that is not there (a run to resume); a FileNotFoundError too."""
 
 
 def resume_with(saved, given: dict[str, Any], resumable: Iterable[str], *, run: str | os.PathLike):

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Literal, Optional
 
-from .jobs import LOCK, SettingError, atomic_write_json, mismatch_message
+from .jobs import SettingError, SettingFileExists, atomic_write_json, literal, mismatch_message
 from .tasks import DEFAULT_TASKS
 
 TABLE_METRICS = (("voc_text", "VOC (text goal)"), ("voc_other_text", "VOC, other tasks' text"),
@@ -125,7 +125,7 @@ class QuickstartRecord:
                                                        "or pick another --out"))
             self.done = dict(saved.get("done", {}))
             self.resumed = True
-        elif config.out.exists() and any(p.name != LOCK for p in config.out.iterdir()):
+        elif config.out.exists() and any(not p.name.startswith(".") for p in config.out.iterdir()):
             raise FileExistsError(f"{config.out} exists and is not a quickstart folder (no quickstart.json); "
                                   f"pick another --out")
 
@@ -146,14 +146,15 @@ def run_quickstart(config: QuickstartConfig, say: Callable[[str], None] = print)
 
 
 def _run_locked(config: QuickstartConfig, say: Callable[[str], None], hold: contextlib.ExitStack) -> QuickstartResult:
-    from .jobs import lock_folder, writable_dir
+    from .jobs import claimed_folder
 
     config.validate()
     if config.out.exists() and not config.out.is_dir():
-        raise FileExistsError(f"--out {config.out} is a file; pick a folder")
-    state = QuickstartRecord(config)
-    writable_dir(config.out)
-    hold.enter_context(lock_folder(config.out, "quickstart"))
+        raise SettingFileExists("{} " + literal(config.out) + " is a file; pick a folder", "out")
+    records: list[QuickstartRecord] = []  # read under the lock: a live quickstart is named as such
+    hold.enter_context(claimed_folder(config.out, "quickstart", own_files=("quickstart.json",),
+                                      check=lambda _: records.append(QuickstartRecord(config))))
+    state = records[0]
     state.save()
     out = config.out
     tasks = config.task_names()

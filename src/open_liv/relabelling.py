@@ -32,22 +32,28 @@ import os
 import shutil
 import time
 import zipfile
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Iterator, Literal, Optional
 
 import numpy as np
 
+from .flags import Model, Read, optional_flags
 from .jobs import (
     SettingError,
     atomic_folder,
     check_settings,
+    check_text_goal,
+    claimed_folder,
     is_inside,
     literal,
     lock_folder,
     naming_disk_full,
     output_file,
+    writable_dir,
 )
+from .modelspec import ModelSpec
+from .readoptions import ReadOptions
 from .reward import DEFAULT_BATCH, encode_frames, inference
 
 CHUNK_FRAMES = 1024  # frames of one episode per chunk, and of consecutive chunks encoded together
@@ -271,7 +277,8 @@ def relabel_dataset(model, source: str | os.PathLike | Any, out: str | os.PathLi
                     camera: str | None = None, frame_offset: int = 0, last_frame: str = "zero",
                     link_videos: bool = False) -> dict:
     """Per-transition rewards of every episode of `source` (a dataset path or object, or a replay-buffer
-    .npz) toward its own instruction (`text_from_task`), one `text` or one `goal_image` (uint8 H,W,3),
+    .npz), scored by `model` (a loaded model, or a `ModelSpec`, loaded once the settings are checked),
+    toward its own instruction (`text_from_task`), one `text` or one `goal_image` (uint8 H,W,3),
     written to the parquet file `out` and/or, for a LeRobot source, as a new dataset `into`
     (`write_rewarded_dataset`: `last_frame` and `link_videos` as there).
 
@@ -295,8 +302,7 @@ def _relabel(model, source, out, into, text, text_from_task, goal_image, goal_im
     if sum([text_from_task, text is not None, goal_image is not None]) != 1:
         raise SettingError("give one goal: {} (each episode's instruction), {} (one text for every episode) or "
                            "{} (one goal image)", "text_from_task", "text", "goal_image")
-    if text is not None and not text.strip():
-        raise SettingError("{} is empty; the goal needs words", "text")
+    check_text_goal(text)
     if units not in ("similarity", "value"):
         raise ValueError(f"units must be 'similarity' or 'value'; got {units!r}")
     if last_frame not in LAST_FRAME:
@@ -324,6 +330,9 @@ def _relabel(model, source, out, into, text, text_from_task, goal_image, goal_im
         dataset = open_dataset(source, camera=camera, frame_offset=frame_offset) if isinstance(
             source, (str, os.PathLike)) else source
         reader, source_path, is_buffer = DatasetSource(dataset), Path(dataset.root), False
+    if isinstance(model, ModelSpec):  # named and loaded once every setting is checked
+        model.check()
+        model = model.load()
     native = not is_buffer and reader.lerobot
     source_root = source_path if source_path.is_dir() else source_path.parent
     for name, target in (("out", out), ("into", into)):
@@ -372,13 +381,18 @@ def _relabel(model, source, out, into, text, text_from_task, goal_image, goal_im
                                camera=camera, frame_offset=frame_offset)
     manifest = parts_dir / _MANIFEST
     existed = parts_dir.exists()
-    hold.enter_context(lock_folder(parts_dir, "relabel", "--" + flag,  # one relabelling per output
-                                   shown=f"--{flag} {out if out is not None else into} (its parts folder {parts_dir})"))
-    if existed and not manifest.is_file():
-        raise SettingError(literal(parts_dir) + " holds no " + _MANIFEST + ", so its parts cannot be matched to "
-                           "these settings; remove the folder to start over, or pick another {}", flag)
-    check_settings(manifest, fingerprint, holds="an unfinished relabelling",
-                   remedy=f"run it again with its settings, remove the folder to start over, or pick another --{flag}")
+
+    def check_parts(folder: Path) -> None:  # under the lock: one relabelling per output
+        if existed and not manifest.is_file():
+            raise SettingError(literal(parts_dir) + " holds no " + _MANIFEST + ", so its parts cannot be matched "
+                               "to these settings; remove the folder to start over, or pick another {}", flag)
+        check_settings(manifest, fingerprint, holds="an unfinished relabelling",
+                       remedy=f"run it again with its settings, remove the folder to start over, or pick another "
+                              f"--{flag}")
+
+    hold.enter_context(claimed_folder(parts_dir, "relabel", "--" + flag, own_files=(_MANIFEST,), check=check_parts,
+                                      shown=f"--{flag} {out if out is not None else into} (its parts folder "
+                                            f"{parts_dir})"))
 
     scale = 1.0 / (1.0 - model.gamma) if units == "value" else 1.0
     with inference(model):
@@ -689,3 +703,61 @@ def write_rewarded_dataset(dataset, rewards, into: str | os.PathLike, metadata: 
         log.warning("%s: its %d videos are hard links to %s's: editing one in place (ffmpeg -y, an editor) edits the "
                     "source's too", into, placed["hard link"], root)
     return placed
+
+
+@optional_flags
+@dataclass
+class RelabelArgs:
+    """Per-transition rewards S(t+1, goal) - S(t, goal) of every frame of a dataset or a replay-buffer
+    .npz (obs, episode, task), streamed in chunks. --out writes them as parquet: for a LeRobot dataset
+    under its own keys (index, episode_index, frame_index) and LeRobot's `next.reward`, else episode,
+    frame, [row,] reward; the reward is null on each episode's last frame, and the settings (convention,
+    units, gamma, goal, model) are in the schema metadata. --into writes a LeRobot dataset as a new
+    dataset with next.reward as a feature, videos linked. A killed run continues where it stopped."""
+
+    data: Path
+    """A dataset (any format `liv data check` reads) or a replay-buffer .npz."""
+    out: Optional[Path] = None
+    """The .parquet file to write (unfinished work waits in OUT.parts/)."""
+    into: Optional[Path] = None
+    """LeRobot datasets: a new dataset folder, a copy of --data (same version) with the reward as the
+    feature next.reward and the feature next.done (True on each episode's last frame) where the source
+    has none. The copy is independent of the source: videos are copied (a copy-on-write reflink where
+    the file system has one, e.g. btrfs or XFS), links inside the dataset stay links, links out of it are
+    refused."""
+    last_frame: Literal["zero", "nan"] = "zero"
+    """With --into: next.reward on each episode's last frame, which starts no transition: zero (every row
+    finite, as LeRobot's checker wants) or nan (open-liv's output before)."""
+    link_videos: bool = False
+    """With --into: hard-link the videos instead of copying them (no extra space, same file system only).
+    Editing a video of the new dataset in place (ffmpeg -y, an editor) then edits the source's too."""
+    weights: Model = field(default_factory=ModelSpec)
+    text_from_task: bool = False
+    """The goal of each episode is its own instruction (the dataset's text, the buffer's task)."""
+    text: Optional[str] = None
+    """One text goal for every episode instead."""
+    goal_image: Optional[Path] = None
+    """One image goal (a PNG/JPEG) for every episode instead."""
+    units: Literal["similarity", "value"] = "similarity"
+    """similarity: S(t+1) - S(t); value: the same divided by 1 - gamma (the paper's eq. 2)."""
+    read: Read = field(default_factory=ReadOptions)
+    batch_size: int = 64
+    """Frames per forward pass."""
+
+
+def relabel(args: RelabelArgs) -> dict:
+    """`liv relabel`: the flags checked, the model named and the outputs' folders checked before the model
+    loads, then `relabel_dataset`; returns its result."""
+    from .data.base import read_image
+
+    if args.data.suffix == ".npz" and args.read.given():
+        raise SettingError("{} and {} apply to datasets, not to a replay-buffer .npz", "camera", "frame_offset")
+    for target, flag in ((args.out, "--out"), (args.into, "--into")):
+        if target is not None:
+            writable_dir(target.parent, flag)
+    goal = None if args.goal_image is None else read_image(args.goal_image)
+    return relabel_dataset(args.weights, args.data, args.out, into=args.into, text=args.text,
+                           text_from_task=args.text_from_task, goal_image=goal, goal_image_path=args.goal_image,
+                           units=args.units, batch_size=args.batch_size, camera=args.read.camera,
+                           frame_offset=args.read.frame_offset, last_frame=args.last_frame,
+                           link_videos=args.link_videos)

@@ -11,14 +11,13 @@ ended).
 
 from __future__ import annotations
 
-import contextlib
 import json
 import logging
 import os
 import signal
 import threading
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator
+from typing import Any, Callable, Iterable
 
 import torch
 
@@ -28,9 +27,7 @@ from .jobs import (
     atomic_write_text,
     claimed_folder,
     literal,
-    lock_folder,
     naming_disk_full,
-    refuse_inputs,
     resume_with,
 )
 from .weights import CheckpointError
@@ -46,20 +43,14 @@ Evaluate = Callable[[Any, int], dict[str, float]]
 
 # --- the folder ---------------------------------------------------------------------------------------
 
-@contextlib.contextmanager
 def claimed_run(run: str | os.PathLike, command: str, *, own_files: tuple[str, ...],
-                check_new: Callable[[Path], None] | None = None, inputs: tuple = ()) -> Iterator[Path]:
-    """`run` as the folder of `liv <command>` for the block: locked first (a second writer while this
-    one lives is told its pid, not that the folder holds a run), then `check_new(run)` for a new run (the
-    learner's refusal of a folder that holds a run already), then claimed (`jobs.claimed_folder`: never
-    another command's folder nor inside an input). `own_files`: what marks a run folder this command
-    wrote before folders carried a marker (adopted, so old runs resume)."""
-    refuse_inputs(run, inputs, command)
-    with lock_folder(run, command):
-        if check_new is not None:
-            check_new(Path(run))
-        with claimed_folder(run, command, own_files=own_files) as path:
-            yield path
+                check_new: Callable[[Path], None] | None = None, inputs: tuple = ()):
+    """`run` as the folder of `liv <command>` for a `with` block, in the jobs layer's one scheme
+    (`jobs.claimed_folder`): locked first, then `check_new(run)` for a new run (the learner's refusal of
+    a folder that holds a run already), then claimed (never another command's folder nor inside an
+    input). `own_files`: what marks a run folder this command wrote before folders carried a marker
+    (adopted, so old runs resume)."""
+    return claimed_folder(run, command, own_files=own_files, inputs=inputs, check=check_new)
 
 
 def resume_settings(saved, given: dict[str, Any], resumable: Iterable[str], *, run: str | os.PathLike,

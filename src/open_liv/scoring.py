@@ -14,7 +14,15 @@ import numpy as np
 
 from .evaluation import episode_embeddings, evaluate_dataset
 from .flags import Model, Read, optional_flags
-from .jobs import SettingError, atomic_path, atomic_write_text, claim_folder, naming_disk_full, output_file
+from .jobs import (
+    SettingError,
+    atomic_path,
+    atomic_write_text,
+    check_text_goal,
+    claim_folder,
+    naming_disk_full,
+    output_file,
+)
 from .modelspec import ModelSpec
 from .readoptions import ReadOptions
 from .reward import RewardModel, inference
@@ -57,8 +65,7 @@ def clip_and_goal(args, command: str):
     from .data import read_clip
     from .data.base import read_image
 
-    if args.text is not None and not args.text.strip():
-        raise ValueError("--text is empty; the goal needs words")
+    check_text_goal(args.text)
     if args.text is None and args.goal_image is None and args.data is None:
         raise ValueError(f"liv {command}: give a goal: --text \"...\", --goal-image IMG, or both")
     clip = read_clip(args.video, data=args.data, episode=args.episode, camera=args.read.camera,

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal, Optional
 
-from ..jobs import SettingError, literal
+from ..jobs import SettingError, check_text_goal, literal
 from ..modelspec import ModelSpec
 from .planners import CEMConfig, MPPIConfig
 
@@ -82,9 +82,7 @@ class PlanArgs:
         from ..tasks import get_task
 
         get_task(self.task)  # an unknown task lists the table
-        if self.text is not None and not self.text.strip():
-            raise SettingError("{} is empty; give the instruction to plan for (or leave it out for the task's own)",
-                               "text")
+        check_text_goal(self.text)
         if self.reward == "oracle" or self.planner == "random":
             what = "{} oracle" if self.reward == "oracle" else "{} random"
             which = "reward" if self.reward == "oracle" else "planner"

@@ -7,7 +7,7 @@ from typing import Any, Callable, Iterator
 
 import numpy as np
 
-from ..jobs import atomic_write_json, check_settings, claimed_folder, map_in_processes
+from ..jobs import SettingError, atomic_write_json, check_settings, claimed_folder, map_in_processes
 from .config import PlanArgs, goal_marker_warning
 from .protocol import WARM_STARTS, EpisodeRunner, PlanSettings, oracle_reference
 
@@ -24,14 +24,21 @@ def _run_in_worker(episode: int) -> dict[str, Any]:
     return _runner.run(episode)
 
 
-def plan_episodes(settings: PlanSettings, episodes: list[int], *, workers: int = 1) -> Iterator[dict[str, Any]]:
+def plan_episodes(settings: PlanSettings, episodes: list[int], *, workers: int = 1,
+                  model=None) -> Iterator[dict[str, Any]]:
     """Plan each episode (index into the held-out placements) and yield its summary as it finishes, in
-    any order with workers > 1 (one env and one model per process, each with cores / workers threads)."""
+    any order with workers > 1 (one env and one model per process, each with cores / workers threads).
+    `model`: the reward's model, loaded already (one worker plans with it instead of loading it again).
+    The settings are validated here, once, never in the workers."""
     settings.validate()
+    return _plan_episodes(settings, episodes, workers, model)
+
+
+def _plan_episodes(settings: PlanSettings, episodes: list[int], workers: int, model) -> Iterator[dict[str, Any]]:
     if not episodes:
         return
     if min(workers, len(episodes)) <= 1:
-        runner = EpisodeRunner(settings)
+        runner = EpisodeRunner(settings, model=model)
         try:
             for episode in episodes:
                 yield runner.run(episode)
@@ -80,11 +87,19 @@ def plan_model_id(model) -> str:
 
 
 def plan_to_folder(settings: PlanSettings, episodes: int, out, *, model_id: str | None = None, workers: int = 1,
-                   videos: int = 2, progress: bool = True, fps: int = 10) -> dict[str, Any]:
+                   videos: int = 2, progress: bool = True, fps: int = 10, model=None) -> dict[str, Any]:
     """Plan `episodes` episodes and write OUT/episodes/episode_NNN.json as each finishes, then
     OUT/summary.json, OUT/values.png (per-episode value curves) and OUT/videos/episode_NNN.{mp4,gif} of
     the first `videos` episodes with the instruction on the frame. A rerun continues a killed one
-    (finished episodes are kept); OUT must not hold episodes planned with other settings."""
+    (finished episodes are kept); OUT must not hold episodes planned with other settings. `model`: as
+    in `plan_episodes`."""
+    settings.validate()
+    return _plan_to_folder(settings, episodes, out, model_id=model_id, workers=workers, videos=videos,
+                           progress=progress, fps=fps, model=model)
+
+
+def _plan_to_folder(settings: PlanSettings, episodes: int, out, *, model_id: str | None, workers: int,
+                    videos: int, progress: bool, fps: int, model) -> dict[str, Any]:
     import dataclasses
     import json
     from pathlib import Path
@@ -95,7 +110,7 @@ def plan_to_folder(settings: PlanSettings, episodes: int, out, *, model_id: str 
     from ..plots import captioned, episode_values, write_gif
 
     if episodes < 1:
-        raise ValueError(f"--episodes must be >= 1; got {episodes}")
+        raise SettingError("{} must be >= 1; got " + str(episodes), "episodes")
     out = Path(out)
     if settings.reward == "model" and model_id is None:
         model_id = plan_model_id(settings.model)
@@ -124,7 +139,7 @@ def plan_to_folder(settings: PlanSettings, episodes: int, out, *, model_id: str 
     bar = tqdm(total=episodes, initial=episodes - len(todo), desc=f"plan {settings.task} ({settings.planner})",
                unit="episode", disable=not progress)
     try:
-        for result in plan_episodes(settings, todo, workers=workers):
+        for result in _plan_episodes(settings, todo, workers, model):
             frames = result.pop("frames", None)
             if frames is not None:
                 (out / "videos").mkdir(exist_ok=True)
@@ -179,16 +194,16 @@ def _plan_claimed(config: PlanArgs, say: Callable[[str], None], progress: bool) 
     from ..tasks import get_task
 
     select_gl_backend()
-    model_id, image_size = None, None
+    model_id, image_size, model = None, None, None
     if config.planner != "random" and config.reward == "model":
         model = config.model.load()
         model.inference_engine()  # converts (and caches) once here, not in every worker
         model_id, image_size = plan_model_id(model), model.image_size
-    settings = config.settings(image_size)
+    settings = config.settings(image_size)  # validated there, once
     if config.steps_before_success is None:
         measured = get_task(config.task).name in WARM_STARTS
         say(f"warm start: {settings.steps_before_success} expert steps before success ("
             + ("the planning study's k for this task" if measured else "the planning study did not measure this "
                "task; the default") + "; --steps-before-success changes it)")
-    return plan_to_folder(settings, config.episodes, config.out, model_id=model_id, workers=config.workers,
-                          videos=config.videos, progress=progress)
+    return _plan_to_folder(settings, config.episodes, config.out, model_id=model_id, workers=config.workers,
+                           videos=config.videos, progress=progress, fps=10, model=model)

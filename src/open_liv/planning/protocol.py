@@ -8,6 +8,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from ..jobs import check_text_goal
 from ..modelspec import ModelSpec
 from ..reward import RewardModel
 from .planners import CEMConfig, MPPIConfig, PlannerName
@@ -118,8 +119,7 @@ class PlanSettings:
         get_task(self.task)  # an unknown task lists the table
         if self.planner not in ("cem", "mppi", "random"):
             raise ValueError(f"unknown planner {self.planner!r}; planners: cem, mppi, random")
-        if self.text is not None and not self.text.strip():
-            raise ValueError("--text is empty; give the instruction to plan for (or leave it out for the task's own)")
+        check_text_goal(self.text)
         if self.reward == "model" and self.model is None:
             raise ValueError("a model reward needs a model")
         if self.planner != "random" and self.reward == "none":
@@ -154,10 +154,11 @@ class PlanSettings:
 class EpisodeRunner:
     """One process's env and scorer, planning episodes of `settings` one after another."""
 
-    def __init__(self, settings: PlanSettings):
+    def __init__(self, settings: PlanSettings, *, model=None):
+        """`settings` validated by the caller (once, not in every worker); `model`: the reward's model
+        when the caller has it loaded already."""
         from ..envs.metaworld import MetaWorldEnv
 
-        settings.validate()
         self.settings = settings
         self.env = MetaWorldEnv(settings.task, size=settings.size, camera=settings.camera,
                                 goal_marker=not settings.hide_goal_marker)
@@ -165,7 +166,7 @@ class EpisodeRunner:
         if settings.reward == "oracle":
             self.scorer = OracleScorer()
         elif settings.reward == "model":
-            model = settings.model.load()
+            model = model if model is not None else settings.model.load()
             self.scorer = ModelScorer(RewardModel(model, text=settings.goal_text(), image=settings.goal_image,
                                                   batch_size=max(settings.cem.population, settings.mppi.paths)))
 

@@ -23,7 +23,7 @@ import tyro
 from torch import nn
 
 from .. import runs
-from ..jobs import SettingError, atomic_write_json, literal
+from ..jobs import SettingError, SettingFileExists, SettingFileMissing, atomic_write_json, literal
 from ..modelspec import ModelSpec, model_fingerprint
 from ..runs import checkpoint_paths, read_metrics  # noqa: F401 (checkpoint_paths: the old import path)
 
@@ -272,7 +272,7 @@ def resume_bc(run: str | os.PathLike, *, steps: int | None = None, progress: boo
     settings in BC_RESUMABLE may change (`jobs.resume_with`); any other raises a SettingError."""
     run = Path(run)
     if not (run / "policy.json").is_file():
-        raise FileNotFoundError(f"--resume {run}: no policy.json there (nothing to continue)")
+        raise SettingFileMissing("{} " + literal(run) + ": no policy.json there (nothing to continue)", "resume")
     saved = BCConfig.from_dict(read_policy_meta(run)["config"])
     found = _last_good_checkpoint(run)
     config = runs.resume_settings(saved, {**changes, **({} if steps is None else {"steps": steps})}, BC_RESUMABLE,
@@ -294,8 +294,8 @@ def train_bc(config: BCConfig, *, resume: bool = False) -> dict:
 
     def check_new(run: Path) -> None:
         if (run / "policy.json").exists():
-            raise FileExistsError(f"{run} holds a policy run already; continue it with --resume or pick another "
-                                  f"--out")
+            raise SettingFileExists("{} " + literal(run) + " holds a policy run already; continue it with {} or "
+                                    "pick another {}", "out", "resume", "out")
 
     with runs.claimed_run(config.out, "bc train", own_files=("policy.json",), inputs=(config.data,),
                           check_new=None if resume else check_new):
@@ -370,7 +370,7 @@ def _train_bc(config: BCConfig, resume: bool) -> dict:
             index = torch.randint(len(xs), (config.batch_size,), generator=generator)
             loss = nn.functional.mse_loss(policy(xs[index]), ys[index])
             if not torch.isfinite(loss):
-                raise FloatingPointError(f"the BC loss is {loss.item()} at step {step + 1}; lower --lr")
+                raise SettingError("the BC loss is " + f"{loss.item()} at step {step + 1}; lower " + "{}", "lr")
             optimizer.zero_grad()
             loss.backward()
             optimizer.step()

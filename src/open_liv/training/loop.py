@@ -24,7 +24,7 @@ from .. import objectives, runs
 from ..data import LIVSampler, SamplerConfig, frame_roles, open_dataset
 from ..data.sampler import check_pairs_fit, sampling_rule
 from ..evaluation import evaluate_dataset
-from ..jobs import SettingError, atomic_write_json, literal, writable_dir
+from ..jobs import SettingError, SettingFileExists, atomic_write_json, literal, writable_dir
 from ..model import LIVModel, create_model, is_model_directory, numerics_path
 from ..reward import encode_frames, inference
 from ..weights import CheckpointError
@@ -246,15 +246,18 @@ def is_run_folder(folder: Path) -> bool:
 
 def check_new_run_folder(run: Path) -> None:
     """A new run goes into a missing or empty folder, or one of ours that never reached a checkpoint."""
+    shown = literal(run)
     if run.exists() and not run.is_dir():
-        raise FileExistsError(f"--out {run} is a file; pick a folder")
+        raise SettingFileExists("{} " + shown + " is a file; pick a folder", "out")
     if runs.checkpoint_paths(run) or (run / "final").exists():
-        raise FileExistsError(f"{run} already holds a run; continue it with --resume {run}, or pick another --out")
+        raise SettingFileExists("{} " + shown + " already holds a run; continue it with {} " + shown + ", or pick "
+                                "another {}", "out", "resume", "out")
     entries = sorted(p.name for p in run.iterdir() if not p.name.startswith(".")) if run.is_dir() else []
     if entries and not is_run_folder(run):
-        shown = ", ".join(entries[:5])
-        raise FileExistsError(f"--out {run} is not empty and is not a training run ({shown}); a run writes "
-                              f"config.json, checkpoints/ and final/ there: pick a new or empty folder")
+        listed = literal(", ".join(entries[:5]))
+        raise SettingFileExists("{} " + shown + " is not empty and is not a training run (" + listed + "); a run "
+                                "writes config.json, checkpoints/ and final/ there: pick a new or empty folder",
+                                "out")
 
 
 def train(config: TrainConfig, *, evaluate: runs.Evaluate | None = None) -> TrainResult:
