@@ -52,8 +52,9 @@ def test_resumed_training_equals_uninterrupted(tmp_path, demos):
     assert step_a == step_b == 20
     for (name, x), y in zip(a.state_dict().items(), b.state_dict().values()):
         assert torch.equal(x, y), name
-    with pytest.raises(FileExistsError, match="--resume"):
+    with pytest.raises(FileExistsError, match="holds a policy run already; continue it with resume") as info:
         train_bc(config(tmp_path / "a", demos))
+    assert "continue it with --resume or pick another --out" in info.value.with_flags()  # as the CLI says it
 
 
 def test_resume_refuses_a_changed_encoder_for_text_codes_too(tmp_path, demos):

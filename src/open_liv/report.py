@@ -19,11 +19,14 @@ import io
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Sequence
+from typing import Optional, Sequence
 
 import numpy as np
 
+from .flags import Model, Read, optional_flags
 from .metrics import voc
+from .modelspec import ModelSpec
+from .readoptions import ReadOptions
 
 MAX_FRAMES = 64
 """Frames kept per episode; the quickstart's 60 episodes of 112 px frames make a page of 17 MB."""
@@ -504,3 +507,89 @@ _JS = r"""
   open(0);
 })();
 """
+
+
+@optional_flags
+@dataclass
+class ReportArgs:
+    """A self-contained HTML reward report (open it from disk, offline): the metrics, the goal confusion
+    and every episode with a player (frames beside their value curves). Either --eval DIR (an
+    eval-reward output, or a quickstart folder: trained vs untrained), or --video V, or --data DS
+    --episode N, with a goal."""
+
+    eval: Optional[Path] = None
+    """An `liv eval-reward` output folder or a `liv quickstart` folder."""
+    data: Optional[Path] = None
+    """With --episode: the dataset whose episode to score. With --eval: the dataset, when it is no longer
+    where the evaluation recorded it."""
+    episode: Optional[int] = None
+    """With --data: the episode to score (0-based)."""
+    read: Read = field(default_factory=ReadOptions)
+    video: Optional[Path] = None
+    """An mp4/webm file or a frame folder, scored against --text and/or --goal-image."""
+    weights: Model = field(default_factory=ModelSpec)
+    text: Optional[str] = None
+    """With --video or --episode: the text goal (with --episode and no goal: the episode's instruction)."""
+    goal_image: Optional[Path] = None
+    """With --video or --episode: the image goal (a PNG/JPEG)."""
+    out: Optional[Path] = None
+    """The .html file to write (default: DIR/report.html with --eval, V_report.html beside --video,
+    report_episode_N.html in the working folder with --episode)."""
+
+
+def _evaluated_datasets(folder: Path) -> list[Path]:
+    """The datasets an evaluation folder (eval-reward's, or a quickstart's eval/<model>/) records it read."""
+    found = []
+    for metrics in [folder / "metrics.json", *sorted(folder.glob("eval/*/metrics.json"))]:
+        try:
+            data = json.loads(metrics.read_text()).get("source", {}).get("data")
+        except (OSError, ValueError, AttributeError):
+            continue
+        if data:
+            found.append(Path(data))
+    return found
+
+
+def report(args: ReportArgs) -> Path:
+    """`liv report`: the page of an evaluation folder, a video or an episode, after its flags and its output
+    are checked (an .html file, never one of the inputs); returns the page's path."""
+    from .jobs import OutputError, refuse_inputs, writable_dir
+    from .scoring import clip_and_goal
+
+    if args.out is not None and args.out.is_dir():
+        raise ValueError(f"--out {args.out} is a folder; give the .html file to write")
+    if args.out is not None and args.out.suffix.lower() not in (".html", ".htm"):
+        raise ValueError(f"--out {args.out}: give an .html file to write (the report is one HTML page)")
+    sources = [name for name, given in (("--eval", args.eval), ("--video", args.video),
+                                        ("--episode", args.episode)) if given is not None]
+    if len(sources) != 1:
+        raise ValueError("give one of --eval DIR (an evaluation), --video V or --data DS --episode N (with a goal)"
+                         + (f"; got {' and '.join(sources)}" if sources else ""))
+    if args.eval is not None:
+        if args.text is not None or args.goal_image is not None:
+            raise ValueError("--text and --goal-image go with --video or --episode; an evaluation has its own goals")
+        if args.read.given():
+            raise ValueError("--camera and --frame-offset go with --data --episode; an evaluation records its own")
+        out = args.out if args.out is not None else args.eval / "report.html"
+        refuse_inputs(out, [args.data, *_evaluated_datasets(args.eval)], "report")
+        writable_dir(out.parent)
+        path = report_from_evaluation(args.eval, out, data=args.data)
+    else:
+        args.weights.check()
+        if args.out is not None:
+            out = args.out
+        elif args.video is not None:
+            video = args.video.resolve()  # `--video .` has no name of its own
+            out = video.with_name(f"{video.stem}_report.html")
+        else:
+            out = Path(f"report_episode_{args.episode}.html")
+        try:
+            refuse_inputs(out, [args.video, args.data, args.goal_image], "report")
+        except OutputError as e:
+            raise OutputError(f"{e}" + ("" if args.out is not None else " (the default --out, in the working folder "
+                                        "or beside the video): give --out elsewhere")) from None
+        writable_dir(out.parent)
+        clip, text, goal = clip_and_goal(args, "report")
+        path = report_from_video(args.weights.load(), clip, out, text=text, goal_image=goal,
+                                 model_name=args.weights.name(), random_weights=args.weights.random_init())
+    return path

@@ -225,8 +225,12 @@ def check_dataset(path: str | Path, *, format: str | None = None, camera: str | 
 
     `samples` sampler draws measure samples/s (0: skip); `progress` shows a decode progress bar.
     """
+    from ..jobs import SettingError
+
     if sample is not None and sample < 0:
-        raise ValueError(f"sample must be >= 0 or None; got {sample}")
+        raise SettingError("{} must be >= 0; got " + str(sample), "sample")
+    if samples < 0:
+        raise SettingError("{} must be >= 0 (0: skip the sampler's speed); got " + str(samples), "samples")
     report = CheckReport(path=str(path))
     try:
         dataset = open_dataset(path, format=format, camera=camera, frame_offset=frame_offset)
