@@ -115,8 +115,6 @@ def bc_train(args, argv: list[str]) -> int:
     config = args.config
     given = flags_given(argv, BCConfig, nested={"encoder": ModelSpec}) - {"out"}
     if args.resume:
-        if not (config.out / "policy.json").is_file():
-            raise FileNotFoundError(f"--resume: {config.out} holds no `liv bc train` run (no policy.json) to continue")
         changes = {k: getattr(config, k) for k in given - {"encoder"}}
         changes |= {k: getattr(config.encoder, k) for k in flags_given(argv, ModelSpec)}  # named by their flags
         if "preset" in flags_given(argv, args):

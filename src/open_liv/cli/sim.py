@@ -57,10 +57,7 @@ def demos_metaworld(args) -> int:
     import time
 
     from ..envs.demos import generate
-    from ..jobs import writable_dir
 
-    args.validate()
-    writable_dir(args.out.parent)
     start = time.perf_counter()
     summary = generate(args)
     elapsed = time.perf_counter() - start

@@ -272,7 +272,8 @@ def resume_bc(run: str | os.PathLike, *, steps: int | None = None, progress: boo
     settings in BC_RESUMABLE may change (`jobs.resume_with`); any other raises a SettingError."""
     run = Path(run)
     if not (run / "policy.json").is_file():
-        raise SettingFileMissing("{} " + literal(run) + ": no policy.json there (nothing to continue)", "resume")
+        raise SettingFileMissing("{} " + literal(run) + " holds no `liv bc train` run (no policy.json) to continue",
+                                 "resume")
     saved = BCConfig.from_dict(read_policy_meta(run)["config"])
     found = _last_good_checkpoint(run)
     config = runs.resume_settings(saved, {**changes, **({} if steps is None else {"steps": steps})}, BC_RESUMABLE,
