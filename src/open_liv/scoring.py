@@ -60,14 +60,20 @@ class RewardArgs:
     """Frame rate for the time column of frame folders (videos and datasets use their own)."""
 
 
+def check_goal(args, command: str) -> None:
+    """A goal is given (or the dataset's episode has its own) and a text goal has words: checked before
+    any folder is claimed or model loaded."""
+    check_text_goal(args.text)
+    if args.text is None and args.goal_image is None and args.data is None:
+        raise SettingError("liv " + command + ": give a goal: {} \"...\", {} IMG, or both", "text", "goal_image")
+
+
 def clip_and_goal(args, command: str):
     """The frames `--video` or `--data/--episode` name, and the goal: (clip, text, goal image)."""
     from .data import read_clip
     from .data.base import read_image
 
-    check_text_goal(args.text)
-    if args.text is None and args.goal_image is None and args.data is None:
-        raise ValueError(f"liv {command}: give a goal: --text \"...\", --goal-image IMG, or both")
+    check_goal(args, command)
     clip = read_clip(args.video, data=args.data, episode=args.episode, camera=args.read.camera,
                      frame_offset=args.read.frame_offset)
     text = args.text
@@ -115,6 +121,7 @@ def reward(args: RewardArgs) -> dict:
     """`liv reward`: claims --out, scores the clip against the goal (`score_video`); returns values.json's content."""
     if args.fps <= 0:
         raise ValueError(f"--fps must be > 0 (frames per second of a frame folder); got {args.fps:g}")
+    check_goal(args, "reward")
     args.weights.check()
     claim_folder(args.out, "reward", own_files=("values.csv",), inputs=(args.video, args.data))
     clip, text, goal = clip_and_goal(args, "reward")
