@@ -553,23 +553,27 @@ def _evaluated_datasets(folder: Path) -> list[Path]:
 def report(args: ReportArgs) -> Path:
     """`liv report`: the page of an evaluation folder, a video or an episode, after its flags and its output
     are checked (an .html file, never one of the inputs); returns the page's path."""
-    from .jobs import OutputError, refuse_inputs, writable_dir
+    from .jobs import OutputError, SettingError, literal, refuse_inputs, writable_dir
     from .scoring import clip_and_goal
 
     if args.out is not None and args.out.is_dir():
-        raise ValueError(f"--out {args.out} is a folder; give the .html file to write")
+        raise SettingError("{} " + literal(args.out) + " is a folder; give the .html file to write", "out")
     if args.out is not None and args.out.suffix.lower() not in (".html", ".htm"):
-        raise ValueError(f"--out {args.out}: give an .html file to write (the report is one HTML page)")
-    sources = [name for name, given in (("--eval", args.eval), ("--video", args.video),
-                                        ("--episode", args.episode)) if given is not None]
+        raise SettingError("{} " + literal(args.out) + ": give an .html file to write (the report is one HTML page)",
+                           "out")
+    sources = [name for name, given in (("eval", args.eval), ("video", args.video), ("episode", args.episode))
+               if given is not None]
     if len(sources) != 1:
-        raise ValueError("give one of --eval DIR (an evaluation), --video V or --data DS --episode N (with a goal)"
-                         + (f"; got {' and '.join(sources)}" if sources else ""))
+        got = ("; got " + " and ".join("{}" for _ in sources)) if sources else ""
+        raise SettingError("give one of {} DIR (an evaluation), {} V or {} DS {} N (with a goal)" + got, "eval",
+                           "video", "data", "episode", *sources)
     if args.eval is not None:
         if args.text is not None or args.goal_image is not None:
-            raise ValueError("--text and --goal-image go with --video or --episode; an evaluation has its own goals")
+            raise SettingError("{} and {} go with {} or {}; an evaluation has its own goals", "text", "goal_image",
+                               "video", "episode")
         if args.read.given():
-            raise ValueError("--camera and --frame-offset go with --data --episode; an evaluation records its own")
+            raise SettingError("{} and {} go with {} {}; an evaluation records its own", "camera", "frame_offset",
+                               "data", "episode")
         out = args.out if args.out is not None else args.eval / "report.html"
         refuse_inputs(out, [args.data, *_evaluated_datasets(args.eval)], "report")
         writable_dir(out.parent)

@@ -20,6 +20,7 @@ from .jobs import (
     atomic_write_text,
     check_text_goal,
     claim_folder,
+    literal,
     naming_disk_full,
     output_file,
 )
@@ -79,7 +80,7 @@ def clip_and_goal(args, command: str):
     text = args.text
     if text is None and args.goal_image is None:
         if not (clip.text or "").strip():
-            raise ValueError(f"{clip.name} has no instruction; give --text or --goal-image")
+            raise SettingError(literal(clip.name) + " has no instruction; give {} or {}", "text", "goal_image")
         text = clip.text
         print(f"goal: the episode's own instruction \"{text}\"")
     goal = None if args.goal_image is None else read_image(args.goal_image)
@@ -120,7 +121,7 @@ class EmbedArgs:
 def reward(args: RewardArgs) -> dict:
     """`liv reward`: claims --out, scores the clip against the goal (`score_video`); returns values.json's content."""
     if args.fps <= 0:
-        raise ValueError(f"--fps must be > 0 (frames per second of a frame folder); got {args.fps:g}")
+        raise SettingError("{} must be > 0 (frames per second of a frame folder); got " + f"{args.fps:g}", "fps")
     check_goal(args, "reward")
     args.weights.check()
     claim_folder(args.out, "reward", own_files=("values.csv",), inputs=(args.video, args.data))

@@ -8,7 +8,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from ..jobs import check_text_goal
+from ..jobs import SettingError, check_text_goal
 from ..modelspec import ModelSpec
 from ..reward import RewardModel
 from .planners import CEMConfig, MPPIConfig, PlannerName
@@ -130,7 +130,8 @@ class PlanSettings:
             raise ValueError(f"executed steps must be >= 1; got {self.steps}")
         if self.goal_image is not None:
             if self.text is not None:
-                raise ValueError("give one goal: --text or --goal-image (a plan scores its final frames against one)")
+                raise SettingError("give one goal: {} or {} (a plan scores its final frames against one)", "text",
+                                   "goal_image")
             shape = np.shape(self.goal_image)
             if len(shape) != 3 or shape[2] != 3:
                 raise ValueError(f"the goal image must be (H, W, 3) RGB; got shape {shape}")

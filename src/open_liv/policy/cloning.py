@@ -289,7 +289,7 @@ def train_bc(config: BCConfig, *, resume: bool = False) -> dict:
     """
     config.validate()
     if config.data is None:
-        raise SettingError("{} is required: the demo dataset to imitate (or resume the run in --out)", "data")
+        raise SettingError("{} is required: the demo dataset to imitate (or resume the run in {})", "data", "out")
     if not config.no_image or config.task_encoding == "text":  # the encoder is used: named before the claim
         config.encoder.check()
 
