@@ -6,6 +6,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 
 import open_liv
@@ -67,45 +68,98 @@ def test_console_script_is_installed():
 
 WITHOUT_SIM = "import sys\nfor name in ('gymnasium', 'metaworld', 'mujoco'):\n    sys.modules[name] = None\n"
 
+# The commands of the three tests below, run in ONE fresh `python` that hides the [sim] extra (each fresh
+# process costs a torch import): each command's exit code, stdout and stderr (or its traceback) are recorded
+# by name, and each test asserts on its own commands. A step that fails does not stop the next ones.
+NO_SIM_STEPS = r"""
+import contextlib, io, json, traceback
+
+def step(name, run):
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:  # the exit status `sys.exit(run())` would give, as a process of its own
+            code = run()
+        except SystemExit as e:  # tyro's --help; `SystemExit("message")`, which Python prints to stderr
+            code = e.code
+            if code is not None and not isinstance(code, int):
+                print(code, file=sys.stderr)
+        except BaseException:
+            code = 1
+            traceback.print_exc()
+    code = 0 if code is None else code if isinstance(code, int) else 1
+    results[name] = {"returncode": int(code), "stdout": out.getvalue(), "stderr": err.getvalue()}
+    with open(sys.argv[2], "w") as f:  # after every step: a crash later keeps what ran
+        json.dump(results, f)
+
+def cli(*args):
+    from open_liv.cli import main
+    return lambda: main(list(args))
+
+def relabel():  # the policy package and the placement table import without MetaWorld too
+    import open_liv.envs.placements  # noqa: F401
+    import open_liv.policy  # noqa: F401
+    return cli("relabel", "--model", "tiny-rn", "--data", data, "--text-from-task", "--out", tmp + "/r.parquet")()
+
+def collect():
+    import pytest
+    return pytest.main(["--collect-only", "-q", "-p", "no:cacheprovider", "tests"])
+
+results, tmp = {}, sys.argv[1]
+data = tmp + "/d"
+step("eval-reward", cli("eval-reward", "--model", "tiny-rn", "--data", data, "--out", tmp + "/e"))
+step("demos", cli("demos", "metaworld", "--out", tmp + "/x"))
+step("relabel", relabel)
+step("bc-train-help", cli("bc", "train", "--help"))
+step("collect", collect)
+"""
+
 
 def run_python(code: str, *args, timeout=300):
     return subprocess.run([sys.executable, "-c", WITHOUT_SIM + code, *args], capture_output=True, text=True,
                           timeout=timeout, cwd=Path(__file__).resolve().parents[1])
 
 
-def test_eval_reward_works_without_the_sim_extra(tmp_path):
+@pytest.fixture(scope="module")
+def without_sim(tmp_path_factory):
+    """{step: {returncode, stdout, stderr}} of NO_SIM_STEPS, run once in a process without the [sim] extra."""
     from .factories import write_lerobot_v3
 
-    write_lerobot_v3(tmp_path / "d", [6, 7], ["open the drawer", "press the button"], success=[True, False])
-    result = run_python("from open_liv.cli import main; sys.exit(main(sys.argv[1:]))", "eval-reward",
-                        "--model", "tiny-rn", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "e"))
-    assert result.returncode == 0, result.stderr
-    assert (tmp_path / "e" / "metrics.json").is_file()
-    demos = run_python("from open_liv.cli import main; sys.exit(main(sys.argv[1:]))", "demos", "metaworld",
-                       "--out", str(tmp_path / "x"))
-    assert demos.returncode == 1 and "pip install 'open-liv[sim]'" in demos.stderr
+    tmp = tmp_path_factory.mktemp("no-sim")
+    write_lerobot_v3(tmp / "d", [6, 7], ["open the drawer", "press the button"], success=[True, False])
+    result = run_python(NO_SIM_STEPS, str(tmp), str(tmp / "steps.json"), timeout=600)
+    steps = json.loads((tmp / "steps.json").read_text()) if (tmp / "steps.json").is_file() else {}
+    return tmp, steps, result.stdout[-3000:] + result.stderr[-3000:]
 
 
-def test_relabel_and_the_policy_package_work_without_the_sim_extra(tmp_path):
+def _step(without_sim, name):
+    _, steps, output = without_sim
+    assert name in steps, f"the no-sim process did not get to {name!r}: {output}"
+    return steps[name]
+
+
+def test_eval_reward_works_without_the_sim_extra(without_sim):
+    tmp = without_sim[0]
+    result = _step(without_sim, "eval-reward")
+    assert result["returncode"] == 0, result["stderr"]
+    assert (tmp / "e" / "metrics.json").is_file()
+    demos = _step(without_sim, "demos")
+    assert demos["returncode"] == 1 and "pip install 'open-liv[sim]'" in demos["stderr"]
+
+
+def test_relabel_and_the_policy_package_work_without_the_sim_extra(without_sim):
     """Only `liv bc eval` and the simulator commands need MetaWorld; the placement table imports without it."""
-    from .factories import write_lerobot_v3
-
-    write_lerobot_v3(tmp_path / "d", [6, 7], ["open the drawer", "press the button"], success=[True, False])
-    result = run_python("import open_liv.policy, open_liv.envs.placements\n"
-                        "from open_liv.cli import main; sys.exit(main(sys.argv[1:]))", "relabel", "--model",
-                        "tiny-rn", "--data", str(tmp_path / "d"), "--text-from-task", "--out",
-                        str(tmp_path / "r.parquet"))
-    assert result.returncode == 0, result.stderr
-    assert (tmp_path / "r.parquet").is_file()
-    help_text = run_python("from open_liv.cli import main; sys.exit(main(sys.argv[1:]))", "bc", "train", "--help")
-    assert help_text.returncode == 0 and "--task-encoding" in help_text.stdout, help_text.stderr
+    tmp = without_sim[0]
+    result = _step(without_sim, "relabel")
+    assert result["returncode"] == 0, result["stderr"]
+    assert (tmp / "r.parquet").is_file()
+    help_text = _step(without_sim, "bc-train-help")
+    assert help_text["returncode"] == 0 and "--task-encoding" in help_text["stdout"], help_text["stderr"]
 
 
-def test_collection_without_the_sim_extra_skips_cleanly():
-    result = run_python("import pytest; sys.exit(pytest.main(['--collect-only', '-q', '-p', 'no:cacheprovider', "
-                        "'tests']))")
-    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
-    assert "error" not in result.stdout.lower().split("\n")[-2]
+def test_collection_without_the_sim_extra_skips_cleanly(without_sim):
+    result = _step(without_sim, "collect")
+    assert result["returncode"] == 0, result["stdout"][-3000:] + result["stderr"][-3000:]
+    assert "error" not in result["stdout"].lower().split("\n")[-2]
 
 
 def test_unknown_commands_exit_2(capsys):

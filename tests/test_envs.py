@@ -239,26 +239,37 @@ def test_cli_demos(tmp_path, capsys):
     assert "drawer-close" in out and "button-press" in out and "2 episodes" in out and "frames/s" in out
 
 
-def test_parallel_workers_write_the_same_dataset(tmp_path):
-    from open_liv.envs.demos import _parallel_episodes, task_episodes
+def test_parallel_workers_write_the_same_dataset(tmp_path, monkeypatch):
+    from open_liv.envs import demos
 
     kw = dict(tasks=["drawer-close,button-press"], episodes=1, failures=1, size=32, max_steps=30, failure_steps=10)
-    config = DemoConfig(out=tmp_path / "unused", **kw)
     names = ["drawer-close", "button-press"]
 
-    class Bar:
-        def update(self, n):
-            pass
+    # what each run's writer was handed, recorded as `generate` draws it: the parent's own simulation
+    # (task_episodes, workers=1) and the worker processes' (_parallel_episodes, workers=2)
+    serial, parallel = [], []
+    real_task_episodes, real_parallel = demos.task_episodes, demos._parallel_episodes
 
+    def recorded_task_episodes(config, name):
+        for kind, episode in real_task_episodes(config, name):
+            serial.append((name, kind, episode))
+            yield kind, episode
+
+    def recorded_parallel(config, tasks, workers, bar):
+        assert workers == 2 and tasks == names
+        for item in real_parallel(config, tasks, workers, bar):
+            parallel.append(item)
+            yield item
+
+    # the parent's functions only: the spawned workers import demos afresh and run the real ones
+    monkeypatch.setattr(demos, "task_episodes", recorded_task_episodes)
+    monkeypatch.setattr(demos, "_parallel_episodes", recorded_parallel)
+    one = generate(DemoConfig(out=tmp_path / "one", workers=1, **kw), progress=False)
+    two = generate(DemoConfig(out=tmp_path / "two", workers=2, **kw), progress=False)
     # worker processes simulate and render exactly what the parent would, yielded in task order
-    serial = [(name, kind, episode) for name in names for kind, episode in task_episodes(config, name)]
-    parallel = list(_parallel_episodes(config, names, 2, Bar()))
     assert [(n, k) for n, k, _ in serial] == [(n, k) for n, k, _ in parallel] and len(serial) == 4
     for (_, _, a), (_, _, b) in zip(serial, parallel):
         assert all(np.array_equal(x, y) for x, y in zip(a, b))  # frames, states, actions, success
-
-    one = generate(DemoConfig(out=tmp_path / "one", workers=1, **kw), progress=False)
-    two = generate(DemoConfig(out=tmp_path / "two", workers=2, **kw), progress=False)
     assert one == two and one.frames > 0
     parquet = {root: {p.relative_to(root): p.read_bytes() for p in sorted(root.rglob("*.parquet"))}
                for root in (tmp_path / "one", tmp_path / "two")}

@@ -54,8 +54,9 @@ def fixed_batch(config, n=None):
 def test_tiny_run_lowers_the_loss_on_a_fixed_batch(tmp_path):
     # two short episodes: a fixed batch of 8 samples is representative of everything the run sees
     write_lerobot_v3(tmp_path / "data", [4, 4], ["open drawer", "push button"], max_episodes_per_file=None)
+    # checkpoint_every=15: only the last step's checkpoint (the one read back) is written, not one every 2 steps
     config = config_for(tmp_path / "data", tmp_path / "run", steps=15, objective="liv", batch_size=8,
-                        temperature="fixed")
+                        temperature="fixed", checkpoint_every=15)
     batch = fixed_batch(config, 8)
     with torch.no_grad():
         before = batch_loss(build_model(config, torch.device("cpu")), batch, config, 0).metrics()
@@ -78,7 +79,7 @@ def params(run: Path) -> dict:
 
 def test_eval_data_logs_reward_metrics_and_keeps_the_best(dataset, tmp_path):
     config = config_for(dataset, tmp_path / "run", steps=4, eval_data=dataset, eval_every=2, eval_batches=1,
-                        curve_episodes=2, best_metric="voc_image")
+                        curve_episodes=2, best_metric="voc_image", checkpoint_every=4)  # no checkpoint is read
     result = train(config)
     lines = [json.loads(x) for x in (result.run / "metrics.jsonl").read_text().splitlines()]
     scored = [x for x in lines if "eval/voc_image" in x]
@@ -92,7 +93,9 @@ def test_eval_data_logs_reward_metrics_and_keeps_the_best(dataset, tmp_path):
 
 
 def test_resume_equals_uninterrupted(dataset, tmp_path):
-    uninterrupted = train(config_for(dataset, tmp_path / "a", steps=6, objective="liv+vipl", num_negatives=3))
+    # checkpoint_every=4: the step-4 checkpoint (resumed from) and the last; not one every 2 steps
+    uninterrupted = train(config_for(dataset, tmp_path / "a", steps=6, objective="liv+vipl", num_negatives=3,
+                                     checkpoint_every=4))
     # a run "killed" after its step-4 checkpoint: only that checkpoint survives
     killed = tmp_path / "b"
     (killed / "checkpoints").mkdir(parents=True)
