@@ -38,7 +38,7 @@ def test_the_core_imports_neither_the_model_from_data_nor_the_optional_parts():
         "import open_liv.training, open_liv.evaluation, open_liv.reward, open_liv.metrics, open_liv.plots\n"
         "import open_liv.runs\n"
         "jobs = ('open_liv.envs', 'open_liv.cli', 'open_liv.quickstart', 'open_liv.scoring', 'open_liv.policy',\n"
-        "        'open_liv.planning')\n"
+        "        'open_liv.planning', 'open_liv.rl')\n"
         "bad = [m for m in sys.modules if m.startswith(jobs)]\n"
         "assert not bad, bad\n")
     assert result.returncode == 0, result.stderr
@@ -77,9 +77,10 @@ LAYERS = {
              "open_liv.objectives", "open_liv.metrics", "open_liv.reward", "open_liv.tasks", "open_liv.modelspec",
              "open_liv.readoptions", "open_liv.flags", "open_liv.data", "open_liv.training", "open_liv.evaluation",
              "open_liv.runs", "open_liv.plots"),
-    "envs": ("open_liv.envs.metaworld", "open_liv.envs.placements", "open_liv.envs.wrappers", "open_liv.envs"),
+    "envs": ("open_liv.envs.metaworld", "open_liv.envs.placements", "open_liv.envs.wrappers", "open_liv.envs",
+             "open_liv.rl.vector", "open_liv.rl.sb3"),
     "jobs": ("open_liv.scoring", "open_liv.relabelling", "open_liv.report", "open_liv.policy", "open_liv.planning",
-             "open_liv.envs.demos", "open_liv.quickstart"),
+             "open_liv.envs.demos", "open_liv.quickstart", "open_liv.rl"),
     "top": ("open_liv.cli", "open_liv.__main__", "open_liv"),
 }
 ORDER = list(LAYERS)

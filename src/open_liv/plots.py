@@ -231,3 +231,66 @@ def success_curves(curves: dict[str, Sequence[tuple[int, float]]], path: str | P
     finally:
         plt.close(fig)
     return Path(path)
+
+
+def with_curve(frames: np.ndarray, curve: Sequence[float], label: str = "value") -> np.ndarray:
+    """Frames with a curve drawn on, in a panel at the top right: entry t of `curve` up to frame t (one
+    entry per frame), over the whole curve's range, the current value written beside it."""
+    from PIL import Image, ImageDraw, ImageFont
+
+    frames, curve = np.asarray(frames), np.asarray(curve, dtype=float)
+    if len(curve) != len(frames):
+        raise ValueError(f"one curve entry per frame: {len(frames)} frames, {len(curve)} entries")
+    h, w = frames.shape[1:3]
+    box_w, box_h = w // 3, h // 5
+    x0, y0 = w - box_w - 4, 4
+    low, high = float(np.nanmin(curve)), float(np.nanmax(curve))
+    span = (high - low) or 1.0
+    xs = x0 + np.linspace(0, box_w, max(len(curve), 2))[:len(curve)]
+    ys = y0 + box_h - (curve - low) / span * box_h
+    font = ImageFont.load_default(size=max(10, box_h // 4))
+    out = []
+    for t, frame in enumerate(frames):
+        image = Image.fromarray(frame)
+        draw = ImageDraw.Draw(image, "RGBA")
+        draw.rectangle([x0 - 2, y0 - 2, x0 + box_w + 2, y0 + box_h + 2], fill=(0, 0, 0, 150))
+        if t:
+            draw.line(list(zip(xs[:t + 1].tolist(), ys[:t + 1].tolist())), fill=(255, 210, 0), width=2)
+        draw.text((x0, y0 + box_h + 3), f"{label} {curve[t]:.3f}", fill=(255, 210, 0), font=font,
+                  stroke_width=1, stroke_fill=(0, 0, 0))
+        out.append(np.asarray(image))
+    return np.stack(out)
+
+
+def rl_curves(records: Sequence[dict], path: str | Path, *, title: str = "") -> Path:
+    """An RL run's learning curves from its metrics.jsonl records: success (evaluation on held-out
+    placements, and the training episodes) and returns (the env's and the trained reward) against env steps."""
+    plt = _pyplot()
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(9, 3.2))
+    train = [r for r in records if "train/success" in r]
+    evals = [r for r in records if "eval/success_rate" in r]
+    if train:
+        ax.plot([r["step"] for r in train], [r["train/success"] for r in train], color="0.6", lw=1,
+                label="training episodes")
+        bx.plot([r["step"] for r in train], [r["train/env_return"] for r in train], color="tab:blue", lw=1,
+                label="env return (train)")
+        twin = bx.twinx()
+        twin.plot([r["step"] for r in train], [r["train/reward_return"] for r in train], color="tab:orange", lw=1,
+                  label="trained reward's return")
+        twin.set_ylabel("trained reward's return", color="tab:orange", fontsize=8)
+    if evals:
+        ax.plot([r["step"] for r in evals], [r["eval/success_rate"] for r in evals], "o-", color="tab:green",
+                lw=2, ms=4, label="evaluation (held-out)")
+    ax.set_ylim(-0.03, 1.03)
+    ax.set_xlabel("env step")
+    ax.set_ylabel("success rate")
+    ax.legend(loc="best", fontsize=7)
+    bx.set_xlabel("env step")
+    bx.set_ylabel("env return", color="tab:blue", fontsize=8)
+    if title:
+        fig.suptitle(title, fontsize=9)
+    try:
+        _savefig(fig, path, dpi=100, bbox_inches="tight")
+    finally:
+        plt.close(fig)
+    return Path(path)

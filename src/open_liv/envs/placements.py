@@ -15,6 +15,10 @@ PLACEMENT_RANGES: dict[str, range] = {
     "planning": range(3_000_017, 5_000_011),
     # `liv bc eval`: a task's episode i resets to start + offset + 100 (crc32(task) % 100 000) + i
     "bc-eval": range(5_000_011, 5_000_011 + 100_000 * 100 + 100_000),
+    # `liv rl train`: run seed s, episode k (counted over all sub-envs) resets to start + 1 000 000 s + k
+    "rl/train": range(15_100_011, 15_100_011 + 1_000_000 * 100),
+    # `liv rl train`'s evaluations and `liv rl eval`: set p, episode i resets to start + 1 000 p + i
+    "rl/eval": range(115_100_011, 115_100_011 + 1_000 * 100),
 }
 
 
@@ -41,3 +45,18 @@ def bc_eval_seeds(task: str, episodes: int, offset: int = 0) -> list[int]:
     """The reset seeds of a task's `liv bc eval` episodes."""
     base = PLACEMENT_RANGES["bc-eval"][0] + offset + zlib.crc32(task.encode()) % 100_000 * 100
     return [_checked("bc-eval", base + i) for i in range(episodes)]
+
+
+def rl_train_seed(seed: int, episode: int) -> int:
+    """The reset seed of training episode `episode` (counted over all sub-envs) of an RL run with seed `seed`."""
+    if not 0 <= episode < 1_000_000:
+        raise ValueError(f"RL training episode {episode} is outside 0..999999 (the placement table's room per seed)")
+    return _checked("rl/train", PLACEMENT_RANGES["rl/train"][0] + 1_000_000 * seed + episode)
+
+
+def rl_eval_seeds(episodes: int, placement_set: int = 0) -> list[int]:
+    """The reset seeds of an RL evaluation's episodes: held out, the same for every run and seed."""
+    if not 0 < episodes <= 1_000:
+        raise ValueError(f"an RL evaluation has 1..1000 episodes per placement set; got {episodes}")
+    base = PLACEMENT_RANGES["rl/eval"][0] + 1_000 * placement_set
+    return [_checked("rl/eval", base + i) for i in range(episodes)]

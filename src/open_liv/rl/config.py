@@ -1,0 +1,205 @@
+"""`liv rl train`'s settings (RLConfig), the run's record (rl.json) and its reward model."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal, Optional
+
+import numpy as np
+
+from .. import runs
+from ..jobs import SettingError, SettingFileMissing, literal
+from ..modelspec import ModelSpec, model_fingerprint
+from ..tasks import get_task
+from .vector import RewardMix
+
+FORMAT = "open_liv-rl"
+WHAT = "a `liv rl train`"
+SETTINGS = "rl.json"
+RL_RESUMABLE = ("steps", "progress", "threads")
+"""The settings a resumed run may change; every other one is the run's own (`jobs.resume_with`)."""
+
+
+@dataclass
+class RLConfig:
+    """`liv rl train`: SAC on a MetaWorld task's state, learning from `--reward`."""
+
+    task: Optional[str] = None
+    """The MetaWorld task (see the task table). Required unless --resume."""
+    out: Path = Path("runs/rl")
+    """Run folder: rl.json, checkpoints/, metrics.jsonl, curves.png, videos/."""
+    reward: Literal["model", "oracle-dense", "sparse", "model+sparse"] = "model"
+    """model: the model's reward of the rendered frames (--model-term); oracle-dense: MetaWorld's shaped reward
+    (the upper reference, no model); sparse: success - 1 per step; model+sparse: the sum (FuRL's mix)."""
+    reward_model: ModelSpec = field(default_factory=ModelSpec)
+    """The reward's model (--model DIR: a LIV model, or any model directory)."""
+    text: Optional[str] = None
+    """The text goal (default: the task's instruction)."""
+    goal_image: Optional[Path] = None
+    """An image goal (a PNG or JPEG) instead of the text."""
+    model_term: Literal["potential", "value"] = "potential"
+    """potential: value(t+1) - value(t), the project's convention; value: the new frame's value (FuRL's)."""
+    units: Literal["similarity", "value"] = "value"
+    """The model's values as cosine similarities or scaled by 1/(1 - gamma) (the paper's eq. 2)."""
+    model_weight: float = 1.0
+    """The model term's weight."""
+    success_weight: float = 1.0
+    """The sparse term's weight (sparse and model+sparse)."""
+    steps: int = 20_000
+    """Env steps in all (rounded up to whole rounds: one episode per sub-env)."""
+    envs: int = 1
+    """Sub-envs stepped together; their frames are scored in one batched call per step."""
+    vec_env: Literal["dummy", "subproc"] = "dummy"
+    """dummy: sub-envs in this process; subproc: one process each (they render in parallel)."""
+    episode_steps: int = 200
+    """Steps per episode (MetaWorld allows up to 500; its experts need about 100-150)."""
+    seed: int = 0
+    """Seeds SAC and the training placements (the table's rl/train range)."""
+    learning_starts: int = 1000
+    """Env steps of random actions before the first update."""
+    batch_size: int = 256
+    buffer_size: Optional[int] = None
+    """Replay buffer transitions (default: --steps, every transition kept)."""
+    updates_per_step: float = 1.0
+    """Gradient steps per env step."""
+    gamma: float = 0.99
+    lr: float = 3e-4
+    hidden: list[int] = field(default_factory=lambda: [256, 256])
+    """Actor and critic MLP widths."""
+    eval_every: int = 5000
+    """Env steps between evaluations (at the round that crosses each multiple)."""
+    eval_episodes: int = 10
+    """Held-out evaluation episodes (the table's rl/eval range; the same for every run); 0: none."""
+    size: Optional[int] = None
+    """Render size in pixels (default: the model's input size; 112 without a model)."""
+    camera: str = "corner"
+    hide_goal_marker: bool = False
+    """Hide MetaWorld's goal sites in the frames (as `liv demos --hide-goal-marker` data)."""
+    checkpoint_every: int = 5000
+    """Env steps between checkpoints (at round ends; with the replay buffer)."""
+    keep_checkpoints: int = 1
+    threads: Optional[int] = None
+    """Torch threads (default: torch's)."""
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if isinstance(self.reward_model, dict):
+            self.reward_model = ModelSpec.from_dict(self.reward_model)
+
+    @property
+    def mix(self) -> RewardMix:
+        return RewardMix(self.reward, self.model_term, self.model_weight, self.success_weight)
+
+    @property
+    def round_steps(self) -> int:
+        return self.episode_steps * self.envs
+
+    @property
+    def rounds(self) -> int:
+        return math.ceil(self.steps / self.round_steps)
+
+    def validate(self) -> None:
+        """SettingErrors for settings that cannot run, before any work."""
+        if self.task is None:
+            raise SettingError("{} is required: a MetaWorld task (or continue a run with {})", "task", "resume")
+        try:
+            get_task(self.task)
+        except ValueError as e:
+            raise SettingError("{}: " + literal(str(e)), "task") from e
+        self.mix.validate()
+        for name in ("steps", "envs", "episode_steps", "batch_size", "eval_every", "checkpoint_every",
+                     "keep_checkpoints"):
+            if getattr(self, name) < 1:
+                raise SettingError("{} must be >= 1; got " + str(getattr(self, name)), name)
+        for name in ("learning_starts", "eval_episodes"):
+            if getattr(self, name) < 0:
+                raise SettingError("{} must be >= 0; got " + str(getattr(self, name)), name)
+        if self.episode_steps > 500:
+            raise SettingError("{} must be <= 500 (MetaWorld's episode limit); got " + str(self.episode_steps),
+                               "episode_steps")
+        for name, low, high in (("lr", 0.0, math.inf), ("updates_per_step", 0.0, math.inf), ("gamma", 0.0, 1.0)):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and low < value and (value < high if high < math.inf else True)):
+                raise SettingError("{} must be a finite number in (" + f"{low:g}, {high:g}); got {value}", name)
+        if self.buffer_size is not None and self.buffer_size < self.batch_size:
+            raise SettingError("{} must hold a batch ({} " + str(self.batch_size) + "); got " + str(self.buffer_size),
+                               "buffer_size", "batch_size")
+        if any(h < 1 for h in self.hidden):
+            raise SettingError("{} widths must be >= 1; got " + str(self.hidden), "hidden")
+        if self.size is not None and self.size < 8:
+            raise SettingError("{} must be >= 8 pixels; got " + str(self.size), "size")
+        if self.mix.uses_model:
+            self.reward_model.check()
+            if self.text is not None and self.goal_image is not None:
+                raise SettingError("give one goal: {} or {}, not both", "text", "goal_image")
+            if self.text is not None and not self.text.strip():
+                raise SettingError("{} is empty; give the instruction (default: the task's own)", "text")
+            if self.goal_image is not None and not Path(self.goal_image).is_file():
+                raise SettingError("{} " + literal(self.goal_image) + ": no such file", "goal_image")
+        else:
+            given = [name for name, value in (("model", self.reward_model.model), ("text", self.text),
+                                              ("goal_image", self.goal_image)) if value is not None]
+            if given:
+                raise SettingError("the " + literal(self.reward) + " reward reads no model; leave out "
+                                   + " ".join("{}" for _ in given) + " (or use --reward model or model+sparse)",
+                                   *given)
+
+    def goal_text(self) -> str | None:
+        if self.goal_image is not None:
+            return None
+        return self.text if self.text is not None else get_task(self.task or "").instruction
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        return {**d, "out": str(self.out), "goal_image": None if self.goal_image is None else str(self.goal_image)}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "RLConfig":
+        d = {k: v for k, v in d.items() if k in {f.name for f in dataclasses.fields(cls)}}
+        d["out"] = Path(d["out"])
+        d["goal_image"] = None if d.get("goal_image") is None else Path(d["goal_image"])
+        return cls(**d)
+
+
+@dataclass
+class RLResult:
+    run: Path
+    step: int
+    """Env steps trained."""
+    seconds: float
+    stopped_by: str | None = None
+    last_eval: dict | None = None
+
+    @property
+    def exit_code(self) -> int:
+        return runs.EXIT_CODES.get(self.stopped_by or "", 0)
+
+
+def read_settings(run: str | Path) -> dict:
+    """A run's rl.json; a missing or unreadable one names the file."""
+    path = Path(run) / SETTINGS
+    if not path.is_file():
+        raise SettingFileMissing("{} " + literal(run) + " holds no `liv rl train` run (no rl.json)", "resume")
+    try:
+        return json.loads(path.read_text())
+    except ValueError as e:
+        raise ValueError(f"{path}: unreadable ({e}); the run's settings are lost: start a new run") from e
+
+
+def load_reward_model(config: RLConfig):
+    """The RewardModel of a run's goal (None when the reward reads no model) and the model's fingerprint."""
+    if not config.mix.uses_model:
+        return None, None
+    from ..reward import RewardModel
+
+    model = config.reward_model.load()
+    image = None
+    if config.goal_image is not None:
+        from PIL import Image
+
+        image = np.asarray(Image.open(config.goal_image).convert("RGB"))
+    return RewardModel(model, text=config.goal_text(), image=image, units=config.units), model_fingerprint(model)
