@@ -4,9 +4,13 @@ success, FuRL's mix and MetaWorld's shaped reward (the oracle).
 Stages, each resumable (a killed run continues from its checkpoint; a finished run's result is a JSON
 file in --results, committed, so a new machine reruns only what is missing):
 
-1. pilot: SAC with `oracle-dense`, seed 0, on the candidate tasks in order at the fixed budget, until two
-   reach >= 80 % held-out success at their last evaluation. The budget and those two tasks are written to
-   --results/pilot.json and fixed before any other row runs.
+1. pilot: SAC with `oracle-dense`, seed 0, on the candidate tasks in order at --budget, until two reach
+   >= 80 % held-out success at their last evaluation. If fewer than two do, the budget doubles once and the
+   candidates are tried again at it, those that came closest first (their success at --budget, ties in the
+   candidate order), until two reach the bar; with fewer still, the study stops. (This second round was
+   written down after four candidates' first-budget results, before the last two's.) The budget and the two
+   tasks are written to --results/pilot.json and fixed before any other row runs; runs at a budget other
+   than --budget carry it in their names.
 2. rows on both tasks, 3 seeds: liv (text goal), liv+sparse (FuRL's mix), sparse, oracle-dense.
 3. rows on the first task, 2 seeds: clip, untrained, liv with an image goal, liv under another task's
    instruction (the random-goal control).
@@ -124,12 +128,16 @@ def goal_image(args, task: str) -> Path:
     return target
 
 
-def run_config(args, row: str, task: str, seed: int):
+def run_name(args, row: str, task: str, seed: int, budget: int) -> str:
+    return f"{row}__{task}__seed{seed}" + ("" if budget == args.budget else f"__{budget}steps")
+
+
+def run_config(args, row: str, task: str, seed: int, budget: int):
     from open_liv.modelspec import ModelSpec
     from open_liv.rl.learner import RLConfig
 
-    out = args.out / "runs" / f"{row}__{task}__seed{seed}"
-    common = dict(task=task, out=out, steps=args.budget, episode_steps=args.episode_steps, seed=seed,
+    out = args.out / "runs" / run_name(args, row, task, seed, budget)
+    common = dict(task=task, out=out, steps=budget, episode_steps=args.episode_steps, seed=seed,
                   eval_every=args.eval_every, eval_episodes=args.eval_episodes, envs=args.envs,
                   updates_per_step=args.updates_per_step, learning_starts=args.learning_starts,
                   checkpoint_every=args.eval_every, threads=args.threads, size=args.size, progress=False)
@@ -146,20 +154,17 @@ def run_config(args, row: str, task: str, seed: int):
     return RLConfig(reward=kind, reward_model=model, model_weight=weight, **common, **extra)
 
 
-def result_path(args, row: str, task: str, seed: int) -> Path:
-    return args.results / f"{row}__{task}__seed{seed}.json"
-
-
-def run_one(args, row: str, task: str, seed: int) -> dict:
-    """One run, trained (or continued) when its result is missing; its result saved."""
+def run_one(args, row: str, task: str, seed: int, budget: int) -> dict:
+    """One run of `budget` env steps, trained (or continued) when its result is missing; its result saved."""
     from open_liv import runs
     from open_liv.rl.learner import resume_rl, train_rl
 
-    path = result_path(args, row, task, seed)
+    name = run_name(args, row, task, seed, budget)
+    path = args.results / f"{name}.json"
     if path.is_file():
         return json.loads(path.read_text())
-    config = run_config(args, row, task, seed)
-    print(f"== {row} on {task}, seed {seed}", flush=True)
+    config = run_config(args, row, task, seed, budget)
+    print(f"== {row} on {task}, seed {seed}, {budget} env steps", flush=True)
     start = time.time()
     if (config.out / "rl.json").is_file():
         result = resume_rl(config.out, progress=False)
@@ -179,8 +184,8 @@ def run_one(args, row: str, task: str, seed: int) -> dict:
     final = evaluate_run(config.out, episodes=args.eval_episodes, videos=not args.smoke)  # the episodes, kept
     exploit = None
     if config.mix.uses_model:
-        exploit = exploit_strip(config.out, final["episodes"], args.results / f"{row}__{task}__seed{seed}_exploit.png")
-    data = {"row": row, "task": task, "seed": seed, "settings": settings(args), "records": records,
+        exploit = exploit_strip(config.out, final["episodes"], args.results / f"{name}_exploit.png")
+    data = {"row": row, "task": task, "seed": seed, "budget": budget, "settings": settings(args), "records": records,
             "final_success": evals[-1]["eval/success_rate"], "final_episodes": final["episodes"],
             "exploit": exploit, "train_seconds": seconds, "wall_seconds": round(time.time() - start, 1),
             "machine": studylib.describe()}
@@ -224,20 +229,29 @@ def pilot(args) -> dict:
     path = args.results / "pilot.json"
     if path.is_file():
         return json.loads(path.read_text())
-    passed, tried = [], []
-    for task in (CANDIDATES[:1] if args.smoke else CANDIDATES):
-        result = run_one(args, "oracle-dense", task, 0)
-        tried.append({"task": task, "final_success": result["final_success"]})
-        if result["final_success"] >= PILOT_BAR or args.smoke:
-            passed.append(task)
+    candidates = list(CANDIDATES[:1] if args.smoke else CANDIDATES)
+    tried: list[dict] = []
+    for budget in (args.budget, 2 * args.budget):
+        if budget != args.budget:  # the second round: the closest first
+            first = {t["task"]: t["final_success"] for t in tried}
+            candidates.sort(key=lambda task: -first[task])
+        passed = []
+        for task in candidates:
+            result = run_one(args, "oracle-dense", task, 0, budget)
+            tried.append({"task": task, "budget": budget, "final_success": result["final_success"]})
+            if result["final_success"] >= PILOT_BAR or args.smoke:
+                passed.append(task)
+            if len(passed) == 2 or (args.smoke and passed):
+                break
         if len(passed) == 2 or (args.smoke and passed):
             break
-    if not passed:
-        raise SystemExit(f"pilot: no candidate reached {PILOT_BAR:.0%} with oracle-dense in {args.budget} steps: "
-                         f"{tried}; raise --budget")
-    data = {"tasks": passed, "budget": args.budget, "bar": PILOT_BAR, "tried": tried, "settings": settings(args),
+    else:
+        raise SystemExit(f"pilot: fewer than two candidates reached {PILOT_BAR:.0%} with oracle-dense in "
+                         f"{2 * args.budget} steps: {tried}; give a larger --budget (and another --results)")
+    data = {"tasks": passed, "budget": budget, "bar": PILOT_BAR, "tried": tried, "settings": settings(args),
             "rule": f"oracle-dense, seed 0, candidates in the order {list(CANDIDATES)}: the first two whose last "
-                    f"held-out evaluation reaches {PILOT_BAR:.0%}"}
+                    f"held-out evaluation reaches {PILOT_BAR:.0%} at {args.budget} env steps, else at twice that, "
+                    "the closest first"}
     studylib.save_json(path, data, indent=1)
     return data
 
@@ -253,8 +267,10 @@ def plan(args, tasks: list[str]) -> list[tuple[str, str, int]]:
     return runs
 
 
-def load_results(args) -> list[dict]:
-    return [json.loads(p.read_text()) for p in sorted(args.results.glob("*__seed*.json"))]
+def load_results(args, budget: int) -> list[dict]:
+    """The saved runs of `budget` env steps (the pilot's runs at another budget left out)."""
+    found = [json.loads(p.read_text()) for p in sorted(args.results.glob("*__seed*.json"))]
+    return [r for r in found if r.get("budget", r["settings"]["budget"]) == budget]
 
 
 def curves_figure(results: list[dict], task: str, path: Path) -> Path:
@@ -300,14 +316,15 @@ CLAIMS = [  # (claim, row a, row b, which task: 0 the first, None each, the row 
 
 def write_table(args) -> Path:
     """study.md from the saved results, by the verdict rule."""
-    results = load_results(args)
     fixed = json.loads((args.results / "pilot.json").read_text())
+    results = load_results(args, fixed["budget"])
     tasks = fixed["tasks"]
     m = fixed["settings"]["eval_episodes"]
     lines = ["# RL study (`benchmarks/study_rl.py`)", "",
              f"SAC (Stable-Baselines3) on MetaWorld's state vector; reward from 112 px frames through the model. "
              f"Budget {fixed['budget']} env steps per run, tasks {', '.join(tasks)} (pilot: {fixed['rule']}; tried "
-             + ", ".join(f"{t['task']} {t['final_success']:.0%}" for t in fixed["tried"]) + "). Held-out success over "
+             + ", ".join(f"{t['task']} {t['final_success']:.0%} ({t.get('budget', fixed['budget'])} steps)"
+                         for t in fixed["tried"]) + "). Held-out success over "
              f"{m} placements (rl/eval set 0, the same for every run). Settings: `{json.dumps(fixed['settings'])}`.",
              "", "## Final held-out success (mean ± sample std, n seeds) and the success AUC (mean over evaluations)",
              "", "| row | " + " | ".join(tasks) + " | compute (min, mean per run) |",
@@ -370,7 +387,7 @@ def main(argv=None) -> int:
     studylib.save_json(recorded, settings(args), indent=1)
     fixed = pilot(args)
     for row, task, seed in plan(args, fixed["tasks"]):
-        run_one(args, row, task, seed)
+        run_one(args, row, task, seed, fixed["budget"])
     write_table(args)
     return 0
 
