@@ -153,6 +153,20 @@ def test_the_vector_wrappers_give_the_one_env_wrappers_values_frame_by_frame(sma
         env.close()
 
 
+def test_the_value_curve_panel_keeps_a_long_label_inside_the_frame():
+    """The films' label (an env return in the thousands) is drawn whole: its drawn width is the text's."""
+    from PIL import Image, ImageDraw, ImageFont
+
+    from open_liv.plots import with_curve
+
+    shown = with_curve(np.zeros((2, 112, 112, 3), np.uint8), [0.0, 1264.4913], "env return")
+    label = shown[1, 112 // 5 + 6:]  # below the curve's panel: the label only
+    cols = np.flatnonzero(((label[..., 0] > 200) & (label[..., 2] < 80)).any(axis=0))
+    font = ImageFont.load_default(size=10)
+    width = ImageDraw.Draw(Image.new("RGB", (400, 40))).textlength("env return 1264", font=font)
+    assert cols.max() < 111 and cols.max() - cols.min() >= 0.85 * width, (cols.min(), cols.max(), width)
+
+
 def test_a_frame_reward_refuses_an_env_that_does_not_render_rgb_frames():
     import gymnasium as gym
 

@@ -256,8 +256,10 @@ def with_curve(frames: np.ndarray, curve: Sequence[float], label: str = "value")
         draw.rectangle([x0 - 2, y0 - 2, x0 + box_w + 2, y0 + box_h + 2], fill=(0, 0, 0, 150))
         if t:
             draw.line(list(zip(xs[:t + 1].tolist(), ys[:t + 1].tolist())), fill=(255, 210, 0), width=2)
-        draw.text((x0, y0 + box_h + 3), f"{label} {curve[t]:.3f}", fill=(255, 210, 0), font=font,
-                  stroke_width=1, stroke_fill=(0, 0, 0))
+        text = f"{label} {curve[t]:.4g}"
+        # right-aligned to the panel, so that a long label (an env return in the thousands) stays in the frame
+        x = max(2.0, x0 + box_w - draw.textlength(text, font=font))
+        draw.text((x, y0 + box_h + 3), text, fill=(255, 210, 0), font=font, stroke_width=1, stroke_fill=(0, 0, 0))
         out.append(np.asarray(image))
     return np.stack(out)
 
