@@ -143,7 +143,8 @@ def run_config(args, row: str, task: str, seed: int, budget: int):
                   checkpoint_every=args.eval_every, threads=args.threads, size=args.size, progress=False)
     if row in ("sparse", "oracle-dense"):
         return RLConfig(reward=row, **common)
-    model = ModelSpec(model=str(reward_model_dir(args, row)), backend="auto")
+    # the smoke's models are 2-step ones at 32 px: torch skips the OpenVINO compile, which would be most of its time
+    model = ModelSpec(model=str(reward_model_dir(args, row)), backend="torch" if args.smoke else "auto")
     kind = "model+sparse" if row == "liv+sparse" else "model"
     weight = args.mix_model_weight if row == "liv+sparse" else args.model_weight
     extra = {}
@@ -252,6 +253,7 @@ def pilot(args) -> dict:
             "rule": f"oracle-dense, seed 0, candidates in the order {list(CANDIDATES)}: the first two whose last "
                     f"held-out evaluation reaches {PILOT_BAR:.0%} at {args.budget} env steps, else at twice that, "
                     "the closest first"}
+    path.parent.mkdir(parents=True, exist_ok=True)
     studylib.save_json(path, data, indent=1)
     return data
 
@@ -383,8 +385,9 @@ def main(argv=None) -> int:
     if recorded.is_file() and json.loads(recorded.read_text()) != settings(args):
         raise SystemExit(f"{recorded} holds other settings: {json.loads(recorded.read_text())}; give another "
                          "--results or the same settings")
-    args.results.mkdir(parents=True, exist_ok=True)
-    studylib.save_json(recorded, settings(args), indent=1)
+    if not recorded.is_file():
+        args.results.mkdir(parents=True, exist_ok=True)
+        studylib.save_json(recorded, settings(args), indent=1)
     fixed = pilot(args)
     for row, task, seed in plan(args, fixed["tasks"]):
         run_one(args, row, task, seed, fixed["budget"])

@@ -311,8 +311,8 @@ def test_the_placement_seed_ranges_are_disjoint_and_each_use_stays_in_its_own():
     import itertools
     import zlib
 
-    from open_liv.envs.placements import (PLACEMENT_RANGES, bc_eval_seeds, demo_seed, planning_seed, rl_eval_seeds,
-                                          rl_train_seed)
+    from open_liv.envs import placements as pl
+    from open_liv.envs.placements import PLACEMENT_RANGES, bc_eval_seeds, demo_seed, planning_seed
 
     for (a, ra), (b, rb) in itertools.combinations(PLACEMENT_RANGES.items(), 2):
         assert ra.stop <= rb.start or rb.stop <= ra.start, (a, b)
@@ -324,15 +324,15 @@ def test_the_placement_seed_ranges_are_disjoint_and_each_use_stays_in_its_own():
     for task in ("drawer-open", "door-open", "push"):
         assert demo_seed("train", 0, task) in PLACEMENT_RANGES["demos/train"]
         assert all(s in PLACEMENT_RANGES["bc-eval"] for s in bc_eval_seeds(task, 100, offset=99))
-    assert rl_train_seed(2, 5) == 15_100_011 + 2_000_000 + 5 and rl_eval_seeds(2, placement_set=3) == [
+    assert pl.rl_train_seed(2, 5) == 15_100_011 + 2_000_000 + 5 and pl.rl_eval_seeds(2, placement_set=3) == [
         115_103_011, 115_103_012]  # the held-out RL placements the study's runs were scored on
-    assert rl_train_seed(99, 999_999) in PLACEMENT_RANGES["rl/train"]
+    assert pl.rl_train_seed(99, 999_999) in PLACEMENT_RANGES["rl/train"]
     with pytest.raises(ValueError, match="outside its range"):
         planning_seed(200, 0)
     with pytest.raises(ValueError, match="outside its range"):
-        rl_train_seed(100, 0)
+        pl.rl_train_seed(100, 0)
     with pytest.raises(ValueError, match="outside its range"):
-        rl_eval_seeds(1, placement_set=100)
+        pl.rl_eval_seeds(1, placement_set=100)
     with pytest.raises(ValueError, match="outside its range"):
         demo_seed("train", 1_000_000, "button-press")
 

@@ -142,13 +142,22 @@ class MetaWorldEnv(gym.Env):
         model.vis.quality.offsamples = 0  # read when the GL context is made
         model.vis.global_.offwidth = max(model.vis.global_.offwidth, size)
         model.vis.global_.offheight = max(model.vis.global_.offheight, size)
-        self.renderer = mujoco.Renderer(model, height=size, width=size)
-        for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION):
-            self.renderer.scene.flags[flag] = 0  # the skybox stays: it is the scene's background
+        self._renderer = None
         self._rotated = camera in ROTATED_CAMERAS
         self.action_space = env.action_space
         self.observation_space = env.observation_space
         self._mujoco = mujoco
+
+    @property
+    def renderer(self):
+        """MuJoCo's offscreen renderer, made at the first frame: making one costs about half a second (a GL
+        context), which an env that only steps (the oracle's, a policy's spaces) never pays."""
+        if self._renderer is None:
+            mujoco = self._mujoco
+            self._renderer = mujoco.Renderer(self.env.model, height=self.size, width=self.size)
+            for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION):
+                self._renderer.scene.flags[flag] = 0  # the skybox stays: it is the scene's background
+        return self._renderer
 
     @property
     def max_path_length(self) -> int:
@@ -203,7 +212,9 @@ class MetaWorldEnv(gym.Env):
         self.env._did_see_sim_exception = state.sim_exception
 
     def close(self) -> None:
-        self.renderer.close()
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
         self.env.close()
 
 

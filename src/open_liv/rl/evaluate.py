@@ -60,11 +60,13 @@ def score_episode(episode: dict, mix, reward_model) -> dict:
 
 
 def evaluate_policy(policy, config, reward_model, size: int, *, final: bool = False, episodes: int | None = None,
-                    placement_set: int = 0, videos: Path | None = None, step: int | None = None) -> dict:
+                    placement_set: int = 0, videos: Path | None = None, step: int | None = None, env=None) -> dict:
     """Evaluate `policy` on `episodes` (default config.eval_episodes) held-out placements; `final` (or
-    `videos`) films the first success and the first failure into RUN/videos (or `videos`). Returns
-    {"metrics": {eval/...}, "episodes": [...], "videos": [...]}."""
-    env = make_eval_env(config, size)
+    `videos`) films the first success and the first failure into RUN/videos (or `videos`). `env`: an eval
+    env to reuse (make_eval_env's; every episode resets it to its own placement), else one is made and
+    closed. Returns {"metrics": {eval/...}, "episodes": [...], "videos": [...]}."""
+    own_env = env is None
+    env = make_eval_env(config, size) if own_env else env
     film = final or videos is not None
     render = reward_model is not None or film
     scored, kept = [], {}
@@ -76,7 +78,8 @@ def evaluate_policy(policy, config, reward_model, size: int, *, final: bool = Fa
             if film and summary["success"] not in kept:
                 kept[summary["success"]] = (episode, summary)
     finally:
-        env.close()
+        if own_env:
+            env.close()
     metrics = {"eval/success_rate": float(np.mean([e["success"] for e in scored])),
                "eval/env_return": float(np.mean([e["env_return"] for e in scored])),
                "eval/reward_return": float(np.mean([e["reward_return"] for e in scored])),

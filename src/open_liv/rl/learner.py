@@ -10,6 +10,7 @@ perception. A run is cut into rounds of one episode per sub-env (every sub-env's
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import random
 import time
@@ -212,7 +213,7 @@ def _round_stats(venv_infos: list[list[dict]], rewards: list[np.ndarray], uses_m
 def _train(config: RLConfig, resume: bool) -> RLResult:
     from stable_baselines3.common.callbacks import BaseCallback
 
-    from .evaluate import evaluate_policy, write_curves
+    from .evaluate import evaluate_policy, make_eval_env, write_curves
 
     run = Path(config.out)
     if config.threads is not None:
@@ -243,7 +244,8 @@ def _train(config: RLConfig, resume: bool) -> RLResult:
         runs.truncate_metrics(run / runs.METRICS, int(sac.num_timesteps))
     elif (run / runs.METRICS).exists():
         (run / runs.METRICS).unlink()
-    evaluate = evaluate_policy if config.eval_episodes else None
+    eval_env = make_eval_env(config, size) if config.eval_episodes else None  # one for the run's evaluations
+    evaluate = functools.partial(evaluate_policy, env=eval_env) if config.eval_episodes else None
     bar = runs.progress_bar(config.rounds * config.round_steps, int(sac.num_timesteps), f"rl train {config.task}",
                             enabled=config.progress, unit="env step")
 
@@ -292,5 +294,7 @@ def _train(config: RLConfig, resume: bool) -> RLResult:
                       f"{run / runs.CHECKPOINTS}")
     bar.close()
     venv.close()
+    if eval_env is not None:
+        eval_env.close()
     write_curves(run)
     return RLResult(run, int(sac.num_timesteps), time.perf_counter() - start, stop.requested, last_eval)
