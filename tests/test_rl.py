@@ -256,6 +256,10 @@ def test_rl_train_oracle_and_sparse_need_no_model_and_refuse_one(tmp_path, capsy
     ([], "give the model: --model DIR"),
     (["--reward", "oracle-dense", "--gamma", "1"], "--gamma must be a finite number in (0, 1); got 1.0"),
     (["--reward", "sparse", "--text", "close it"], "the sparse reward reads no model; leave out --text"),
+    (["--reward", "oracle-dense", "--camera", "ceiling"], "--camera: unknown camera 'ceiling'; MetaWorld cameras: "),
+    (["--reward", "sparse", "--success-weight", "0"], "--success-weight 0 leaves the sparse reward without its term"),
+    (["--reward", "model+sparse", "--model", "tiny-rn", "--model-weight", "0"],
+     "--model-weight 0 leaves the model+sparse reward without its term; give a nonzero weight or another --reward"),
 ])
 def test_rl_train_bad_settings_are_one_line_errors_before_any_work(tmp_path, capsys, monkeypatch, flags, message):
     (tmp_path / "g.png").write_bytes(b"")
@@ -264,6 +268,15 @@ def test_rl_train_bad_settings_are_one_line_errors_before_any_work(tmp_path, cap
     err = capsys.readouterr().err
     assert message in err and len(err.strip().splitlines()) == 1, err
     assert not (tmp_path / "run").exists()
+
+
+def test_rl_eval_names_its_own_flags(tmp_path, capsys):
+    (tmp_path / "notarun").mkdir()
+    assert main(["rl", "eval", "--run", str(tmp_path / "notarun")]) == 1
+    assert f"--run {tmp_path / 'notarun'} holds no `liv rl train` run (no rl.json)" in capsys.readouterr().err
+    assert main(["rl", "eval", "--run", str(tmp_path / "notarun"), "--episodes", "0"]) == 1
+    assert "--episodes must be >= 1; got 0" in capsys.readouterr().err
+    assert list((tmp_path / "notarun").iterdir()) == []
 
 
 def test_rl_train_refuses_another_commands_folder_and_a_run_twice(tmp_path, capsys):

@@ -20,6 +20,8 @@ import numpy as np
 from ..tasks import Task, get_task
 
 BACKENDS = ("egl", "osmesa")
+# The cameras every MetaWorld v3 scene names (the env checks the model's own list too).
+CAMERAS = ("topview", "corner", "corner2", "corner3", "corner4", "behindGripper", "gripperPOV")
 # Cameras whose image MuJoCo produces rotated by 180 degrees (their up axis points down).
 ROTATED_CAMERAS = ("corner",)
 _CHECK = "import mujoco; c = mujoco.GLContext(8, 8); c.make_current(); c.free()"

@@ -130,6 +130,11 @@ class RLConfig:
                                "buffer_size", "batch_size")
         if any(h < 1 for h in self.hidden):
             raise SettingError("{} widths must be >= 1; got " + str(self.hidden), "hidden")
+        from ..envs.metaworld import CAMERAS
+
+        if self.camera not in CAMERAS:
+            raise SettingError("{}: unknown camera " + repr(self.camera) + "; MetaWorld cameras: " + ", ".join(CAMERAS),
+                               "camera")
         if self.size is not None and self.size < 8:
             raise SettingError("{} must be >= 8 pixels; got " + str(self.size), "size")
         if self.mix.uses_model:
@@ -179,11 +184,11 @@ class RLResult:
         return runs.EXIT_CODES.get(self.stopped_by or "", 0)
 
 
-def read_settings(run: str | Path) -> dict:
-    """A run's rl.json; a missing or unreadable one names the file."""
+def read_settings(run: str | Path, setting: str = "resume") -> dict:
+    """A run's rl.json; a missing or unreadable one names the file (and `setting`, the one that gave `run`)."""
     path = Path(run) / SETTINGS
     if not path.is_file():
-        raise SettingFileMissing("{} " + literal(run) + " holds no `liv rl train` run (no rl.json)", "resume")
+        raise SettingFileMissing("{} " + literal(run) + " holds no `liv rl train` run (no rl.json)", setting)
     try:
         return json.loads(path.read_text())
     except ValueError as e:

@@ -71,7 +71,7 @@ def evaluate_policy(policy, config, reward_model, size: int, *, final: bool = Fa
     render = reward_model is not None or film
     scored, kept = [], {}
     try:
-        for seed in rl_eval_seeds(episodes or config.eval_episodes, placement_set):
+        for seed in rl_eval_seeds(config.eval_episodes if episodes is None else episodes, placement_set):
             episode = run_episode(policy, env, seed, render=render)
             summary = score_episode(episode, config.mix, reward_model)
             scored.append(summary)
@@ -156,10 +156,13 @@ def evaluate_run(run: str | Path, *, episodes: int = 20, placement_set: int = 0,
                  videos: bool = True) -> dict:
     """`liv rl eval`: a run's policy on `episodes` held-out placements of set `placement_set`, scored in
     the run's reward and the env's; writes RUN/eval.json (and videos/ of the first success and failure)."""
-    from ..jobs import atomic_write_json, lock_folder
-    from .config import RLConfig, load_reward_model
+    from ..jobs import SettingError, atomic_write_json, lock_folder
+    from .config import RLConfig, load_reward_model, read_settings
 
     run = Path(run)
+    if episodes < 1:
+        raise SettingError("{} must be >= 1; got " + str(episodes), "episodes")
+    read_settings(run, "run")  # a folder that holds no run is named by its flag
     policy, config, settings, step = load_policy(run, checkpoint)
     config = RLConfig.from_dict({**config.to_dict(), "out": str(run)})
     reward_model, fingerprint = load_reward_model(config)

@@ -48,6 +48,13 @@ class RewardMix:
             weight = getattr(self, name)
             if not math.isfinite(weight):
                 raise SettingError("{} must be a finite number; got " + str(weight), name)
+        used = {"model": ("model_weight",), "sparse": ("success_weight",),
+                "model+sparse": ("model_weight", "success_weight")}.get(self.kind, ())
+        for name in used:
+            if getattr(self, name) == 0:
+                raise SettingError("{} 0 leaves the " + self.kind + " reward without its term; give a nonzero "
+                                   "weight" + (" or another {}" if self.kind == "model+sparse" else ""),
+                                   name, *(("reward",) if self.kind == "model+sparse" else ()))
 
     @property
     def uses_model(self) -> bool:
