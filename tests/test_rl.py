@@ -14,9 +14,11 @@ import pytest
 import torch
 
 from open_liv.cli import main
-from open_liv.rl.vector import RewardMix
 
 from .conftest import requires_sim
+
+pytest.importorskip("gymnasium", reason="liv rl needs the [sim] extra")
+from open_liv.rl.vector import RewardMix  # noqa: E402
 
 pytestmark = requires_sim
 TASK, SIZE = "drawer-close", 32
