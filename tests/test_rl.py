@@ -315,3 +315,32 @@ def test_sigterm_checkpoints_prints_the_resume_command_and_the_run_continues(tmp
     assert step % 20 == 0 and 40 <= step < 4000
     assert main(["rl", "train", "--resume", str(run), "--steps", str(step + 20), "--no-progress"]) == 0
     assert runs.checkpoint_step(runs.checkpoint_paths(run)[-1]) == step + 20
+
+
+@pytest.mark.slow
+def test_a_sigkilled_run_resumes_from_its_last_checkpoint_with_its_metrics_cut_back(tmp_path):
+    """SIGKILL mid-run (no handler runs): the resume starts from the last checkpoint, replay buffer
+    included, and metrics.jsonl keeps no record past it, so every step is logged once."""
+    from open_liv import runs
+
+    run = tmp_path / "run"
+    argv = [sys.executable, "-m", "open_liv"] + _train_flags(run, "--reward", "oracle-dense", "--steps", "4000",
+                                                             "--eval-episodes", "0")
+    proc = subprocess.Popen(argv, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline and not (len(runs.checkpoint_paths(run)) and (run / "metrics.jsonl").exists()
+                                          and (run / "metrics.jsonl").read_text().count("\n") >= 5):
+        time.sleep(0.1)
+    proc.kill()
+    proc.wait(timeout=60)
+    step = runs.checkpoint_step(runs.checkpoint_paths(run)[-1])
+    logged = [json.loads(line)["step"] for line in (run / "metrics.jsonl").read_text().splitlines() if line.strip()]
+    assert step < 4000 and max(logged) >= step
+    buffer = runs.read_checkpoint(runs.checkpoint_paths(run)[-1], "open_liv-rl", "an rl")["buffer"]
+    assert main(["rl", "train", "--resume", str(run), "--steps", str(max(logged) + 40), "--no-progress"]) == 0
+    steps = [json.loads(line)["step"] for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert steps == list(range(20, max(logged) + 41, 20))  # one record per round, none twice, none missing
+    after = runs.read_checkpoint(runs.checkpoint_paths(run)[-1], "open_liv-rl", "an rl")["buffer"]
+    assert len(buffer["observations"]) == step // 2  # the filled part: 2 sub-envs per row
+    for key, value in buffer.items():  # the transitions before the kill are still in the buffer, unchanged
+        assert torch.equal(after[key][:len(value)], value), key
