@@ -8,7 +8,6 @@ import json
 import os
 import subprocess
 import sys
-import textwrap
 import time
 from pathlib import Path
 
@@ -22,31 +21,6 @@ from open_liv.cli import main
 from open_liv.relabelling import relabel_dataset, reward_metadata
 
 from .factories import CAMERA, write_lerobot_v3, write_manifest
-
-HOLD = textwrap.dedent("""
-    import sys, time
-    from open_liv.jobs import lock_folder
-    lock_folder(sys.argv[1], sys.argv[2])
-    print("held", flush=True)
-    time.sleep(60)
-""")
-
-
-@pytest.fixture
-def holder():
-    """A live process that holds a folder the way a running command does; killed at the end."""
-    procs = []
-
-    def hold(folder: Path, command: str) -> subprocess.Popen:
-        proc = subprocess.Popen([sys.executable, "-c", HOLD, str(folder), command], stdout=subprocess.PIPE, text=True)
-        procs.append(proc)
-        assert proc.stdout.readline().strip() == "held"
-        return proc
-
-    yield hold
-    for proc in procs:
-        proc.kill()
-        proc.wait()
 
 
 def _dataset(root: Path, lengths=(5, 4), tasks=("open the drawer", "press the button")) -> Path:

@@ -281,7 +281,7 @@ def test_rl_eval_names_its_own_flags(tmp_path, capsys):
     assert list((tmp_path / "notarun").iterdir()) == []
 
 
-def test_rl_train_refuses_another_commands_folder_and_a_run_twice(tmp_path, capsys):
+def test_rl_train_refuses_another_commands_folder_and_a_run_twice(tmp_path, capsys, holder):
     from open_liv.jobs import claimed_folder
 
     with claimed_folder(tmp_path / "bc", "bc train", own_files=()):
@@ -293,6 +293,9 @@ def test_rl_train_refuses_another_commands_folder_and_a_run_twice(tmp_path, caps
     assert "holds an RL run already; continue it with --resume" in capsys.readouterr().err
     assert main(["rl", "train", "--resume", str(tmp_path / "r"), "--reward", "oracle-dense"]) == 1
     assert "reward" in capsys.readouterr().err
+    proc = holder(tmp_path / "r", "rl train")  # a run of it going on
+    assert main(["rl", "train", "--resume", str(tmp_path / "r"), "--steps", "40"]) == 1
+    assert f"--resume {tmp_path / 'r'} is being written by pid {proc.pid} (`liv rl train`" in capsys.readouterr().err
 
 
 @pytest.mark.slow

@@ -44,13 +44,14 @@ Evaluate = Callable[[Any, int], dict[str, float]]
 # --- the folder ---------------------------------------------------------------------------------------
 
 def claimed_run(run: str | os.PathLike, command: str, *, own_files: tuple[str, ...],
-                check_new: Callable[[Path], None] | None = None, inputs: tuple = ()):
+                check_new: Callable[[Path], None] | None = None, inputs: tuple = (), flag: str = "--out"):
     """`run` as the folder of `liv <command>` for a `with` block, in the jobs layer's one scheme
     (`jobs.claimed_folder`): locked first, then `check_new(run)` for a new run (the learner's refusal of
     a folder that holds a run already), then claimed (never another command's folder nor inside an
     input). `own_files`: what marks a run folder this command wrote before folders carried a marker
-    (adopted, so old runs resume)."""
-    return claimed_folder(run, command, own_files=own_files, inputs=inputs, check=check_new)
+    (adopted, so old runs resume). `flag`: the one that named `run` (`--resume` for a continued run), in
+    the refusals."""
+    return claimed_folder(run, command, flag, own_files=own_files, inputs=inputs, check=check_new)
 
 
 def resume_settings(saved, given: dict[str, Any], resumable: Iterable[str], *, run: str | os.PathLike,

@@ -299,7 +299,7 @@ def train_bc(config: BCConfig, *, resume: bool = False) -> dict:
                                     "pick another {}", "out", "resume", "out")
 
     with runs.claimed_run(config.out, "bc train", own_files=("policy.json",), inputs=(config.data,),
-                          check_new=None if resume else check_new):
+                          check_new=None if resume else check_new, flag="--resume" if resume else "--out"):
         return _train_bc(config, resume)
 
 

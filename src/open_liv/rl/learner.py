@@ -51,7 +51,7 @@ def train_rl(config: RLConfig, *, resume: bool = False) -> RLResult:
 
     inputs = () if config.goal_image is None else (config.goal_image,)
     with runs.claimed_run(config.out, "rl train", own_files=(SETTINGS,), inputs=inputs,
-                          check_new=None if resume else check_new):
+                          check_new=None if resume else check_new, flag="--resume" if resume else "--out"):
         return _train(config, resume)
 
 
