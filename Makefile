@@ -12,7 +12,7 @@ $(STAMP): pyproject.toml
 	bash scripts/setup_system.sh
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[dev,sim,openvino,rl]'
+	$(PY) -m pip install --quiet -e '.[dev,sim,openvino,rl,ray]'
 	touch $(STAMP)
 
 test: $(STAMP)

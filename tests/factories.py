@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import os
@@ -211,3 +212,23 @@ def fit_to_video(frames: np.ndarray, text: str, *, steps: int = 40, every: int =
         loss.backward()
         optimiser.step()
     return model.eval()
+
+
+@contextlib.contextmanager
+def interrupted_at_chunk(n: int):
+    """Inside the block, relabelling's n-th chunk raises KeyboardInterrupt (as Ctrl-C would), once."""
+    from open_liv import relabelling
+
+    real, calls = relabelling._values, {"n": 0}
+
+    def values(*args, **kw):
+        calls["n"] += 1
+        if calls["n"] == n:
+            raise KeyboardInterrupt
+        return real(*args, **kw)
+
+    relabelling._values = values
+    try:
+        yield
+    finally:
+        relabelling._values = real

@@ -13,7 +13,7 @@ import pytest
 from open_liv.cli import main
 
 from .conftest import requires_sim
-from .factories import video_frames, write_lerobot_v3, write_manifest
+from .factories import interrupted_at_chunk, video_frames, write_lerobot_v3, write_manifest
 
 BC = ["--no-image", "--task-encoding", "onehot", "--hidden", "8"]
 
@@ -128,19 +128,8 @@ def test_relabel_resume_refuses_a_dataset_of_the_same_shape_swapped_in(tiny_rn, 
 
     monkeypatch.setattr(relabelling, "PART_FRAMES", 4)
     write_manifest(tmp_path / "d", [5, 6], ["a", "b"], seed=0)
-    calls = {"n": 0}
-    real = relabelling._values
-
-    def killed(*args, **kw):
-        calls["n"] += 1
-        if calls["n"] == 2:
-            raise KeyboardInterrupt
-        return real(*args, **kw)
-
-    monkeypatch.setattr(relabelling, "_values", killed)
-    with pytest.raises(KeyboardInterrupt):
+    with interrupted_at_chunk(2), pytest.raises(KeyboardInterrupt):
         relabel_dataset(tiny_rn, tmp_path / "d", tmp_path / "r.parquet", text="a", progress=False)
-    monkeypatch.setattr(relabelling, "_values", real)
     shutil.rmtree(tmp_path / "d")
     write_manifest(tmp_path / "d", [5, 6], ["a", "b"], seed=7)  # same lengths and texts, other frames
     with pytest.raises(ValueError, match="source_files"):
@@ -170,17 +159,8 @@ def test_a_resumed_relabel_counts_only_its_own_frames(tiny_rn, tmp_path, monkeyp
     tiny_rn.save_pretrained(tmp_path / "m")
     flags = ["relabel", "--data", str(tmp_path / "d"), "--text", "a", "--out", str(tmp_path / "r.parquet"),
              "--model", str(tmp_path / "m"), "--precision", "fp32"]
-    real, calls = relabelling._values, {"n": 0}
-
-    def killed(*args, **kw):
-        calls["n"] += 1
-        if calls["n"] == 2:
-            raise KeyboardInterrupt
-        return real(*args, **kw)
-
-    monkeypatch.setattr(relabelling, "_values", killed)
-    assert main(flags) == 130
-    monkeypatch.setattr(relabelling, "_values", real)
+    with interrupted_at_chunk(2):
+        assert main(flags) == 130
     capsys.readouterr()
     assert main(flags) == 0
     out = capsys.readouterr().out

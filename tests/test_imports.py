@@ -79,7 +79,8 @@ LAYERS = {
              "open_liv.runs", "open_liv.plots"),
     "envs": ("open_liv.envs.metaworld", "open_liv.envs.placements", "open_liv.envs.wrappers", "open_liv.envs",
              "open_liv.rl.vector", "open_liv.rl.sb3"),
-    "jobs": ("open_liv.scoring", "open_liv.relabelling", "open_liv.report", "open_liv.policy", "open_liv.planning",
+    "jobs": ("open_liv.scoring", "open_liv.relabelling", "open_liv.relabel_ray", "open_liv.report", "open_liv.policy",
+             "open_liv.planning",
              "open_liv.envs.demos", "open_liv.quickstart", "open_liv.rl"),
     "top": ("open_liv.cli", "open_liv.__main__", "open_liv"),
 }

@@ -25,6 +25,7 @@ written as a new dataset of its own version with `next.reward` as a feature (`wr
 from __future__ import annotations
 
 import contextlib
+import glob
 import hashlib
 import json
 import logging
@@ -34,14 +35,16 @@ import time
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator, Literal, Optional
+from typing import Any, Literal, Optional
 
 import numpy as np
+import tyro
 
 from .flags import Model, Read, optional_flags
 from .jobs import (
     SettingError,
     atomic_folder,
+    atomic_write_json,
     check_settings,
     check_text_goal,
     claimed_folder,
@@ -50,6 +53,7 @@ from .jobs import (
     lock_folder,
     naming_disk_full,
     output_file,
+    read_settings,
     writable_dir,
 )
 from .modelspec import ModelSpec
@@ -195,15 +199,17 @@ class DatasetSource:
         return self.dataset.read_frames(self.dataset.episodes[episode].index, range(start, stop))
 
 
-def chunk_episodes(lengths, chunk_frames: int | None = None) -> list[Chunk]:
-    """The chunks of every episode in order; each reads one frame past its rewards (but the last)."""
+def chunk_episodes(lengths, chunk_frames: int | None = None, episodes=None) -> list[Chunk]:
+    """The chunks of every episode (or of the positions `episodes`) in order; each reads one frame past
+    its rewards (but the last)."""
     chunk_frames = chunk_frames or CHUNK_FRAMES
     chunks = []
-    for episode, length in enumerate(lengths):
-        if int(length) == 0:  # no frame, no transition: nothing to write
+    for episode in range(len(lengths)) if episodes is None else episodes:
+        length = int(lengths[episode])
+        if length == 0:  # no frame, no transition: nothing to write
             continue
-        for start in range(0, max(int(length) - 1, 1), chunk_frames):
-            chunks.append(Chunk(episode, start, min(start + chunk_frames + 1, int(length)), int(length)))
+        for start in range(0, max(length - 1, 1), chunk_frames):
+            chunks.append(Chunk(int(episode), start, min(start + chunk_frames + 1, length), length))
     return chunks
 
 
@@ -212,13 +218,15 @@ def _rows(chunk: Chunk) -> int:
     return chunk.stop - chunk.start - (0 if chunk.stop == chunk.length else 1)
 
 
-def output_parts(chunks: list[Chunk]) -> list[list[Chunk]]:
-    """The chunks cut into output parts of about PART_FRAMES rows (one parquet file each while running)."""
+def output_parts(chunks: list[Chunk], part_frames: int | None = None) -> list[list[Chunk]]:
+    """The chunks cut into output parts of whole episodes, each about `part_frames` (PART_FRAMES) rows or
+    one longer episode: one parquet file each while running, the unit of resumption and of Ray's tasks."""
+    part_frames = part_frames or PART_FRAMES
     parts, current, count = [], [], 0
     for chunk in chunks:
         current.append(chunk)
         count += _rows(chunk)
-        if count >= PART_FRAMES:
+        if count >= part_frames and chunk.stop == chunk.length:
             parts.append(current)
             current, count = [], 0
     if current:
@@ -226,37 +234,168 @@ def output_parts(chunks: list[Chunk]) -> list[list[Chunk]]:
     return parts
 
 
-def batch_groups(chunks: list[Chunk]) -> Iterator[list[Chunk]]:
-    """Consecutive chunks of about CHUNK_FRAMES frames together: short episodes share full batches."""
-    group, count = [], 0
-    for chunk in chunks:
-        group.append(chunk)
-        count += chunk.stop - chunk.start
-        if count >= CHUNK_FRAMES:
-            yield group
-            group, count = [], 0
-    if group:
-        yield group
+def parse_shard(text: str) -> tuple[int, int]:
+    """"I/N" as (I, N), 0 <= I < N; anything else is a SettingError naming the form."""
+    index, _, count = str(text).partition("/")
+    try:
+        i, n = int(index), int(count)
+    except ValueError:
+        raise SettingError("{} " + literal(repr(str(text))) + ": give I/N, the I-th of N shards counted from 0 "
+                           "(e.g. 0/4 ... 3/4)", "shard") from None
+    if n < 1 or not 0 <= i < n:
+        raise SettingError("{} " + literal(text) + ": " + (f"N must be >= 1; got {n}" if n < 1 else
+                           f"the shard index runs from 0 to {n - 1}; got {i}"), "shard")
+    return i, n
 
 
-def _values(model, reader, group: list[Chunk], goals: dict, keys: list[str], batch_size: int) -> list[np.ndarray]:
-    """S(frame, goal) of every frame of each chunk of `group`, encoded as one stream of batches
-    (chunks of another frame size are encoded on their own)."""
-    frames = [reader.frames(c.episode, c.start, c.stop) for c in group]
-    with inference(model):
-        if len({f.shape[1:] for f in frames}) == 1:
-            embeddings = encode_frames(model, np.concatenate(frames), batch_size).split([len(f) for f in frames])
+def shard_episodes(lengths, index: int, count: int) -> list[int]:
+    """The episode positions of shard `index` of `count`: a run of consecutive whole episodes, the runs
+    about equal in frames (an episode goes to the shard its middle frame falls in). It depends only on
+    the episode lengths, so every machine computes the same split; a shard may hold no episode."""
+    lengths = np.asarray([int(n) for n in lengths], np.int64)
+    total = int(lengths.sum())
+    if total == 0:
+        return [k for k in range(len(lengths)) if k * count // max(len(lengths), 1) == index]
+    middles = 2 * np.cumsum(lengths) - lengths  # twice the middle frame's offset: integers, no rounding
+    owner = np.minimum(middles * count // (2 * total), count - 1)
+    return np.flatnonzero(owner == index).tolist()
+
+
+def shard_folder(target: Path, index: int, count: int) -> Path:
+    """Where shard `index` of `count` of the relabelling that writes `target` keeps its parts."""
+    return target.with_name(f"{target.name}.shard-{index}-of-{count}.parts")
+
+
+def score_part(model, reader, part: list[Chunk], goals: dict, keys: list[str], schema, *, scale: float,
+               batch_size: int, on_rows=None):
+    """The rows of one output part as a pyarrow table of `schema`: S(t+1, goal) - S(t, goal), times `scale`,
+    for every frame of its chunks. Each chunk is encoded on its own, so a batch never mixes episodes and
+    an episode's rewards do not depend on which other episodes share its part, shard or Ray actor.
+    `on_rows(n)` hears each chunk's row count."""
+    import pyarrow as pa
+
+    names = schema.names
+    reward_name = names[-2]
+    columns: dict[str, list] = {name: [] for name in names}
+    for chunk in part:
+        values = _values(model, reader, chunk, goals[keys[chunk.episode]], batch_size) * scale
+        last = chunk.stop == chunk.length  # this chunk holds the episode's last frame
+        rewards = np.diff(values).tolist() + ([None] if last else [])
+        frame_ids = np.arange(chunk.start, chunk.start + len(rewards))
+        episode_ids = np.full(len(rewards), reader.ids[chunk.episode])
+        if "index" in names:  # a LeRobot dataset's own keys
+            columns["index"].append(reader.index[chunk.episode][frame_ids])
+            columns["episode_index"].append(episode_ids)
+            columns["frame_index"].append(frame_ids)
         else:
-            embeddings = [encode_frames(model, f, batch_size) for f in frames]
-        return [model.similarity(z, goals[keys[c.episode]]).cpu().numpy() for c, z in zip(group, embeddings)]
+            columns["episode"].append(episode_ids)
+            columns["frame"].append(frame_ids)
+            if "row" in names:
+                columns["row"].append(reader.starts[chunk.episode] + frame_ids)
+        columns[reward_name].extend(rewards)
+        columns["text"].extend([keys[chunk.episode] if keys[chunk.episode] != IMAGE_GOAL else ""] * len(rewards))
+        if on_rows is not None:
+            on_rows(len(rewards))
+    ints = names[:-2]
+    return pa.table({name: (pa.array(np.concatenate(v) if v else np.zeros(0, np.int64), pa.int64()) if name in ints
+                            else pa.array(v, schema.field(name).type)) for name, v in columns.items()},
+                    schema=schema)
 
 
-def _fingerprint(model, source_path: Path, reader, texts: list[str], **settings) -> dict:
-    """What the parts depend on: a resumed run must match it exactly."""
+def _values(model, reader, chunk: Chunk, goal, batch_size: int) -> np.ndarray:
+    """S(frame, goal) of every frame of `chunk`."""
+    with inference(model):
+        embeddings = encode_frames(model, reader.frames(chunk.episode, chunk.start, chunk.stop), batch_size)
+        return model.similarity(embeddings, goal).cpu().numpy()
+
+
+def goal_embeddings(model, keys: list[str], goal_image: np.ndarray | None) -> dict:
+    """The goal embedding of each distinct key: the image goal, or each text."""
+    with inference(model):
+        if goal_image is not None:
+            return {IMAGE_GOAL: model.encode_image(goal_image[None])[0]}
+        distinct = sorted(set(keys))
+        return dict(zip(distinct, model.encode_text(distinct)))
+
+
+def open_source(source, camera: str | None = None, frame_offset: int = 0):
+    """(reader, its path, is a replay buffer) for a dataset path or object, or a replay-buffer .npz."""
+    if isinstance(source, (str, os.PathLike)) and Path(source).suffix == ".npz":
+        return ReplayBuffer(source), Path(source), True
+    from .data import open_dataset
+
+    dataset = open_dataset(source, camera=camera, frame_offset=frame_offset) if isinstance(
+        source, (str, os.PathLike)) else source
+    return DatasetSource(dataset), Path(dataset.root), False
+
+
+def _actor_model(spec: dict, gpus: float, cpus: float):
+    """The model a Ray actor (or its probe) scores with: `spec` loaded with its share of threads, on its GPU."""
+    import socket
+
+    import torch
+
+    torch.set_num_threads(max(1, int(cpus)))
+    model = ModelSpec.from_dict(spec).load()
+    if gpus > 0:
+        if not torch.cuda.is_available():
+            raise RuntimeError(f"a Ray actor on {socket.gethostname()} was given a GPU share, but torch sees no CUDA "
+                               f"device there")
+        model = model.to("cuda")
+    return model
+
+
+def _model_identity(model) -> dict:
+    """What a model is: its `model_fingerprint` and what the output's metadata needs."""
     from .modelspec import model_fingerprint
-    from .policy.embeddings import dataset_signature
 
-    identity = model_fingerprint(model)
+    return {"identity": model_fingerprint(model), "gamma": float(model.gamma), "arch": model.config.arch,
+            "image_size": model.image_size}
+
+
+def _actor_identity(spec: dict, gpus: float, cpus: float) -> dict:
+    """`_model_identity` of the model as an actor of that share runs it."""
+    return _model_identity(_actor_model(spec, gpus, cpus))
+
+
+class _ActorWork:
+    """One Ray actor's scoring: its own model (checked to run the parts' numeric path) and reader of the
+    dataset; called with a part's row, it returns `score_part`'s table."""
+
+    def __init__(self, spec: dict, source: str, camera, frame_offset: int, lengths: list[int], keys: list[str],
+                 goal_image, schema, scale: float, batch_size: int, identity: dict, gpus: float, cpus: float):
+        import socket
+
+        from .modelspec import model_fingerprint
+
+        self.model = _actor_model(spec, gpus, cpus)
+        got = model_fingerprint(self.model)
+        differ = [k for k in ("weights", *NUMERIC_PATH) if str(got[k]) != str(identity[k])]
+        if differ:  # parts of one file come from one numeric path
+            raise RuntimeError(f"the Ray actor on {socket.gethostname()} runs the model with "
+                               + ", ".join(f"{k} {got[k]}" for k in differ) + " where the parts record "
+                               + ", ".join(f"{k} {identity[k]}" for k in differ)
+                               + ": give every node the same --precision and --backend, or relabel on like nodes")
+        self.reader = open_source(source, camera, frame_offset)[0]
+        if [int(n) for n in self.reader.lengths] != lengths:
+            raise RuntimeError(f"{source} as read on {socket.gethostname()} has other episodes than on the driver "
+                               f"(the dataset differs between the nodes, or changed)")
+        self.keys, self.schema, self.scale, self.batch_size = keys, schema, scale, batch_size
+        self.goals = goal_embeddings(self.model, keys, goal_image)
+
+    def __call__(self, row: dict):
+        part = [Chunk(*c) for c in zip(row["episode"], row["start"], row["stop"], row["length"])]
+        return score_part(self.model, self.reader, part, self.goals, self.keys, self.schema, scale=self.scale,
+                          batch_size=self.batch_size)
+
+
+NUMERIC_PATH = ("precision", "autocast", "backend")  # where the numbers came from: the shards of a merge agree
+
+
+def _fingerprint(identity: dict, source_path: Path, reader, texts: list[str], part_frames: int, **settings) -> dict:
+    """What the parts depend on: a resumed run (and every shard of a merge) must match it exactly.
+    `identity`: the model's `model_fingerprint`."""
+    from .policy.embeddings import dataset_signature
 
     stat = source_path.stat() if source_path.is_file() else None
     episodes = hashlib.sha256(json.dumps([[int(n) for n in reader.lengths], texts]).encode()).hexdigest()[:24]
@@ -267,7 +406,25 @@ def _fingerprint(model, source_path: Path, reader, texts: list[str], **settings)
             # parts of one file come from one numeric path: backends and precisions differ in the 3rd decimal
             "weights": identity["weights"], "precision": identity["precision"], "autocast": str(identity["autocast"]),
             "backend": identity["backend"],
-            "chunk_frames": CHUNK_FRAMES, "part_frames": PART_FRAMES, **settings}
+            # chunks of one episode encoded on their own, parts of whole episodes (parts of the older rule,
+            # whose batches mixed episodes, are refused as other settings)
+            "chunk_frames": CHUNK_FRAMES, "part_frames": part_frames, "batches": "per episode", **settings}
+
+
+@dataclass
+class RayOptions:
+    """How `relabel_dataset(engine="ray")` runs on Ray: the cluster, and each actor's share of it."""
+
+    ray_address: Optional[str] = None
+    """A running Ray cluster to join (ray://HOST:10001, or auto); none: start Ray here with this machine's
+    cores."""
+    actors: Optional[int] = None
+    """Actors, each with its own model (default: the CPUs, or with --actor-gpus the GPUs, Ray offers,
+    divided by each actor's share)."""
+    actor_cpus: float = 1.0
+    """CPUs per actor (its torch threads)."""
+    actor_gpus: float = 0.0
+    """GPUs per actor (0: the actors run on CPUs; > 0: each scores on its GPU)."""
 
 
 def relabel_dataset(model, source: str | os.PathLike | Any, out: str | os.PathLike | None = None, *,
@@ -275,24 +432,36 @@ def relabel_dataset(model, source: str | os.PathLike | Any, out: str | os.PathLi
                     goal_image: Any = None, goal_image_path: str | os.PathLike | None = None,
                     units: str = "similarity", batch_size: int = DEFAULT_BATCH, progress: bool = True,
                     camera: str | None = None, frame_offset: int = 0, last_frame: str = "zero",
-                    link_videos: bool = False) -> dict:
+                    link_videos: bool = False, shard: tuple[int, int] | str | None = None, merge: bool = False,
+                    engine: str = "local", ray: RayOptions | None = None, part_frames: int | None = None) -> dict:
     """Per-transition rewards of every episode of `source` (a dataset path or object, or a replay-buffer
     .npz), scored by `model` (a loaded model, or a `ModelSpec`, loaded once the settings are checked),
     toward its own instruction (`text_from_task`), one `text` or one `goal_image` (uint8 H,W,3),
     written to the parquet file `out` and/or, for a LeRobot source, as a new dataset `into`
     (`write_rewarded_dataset`: `last_frame` and `link_videos` as there).
 
+    `shard=(I, N)` (or "I/N") scores only the I-th of N runs of whole episodes (`shard_episodes`) into its
+    own parts folder and writes no output; `merge=True` then checks that all N shards are there, finished
+    and of these settings, and writes `out`/`into` as one run would, byte for byte. `engine="ray"` scores
+    the parts on Ray actors (`RayOptions`; `model` must be a `ModelSpec`, a dataset a path): the same parts,
+    so resume and merge work across engines. `part_frames`: rows per part (default PART_FRAMES).
+
     Resumes a killed run of the same settings; refuses to mix parts of other settings, and a second
     run on the same output while one is running (the parts folder is locked).
-    Returns {"frames", "transitions", "episodes", "seconds", "file", "dataset", "videos"}.
+    Returns {"frames", "transitions", "episodes", "frames_this_run", "seconds", "file", "dataset",
+    "videos", "shard", "parts"}.
     """
     with contextlib.ExitStack() as hold:
-        return _relabel(model, source, out, into, text, text_from_task, goal_image, goal_image_path, units,
-                        batch_size, progress, camera, frame_offset, last_frame, link_videos, hold)
+        return _relabel(model, source, out, into, hold, text=text, text_from_task=text_from_task,
+                        goal_image=goal_image, goal_image_path=goal_image_path, units=units, batch_size=batch_size,
+                        progress=progress, camera=camera, frame_offset=frame_offset, last_frame=last_frame,
+                        link_videos=link_videos, shard=shard, merge=merge, engine=engine, ray_options=ray,
+                        part_frames=part_frames)
 
 
-def _relabel(model, source, out, into, text, text_from_task, goal_image, goal_image_path, units, batch_size,
-             progress, camera, frame_offset, last_frame, link_videos, hold: contextlib.ExitStack) -> dict:
+def _relabel(model, source, out, into, hold: contextlib.ExitStack, *, text, text_from_task, goal_image,
+             goal_image_path, units, batch_size, progress, camera, frame_offset, last_frame, link_videos, shard,
+             merge, engine, ray_options, part_frames) -> dict:
     import pyarrow as pa
     import pyarrow.parquet as pq
     from tqdm.auto import tqdm
@@ -314,6 +483,20 @@ def _relabel(model, source, out, into, text, text_from_task, goal_image, goal_im
                            "each last frame with null and has no videos", given, "into", "out")
     if batch_size < 1:
         raise SettingError("{} must be >= 1; got " + literal(batch_size), "batch_size")
+    part_frames = PART_FRAMES if part_frames is None else part_frames
+    if part_frames < 1:
+        raise SettingError("{} must be >= 1; got " + literal(part_frames), "part_frames")
+    if shard is not None:
+        shard = parse_shard(shard) if isinstance(shard, str) else parse_shard(f"{shard[0]}/{shard[1]}")
+        if merge:
+            raise SettingError("{} joins the finished shards, {} scores one: give one of them", "merge", "shard")
+    if engine not in ("local", "ray"):
+        raise SettingError("{} must be local or ray; got " + literal(repr(engine)), "engine")
+    if engine == "local" and ray_options is not None and ray_options != RayOptions():
+        raise SettingError("Ray's settings ({}, {}, {}, {}) apply to {} ray", "ray_address", "actors", "actor_cpus",
+                           "actor_gpus", "engine")
+    if engine == "ray" and merge:
+        raise SettingError("{} only joins finished parts and scores nothing: leave out {}", "merge", "engine")
     if out is None and into is None:
         raise SettingError("give where to write: {} FILE.parquet, {} NEW_DATASET, or both", "out", "into")
     if out is not None:
@@ -322,17 +505,34 @@ def _relabel(model, source, out, into, text, text_from_task, goal_image, goal_im
             raise SettingError("{} " + literal(out) + ": give a .parquet file to write", "out")
         if out.is_dir():
             raise SettingError("{} " + literal(out) + " is a folder; give the .parquet file to write", "out")
-    if isinstance(source, (str, os.PathLike)) and Path(source).suffix == ".npz":
-        reader, source_path, is_buffer = ReplayBuffer(source), Path(source), True
-    else:
-        from .data import open_dataset
+    ray_engine = None
+    if engine == "ray":  # checked before anything is read
+        from .relabel_ray import RayEngine
 
-        dataset = open_dataset(source, camera=camera, frame_offset=frame_offset) if isinstance(
-            source, (str, os.PathLike)) else source
-        reader, source_path, is_buffer = DatasetSource(dataset), Path(dataset.root), False
-    if isinstance(model, ModelSpec):  # named and loaded once every setting is checked
+        if not isinstance(model, ModelSpec):
+            raise SettingError("{} ray loads a model in every actor, so name it ({} DIR or ARCH), not a loaded "
+                               "model", "engine", "model")
         model.check()
-        model = model.load()
+        if not isinstance(source, (str, os.PathLike)):
+            raise SettingError("{} ray opens the dataset in every actor: give its path, not a dataset object",
+                               "engine")
+        ray_options = ray_options or RayOptions()
+        ray_engine = RayEngine(ray_options)
+        hold.callback(ray_engine.close)
+        spec = model.resolved().to_dict()  # a model folder by its absolute path: actors start elsewhere
+    reader, source_path, is_buffer = open_source(source, camera, frame_offset)
+    if ray_engine is not None:  # the actors' numeric path: here's, on CPUs here; else asked of a probe actor
+        if ray_options.ray_address is None and ray_options.actor_gpus == 0:
+            probed = _model_identity(model.load())
+        else:
+            probed = ray_engine.probe(_actor_identity, spec, ray_options.actor_gpus, ray_options.actor_cpus)
+        identity, info = probed["identity"], probed
+    else:
+        if isinstance(model, ModelSpec):  # named and loaded once every setting is checked
+            model.check()
+            model = model.load()
+        info = _model_identity(model)
+        identity = info["identity"]
     native = not is_buffer and reader.lerobot
     source_root = source_path if source_path.is_dir() else source_path.parent
     for name, target in (("out", out), ("into", into)):
@@ -376,31 +576,42 @@ def _relabel(model, source, out, into, text, text_from_task, goal_image, goal_im
 
     target = out if out is not None else into.with_name(into.name + ".rewards.parquet")
     flag = "out" if out is not None else "into"
-    parts_dir = target.with_name(target.name + ".parts")
-    fingerprint = _fingerprint(model, source_path, reader, keys, text=text, image=image_sha, units=units,
-                               camera=camera, frame_offset=frame_offset)
-    manifest = parts_dir / _MANIFEST
-    existed = parts_dir.exists()
+    fingerprint = _fingerprint(identity, source_path, reader, keys, part_frames, text=text, image=image_sha,
+                               units=units, camera=camera, frame_offset=frame_offset)
+    start_time = time.perf_counter()
+    if merge:  # the shards' parts, checked; their numeric path is the output's
+        shard_parts, fingerprint, parts_dirs = _finished_shards(target, fingerprint, flag, hold)
+        part_files, total_run, done = [p for files in shard_parts for p in files], 0, 0
+        selected = list(range(len(reader.lengths)))
+    else:
+        selected = (list(range(len(reader.lengths))) if shard is None
+                    else shard_episodes(reader.lengths, *shard))
+        parts_dir = target.with_name(target.name + ".parts") if shard is None else shard_folder(target, *shard)
+        parts_dirs = [parts_dir]
+        settings = fingerprint if shard is None else {**fingerprint, "shard": f"{shard[0]}/{shard[1]}"}
+        manifest = parts_dir / _MANIFEST
+        existed = parts_dir.exists()
 
-    def check_parts(folder: Path) -> None:  # under the lock: one relabelling per output
-        if existed and not manifest.is_file():
-            raise SettingError(literal(parts_dir) + " holds no " + _MANIFEST + ", so its parts cannot be matched "
-                               "to these settings; remove the folder to start over, or pick another {}", flag)
-        check_settings(manifest, fingerprint, holds="an unfinished relabelling",
-                       remedy=f"run it again with its settings, remove the folder to start over, or pick another "
-                              f"--{flag}")
+        def check_parts(folder: Path) -> None:  # under the lock: one relabelling per output
+            if existed and not manifest.is_file():
+                raise SettingError(literal(parts_dir) + " holds no " + _MANIFEST + ", so its parts cannot be "
+                                   "matched to these settings; remove the folder to start over, or pick another {}",
+                                   flag)
+            check_settings(manifest, settings, holds="an unfinished relabelling" if shard is None else
+                           f"shard {shard[0]}/{shard[1]} of a relabelling",
+                           remedy=f"run it again with its settings, remove the folder to start over, or pick another "
+                                  f"--{flag}")
 
-    hold.enter_context(claimed_folder(parts_dir, "relabel", "--" + flag, own_files=(_MANIFEST,), check=check_parts,
-                                      shown=f"--{flag} {out if out is not None else into} (its parts folder "
-                                            f"{parts_dir})"))
-
-    scale = 1.0 / (1.0 - model.gamma) if units == "value" else 1.0
-    with inference(model):
-        if goal_image is not None:
-            goals = {IMAGE_GOAL: model.encode_image(goal_image[None])[0]}
-        else:
-            distinct = sorted(set(keys))
-            goals = dict(zip(distinct, model.encode_text(distinct)))
+        hold.enter_context(claimed_folder(parts_dir, "relabel", "--" + flag, own_files=(_MANIFEST,),
+                                          check=check_parts, shown=f"--{flag} {target if out is not None else into} "
+                                                                   f"(its parts folder {parts_dir})"))
+        (parts_dir / _COMPLETE).unlink(missing_ok=True)
+        parts = output_parts(chunk_episodes(reader.lengths, episodes=selected), part_frames)
+        part_files = [parts_dir / f"part-{k:05d}.parquet" for k in range(len(parts))]
+        total_run = sum(int(reader.lengths[e]) for e in selected)
+        todo = [k for k in range(len(parts)) if not part_files[k].is_file()]
+        done = total_run - sum(_rows(c) for k in todo for c in parts[k])
+    scale = 1.0 / (1.0 - info["gamma"]) if units == "value" else 1.0
     if native:
         keys_schema = [("index", pa.int64()), ("episode_index", pa.int64()), ("frame_index", pa.int64())]
         reward_name = "next.reward"
@@ -409,13 +620,13 @@ def _relabel(model, source, out, into, text, text_from_task, goal_image, goal_im
         reward_name = "reward"
     metadata = {
         "reward_convention": REWARD_CONVENTION, "reward_column": reward_name, "units": units,
-        "gamma": float(model.gamma), "scale": scale,
+        "gamma": info["gamma"], "scale": scale,
         "goal": {"kind": "image" if goal_image is not None else "text" if text is not None else "episode instruction",
                  "text": goal_text, "image": None if goal_image_path is None else str(goal_image_path),
                  "image_sha256": image_sha},
-        "model": {"arch": model.config.arch, "weights_sha256": fingerprint["weights"], "precision": model.precision,
+        "model": {"arch": info["arch"], "weights_sha256": fingerprint["weights"], "precision": fingerprint["precision"],
                   "autocast": fingerprint["autocast"], "backend": fingerprint["backend"],
-                  "image_size": model.image_size},
+                  "image_size": info["image_size"]},
         "source": {"path": str(source_path.resolve()),
                    "format": "replay-buffer" if is_buffer else reader.dataset.format,
                    "camera": None if is_buffer else getattr(reader.dataset, "camera", None),
@@ -423,43 +634,37 @@ def _relabel(model, source, out, into, text, text_from_task, goal_image, goal_im
     }
     schema = pa.schema(keys_schema + [(reward_name, pa.float32()), ("text", pa.dictionary(pa.int32(), pa.string()))],
                        metadata={METADATA_KEY: json.dumps(metadata).encode()})
-    int_columns = [name for name, _ in keys_schema]
-    parts = output_parts(chunk_episodes(reader.lengths))
-    total = sum(int(n) for n in reader.lengths)
-    todo = [k for k in range(len(parts)) if not (parts_dir / f"part-{k:05d}.parquet").is_file()]
-    start_time = time.perf_counter()
-    done = total - sum(_rows(c) for k in todo for c in parts[k])
-    bar = tqdm(total=total, initial=done, desc="relabel", unit="frame", disable=not progress)
-    for k in todo:
-        columns: dict[str, list] = {name: [] for name in schema.names}
-        for group in batch_groups(parts[k]):
-            for chunk, values in zip(group, _values(model, reader, group, goals, keys, batch_size)):
-                values = values * scale
-                last = chunk.stop == chunk.length  # this chunk holds the episode's last frame
-                rewards = np.diff(values).tolist() + ([None] if last else [])
-                frame_ids = np.arange(chunk.start, chunk.start + len(rewards))
-                episode_ids = np.full(len(rewards), reader.ids[chunk.episode])
-                if native:
-                    columns["index"].append(reader.index[chunk.episode][frame_ids])
-                    columns["episode_index"].append(episode_ids)
-                    columns["frame_index"].append(frame_ids)
-                else:
-                    columns["episode"].append(episode_ids)
-                    columns["frame"].append(frame_ids)
-                    if is_buffer:
-                        columns["row"].append(reader.starts[chunk.episode] + frame_ids)
-                columns[reward_name].extend(rewards)
-                goal_of_row = "" if goal_image is not None else keys[chunk.episode]
-                columns["text"].extend([goal_of_row] * len(rewards))
-                bar.update(len(rewards))
-        table = pa.table({name: (pa.array(np.concatenate(v), pa.int64()) if name in int_columns
-                                 else pa.array(v, schema.field(name).type)) for name, v in columns.items()},
-                         schema=schema)
-        with output_file(parts_dir / f"part-{k:05d}.parquet") as tmp:
-            pq.write_table(table, tmp)
-    bar.close()
-    rewards_table = pa.concat_tables([pq.read_table(parts_dir / f"part-{k:05d}.parquet", schema=schema)
-                                      for k in range(len(parts))])
+    if not merge:
+        bar = tqdm(total=total_run, initial=done, desc="relabel" if shard is None else f"relabel {shard[0]}/{shard[1]}",
+                   unit="frame", disable=not progress)
+        if ray_engine is not None:
+            work = dict(spec=spec, source=str(Path(source).resolve()), camera=camera, frame_offset=frame_offset,
+                        lengths=[int(n) for n in reader.lengths], keys=keys, goal_image=goal_image, schema=schema,
+                        scale=scale, batch_size=batch_size, identity=identity, gpus=ray_options.actor_gpus,
+                        cpus=ray_options.actor_cpus)
+            items = [{"part": k, "episode": [c.episode for c in parts[k]], "start": [c.start for c in parts[k]],
+                      "stop": [c.stop for c in parts[k]], "length": [c.length for c in parts[k]]} for k in todo]
+            scored = ray_engine.map_parts(_ActorWork, work, items, {k: sum(_rows(c) for c in parts[k]) for k in todo},
+                                          schema)
+        else:
+            goals = goal_embeddings(model, keys, goal_image)
+            scored = ((k, score_part(model, reader, parts[k], goals, keys, schema, scale=scale, batch_size=batch_size,
+                                     on_rows=bar.update)) for k in todo)
+        for k, table in scored:
+            with output_file(part_files[k]) as tmp:
+                pq.write_table(table, tmp)
+            if ray_engine is not None:
+                bar.update(table.num_rows)
+        bar.close()
+        if shard is not None:  # the merge's sign that this shard is whole
+            atomic_write_json(parts_dir / _COMPLETE, {"parts": len(parts), "episodes": len(selected),
+                                                      "frames": total_run})
+            return {"frames": total_run, "transitions": int(sum(max(int(reader.lengths[e]) - 1, 0) for e in selected)),
+                    "episodes": len(selected), "frames_this_run": total_run - done,
+                    "seconds": time.perf_counter() - start_time, "file": None, "dataset": None, "videos": None,
+                    "shard": shard, "parts": parts_dir}
+    rewards_table = pa.concat_tables([pq.read_table(path, schema=schema) for path in part_files]) if part_files else \
+        schema.empty_table()
     if out is not None:
         with output_file(out) as tmp:
             pq.write_table(rewards_table, tmp)
@@ -468,11 +673,90 @@ def _relabel(model, source, out, into, text, text_from_task, goal_image, goal_im
         with naming_disk_full(into):
             videos = write_rewarded_dataset(reader.dataset, rewards_table, into, metadata, last_frame=last_frame,
                                             link_videos=link_videos)
-    shutil.rmtree(parts_dir)
+    for path in parts_dirs:
+        shutil.rmtree(path)
+    total = sum(int(n) for n in reader.lengths)
     return {"frames": total, "transitions": int(sum(max(int(n) - 1, 0) for n in reader.lengths)),
-            "episodes": len(reader.lengths), "frames_this_run": total - done,
-            "seconds": time.perf_counter() - start_time, "file": out, "dataset": into, "videos": videos}
+            "episodes": len(reader.lengths), "frames_this_run": total_run - done,
+            "seconds": time.perf_counter() - start_time, "file": out, "dataset": into, "videos": videos,
+            "shard": None, "parts": None}
 
+
+_COMPLETE = "complete.json"
+
+
+def _shard_folders(target: Path) -> tuple[dict[int, set[int]], list[Path]]:
+    """The shard folders of the relabelling that writes `target`: {N: {I, ...}} and their paths."""
+    import re
+
+    found: dict[int, set[int]] = {}
+    paths = []
+    pattern = re.compile(re.escape(target.name) + r"\.shard-(\d+)-of-(\d+)\.parts")
+    for path in sorted(target.parent.glob(f"{glob.escape(target.name)}.shard-*-of-*.parts")):
+        match = pattern.fullmatch(path.name)
+        if match and path.is_dir():
+            found.setdefault(int(match.group(2)), set()).add(int(match.group(1)))
+            paths.append(path)
+    return found, paths
+
+
+def _finished_shards(target: Path, fingerprint: dict, flag: str, hold: contextlib.ExitStack
+                     ) -> tuple[list[list[Path]], dict, list[Path]]:
+    """Every shard of the relabelling that writes `target`, locked, checked whole and of `fingerprint`'s
+    settings (their numeric path: the first shard's, which the others must share): each one's part files
+    in order, the fingerprint with that numeric path, and the shards' folders."""
+    found, _ = _shard_folders(target)
+    example = f"--{flag} {target if flag == 'out' else target.name.removesuffix('.rewards.parquet')}"
+    if not found:
+        raise SettingError("no shards of " + literal(target) + " to merge (" + literal(target.name) + ".shard-I-of-N"
+                           ".parts): score them first, each with the same flags and {} I/N", "shard")
+    if len(found) > 1:
+        counts = " and ".join(f"{n} ({len(found[n])} found)" for n in sorted(found))
+        raise SettingError(literal(target) + " has shards of " + literal(counts) + " shards each: remove the "
+                           "folders of the count not meant (" + literal(target.name) + ".shard-I-of-N.parts)", "shard")
+    count = next(iter(found))
+    missing = sorted(set(range(count)) - found[count])
+    if missing:
+        listed = ", ".join(f"{i}/{count}" for i in missing)
+        raise SettingError(f"shard{'s' if len(missing) > 1 else ''} " + literal(listed) + " of " + literal(target)
+                           + " missing: score " + ("it" if len(missing) == 1 else "them") + " with {} "
+                           + literal(listed.split(", ")[0]) + " (and the same flags), then merge", "shard")
+    files, numeric = [], None
+    for index in range(count):
+        folder = shard_folder(target, index, count)
+        name = f"shard {index}/{count}"
+        manifest = folder / _MANIFEST
+        saved = read_settings(manifest) if manifest.is_file() else None
+
+        def check(_: Path, index=index, folder=folder, saved=saved, name=name, manifest=manifest) -> None:
+            nonlocal numeric
+            if saved is None:
+                raise SettingError(literal(folder) + " holds no " + _MANIFEST + ": not a shard of this relabelling; "
+                                   "remove it and score " + literal(name) + " again with {} " + f"{index}/{count}",
+                                   "shard")
+            numeric = numeric or {k: saved.get(k) for k in NUMERIC_PATH}
+            check_settings(manifest, {**fingerprint, **numeric, "shard": f"{index}/{count}"},
+                           holds=f"{name} of a relabelling", write=False,
+                           remedy=f"merge with the flags the shards were scored with, or score {name} again (remove "
+                                  f"{folder.name}); every shard must be scored from the same dataset, model, "
+                                  f"numeric path and goal")
+            if not (folder / _COMPLETE).is_file():
+                done = len(list(folder.glob("part-*.parquet")))
+                raise SettingError(literal(name) + " of " + literal(target) + " is unfinished (" + literal(done)
+                                   + " parts written): run it again with {} " + f"{index}/{count} to finish it, "
+                                   "then merge", "shard")
+
+        hold.enter_context(claimed_folder(folder, "relabel", "--" + flag, check=check,
+                                          shown=f"{name} of {example} (its folder {folder}), being scored or merged"))
+        complete = json.loads((folder / _COMPLETE).read_text())
+        parts = [folder / f"part-{k:05d}.parquet" for k in range(int(complete["parts"]))]
+        absent = [p for p in parts if not p.is_file()]
+        if absent:
+            raise SettingError(literal(absent[0]) + " is missing from finished " + literal(name) + ": score it "
+                               "again with {} " + f"{index}/{count}", "shard")
+        files.append(parts)
+    assert numeric is not None
+    return files, {**fingerprint, **numeric}, [shard_folder(target, i, count) for i in range(count)]
 
 def _remove_leftover_parts(into: Path, source_path: Path) -> bool:
     """Remove the parts folder a run left when it was stopped after writing `into` (the rewarded dataset of
@@ -743,6 +1027,17 @@ class RelabelArgs:
     read: Read = field(default_factory=ReadOptions)
     batch_size: int = 64
     """Frames per forward pass."""
+    shard: Optional[str] = None
+    """I/N: score only the I-th (from 0) of N runs of whole episodes, about equal in frames, into its own
+    parts folder (OUT.shard-I-of-N.parts), for N machines or array tasks; then --merge."""
+    merge: bool = False
+    """Join the N finished shards (checked: all there, finished, of these flags and of the dataset as it is
+    now) into --out / --into, as one run would write them."""
+    engine: Literal["local", "ray"] = "local"
+    """local: this process; ray: Ray Data actors, one model each (pip install 'open-liv[ray]')."""
+    ray: tyro.conf.OmitArgPrefixes[RayOptions] = field(default_factory=RayOptions)
+    part_frames: Optional[int] = None
+    """Rows per part, of whole episodes: the unit of resumption and of a Ray task (default 16384)."""
 
 
 def relabel(args: RelabelArgs) -> dict:
@@ -760,4 +1055,5 @@ def relabel(args: RelabelArgs) -> dict:
                            text_from_task=args.text_from_task, goal_image=goal, goal_image_path=args.goal_image,
                            units=args.units, batch_size=args.batch_size, camera=args.read.camera,
                            frame_offset=args.read.frame_offset, last_frame=args.last_frame,
-                           link_videos=args.link_videos)
+                           link_videos=args.link_videos, shard=args.shard, merge=args.merge, engine=args.engine,
+                           ray=args.ray, part_frames=args.part_frames)

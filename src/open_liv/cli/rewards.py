@@ -40,13 +40,20 @@ def relabel(args) -> int:
     from ..relabelling import relabel as relabel_job
 
     result = relabel_job(args)
-    wrote = " and ".join(str(p) for p in (result["file"], result["dataset"]) if p is not None)
     this_run = result["frames_this_run"]
+    rate = f"{this_run / max(result['seconds'], 1e-9):.0f} frames/s"
+    if result["shard"] is not None:
+        index, count = result["shard"]
+        print(f"shard {index}/{count}: {result['episodes']} episodes ({result['frames']} frames; "
+              + (f"{this_run} scored this run, {rate}" if this_run else "nothing left to score") + f") in "
+              f"{result['parts']}; when all {count} shards are done, run the same command with --merge "
+              f"instead of --shard")
+        return 0
+    wrote = " and ".join(str(p) for p in (result["file"], result["dataset"]) if p is not None)
+    how = ("merged from the shards" if args.merge else f"{this_run} relabelled this run, {rate}"
+           if this_run < result["frames"] else rate)
     print(f"wrote {wrote}: {result['transitions']} transitions of {result['episodes']} episodes "
-          f"({result['frames']} frames; " + (f"{this_run} relabelled this run, "
-                                             f"{this_run / max(result['seconds'], 1e-9):.0f} "
-                                             f"frames/s" if this_run < result["frames"] else
-                                             f"{this_run / max(result['seconds'], 1e-9):.0f} frames/s") + ")")
+          f"({result['frames']} frames; {how})")
     if result["videos"] is not None:
         placed = ", ".join(f"{n} {how}" for how, n in result["videos"].items() if n) or "none"
         print(f"videos of {args.into}: {placed}" + ("" if args.link_videos else " (independent of the source)")
