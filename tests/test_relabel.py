@@ -75,13 +75,13 @@ def test_a_killed_run_resumes_to_the_same_file(tiny_rn, tmp_path, small_chunks, 
     calls = {"n": 0}
     real = relabel_module.encode_frames
 
-    def dies_on_the_third_chunk(*args, **kwargs):
+    def dies_on_the_third_group_of_chunks(*args, **kwargs):
         calls["n"] += 1
         if calls["n"] == 3:
             raise KeyboardInterrupt
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(relabel_module, "encode_frames", dies_on_the_third_chunk)
+    monkeypatch.setattr(relabel_module, "encode_frames", dies_on_the_third_group_of_chunks)
     with pytest.raises(KeyboardInterrupt):
         relabel_dataset(tiny_rn, tmp_path / "data", tmp_path / "r.parquet", text="push", progress=False)
     parts = tmp_path / "r.parquet.parts"
@@ -98,9 +98,9 @@ def test_a_killed_run_resumes_to_the_same_file(tiny_rn, tmp_path, small_chunks, 
         tiny_rn.precision = precision
     calls["n"] = -100
     relabel_dataset(tiny_rn, tmp_path / "data", tmp_path / "r.parquet", text="push", progress=False)
-    # the finished part was not computed again: of the 6 chunks, each encoded alone (part 0: episode 0's
-    # 2; part 1, whole episodes too: episode 1's 1 and episode 2's 3) 4 remained
-    assert calls["n"] == -100 + 4
+    # the finished part was not computed again: of the 5 groups of chunks (part 0, episode 0: 2; part 1,
+    # whole episodes too: 3, the one-frame episode sharing a group with the next chunk) 3 remained
+    assert calls["n"] == -100 + 3
     assert pq.read_table(tmp_path / "r.parquet").equals(pq.read_table(tmp_path / "whole.parquet"))
 
 

@@ -19,11 +19,14 @@ from open_liv.cli import main
 from open_liv.modelspec import ModelSpec
 from open_liv.relabelling import (
     RayOptions,
+    chunk_episodes,
+    output_parts,
     parse_shard,
     relabel_dataset,
     reward_metadata,
     shard_episodes,
     shard_folder,
+    shard_runs,
 )
 
 from .factories import interrupted_at_chunk, write_lerobot_v3, write_manifest
@@ -69,16 +72,20 @@ def _data_files(root: Path) -> list[Path]:
 
 
 @pytest.mark.parametrize("count", [1, 2, 3, 7, 10])
-def test_shards_are_disjoint_runs_of_whole_episodes_about_equal_in_frames(count):
+def test_shards_are_disjoint_runs_of_whole_parts_about_equal_in_frames(count):
     lengths = [30, 12, 25, 40, 9, 33, 14, 0, 51]
-    shards = [shard_episodes(lengths, i, count) for i in range(count)]
-    assert sorted(e for s in shards for e in s) == list(range(len(lengths)))  # every episode once
-    assert [e for s in shards for e in s] == list(range(len(lengths)))  # consecutive runs, in order
+    shards = [shard_episodes(lengths, i, count, part_frames=20) for i in range(count)]
+    assert [e for s in shards for e in s] == [e for e, n in enumerate(lengths) if n]  # each once, runs in order
     frames = [sum(lengths[e] for e in s) for s in shards]
     assert max(frames) - min(frames) <= 2 * max(lengths)
-    assert shards == [shard_episodes(list(lengths), i, count) for i in range(count)]  # from the lengths alone
-    if count > 9:
-        assert [] in shards  # more shards than episodes: some hold none
+    assert shards == [shard_episodes(list(lengths), i, count, part_frames=20) for i in range(count)]
+    if count > 7:
+        assert [] in shards  # more shards than parts: some hold none
+    # the parts are cut from the whole dataset, whatever the count: a shard is a run of them
+    parts = output_parts(chunk_episodes(lengths), 20)
+    firsts = {part[0].episode for part in parts}
+    assert all(not s or s[0] in firsts for s in shards)
+    assert shard_runs([5, 5, 5, 5], 1, 2) == [2, 3] and shard_runs([1, 100, 1], 1, 2) == [1, 2]
 
 
 def test_shard_flags_are_checked():
@@ -99,8 +106,8 @@ def test_one_process_three_shards_and_two_ray_actors_write_the_same_bytes(model_
                                 shard=(i, 3), **flags)
         assert shard["file"] is None and shard["dataset"] is None and shard["shard"] == (i, 3)
         assert not (tmp_path / "sh.parquet").exists()  # a shard writes only its parts
-    shard_sizes = [sum(LENGTHS[e] for e in shard_episodes(LENGTHS, i, 3)) for i in range(3)]
-    assert sum(shard_sizes) == sum(LENGTHS)
+    shard_sizes = [sum(LENGTHS[e] for e in shard_episodes(LENGTHS, i, 3, part_frames=20)) for i in range(3)]
+    assert sum(shard_sizes) == sum(LENGTHS) and min(shard_sizes) > 0
     merged = relabel_dataset(_spec(model_dir), tmp_path / "ds", tmp_path / "sh.parquet", into=tmp_path / "sh",
                              merge=True, **flags)
     assert merged["frames_this_run"] == 0 and merged["transitions"] == whole["transitions"]
@@ -191,7 +198,7 @@ def test_ray_settings_are_checked_before_anything_runs(tiny_rn, model_dir, tmp_p
 def test_cli_shards_and_merge(model_dir, tmp_path, capsys):
     write_manifest(tmp_path / "d", [5, 6, 7], ["a", "b", "a"])
     flags = ["relabel", "--model", str(model_dir), "--precision", "fp32", "--data", str(tmp_path / "d"),
-             "--text-from-task", "--out", str(tmp_path / "r.parquet")]
+             "--text-from-task", "--out", str(tmp_path / "r.parquet"), "--part-frames", "6"]
     assert main(flags + ["--shard", "0/2"]) == 0
     said = capsys.readouterr().out
     assert "shard 0/2: 2 episodes (11 frames; 11 scored this run" in said and "with --merge instead of --shard" in said

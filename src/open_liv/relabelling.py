@@ -35,7 +35,7 @@ import time
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, Optional
+from typing import Any, Iterator, Literal, Optional
 
 import numpy as np
 import tyro
@@ -199,12 +199,11 @@ class DatasetSource:
         return self.dataset.read_frames(self.dataset.episodes[episode].index, range(start, stop))
 
 
-def chunk_episodes(lengths, chunk_frames: int | None = None, episodes=None) -> list[Chunk]:
-    """The chunks of every episode (or of the positions `episodes`) in order; each reads one frame past
-    its rewards (but the last)."""
+def chunk_episodes(lengths, chunk_frames: int | None = None) -> list[Chunk]:
+    """The chunks of every episode in order; each reads one frame past its rewards (but the last)."""
     chunk_frames = chunk_frames or CHUNK_FRAMES
     chunks = []
-    for episode in range(len(lengths)) if episodes is None else episodes:
+    for episode in range(len(lengths)):
         length = int(lengths[episode])
         if length == 0:  # no frame, no transition: nothing to write
             continue
@@ -248,17 +247,26 @@ def parse_shard(text: str) -> tuple[int, int]:
     return i, n
 
 
-def shard_episodes(lengths, index: int, count: int) -> list[int]:
-    """The episode positions of shard `index` of `count`: a run of consecutive whole episodes, the runs
-    about equal in frames (an episode goes to the shard its middle frame falls in). It depends only on
-    the episode lengths, so every machine computes the same split; a shard may hold no episode."""
-    lengths = np.asarray([int(n) for n in lengths], np.int64)
-    total = int(lengths.sum())
+def shard_runs(sizes, index: int, count: int) -> list[int]:
+    """The positions of shard `index` of `count` over items of `sizes` (the parts' rows): a run of
+    consecutive items, the runs about equal in size (an item goes to the shard its middle falls in).
+    It depends only on the sizes, so every machine computes the same split; a shard may hold none."""
+    sizes = np.asarray([int(n) for n in sizes], np.int64)
+    total = int(sizes.sum())
     if total == 0:
-        return [k for k in range(len(lengths)) if k * count // max(len(lengths), 1) == index]
-    middles = 2 * np.cumsum(lengths) - lengths  # twice the middle frame's offset: integers, no rounding
+        return [k for k in range(len(sizes)) if k * count // max(len(sizes), 1) == index]
+    middles = 2 * np.cumsum(sizes) - sizes  # twice each middle's offset: integers, no rounding
     owner = np.minimum(middles * count // (2 * total), count - 1)
     return np.flatnonzero(owner == index).tolist()
+
+
+def shard_episodes(lengths, index: int, count: int, part_frames: int | None = None) -> list[int]:
+    """The episode positions of shard `index` of `count` of a relabelling of episodes of `lengths`: the
+    episodes of a run of its parts (`output_parts`, cut from the whole dataset, so the same whatever the
+    shard count), the runs about equal in frames."""
+    parts = output_parts(chunk_episodes(lengths), part_frames)
+    picked = shard_runs([sum(_rows(c) for c in part) for part in parts], index, count)
+    return list(dict.fromkeys(c.episode for k in picked for c in parts[k]))
 
 
 def shard_folder(target: Path, index: int, count: int) -> Path:
@@ -269,16 +277,18 @@ def shard_folder(target: Path, index: int, count: int) -> Path:
 def score_part(model, reader, part: list[Chunk], goals: dict, keys: list[str], schema, *, scale: float,
                batch_size: int, on_rows=None):
     """The rows of one output part as a pyarrow table of `schema`: S(t+1, goal) - S(t, goal), times `scale`,
-    for every frame of its chunks. Each chunk is encoded on its own, so a batch never mixes episodes and
-    an episode's rewards do not depend on which other episodes share its part, shard or Ray actor.
+    for every frame of its chunks. Its chunks are encoded in groups (`batch_groups`) fixed by the part
+    alone, so a part's rows are the same bytes whichever process, shard or Ray actor scores it.
     `on_rows(n)` hears each chunk's row count."""
     import pyarrow as pa
 
     names = schema.names
     reward_name = names[-2]
     columns: dict[str, list] = {name: [] for name in names}
-    for chunk in part:
-        values = _values(model, reader, chunk, goals[keys[chunk.episode]], batch_size) * scale
+    scored = ((chunk, values) for group in batch_groups(part)
+              for chunk, values in zip(group, _values(model, reader, group, goals, keys, batch_size)))
+    for chunk, values in scored:
+        values = values * scale
         last = chunk.stop == chunk.length  # this chunk holds the episode's last frame
         rewards = np.diff(values).tolist() + ([None] if last else [])
         frame_ids = np.arange(chunk.start, chunk.start + len(rewards))
@@ -302,11 +312,29 @@ def score_part(model, reader, part: list[Chunk], goals: dict, keys: list[str], s
                     schema=schema)
 
 
-def _values(model, reader, chunk: Chunk, goal, batch_size: int) -> np.ndarray:
-    """S(frame, goal) of every frame of `chunk`."""
+def batch_groups(chunks: list[Chunk]) -> Iterator[list[Chunk]]:
+    """Consecutive chunks of about CHUNK_FRAMES frames together: short episodes share full batches."""
+    group, count = [], 0
+    for chunk in chunks:
+        group.append(chunk)
+        count += chunk.stop - chunk.start
+        if count >= CHUNK_FRAMES:
+            yield group
+            group, count = [], 0
+    if group:
+        yield group
+
+
+def _values(model, reader, group: list[Chunk], goals: dict, keys: list[str], batch_size: int) -> list[np.ndarray]:
+    """S(frame, goal) of every frame of each chunk of `group`, encoded as one stream of batches
+    (chunks of another frame size are encoded on their own)."""
+    frames = [reader.frames(c.episode, c.start, c.stop) for c in group]
     with inference(model):
-        embeddings = encode_frames(model, reader.frames(chunk.episode, chunk.start, chunk.stop), batch_size)
-        return model.similarity(embeddings, goal).cpu().numpy()
+        if len({f.shape[1:] for f in frames}) == 1:
+            embeddings = encode_frames(model, np.concatenate(frames), batch_size).split([len(f) for f in frames])
+        else:
+            embeddings = [encode_frames(model, f, batch_size) for f in frames]
+        return [model.similarity(z, goals[keys[c.episode]]).cpu().numpy() for c, z in zip(group, embeddings)]
 
 
 def goal_embeddings(model, keys: list[str], goal_image: np.ndarray | None) -> dict:
@@ -406,14 +434,14 @@ def _fingerprint(identity: dict, source_path: Path, reader, texts: list[str], pa
             # parts of one file come from one numeric path: backends and precisions differ in the 3rd decimal
             "weights": identity["weights"], "precision": identity["precision"], "autocast": str(identity["autocast"]),
             "backend": identity["backend"],
-            # chunks of one episode encoded on their own, parts of whole episodes (parts of the older rule,
-            # whose batches mixed episodes, are refused as other settings)
-            "chunk_frames": CHUNK_FRAMES, "part_frames": part_frames, "batches": "per episode", **settings}
+            # parts of whole episodes, cut from the whole dataset (those of the older rule, which could cut an
+            # episode, are refused as other settings)
+            "chunk_frames": CHUNK_FRAMES, "part_frames": part_frames, "parts": "whole episodes", **settings}
 
 
 @dataclass
 class RayOptions:
-    """How `relabel_dataset(engine="ray")` runs on Ray: the cluster, and each actor's share of it."""
+    """With --engine ray (`relabel_dataset(engine="ray")`): the Ray cluster, and each actor's share of it."""
 
     ray_address: Optional[str] = None
     """A running Ray cluster to join (ray://HOST:10001, or auto); none: start Ray here with this machine's
@@ -440,7 +468,7 @@ def relabel_dataset(model, source: str | os.PathLike | Any, out: str | os.PathLi
     written to the parquet file `out` and/or, for a LeRobot source, as a new dataset `into`
     (`write_rewarded_dataset`: `last_frame` and `link_videos` as there).
 
-    `shard=(I, N)` (or "I/N") scores only the I-th of N runs of whole episodes (`shard_episodes`) into its
+    `shard=(I, N)` (or "I/N") scores only the I-th of N runs of whole parts (`shard_episodes`) into its
     own parts folder and writes no output; `merge=True` then checks that all N shards are there, finished
     and of these settings, and writes `out`/`into` as one run would, byte for byte. `engine="ray"` scores
     the parts on Ray actors (`RayOptions`; `model` must be a `ModelSpec`, a dataset a path): the same parts,
@@ -580,12 +608,10 @@ def _relabel(model, source, out, into, hold: contextlib.ExitStack, *, text, text
                                units=units, camera=camera, frame_offset=frame_offset)
     start_time = time.perf_counter()
     if merge:  # the shards' parts, checked; their numeric path is the output's
-        shard_parts, fingerprint, parts_dirs = _finished_shards(target, fingerprint, flag, hold)
-        part_files, total_run, done = [p for files in shard_parts for p in files], 0, 0
-        selected = list(range(len(reader.lengths)))
+        shard_parts, fingerprint, parts_dirs = _finished_shards(
+            target, fingerprint, flag, hold, len(output_parts(chunk_episodes(reader.lengths), part_frames)))
+        part_files, total_run, done = shard_parts, 0, 0
     else:
-        selected = (list(range(len(reader.lengths))) if shard is None
-                    else shard_episodes(reader.lengths, *shard))
         parts_dir = target.with_name(target.name + ".parts") if shard is None else shard_folder(target, *shard)
         parts_dirs = [parts_dir]
         settings = fingerprint if shard is None else {**fingerprint, "shard": f"{shard[0]}/{shard[1]}"}
@@ -606,10 +632,13 @@ def _relabel(model, source, out, into, hold: contextlib.ExitStack, *, text, text
                                           check=check_parts, shown=f"--{flag} {target if out is not None else into} "
                                                                    f"(its parts folder {parts_dir})"))
         (parts_dir / _COMPLETE).unlink(missing_ok=True)
-        parts = output_parts(chunk_episodes(reader.lengths, episodes=selected), part_frames)
-        part_files = [parts_dir / f"part-{k:05d}.parquet" for k in range(len(parts))]
+        parts = output_parts(chunk_episodes(reader.lengths), part_frames)  # the whole dataset's, numbered
+        picked = (list(range(len(parts))) if shard is None
+                  else shard_runs([sum(_rows(c) for c in part) for part in parts], *shard))
+        selected = list(dict.fromkeys(c.episode for k in picked for c in parts[k]))
+        part_files = {k: parts_dir / f"part-{k:05d}.parquet" for k in picked}
         total_run = sum(int(reader.lengths[e]) for e in selected)
-        todo = [k for k in range(len(parts)) if not part_files[k].is_file()]
+        todo = [k for k in picked if not part_files[k].is_file()]
         done = total_run - sum(_rows(c) for k in todo for c in parts[k])
     scale = 1.0 / (1.0 - info["gamma"]) if units == "value" else 1.0
     if native:
@@ -657,14 +686,13 @@ def _relabel(model, source, out, into, hold: contextlib.ExitStack, *, text, text
                 bar.update(table.num_rows)
         bar.close()
         if shard is not None:  # the merge's sign that this shard is whole
-            atomic_write_json(parts_dir / _COMPLETE, {"parts": len(parts), "episodes": len(selected),
+            atomic_write_json(parts_dir / _COMPLETE, {"parts": picked, "of": len(parts), "episodes": len(selected),
                                                       "frames": total_run})
             return {"frames": total_run, "transitions": int(sum(max(int(reader.lengths[e]) - 1, 0) for e in selected)),
                     "episodes": len(selected), "frames_this_run": total_run - done,
                     "seconds": time.perf_counter() - start_time, "file": None, "dataset": None, "videos": None,
                     "shard": shard, "parts": parts_dir}
-    rewards_table = pa.concat_tables([pq.read_table(path, schema=schema) for path in part_files]) if part_files else \
-        schema.empty_table()
+    rewards_table = pa.concat_tables([pq.read_table(part_files[k], schema=schema) for k in sorted(part_files)])
     if out is not None:
         with output_file(out) as tmp:
             pq.write_table(rewards_table, tmp)
@@ -700,11 +728,11 @@ def _shard_folders(target: Path) -> tuple[dict[int, set[int]], list[Path]]:
     return found, paths
 
 
-def _finished_shards(target: Path, fingerprint: dict, flag: str, hold: contextlib.ExitStack
-                     ) -> tuple[list[list[Path]], dict, list[Path]]:
+def _finished_shards(target: Path, fingerprint: dict, flag: str, hold: contextlib.ExitStack, parts: int
+                     ) -> tuple[dict[int, Path], dict, list[Path]]:
     """Every shard of the relabelling that writes `target`, locked, checked whole and of `fingerprint`'s
-    settings (their numeric path: the first shard's, which the others must share): each one's part files
-    in order, the fingerprint with that numeric path, and the shards' folders."""
+    settings (their numeric path: the first shard's, which the others must share): the file of each of
+    the `parts` parts, the fingerprint with that numeric path, and the shards' folders."""
     found, _ = _shard_folders(target)
     example = f"--{flag} {target if flag == 'out' else target.name.removesuffix('.rewards.parquet')}"
     if not found:
@@ -721,7 +749,8 @@ def _finished_shards(target: Path, fingerprint: dict, flag: str, hold: contextli
         raise SettingError(f"shard{'s' if len(missing) > 1 else ''} " + literal(listed) + " of " + literal(target)
                            + " missing: score " + ("it" if len(missing) == 1 else "them") + " with {} "
                            + literal(listed.split(", ")[0]) + " (and the same flags), then merge", "shard")
-    files, numeric = [], None
+    files: dict[int, Path] = {}
+    numeric = None
     for index in range(count):
         folder = shard_folder(target, index, count)
         name = f"shard {index}/{count}"
@@ -749,12 +778,14 @@ def _finished_shards(target: Path, fingerprint: dict, flag: str, hold: contextli
         hold.enter_context(claimed_folder(folder, "relabel", "--" + flag, check=check,
                                           shown=f"{name} of {example} (its folder {folder}), being scored or merged"))
         complete = json.loads((folder / _COMPLETE).read_text())
-        parts = [folder / f"part-{k:05d}.parquet" for k in range(int(complete["parts"]))]
-        absent = [p for p in parts if not p.is_file()]
-        if absent:
-            raise SettingError(literal(absent[0]) + " is missing from finished " + literal(name) + ": score it "
-                               "again with {} " + f"{index}/{count}", "shard")
-        files.append(parts)
+        for k in complete["parts"]:
+            files[int(k)] = folder / f"part-{int(k):05d}.parquet"
+            if not files[int(k)].is_file():
+                raise SettingError(literal(files[int(k)]) + " is missing from finished " + literal(name) + ": "
+                                   "score it again with {} " + f"{index}/{count}", "shard")
+    if sorted(files) != list(range(parts)):  # (the settings match, so this would be a bug or a hand edit)
+        raise SettingError("the shards of " + literal(target) + " hold parts " + literal(sorted(files)) + " of "
+                           + literal(parts) + ": score them again (remove their folders)", "shard")
     assert numeric is not None
     return files, {**fingerprint, **numeric}, [shard_folder(target, i, count) for i in range(count)]
 
@@ -1028,8 +1059,8 @@ class RelabelArgs:
     batch_size: int = 64
     """Frames per forward pass."""
     shard: Optional[str] = None
-    """I/N: score only the I-th (from 0) of N runs of whole episodes, about equal in frames, into its own
-    parts folder (OUT.shard-I-of-N.parts), for N machines or array tasks; then --merge."""
+    """I/N: score only the I-th (from 0) of N runs of whole parts (of whole episodes), about equal in frames,
+    into its own folder (OUT.shard-I-of-N.parts), for N machines or array tasks; then --merge."""
     merge: bool = False
     """Join the N finished shards (checked: all there, finished, of these flags and of the dataset as it is
     now) into --out / --into, as one run would write them."""

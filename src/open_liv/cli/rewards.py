@@ -41,7 +41,8 @@ def relabel(args) -> int:
 
     result = relabel_job(args)
     this_run = result["frames_this_run"]
-    rate = f"{this_run / max(result['seconds'], 1e-9):.0f} frames/s"
+    rate = f"{this_run / max(result['seconds'], 1e-9):.0f} frames/s" + (", Ray's start-up included"
+                                                                        if args.engine == "ray" else "")
     if result["shard"] is not None:
         index, count = result["shard"]
         print(f"shard {index}/{count}: {result['episodes']} episodes ({result['frames']} frames; "
