@@ -48,8 +48,12 @@ def one_thread():
 def ray_here():
     """A local Ray for this module's tests, started here in the main thread (a process forked from a
     thread of this one, with torch's threads running, can hang before it runs), stopped at the end."""
-    ray = pytest.importorskip("ray")
-    pytest.importorskip("ray.data")
+    if os.environ.get("CI"):  # `make test` installs the ray extra: in CI these tests run, never skip
+        import ray
+        import ray.data  # noqa: F401
+    else:
+        ray = pytest.importorskip("ray")
+        pytest.importorskip("ray.data")
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level="WARNING")
     yield
     ray.shutdown()
@@ -120,6 +124,7 @@ def test_one_process_three_shards_and_two_ray_actors_write_the_same_bytes(model_
     for name in ("sh", "ray"):
         assert filecmp.cmp(tmp_path / "one.parquet", tmp_path / f"{name}.parquet", shallow=False), name
         assert reward_metadata(tmp_path / f"{name}.parquet") == reward_metadata(tmp_path / "one.parquet")
+        assert reward_metadata(tmp_path / f"{name}.parquet")["model"]["threads"] == 1
         files = _data_files(tmp_path / "one")
         assert files and files == _data_files(tmp_path / name)
         for rel in files:  # the rewarded datasets' data, row by row
@@ -149,6 +154,13 @@ def test_merge_refuses_missing_unfinished_foreign_and_stale_shards(tiny_rn, mode
         run(merge=True)
     with pytest.raises(ValueError, match="shard 0/3 of a relabelling with other settings .*weights"):
         run(merge=True, model=_spec(tiny_rn_dir(tiny_rn, tmp_path)))
+    threads = torch.get_num_threads()
+    torch.set_num_threads(threads + 1)
+    try:  # another thread count: the last bits of a reduction differ, so its parts do not mix
+        with pytest.raises(ValueError, match="shard 1/3 of a relabelling with other settings .*threads"):
+            run(shard=(1, 3))
+    finally:
+        torch.set_num_threads(threads)
     with pytest.raises(ValueError, match="shard 1/3 of a relabelling with other settings .*text"):
         relabel_dataset(_spec(model_dir), tmp_path / "d", out, text="a", progress=False, part_frames=4, shard=(1, 3))
     run(shard=(1, 3))  # finished now

@@ -373,11 +373,15 @@ def _actor_model(spec: dict, gpus: float, cpus: float):
     return model
 
 
-def _model_identity(model) -> dict:
-    """What a model is: its `model_fingerprint` and what the output's metadata needs."""
+def _model_identity(model, threads: int | None = None) -> dict:
+    """What a model is: its `model_fingerprint` with the torch threads it scores with (`threads`, default
+    this process's: a reduction's last bits follow them), and what the output's metadata needs."""
+    import torch
+
     from .modelspec import model_fingerprint
 
-    return {"identity": model_fingerprint(model), "gamma": float(model.gamma), "arch": model.config.arch,
+    identity = {**model_fingerprint(model), "threads": threads or torch.get_num_threads()}
+    return {"identity": identity, "gamma": float(model.gamma), "arch": model.config.arch,
             "image_size": model.image_size}
 
 
@@ -394,16 +398,15 @@ class _ActorWork:
                  goal_image, schema, scale: float, batch_size: int, identity: dict, gpus: float, cpus: float):
         import socket
 
-        from .modelspec import model_fingerprint
-
         self.model = _actor_model(spec, gpus, cpus)
-        got = model_fingerprint(self.model)
+        got = _model_identity(self.model)["identity"]
         differ = [k for k in ("weights", *NUMERIC_PATH) if str(got[k]) != str(identity[k])]
         if differ:  # parts of one file come from one numeric path
             raise RuntimeError(f"the Ray actor on {socket.gethostname()} runs the model with "
                                + ", ".join(f"{k} {got[k]}" for k in differ) + " where the parts record "
                                + ", ".join(f"{k} {identity[k]}" for k in differ)
-                               + ": give every node the same --precision and --backend, or relabel on like nodes")
+                               + ": give every node the same --precision and --backend (and --actor-cpus), or "
+                               "relabel on like nodes")
         self.reader = open_source(source, camera, frame_offset)[0]
         if [int(n) for n in self.reader.lengths] != lengths:
             raise RuntimeError(f"{source} as read on {socket.gethostname()} has other episodes than on the driver "
@@ -417,7 +420,7 @@ class _ActorWork:
                           batch_size=self.batch_size)
 
 
-NUMERIC_PATH = ("precision", "autocast", "backend")  # where the numbers came from: the shards of a merge agree
+NUMERIC_PATH = ("precision", "autocast", "backend", "threads")  # where the numbers came from: a merge's shards agree
 
 
 def _fingerprint(identity: dict, source_path: Path, reader, texts: list[str], part_frames: int, **settings) -> dict:
@@ -431,9 +434,10 @@ def _fingerprint(identity: dict, source_path: Path, reader, texts: list[str], pa
     files = None if isinstance(reader, ReplayBuffer) else dataset_signature(reader.dataset)["files"]
     return {"source": str(source_path.resolve()), "source_size": stat.st_size if stat else None,
             "source_mtime": stat.st_mtime if stat else None, "source_files": files, "episodes": episodes,
-            # parts of one file come from one numeric path: backends and precisions differ in the 3rd decimal
+            # parts of one file come from one numeric path: backends and precisions differ in the 3rd decimal,
+            # thread counts in the last bits
             "weights": identity["weights"], "precision": identity["precision"], "autocast": str(identity["autocast"]),
-            "backend": identity["backend"],
+            "backend": identity["backend"], "threads": identity["threads"],
             # parts of whole episodes, cut from the whole dataset (those of the older rule, which could cut an
             # episode, are refused as other settings)
             "chunk_frames": CHUNK_FRAMES, "part_frames": part_frames, "parts": "whole episodes", **settings}
@@ -551,7 +555,7 @@ def _relabel(model, source, out, into, hold: contextlib.ExitStack, *, text, text
     reader, source_path, is_buffer = open_source(source, camera, frame_offset)
     if ray_engine is not None:  # the actors' numeric path: here's, on CPUs here; else asked of a probe actor
         if ray_options.ray_address is None and ray_options.actor_gpus == 0:
-            probed = _model_identity(model.load())
+            probed = _model_identity(model.load(), threads=max(1, int(ray_options.actor_cpus)))
         else:
             probed = ray_engine.probe(_actor_identity, spec, ray_options.actor_gpus, ray_options.actor_cpus)
         identity, info = probed["identity"], probed
@@ -655,6 +659,7 @@ def _relabel(model, source, out, into, hold: contextlib.ExitStack, *, text, text
                  "image_sha256": image_sha},
         "model": {"arch": info["arch"], "weights_sha256": fingerprint["weights"], "precision": fingerprint["precision"],
                   "autocast": fingerprint["autocast"], "backend": fingerprint["backend"],
+                  "threads": fingerprint["threads"],
                   "image_size": info["image_size"]},
         "source": {"path": str(source_path.resolve()),
                    "format": "replay-buffer" if is_buffer else reader.dataset.format,
