@@ -772,8 +772,8 @@ def _finished_shards(target: Path, fingerprint: dict, flag: str, hold: contextli
             check_settings(manifest, {**fingerprint, **numeric, "shard": f"{index}/{count}"},
                            holds=f"{name} of a relabelling", write=False,
                            remedy=f"merge with the flags the shards were scored with, or score {name} again (remove "
-                                  f"{folder.name}); every shard must be scored from the same dataset, model, "
-                                  f"numeric path and goal")
+                                  f"{folder.name}); every shard must be scored from the same dataset, model, goal "
+                                  f"and numeric path ({', '.join(NUMERIC_PATH)}: \"now\" is shard 0/{count}'s)")
             if not (folder / _COMPLETE).is_file():
                 done = len(list(folder.glob("part-*.parquet")))
                 raise SettingError(literal(name) + " of " + literal(target) + " is unfinished (" + literal(done)
