@@ -124,7 +124,8 @@ def test_one_process_three_shards_and_two_ray_actors_write_the_same_bytes(model_
     for name in ("sh", "ray"):
         assert filecmp.cmp(tmp_path / "one.parquet", tmp_path / f"{name}.parquet", shallow=False), name
         assert reward_metadata(tmp_path / f"{name}.parquet") == reward_metadata(tmp_path / "one.parquet")
-        assert reward_metadata(tmp_path / f"{name}.parquet")["model"]["threads"] == 1
+        model = reward_metadata(tmp_path / f"{name}.parquet")["model"]
+        assert model["threads"] == 1 and model["device"] == "cpu" and model["numerics"].endswith("fp32")
         files = _data_files(tmp_path / "one")
         assert files and files == _data_files(tmp_path / name)
         for rel in files:  # the rewarded datasets' data, row by row
@@ -161,6 +162,8 @@ def test_merge_refuses_missing_unfinished_foreign_and_stale_shards(tiny_rn, mode
             run(shard=(1, 3))
     finally:
         torch.set_num_threads(threads)
+    with pytest.raises(ValueError, match="shard 1/3 of a relabelling with other settings .*batch_size"):
+        run(shard=(1, 3), batch_size=3)  # other batches: other last bits
     with pytest.raises(ValueError, match="shard 1/3 of a relabelling with other settings .*text"):
         relabel_dataset(_spec(model_dir), tmp_path / "d", out, text="a", progress=False, part_frames=4, shard=(1, 3))
     run(shard=(1, 3))  # finished now

@@ -378,9 +378,11 @@ def _model_identity(model, threads: int | None = None) -> dict:
     this process's: a reduction's last bits follow them), and what the output's metadata needs."""
     import torch
 
+    from .model import numerics_path
     from .modelspec import model_fingerprint
 
-    identity = {**model_fingerprint(model), "threads": threads or torch.get_num_threads()}
+    identity = {**model_fingerprint(model), "threads": threads or torch.get_num_threads(),
+                "numerics": numerics_path(model.device, model.autocast_dtype())}  # the CPU's ISA, or the GPU
     return {"identity": identity, "gamma": float(model.gamma), "arch": model.config.arch,
             "image_size": model.image_size}
 
@@ -420,7 +422,8 @@ class _ActorWork:
                           batch_size=self.batch_size)
 
 
-NUMERIC_PATH = ("precision", "autocast", "backend", "threads")  # where the numbers came from: a merge's shards agree
+# where the numbers came from (a merge's shards agree on it): each changes a reward's last bits
+NUMERIC_PATH = ("precision", "autocast", "backend", "threads", "device", "numerics")
 
 
 def _fingerprint(identity: dict, source_path: Path, reader, texts: list[str], part_frames: int, **settings) -> dict:
@@ -437,7 +440,8 @@ def _fingerprint(identity: dict, source_path: Path, reader, texts: list[str], pa
             # parts of one file come from one numeric path: backends and precisions differ in the 3rd decimal,
             # thread counts in the last bits
             "weights": identity["weights"], "precision": identity["precision"], "autocast": str(identity["autocast"]),
-            "backend": identity["backend"], "threads": identity["threads"],
+            "backend": identity["backend"], "threads": identity["threads"], "device": identity["device"],
+            "numerics": identity["numerics"],
             # parts of whole episodes, cut from the whole dataset (those of the older rule, which could cut an
             # episode, are refused as other settings)
             "chunk_frames": CHUNK_FRAMES, "part_frames": part_frames, "parts": "whole episodes", **settings}
@@ -609,7 +613,7 @@ def _relabel(model, source, out, into, hold: contextlib.ExitStack, *, text, text
     target = out if out is not None else into.with_name(into.name + ".rewards.parquet")
     flag = "out" if out is not None else "into"
     fingerprint = _fingerprint(identity, source_path, reader, keys, part_frames, text=text, image=image_sha,
-                               units=units, camera=camera, frame_offset=frame_offset)
+                               units=units, camera=camera, frame_offset=frame_offset, batch_size=batch_size)
     start_time = time.perf_counter()
     if merge:  # the shards' parts, checked; their numeric path is the output's
         shard_parts, fingerprint, parts_dirs = _finished_shards(
@@ -659,7 +663,8 @@ def _relabel(model, source, out, into, hold: contextlib.ExitStack, *, text, text
                  "image_sha256": image_sha},
         "model": {"arch": info["arch"], "weights_sha256": fingerprint["weights"], "precision": fingerprint["precision"],
                   "autocast": fingerprint["autocast"], "backend": fingerprint["backend"],
-                  "threads": fingerprint["threads"],
+                  "threads": fingerprint["threads"], "device": fingerprint["device"],
+                  "numerics": fingerprint["numerics"],
                   "image_size": info["image_size"]},
         "source": {"path": str(source_path.resolve()),
                    "format": "replay-buffer" if is_buffer else reader.dataset.format,
@@ -690,6 +695,10 @@ def _relabel(model, source, out, into, hold: contextlib.ExitStack, *, text, text
             if ray_engine is not None:
                 bar.update(table.num_rows)
         bar.close()
+        unwritten = [k for k in todo if not part_files[k].is_file()]
+        if unwritten:  # (every part's rows come back whole, or the run raises: this would be a bug)
+            raise RuntimeError(f"parts {unwritten} of {parts_dir} were not scored; run the command again to "
+                               f"score them")
         if shard is not None:  # the merge's sign that this shard is whole
             atomic_write_json(parts_dir / _COMPLETE, {"parts": picked, "of": len(parts), "episodes": len(selected),
                                                       "frames": total_run})
@@ -751,9 +760,13 @@ def _finished_shards(target: Path, fingerprint: dict, flag: str, hold: contextli
     missing = sorted(set(range(count)) - found[count])
     if missing:
         listed = ", ".join(f"{i}/{count}" for i in missing)
+        written = next((p for p in (target, Path(str(target).removesuffix(".rewards.parquet"))) if p.exists()), None)
         raise SettingError(f"shard{'s' if len(missing) > 1 else ''} " + literal(listed) + " of " + literal(target)
                            + " missing: score " + ("it" if len(missing) == 1 else "them") + " with {} "
-                           + literal(listed.split(", ")[0]) + " (and the same flags), then merge", "shard")
+                           + literal(listed.split(", ")[0]) + " (and the same flags), then merge"
+                           + ("" if written is None else "; " + literal(written) + " exists, so a merge may have "
+                              "written it and been stopped while removing the shards' folders: then remove the "
+                              "folders left (" + literal(target.name) + ".shard-*)"), "shard")
     files: dict[int, Path] = {}
     numeric = None
     for index in range(count):
@@ -795,23 +808,30 @@ def _finished_shards(target: Path, fingerprint: dict, flag: str, hold: contextli
     return files, {**fingerprint, **numeric}, [shard_folder(target, i, count) for i in range(count)]
 
 def _remove_leftover_parts(into: Path, source_path: Path) -> bool:
-    """Remove the parts folder a run left when it was stopped after writing `into` (the rewarded dataset of
-    `source_path`) and before its clean-up; True when it did. A parts folder that is in use, or that
-    belongs to other work, is kept."""
+    """Remove the parts folder (or a merge's shard folders) a run left when it was stopped after writing
+    `into` (the rewarded dataset of `source_path`) and before its clean-up; True when it did. A folder that
+    is in use, or that belongs to other work, is kept."""
     from .data import open_dataset
 
-    leftover = into.with_name(into.name + ".rewards.parquet.parts")
-    if not (leftover / _MANIFEST).is_file():
+    target = into.with_name(into.name + ".rewards.parquet")
+    leftovers = [p for p in [target.with_name(target.name + ".parts"), *_shard_folders(target)[1]]
+                 if (p / _MANIFEST).is_file()]
+    if not leftovers:
         return False
     try:
         written = reward_metadata(data_files(open_dataset(into))[0])["source"]["path"]
-        with lock_folder(leftover, "relabel", "--into"):
-            if written != str(source_path.resolve()):
-                return False
-            shutil.rmtree(leftover)
-    except (ValueError, OSError, IndexError, KeyError):  # not ours, unreadable, or in use: keep it
+    except (ValueError, OSError, IndexError, KeyError):  # not ours, or unreadable: keep them
         return False
-    return True
+    removed = False
+    for leftover in leftovers:
+        try:
+            with lock_folder(leftover, "relabel", "--into"):
+                if written == str(source_path.resolve()):
+                    shutil.rmtree(leftover)
+                    removed = True
+        except (ValueError, OSError):  # in use: keep it
+            continue
+    return removed
 
 
 def _check_rewardable(reader: "DatasetSource", into: Path, link_videos: bool) -> None:
