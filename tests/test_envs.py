@@ -183,13 +183,15 @@ def test_backend_failure_says_what_to_install(monkeypatch):
     import sys
 
     monkeypatch.delenv("MUJOCO_GL", raising=False)
-    monkeypatch.setattr(mw, "_CHOSEN", None)
+    from open_liv.envs import rendering
+
+    monkeypatch.setattr(rendering, "_CHOSEN", None)
     with pytest.raises(RuntimeError, match="mujoco was imported before"):
-        mw.select_gl_backend()
+        rendering.select_gl_backend()
     monkeypatch.delitem(sys.modules, "mujoco")  # as in a fresh process
-    monkeypatch.setattr(mw, "BACKENDS", ("no-such-backend",))
+    monkeypatch.setattr(rendering, "BACKENDS", ("no-such-backend",))
     with pytest.raises(RuntimeError, match="no headless OpenGL backend.*setup_system.sh"):
-        mw.select_gl_backend()
+        rendering.select_gl_backend()
 
 
 def test_demos_write_a_lerobot_dataset_with_success_labels(tmp_path):

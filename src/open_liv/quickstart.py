@@ -14,7 +14,7 @@ import dataclasses
 import json
 import shutil
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Literal, Optional
 
@@ -30,13 +30,17 @@ TABLE_METRICS = (("voc_text", "VOC (text goal)"), ("voc_other_text", "VOC, other
 
 @dataclass
 class QuickstartConfig:
-    """The main job on a CPU in one command: generate MetaWorld demos, train a tiny LIV model from
-    scratch, and compare its rewards on held-out episodes with the untrained model's."""
+    """The main job on a CPU in one command: generate a suite's demos (MetaWorld, or the kitchen with
+    --suite kitchen), train a tiny LIV model from scratch, and compare its rewards on held-out episodes with
+    the untrained model's."""
 
     out: Path = Path("runs/quickstart")
     """Everything goes here: data/, train/ (with final/), eval/, metrics.json, figures."""
-    tasks: list[str] = field(default_factory=lambda: list(DEFAULT_TASKS))
-    """MetaWorld tasks (space- or comma-separated; see the task table)."""
+    suite: str = "metaworld"
+    """The simulated suite: metaworld or kitchen."""
+    tasks: Optional[list[str]] = None
+    """The suite's tasks (space- or comma-separated; default: MetaWorld's six of the studies, the kitchen's
+    five of the paper)."""
     episodes: int = 15
     """Expert training episodes per task."""
     heldout_episodes: int = 5
@@ -74,16 +78,27 @@ class QuickstartConfig:
             d.pop(k)
         if d["image_size"] is None:  # absent at its default: quickstart folders made before it still match
             d.pop("image_size")
+        if d["suite"] == "metaworld":  # likewise for the suite
+            d.pop("suite")
         return d
 
     def task_names(self) -> list[str]:
+        if self.tasks is None:
+            return list(DEFAULT_TASKS) if self.suite == "metaworld" else list(_suite_defaults(self.suite))
         return [t.strip() for item in self.tasks for t in item.split(",") if t.strip()]
 
     def validate(self) -> None:
-        from .tasks import get_task
+        from .envs.suite import suite_task, suite_tasks
 
+        try:
+            suite_tasks(self.suite)
+        except ValueError as e:
+            raise SettingError("{} " + literal(e), "suite") from None
         for name in self.task_names():
-            get_task(name)  # unknown names list the table
+            try:
+                suite_task(name, self.suite)  # unknown names (or another suite's) list the suite's table
+            except ValueError as e:
+                raise SettingError("{}: " + literal(e), "tasks") from None
         if not self.task_names():
             raise SettingError("{} is empty", "tasks")
         for name in ("episodes", "heldout_episodes", "steps", "batch_size", "size"):
@@ -138,6 +153,12 @@ class QuickstartRecord:
         atomic_write_json(self.path, {"config": self.identity, "done": self.done})
 
 
+def _suite_defaults(suite: str) -> tuple[str, ...]:
+    from .envs.suite import get_suite
+
+    return get_suite(suite).default_tasks
+
+
 def run_quickstart(config: QuickstartConfig, say: Callable[[str], None] = print) -> QuickstartResult:
     """Run (or continue) the quickstart in `config.out`; `say` prints each stage's progress. The folder
     is locked for the run's life: a second quickstart into it is refused at once."""
@@ -180,7 +201,8 @@ def _run_locked(config: QuickstartConfig, say: Callable[[str], None], hold: cont
             target = out / "data" / split
             if target.exists():  # an interrupted write of ours: start the split again
                 shutil.rmtree(target)
-            summary = generate(DemoConfig(out=target, tasks=tasks, episodes=episodes, failures=failures,
+            summary = generate(DemoConfig(out=target, suite=config.suite, tasks=tasks, episodes=episodes,
+                                          failures=failures,
                                           failure_kind=config.failure_kind, size=config.size, split=split,
                                           seed=config.seed, workers=config.workers), progress=config.progress)
             rates = ", ".join(f"{t} {sum(f)}/{len(f)}" for t, f in summary.expert.items())
@@ -259,15 +281,15 @@ def recipe_summary(preset) -> str:
 
 def _evaluate(config: QuickstartConfig) -> dict:
     from .data import open_dataset
+    from .envs.suite import suite_tasks
     from .evaluation import evaluate_dataset
     from .model import create_model
     from .scoring import save_evaluation
-    from .tasks import TASKS
     from .training import load_checkpoint
 
     out = config.out
     dataset = open_dataset(out / "data" / "heldout")
-    paraphrases = {t.instruction: t.paraphrases for t in TASKS.values()}
+    paraphrases = {t.instruction: t.paraphrases for t in suite_tasks(config.suite).values()}
     models = {"untrained": untrained_model(config.arch, config.seed, config.image_size),
               "trained": create_model(out / "train" / "final")}
     results = {}
@@ -285,6 +307,9 @@ def _evaluate(config: QuickstartConfig) -> dict:
     return summary
 
 
+SUITE_TITLES = {"metaworld": "MetaWorld", "kitchen": "FrankaKitchen"}
+
+
 def make_figures(out: Path) -> list[Path]:
     """OUT/progress_curves.png and OUT/confusion.png from the saved evaluation (no model needed)."""
     from .plots import progress_curves
@@ -294,7 +319,8 @@ def make_figures(out: Path) -> list[Path]:
     curves = {name: json.loads((out / "eval" / name / "curves.json").read_text()) for name in ("trained", "untrained")}
     paths = [progress_curves({f"trained ({summary['train_steps']} steps)": curves["trained"],
                               "untrained": curves["untrained"]}, out / "progress_curves.png",
-                             title=f"successful held-out episodes, {len(summary['config']['tasks'])} MetaWorld tasks")]
+                             title=f"successful held-out episodes, {len(summary['config']['tasks'])} "
+                                   f"{SUITE_TITLES.get(summary['config'].get('suite', 'metaworld'), '')} tasks")]
     shutil.copyfile(out / "eval" / "trained" / "confusion.png", out / "confusion.png")
     return paths + [out / "confusion.png"]
 

@@ -1,5 +1,5 @@
-"""The language task table of the MetaWorld suite: one instruction per task for training, and
-paraphrases that training never uses, to test rewards on wording a model has not seen."""
+"""The language task tables of the simulated suites (MetaWorld, FrankaKitchen): one instruction per task
+for training, and paraphrases that training never uses, to test rewards on wording a model has not seen."""
 
 from __future__ import annotations
 
@@ -8,12 +8,15 @@ from dataclasses import dataclass
 
 @dataclass(frozen=True)
 class Task:
-    """A MetaWorld v3 task with its training instruction and held-out paraphrases."""
+    """A simulated task with its training instruction and held-out paraphrases; `env_name` is the name its
+    simulator knows it by, `paper` the paper's name for it where the paper evaluates it."""
 
     name: str
     env_name: str
     instruction: str
     paraphrases: tuple[str, ...]
+    suite: str = "metaworld"
+    paper: str | None = None
 
 
 TASKS: dict[str, Task] = {t.name: t for t in (
@@ -44,9 +47,52 @@ DEFAULT_TASKS = ["drawer-open", "drawer-close", "faucet-open", "faucet-close", "
 """The six-task suite the quickstart and the studies train and score on."""
 
 
-def get_task(name: str) -> Task:
-    """A task by short name (`drawer-open`) or MetaWorld name (`drawer-open-v3`)."""
-    for task in TASKS.values():
+KITCHEN_TASKS: dict[str, Task] = {t.name: t for t in (
+    # the paper's five (R3M's kitchen tasks, with the paper's fixed instructions), then the env's other two
+    Task("microwave", "microwave", "open microwave",
+         ("open the microwave door", "pull the microwave door open", "swing the microwave open"),
+         "kitchen", "kitchen_micro_open-v3"),
+    Task("slide-cabinet", "slide cabinet", "slide cabinet",
+         ("slide the cabinet door open", "push the sliding door to the side", "open the sliding cabinet"),
+         "kitchen", "kitchen_sdoor_open-v3"),
+    Task("hinge-cabinet", "hinge cabinet", "open left door",
+         ("swing the cabinet door open", "pull the hinged cabinet door open", "open the wall cabinet's door"),
+         "kitchen", "kitchen_ldoor_open-v3"),
+    Task("bottom-burner", "bottom burner", "turn on stove",
+         ("turn the stove knob", "switch the burner on", "twist the oven knob on"),
+         "kitchen", "kitchen_knob1_on-v3"),
+    Task("light-switch", "light switch", "switch on light",
+         ("turn the light on", "flip the light switch", "push the light switch"),
+         "kitchen", "kitchen_light_on-v3"),
+    Task("top-burner", "top burner", "turn on the top burner",
+         ("twist the top stove knob", "switch the upper burner on", "turn the upper oven knob"), "kitchen"),
+    Task("kettle", "kettle", "move the kettle to the top burner",
+         ("put the kettle on the back burner", "lift the kettle onto the top left burner",
+          "move the kettle back"), "kitchen"),
+)}
+
+KITCHEN_PAPER_TASKS = [t.name for t in KITCHEN_TASKS.values() if t.paper]
+"""The paper's five kitchen tasks (its task-mapping table), which the kitchen studies train and score on."""
+
+SUITE_TASKS: dict[str, dict[str, Task]] = {"metaworld": TASKS, "kitchen": KITCHEN_TASKS}
+
+
+def find_task(name: str, table: dict[str, Task], suite: str) -> Task:
+    """A task of `table` (the suite `suite`'s) by short name or simulator name; an unknown one names the
+    table's tasks, and the built-in suite it belongs to if it is another's."""
+    for task in table.values():
         if name in (task.name, task.env_name):
             return task
-    raise ValueError(f"unknown MetaWorld task {name!r}; known: {', '.join(TASKS)}")
+    elsewhere = [s for s, other in SUITE_TASKS.items() if s != suite
+                 and any(name in (t.name, t.env_name) for t in other.values())]
+    hint = f" ({name!r} is a task of the {elsewhere[0]} suite: pass --suite {elsewhere[0]})" if elsewhere else ""
+    label = "MetaWorld" if suite == "metaworld" else f"{suite} suite"
+    raise ValueError(f"unknown {label} task {name!r}{hint}; known: {', '.join(table)}")
+
+
+def get_task(name: str, suite: str = "metaworld") -> Task:
+    """A task of a built-in suite by short name (`drawer-open`) or its simulator's name (`drawer-open-v3`)
+    (`envs.suite.suite_task` finds registered suites' tasks too)."""
+    if suite not in SUITE_TASKS:
+        raise ValueError(f"unknown suite {suite!r}; built-in suites: {', '.join(SUITE_TASKS)}")
+    return find_task(name, SUITE_TASKS[suite], suite)

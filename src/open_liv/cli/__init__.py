@@ -47,13 +47,13 @@ _COMMANDS: dict[str, Command | dict[str, Command]] = {
                        _command("rewards.relabel_command")),
     "report": Command("A self-contained HTML reward report of an evaluation, a video or an episode.",
                       _command("rewards.report_command")),
-    "plan": Command("Plan MetaWorld episodes with a reward (CEM/MPPI/random) from a warm start.",
+    "plan": Command("Plan episodes of a suite's task with a reward (CEM/MPPI/random) from a warm start.",
                     _command("sim.plan_command")),
     "train": Command("Train a LIV model (presets: finetune, pretrain, cpu-small, cpu-small-vipl) or resume one.",
                      _command("learners.train_command"), given=True),
     "bc": {"train": Command("Behaviour cloning on frozen embeddings (the paper's LCBC).",
                             _command("learners.bc_train_command"), given=True),
-           "eval": Command("Roll out a bc run's checkpoints in MetaWorld on held-out placements.",
+           "eval": Command("Roll out a bc run's checkpoints in its suite on held-out placements.",
                            _command("learners.bc_eval_command"))},
     "rl": {"train": Command("SAC in MetaWorld from a LIV reward of the rendered frames (or the oracle, sparse, mix).",
                             _command("rl.rl_train_command"), given=True),
@@ -61,11 +61,21 @@ _COMMANDS: dict[str, Command | dict[str, Command]] = {
                            _command("rl.rl_eval_command"))},
     "data": {"check": Command("Validate a dataset: a summary and every problem found.",
                               _command("data.data_check_command"))},
-    "demos": {"metaworld": Command("MetaWorld demonstrations (scripted experts and failures) as a LeRobot dataset.",
-                                   _command("sim.demos_command"))},
+    "demos": Command("A suite's demonstrations (scripted experts and failures) as a LeRobot dataset (--suite).",
+                     _command("sim.demos_command")),
     "quickstart": Command("The main job on a CPU: demos, a tiny LIV trained from scratch, rewards vs untrained.",
                           _command("sim.quickstart_command")),
 }
+
+
+# `liv demos metaworld` (its spelling before the suite interface) and `liv demos kitchen` mean `--suite NAME`
+_SUITE_WORDS = {"demos": ("metaworld", "kitchen")}
+
+
+def _suite_word(argv: list[str]) -> list[str]:
+    if len(argv) >= 2 and argv[1] in _SUITE_WORDS.get(argv[0], ()):
+        return [argv[0], "--suite", argv[1], *argv[2:]]
+    return argv
 
 
 def _usage(commands: dict, prog: str) -> str:
@@ -128,7 +138,7 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     _show_library_messages()
     try:
-        command, prog, command_argv = _resolve(_COMMANDS, argv, "liv")
+        command, prog, command_argv = _resolve(_COMMANDS, _suite_word(argv), "liv")
         kind, handler = command.load()
         args = tyro.cli(kind, args=command_argv, prog=prog)
         return handler(args, command_argv) if command.given else handler(args)

@@ -143,9 +143,9 @@ def bc_train(args, argv: list[str]) -> int:
 @optional_flags
 @dataclass
 class BCEvalArgs:
-    """Roll out a `liv bc train` run's checkpoints in MetaWorld on held-out placements (never the demos'),
-    each frame rendered at the training size and camera and embedded by the same frozen encoder.
-    Success = MetaWorld's flag at any step within --max-steps. Writes RUN/eval.json (per task and
+    """Roll out a `liv bc train` run's checkpoints in the suite of its demos (MetaWorld, the kitchen) on held-out
+    placements (never the demos'), each frame rendered at the training size and camera and embedded by the same
+    frozen encoder. Success = the suite's flag at any step within --max-steps. Writes RUN/eval.json (per task and
     checkpoint; the best and the last), success entries in RUN/metrics.jsonl, RUN/success.png and
     RUN/videos/ (MP4 + GIF with the instruction on the frame)."""
 
@@ -166,6 +166,8 @@ class BCEvalArgs:
     placement_set: int = 0
     """Which disjoint set of --episodes-per-task placements per task to roll out on (0, 1, ...): give each
     policy seed its own set so that placement noise shows in the spread between seeds."""
+    suite: Optional[str] = None
+    """The suite to roll out in (default: the one the policy's demos were made in; another is refused)."""
 
 
 def bc_eval(args: BCEvalArgs) -> int:
@@ -173,7 +175,7 @@ def bc_eval(args: BCEvalArgs) -> int:
 
     summary = evaluate_run(args.run, episodes_per_task=args.episodes_per_task, max_steps=args.max_steps,
                            checkpoints=args.checkpoints, tasks=args.tasks, workers=args.workers, videos=args.videos,
-                           placement_set=args.placement_set)
+                           placement_set=args.placement_set, suite=args.suite)
     steps = sorted(summary["checkpoints"], key=int)
     tasks = summary["tasks"]
     print(f"{'step':>8} " + " ".join(f"{t:>14}" for t in tasks) + f" {'mean':>6}")

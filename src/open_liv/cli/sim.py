@@ -1,4 +1,5 @@
-"""`liv plan`, `liv demos metaworld`, `liv quickstart`: the commands that reach a simulator."""
+"""`liv plan`, `liv demos --suite SUITE` (`liv demos metaworld`), `liv quickstart`: the commands that reach
+a simulator."""
 
 from __future__ import annotations
 
@@ -9,7 +10,9 @@ from ..flags import optional_flags
 
 def plan(args) -> int:
     try:
-        from ..envs.metaworld import select_gl_backend  # noqa: F401 (the sim extra is optional)
+        import gymnasium  # noqa: F401
+
+        from ..envs.rendering import select_gl_backend  # noqa: F401 (the sim extra is optional)
     except ImportError as e:
         raise SystemExit(f"liv plan needs the simulation extra: pip install 'open-liv[sim]' ({e})") from None
     from ..planning import run_plan
@@ -53,7 +56,7 @@ def _demo_config():
     return DemoConfig
 
 
-def demos_metaworld(args) -> int:
+def demos(args) -> int:
     import time
 
     from ..envs.demos import generate
@@ -93,7 +96,7 @@ def plan_command():
 
 
 def demos_command():
-    return optional_flags(_demo_config()), demos_metaworld
+    return optional_flags(_demo_config()), demos
 
 
 def quickstart_command():

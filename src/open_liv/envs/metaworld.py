@@ -8,71 +8,20 @@ changing scene flags there makes later envs render black.
 from __future__ import annotations
 
 import functools
-import os
-import subprocess
-import sys
 from dataclasses import dataclass
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
-from ..tasks import Task, get_task
+from ..tasks import DEFAULT_TASKS, TASKS, Task, get_task
+from .rendering import BACKENDS, select_gl_backend  # noqa: F401 (their home before the suite interface)
+from .suite import Suite
 
-BACKENDS = ("egl", "osmesa")
 # The cameras every MetaWorld v3 scene names (the env checks the model's own list too).
 CAMERAS = ("topview", "corner", "corner2", "corner3", "corner4", "behindGripper", "gripperPOV")
 # Cameras whose image MuJoCo produces rotated by 180 degrees (their up axis points down).
 ROTATED_CAMERAS = ("corner",)
-_CHECK = "import mujoco; c = mujoco.GLContext(8, 8); c.make_current(); c.free()"
-
-
-_CHOSEN: str | None = None
-
-
-def _try_backend(backend: str) -> str | None:
-    """None when MuJoCo can make a GL context with `backend` (checked in a fresh process), else why not."""
-    env = {**os.environ, "MUJOCO_GL": backend, "PYOPENGL_PLATFORM": backend}
-    result = subprocess.run([sys.executable, "-c", _CHECK], env=env, capture_output=True, text=True, timeout=120)
-    if result.returncode == 0:
-        return None
-    return (result.stderr.strip().splitlines() or ["no output"])[-1][:200]
-
-
-def select_gl_backend() -> str:
-    """Pick a headless OpenGL backend (EGL, then OSMesa) before MuJoCo is imported.
-
-    A backend named in $MUJOCO_GL is checked and used. Raises RuntimeError saying what to install
-    when it (or, without $MUJOCO_GL, each of EGL and OSMesa) fails.
-    """
-    global _CHOSEN
-    if _CHOSEN is not None and os.environ.get("MUJOCO_GL") == _CHOSEN:
-        return _CHOSEN
-    requested = os.environ.get("MUJOCO_GL")
-    if requested:
-        if "mujoco" not in sys.modules:
-            error = _try_backend(requested)
-            if error:
-                raise RuntimeError(f"MUJOCO_GL={requested} does not work here ({error}). Unset it to let open-liv "
-                                   f"pick EGL or OSMesa, or on Debian/Ubuntu run `sudo bash scripts/setup_system.sh`")
-        _CHOSEN = requested
-        return requested
-    if "mujoco" in sys.modules:
-        raise RuntimeError("mujoco was imported before a headless OpenGL backend was chosen; set MUJOCO_GL=egl "
-                           "(or osmesa) before importing mujoco or metaworld, or import open_liv.envs first")
-    errors = []
-    for backend in BACKENDS:
-        error = _try_backend(backend)
-        if error is None:
-            os.environ["MUJOCO_GL"] = _CHOSEN = backend
-            os.environ.setdefault("PYOPENGL_PLATFORM", backend)
-            return backend
-        errors.append(f"{backend}: {error}")
-    raise RuntimeError("no headless OpenGL backend works for MuJoCo (" + "; ".join(errors) + "). On Debian/Ubuntu run "
-                       "`sudo bash scripts/setup_system.sh` (installs libegl1 libgl1-mesa-dri libosmesa6), or set "
-                       "MUJOCO_GL to a backend that works here")
-
-
 @functools.lru_cache(maxsize=32)
 def _mt1(env_name: str, seed: int):
     """metaworld.MT1 (about 1 s: it resets an env 50 times to draw its placement list), once per process."""
@@ -236,3 +185,21 @@ def expert_policy(task: str | Task):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         return ENV_POLICY_MAP[task.env_name]()
+
+
+def _make(task: str, *, size: int, camera: str, seed: int, hide_goal_marker: bool = False,
+          mt1_seed: int | None = None) -> MetaWorldEnv:
+    return MetaWorldEnv(task, size=size, camera=camera, seed=seed, mt1_seed=mt1_seed, goal_marker=not hide_goal_marker)
+
+
+def _expert(env: MetaWorldEnv, task: str | None = None):
+    return expert_policy(task or env.task)
+
+
+SUITE = Suite(
+    name="metaworld", title="MetaWorld", tasks=TASKS, default_tasks=tuple(DEFAULT_TASKS), cameras=CAMERAS,
+    default_camera="corner", fps=80, episode_steps=500, demo_steps=300, state_dim=18, action_dim=4,
+    robot_type="sawyer", extra="sim",
+    make_env=_make, expert=_expert, state=lambda obs: np.asarray(obs[:18], dtype=np.float32),  # the current half
+    options=("hide_goal_marker", "mt1_seed"))
+"""MetaWorld v3 (the paper's first suite): 80 Hz control, 500-step episodes, MetaWorld's own scripted experts."""

@@ -1,4 +1,4 @@
-"""The one table of MetaWorld placement seeds: which seeds each use of the simulator draws its object
+"""The one table of placement seeds (every suite's): which seeds each use of a simulator draws its
 placements from. The ranges are disjoint (a test checks it), so no evaluation ever starts from a
 placement a demo split trained on."""
 
@@ -19,6 +19,9 @@ PLACEMENT_RANGES: dict[str, range] = {
     "rl/train": range(15_100_011, 15_100_011 + 1_000_000 * 100),
     # `liv rl train`'s evaluations and `liv rl eval`: set p, episode i resets to start + 1 000 p + i
     "rl/eval": range(115_100_011, 115_100_011 + 1_000 * 100),
+    # `benchmarks/kitchen_experts.py`, the experts' success table: a task's episode i resets to
+    # start + 1 000 (crc32(task) % 1 000) + i, placements no expert was tuned on
+    "experts": range(115_200_011, 115_200_011 + 1_000 * 1_000),
 }
 
 
@@ -60,3 +63,11 @@ def rl_eval_seeds(episodes: int, placement_set: int = 0) -> list[int]:
         raise ValueError(f"an RL evaluation has 1..1000 episodes per placement set; got {episodes}")
     base = PLACEMENT_RANGES["rl/eval"][0] + 1_000 * placement_set
     return [_checked("rl/eval", base + i) for i in range(episodes)]
+
+
+def expert_check_seeds(task: str, episodes: int) -> list[int]:
+    """The reset seeds of a task's episodes in the experts' success table."""
+    if not 0 < episodes <= 1_000:
+        raise ValueError(f"the experts' table has 1..1000 episodes per task; got {episodes}")
+    base = PLACEMENT_RANGES["experts"][0] + 1_000 * (zlib.crc32(task.encode()) % 1_000)
+    return [_checked("experts", base + i) for i in range(episodes)]

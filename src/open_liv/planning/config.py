@@ -15,17 +15,20 @@ from .planners import CEMConfig, MPPIConfig
 
 @dataclass
 class PlanArgs:
-    """Plan with a reward in MetaWorld: each episode starts from the scripted expert's state some steps
-    before its first success on a held-out placement; CEM (one open-loop plan, the paper's protocol) or
-    MPPI (receding horizon) searches action sequences on the true simulator, scored by the reward's value
-    of their final frame toward the goal, and the plan is executed. Success = MetaWorld's success flag
+    """Plan with a reward in a simulated suite (MetaWorld, or the kitchen with --suite kitchen): each episode
+    starts from the scripted expert's state some steps before its first success on a held-out placement; CEM
+    (one open-loop plan, the paper's protocol) or MPPI (receding horizon) searches action sequences on the true
+    simulator, scored by the reward's value of their final frame toward the goal, and the plan is executed.
+    Success = the suite's success flag
     at any executed step. Writes OUT/summary.json, OUT/episodes/*.json, OUT/values.png and videos; a
     killed run continues where it stopped (`liv plan`; `run_plan`)."""
 
     task: str
-    """MetaWorld task (see the task table, e.g. drawer-close)."""
+    """The suite's task (see its task table, e.g. drawer-close, or microwave with --suite kitchen)."""
     out: Path
     """Output folder."""
+    suite: str = "metaworld"
+    """The simulated suite: metaworld or kitchen."""
     model: ModelSpec = field(default_factory=ModelSpec)
     """The reward's model (with --reward model)."""
     text: Optional[str] = None
@@ -33,7 +36,8 @@ class PlanArgs:
     goal_image: Optional[Path] = None
     """An image goal (PNG/JPEG of the render's size) instead of --text."""
     reward: Literal["model", "oracle"] = "model"
-    """model: the LIV value of the final frame; oracle: MetaWorld's shaped reward of the final state."""
+    """model: the LIV value of the final frame; oracle: the suite's shaped reward of the final state (MetaWorld's
+    own; the kitchen's minus the task joints' distance from their goal)."""
     planner: Literal["cem", "mppi", "random"] = "cem"
     """cem, mppi, or random actions (the baseline; no reward)."""
     episodes: int = 20
@@ -65,10 +69,10 @@ class PlanArgs:
     """Executed steps (default: the CEM horizon; 20 for MPPI and random)."""
     size: Optional[int] = None
     """Render size (default: the model's input size; 112 with --reward oracle)."""
-    camera: str = "corner"
-    """MetaWorld camera (the one the model was trained on)."""
+    camera: Optional[str] = None
+    """The suite's camera, the one the model was trained on (default: MetaWorld corner, the kitchen default)."""
     hide_goal_marker: bool = False
-    """Render without MetaWorld's goal-site marker (use it where the model's demos were made with
+    """MetaWorld only: render without its goal-site marker (use it where the model's demos were made with
     `liv demos metaworld --hide-goal-marker`)."""
     seed: int = 0
     """Shifts the placements and seeds the planner's noise."""
@@ -79,9 +83,16 @@ class PlanArgs:
 
     def validate(self) -> None:
         """Every setting checked before anything is written: SettingErrors name the settings."""
-        from ..tasks import get_task
+        from ..envs.suite import suite_task, suite_tasks
 
-        get_task(self.task)  # an unknown task lists the table
+        try:
+            suite_tasks(self.suite)
+        except ValueError as e:
+            raise SettingError("{} " + literal(e), "suite") from None
+        try:
+            suite_task(self.task, self.suite)  # an unknown task (or another suite's) lists the suite's table
+        except ValueError as e:
+            raise SettingError("{} " + literal(e), "task") from None
         check_text_goal(self.text)
         if self.reward == "oracle" or self.planner == "random":
             what = "{} oracle" if self.reward == "oracle" else "{} random"
@@ -127,14 +138,24 @@ class PlanArgs:
         except ValueError as e:
             raise SettingError("{} " + str(self.seed) + " with {} " + str(self.episodes) + ": " + literal(e), "seed",
                                "episodes") from None
+        from ..envs.suite import get_suite
+
+        suite = get_suite(self.suite)
+        try:
+            if self.camera is not None:
+                suite.check_camera(self.camera)
+            suite.check_options(hide_goal_marker=self.hide_goal_marker)
+        except ValueError as e:
+            raise SettingError("{}: " + literal(e), "suite") from None
         if self.reward == "model" and self.planner != "random" and self.model.model is None:
             raise SettingError("{} model scores plans with a model: give {} DIR (a trained model), or {} ARCH "
-                               "{} WEIGHTS; {} oracle plans on MetaWorld's own reward", "reward", "model", "model",
-                               "pretrained", "reward")
+                               "{} WEIGHTS; {} oracle plans on the suite's own shaped reward", "reward", "model",
+                               "model", "pretrained", "reward")
 
     def settings(self, image_size: int | None = None):
         """The worker-side settings (the goal image read, the planners' configs built); `image_size`: the
         model's input size, the default render size."""
+        from ..envs.suite import get_suite
         from .protocol import PlanSettings
 
         goal = None
@@ -154,10 +175,11 @@ class PlanArgs:
         mppi = dataclasses.replace(MPPIConfig(), horizon=given(self.horizon, 12),
                                    paths=given(self.paths, MPPIConfig.paths), iterations=self.iterations,
                                    shift_fill=given(self.mppi_shift_fill, MPPIConfig.shift_fill))
-        settings = PlanSettings(task=self.task, planner=self.planner, reward=reward,
+        settings = PlanSettings(task=self.task, suite=self.suite, planner=self.planner, reward=reward,
                                 model=self.model if reward == "model" else None,
                                 text=self.text, goal_image=goal, steps_before_success=self.steps_before_success,
-                                size=size, camera=self.camera, hide_goal_marker=self.hide_goal_marker, cem=cem,
+                                size=size, camera=self.camera or get_suite(self.suite).default_camera,
+                                hide_goal_marker=self.hide_goal_marker, cem=cem,
                                 mppi=mppi,
                                 receding=True if self.receding else None, steps=self.steps, seed=self.seed)
         try:
@@ -190,6 +212,18 @@ def training_render(model: ModelSpec) -> tuple[str, Path, dict] | None:
         except (OSError, ValueError, IndexError, TypeError):  # no run folder, or its dataset gone or unreadable
             return None
     return None
+
+
+def check_training_suite(config: PlanArgs) -> None:
+    """Refuse to plan in one suite with a model trained on another suite's demos (where its run records them)."""
+    from ..envs.suite import check_same_suite, suite_of_dataset
+
+    if config.reward != "model" or config.planner == "random":
+        return
+    found = training_render(config.model)
+    if found is not None:
+        given, data, info = found
+        check_same_suite(config.suite, suite_of_dataset(info), f"the model {given} (trained on {data})")
 
 
 def goal_marker_warning(config: PlanArgs) -> None:

@@ -8,7 +8,7 @@ from typing import Any, Callable, Iterator
 import numpy as np
 
 from ..jobs import SettingError, atomic_write_json, check_settings, claimed_folder, map_in_processes
-from .config import PlanArgs, goal_marker_warning
+from .config import PlanArgs, check_training_suite, goal_marker_warning
 from .protocol import WARM_STARTS, EpisodeRunner, PlanSettings, oracle_reference
 
 _runner: EpisodeRunner | None = None
@@ -63,6 +63,8 @@ def settings_record(settings: PlanSettings, model_id: str | None) -> dict[str, A
             del record[planner]
     if not record["hide_goal_marker"]:  # at its default it stays out: older folders still match
         del record["hide_goal_marker"]
+    if record["suite"] == "metaworld":  # likewise (folders from before the suite interface)
+        del record["suite"]
     defaults = {"cem": {"select": "best", "clip_samples": True}, "mppi": {"shift_fill": "repeat"}}
     for planner, options in defaults.items():  # options at their defaults stay out: older folders still match
         for name, default in options.items():
@@ -166,7 +168,7 @@ def _plan_to_folder(settings: PlanSettings, episodes: int, out, *, model_id: str
                "seconds_split": {k: float(np.mean([r["seconds"].get(k, 0.0) for r in played]))
                                  for k in ("physics", "render", "score", "execute")} if played else {},
                "settings": record}
-    ceiling = oracle_reference(settings.task, settings.steps_before_success)
+    ceiling = oracle_reference(settings.task, settings.steps_before_success, settings.suite)
     summary["oracle_reference"] = None if ceiling is None else {"steps_before_success": ceiling[0],
                                                               "success_rate": ceiling[1], "episodes": 20}
     atomic_write_json(out / "summary.json", summary)
@@ -184,13 +186,14 @@ def run_plan(config: PlanArgs, *, say: Callable[[str], None] = print, progress: 
     """`liv plan`: validate, claim OUT, load the model once (its engine converted here, not in every
     worker), plan and write the folder (`plan_to_folder`); returns its summary."""
     config.validate()
+    check_training_suite(config)  # a model trained in another suite is refused, naming both
     goal_marker_warning(config)  # the model's training renders, where its run records them
     with claimed_folder(config.out, "plan", own_files=("settings.json",)):  # locked while it is planned
         return _plan_claimed(config, say, progress)
 
 
 def _plan_claimed(config: PlanArgs, say: Callable[[str], None], progress: bool) -> dict[str, Any]:
-    from ..envs.metaworld import select_gl_backend
+    from ..envs.rendering import select_gl_backend
     from ..tasks import get_task
 
     select_gl_backend()
@@ -201,7 +204,7 @@ def _plan_claimed(config: PlanArgs, say: Callable[[str], None], progress: bool) 
         model_id, image_size = plan_model_id(model), model.image_size
     settings = config.settings(image_size)  # validated there, once
     if config.steps_before_success is None:
-        measured = get_task(config.task).name in WARM_STARTS
+        measured = config.suite == "metaworld" and get_task(config.task).name in WARM_STARTS
         say(f"warm start: {settings.steps_before_success} expert steps before success ("
             + ("the planning study's k for this task" if measured else "the planning study did not measure this "
                "task; the default") + "; --steps-before-success changes it)")

@@ -1,5 +1,5 @@
-"""The MetaWorld planning protocol: each episode starts from the scripted expert's state k steps
-before its first success on a held-out placement, and the planning study's k per task."""
+"""The planning protocol: each episode starts from the scripted expert's state k steps before its first
+success on a held-out placement of the suite's task, and the planning study's k per task."""
 
 from __future__ import annotations
 
@@ -23,13 +23,13 @@ def warm_start(env, seed: int, steps_before_success: int, *, max_steps: int = 30
     """
     import warnings
 
-    from ..envs.metaworld import expert_policy
+    from ..envs.suite import get_suite
 
     if steps_before_success < 1:
         raise ValueError(f"the warm start must be >= 1 step before success; got {steps_before_success}")
     warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high")  # MetaWorld's experts
     obs, _ = env.reset(seed=seed)
-    expert = expert_policy(env.task)
+    expert = get_suite(env.task.suite).expert(env)
     states = [env.get_state()]
     for _ in range(min(max_steps, env.max_path_length - 1)):
         obs, _, _, truncated, info = env.step(expert.get_action(obs))
@@ -57,20 +57,23 @@ DEFAULT_WARM_START = 10
 """Tasks the planning study did not measure."""
 
 
-def warm_start_steps(task: str) -> int:
+def warm_start_steps(task: str, suite: str = "metaworld") -> int:
     """The default warm start of a task: the planning study's k, else DEFAULT_WARM_START."""
-    from ..tasks import get_task
+    from ..envs.suite import suite_task
 
-    return WARM_STARTS.get(get_task(task).name, DEFAULT_WARM_START)
+    return WARM_STARTS.get(suite_task(task, suite).name, DEFAULT_WARM_START) if suite == "metaworld" else \
+        DEFAULT_WARM_START
 
 
-def oracle_reference(task: str, steps_before_success: int) -> tuple[int, float] | None:
+def oracle_reference(task: str, steps_before_success: int, suite: str = "metaworld") -> tuple[int, float] | None:
     """What the oracle (MetaWorld's shaped reward of the final state: a reference, not a ceiling, since
     success counts any step) reached in the planning study from this warm start: (k, success rate) at this k,
     or at a smaller measured k where it already solved nothing (so this one is at least as hard); None
     when the study did not measure it."""
     from ..tasks import get_task
 
+    if suite != "metaworld":
+        return None
     measured = ORACLE_SUCCESS.get(get_task(task).name, {})
     if steps_before_success in measured:
         return steps_before_success, measured[steps_before_success]
@@ -86,6 +89,7 @@ class PlanSettings:
     """Everything a worker process needs to plan episodes of one task (picklable)."""
 
     task: str
+    suite: str = "metaworld"
     planner: PlannerName = "cem"
     reward: Literal["model", "oracle", "none"] = "model"
     model: ModelSpec | None = None
@@ -97,9 +101,10 @@ class PlanSettings:
     steps_before_success: int | None = None
     """The warm start (default: `warm_start_steps(task)`, the planning study's k for the task)."""
     size: int = 112
-    camera: str = "corner"
+    camera: str | None = None
+    """The suite's camera (None: its default)."""
     hide_goal_marker: bool = False
-    """Render without MetaWorld's goal-site marker (as the model's training demos were, if they were)."""
+    """MetaWorld only: render without its goal-site marker (as the model's training demos were, if they were)."""
     cem: CEMConfig = field(default_factory=CEMConfig)
     mppi: MPPIConfig = field(default_factory=MPPIConfig)
     receding: bool | None = None
@@ -111,12 +116,12 @@ class PlanSettings:
 
     def __post_init__(self) -> None:
         if self.steps_before_success is None:
-            self.steps_before_success = warm_start_steps(self.task)
+            self.steps_before_success = warm_start_steps(self.task, self.suite)
 
     def validate(self) -> None:
-        from ..tasks import get_task
+        from ..envs.suite import suite_task
 
-        get_task(self.task)  # an unknown task lists the table
+        suite_task(self.task, self.suite)  # an unknown task (or another suite's) lists the suite's table
         if self.planner not in ("cem", "mppi", "random"):
             raise ValueError(f"unknown planner {self.planner!r}; planners: cem, mppi, random")
         check_text_goal(self.text)
@@ -145,11 +150,11 @@ class PlanSettings:
 
     def goal_text(self) -> str | None:
         """The text the reward scores toward (None with an image goal)."""
-        from ..tasks import get_task
+        from ..envs.suite import suite_task
 
         if self.goal_image is not None:
             return None
-        return self.text if self.text is not None else get_task(self.task).instruction
+        return self.text if self.text is not None else suite_task(self.task, self.suite).instruction
 
 
 class EpisodeRunner:
@@ -158,11 +163,11 @@ class EpisodeRunner:
     def __init__(self, settings: PlanSettings, *, model=None):
         """`settings` validated by the caller (once, not in every worker); `model`: the reward's model
         when the caller has it loaded already."""
-        from ..envs.metaworld import MetaWorldEnv
+        from ..envs.suite import get_suite
 
         self.settings = settings
-        self.env = MetaWorldEnv(settings.task, size=settings.size, camera=settings.camera,
-                                goal_marker=not settings.hide_goal_marker)
+        options = {"hide_goal_marker": True} if settings.hide_goal_marker else {}
+        self.env = get_suite(settings.suite).env(settings.task, size=settings.size, camera=settings.camera, **options)
         self.scorer: Scorer | None = None
         if settings.reward == "oracle":
             self.scorer = OracleScorer()

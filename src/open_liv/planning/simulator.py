@@ -49,7 +49,7 @@ class ModelScorer:
 
 
 class SimulatorDynamics:
-    """Imagined rollouts on an env with `get_state`/`set_state` (`MetaWorldEnv`): each sequence starts
+    """Imagined rollouts on an env with `get_state`/`set_state` (a suite's env): each sequence starts
     from the env's current state, and the env is restored to it afterwards, bit-exact."""
 
     def __init__(self, env):

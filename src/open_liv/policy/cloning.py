@@ -353,7 +353,9 @@ def _train_bc(config: BCConfig, resume: bool) -> dict:
             "image_size": int(dataset.read_frames(0, [0]).shape[1]),
             "camera": str(getattr(dataset, "camera", None) or "corner").removeprefix("observation.images."),
             # rollouts render as the demos were: a dataset that does not say showed MetaWorld's goal marker
-            "goal_marker": bool(getattr(dataset, "render_info", {}).get("render.goal_marker", True))}
+            "goal_marker": bool(getattr(dataset, "render_info", {}).get("render.goal_marker", True)),
+            # and in the suite they were made in (datasets from before the suite interface: MetaWorld's)
+            "suite": str(getattr(dataset, "render_info", {}).get("render.suite", "metaworld"))}
     atomic_write_json(meta_file, meta)
     log_file = run / runs.METRICS
     if resume:  # lines past the checkpoint resumed from were lost with the kill: drop them

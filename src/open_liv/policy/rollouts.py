@@ -1,7 +1,7 @@
-"""Rollout evaluation of BC policies in MetaWorld: held-out placements, the frame rendered at the
-training size and camera and embedded by the same frozen encoder, the envs of a task stepped as one
-batch, tasks split over processes. Success = MetaWorld's success flag at any step within `max_steps`
-(an episode stops at its first success)."""
+"""Rollout evaluation of BC policies in their suite (MetaWorld, the kitchen): held-out placements, the frame
+rendered at the training size and camera and embedded by the same frozen encoder, the envs of a task stepped
+as one batch, tasks split over processes. Success = the suite's success flag at any step within `max_steps`
+(an episode stops at its first success). The simulator is reached only through `envs.suite`."""
 
 from __future__ import annotations
 
@@ -19,8 +19,13 @@ from ..jobs import SettingError, literal, lock_folder, map_in_processes
 from ..modelspec import ModelSpec
 from .cloning import InputLayout, load_policy, policy_inputs, task_codes
 
-STATE_DIM = 18  # the current half of MetaWorld's stacked observation, as the demos record it
-ACTION_DIM = 4  # MetaWorld's arm: hand xyz and gripper
+STATE_DIM = 18  # the state the demos record: MetaWorld's current half observation, the kitchen arm's joints
+ACTION_DIM = 4  # MetaWorld's arm: hand xyz and gripper (a policy's suite gives its own: `Suite.action_dim`)
+
+
+def policy_suite(meta: dict) -> str:
+    """The suite a policy's demos were made in (runs from before the suite interface: MetaWorld)."""
+    return str(meta.get("suite") or "metaworld")
 
 
 PLACEMENTS_PER_TASK = 100  # bc_eval_seeds spaces the tasks' first seeds 100 apart
@@ -92,8 +97,9 @@ def rollout_task(envs: list, seeds: list[int], act: Callable[[np.ndarray, np.nda
             break
     for i in range(len(recorded)):  # the frame after the last step
         recorded[i].append(envs[i].render())
+    dim = int(envs[0].action_space.shape[0])
     return TaskRollouts(envs[0].task.name, success, first, [np.stack(r) for r in recorded],
-                        [np.stack(a) if a else np.zeros((0, 4), np.float32) for a in actions])
+                        [np.stack(a) if a else np.zeros((0, dim), np.float32) for a in actions])
 
 
 def h264_cosine(encoder, frames: np.ndarray, *, fps: int = 80) -> float:
@@ -149,10 +155,10 @@ def _evaluate_tasks(share: RolloutShare) -> dict:
     offset = share.offset
     from tqdm.auto import tqdm
 
-    from ..envs.metaworld import MetaWorldEnv
-    from ..tasks import get_task
+    from ..envs.suite import get_suite
 
     _, meta, _ = load_policy(Path(run), Path(checkpoints[0]))
+    suite = get_suite(policy_suite(meta))
     layout = InputLayout(**{k: v for k, v in meta["layout"].items() if k != "dim"})
     needs_encoder = layout.image_dim > 0 or layout.task_encoding == "text"
     encoder = ModelSpec.from_dict(meta["config"]["encoder"]).load() if needs_encoder else None
@@ -166,9 +172,9 @@ def _evaluate_tasks(share: RolloutShare) -> dict:
     bar = tqdm(total=len(tasks) * len(checkpoints) * episodes, desc=f"bc eval {', '.join(tasks)}", unit="episode",
                position=position, disable=not progress)
     for task in tasks:
-        text = get_task(task).instruction
-        envs = [MetaWorldEnv(task, size=meta["image_size"], camera=meta["camera"],
-                             goal_marker=meta.get("goal_marker", True)) for _ in range(episodes)]
+        text = suite.task(task).instruction
+        options = {"hide_goal_marker": True} if not meta.get("goal_marker", True) else {}
+        envs = [suite.env(task, size=meta["image_size"], camera=meta["camera"], **options) for _ in range(episodes)]
         try:
             for k, checkpoint in enumerate(checkpoints):
                 policy, _, step = load_policy(Path(run), Path(checkpoint))
@@ -229,13 +235,14 @@ def _remove_videos(folder: Path) -> int:
 
 def evaluate_run(run: str | Path, *, episodes_per_task: int = 10, max_steps: int = 150, checkpoints: str = "all",
                  tasks: list[str] | None = None, workers: int | None = None, videos: int | None = None,
-                 placement_set: int = 0, progress: bool = True) -> dict:
+                 placement_set: int = 0, progress: bool = True, suite: str | None = None) -> dict:
     """Roll out a run's checkpoints (`all`, `last`, or comma-separated steps) on held-out placements and
     write RUN/eval.json, success entries in RUN/metrics.jsonl, RUN/success.png and RUN/videos/: at the
     last checkpoint, per task, the first success and the first failure (`videos=None`), or N episodes
     (`choose_videos`), named TASK_epNN_success|failure.mp4/.gif. `placement_set` k rolls out on the k-th
     disjoint set of `episodes_per_task` placements per task: give each policy seed of a study its own set,
-    so that placement noise is part of the spread between seeds."""
+    so that placement noise is part of the spread between seeds. The run rolls out in the suite its demos
+    were made in; `suite`, when given, must be that one."""
     wanted = None
     if checkpoints not in ("all", "last"):
         try:
@@ -258,6 +265,10 @@ def evaluate_run(run: str | Path, *, episodes_per_task: int = 10, max_steps: int
                            "placement_set", "episodes_per_task")
     run = Path(run)
     _, meta, _ = load_policy(run)
+    if suite is not None:
+        from ..envs.suite import check_same_suite
+
+        check_same_suite(suite, policy_suite(meta), f"{run}: the policy (its demos)")
     with lock_folder(run, "bc eval", "--run"):  # a training or another evaluation of the run is refused meanwhile
         return _evaluate_locked(run, meta, episodes_per_task, max_steps, checkpoints, wanted, tasks, workers,
                                 videos, placement_set, progress)
@@ -268,14 +279,15 @@ def _evaluate_locked(run: Path, meta: dict, episodes_per_task: int, max_steps: i
     import os
 
     from ..data.video import write_video
+    from ..envs.suite import get_suite, suite_tasks
     from ..plots import captioned, write_gif
-    from ..tasks import TASKS, get_task
     from .cloning import checkpoint_paths
 
-    if meta["action_dim"] != ACTION_DIM:
-        raise ValueError(f"{run}: the policy acts in {meta['action_dim']} dimensions, MetaWorld's arm in "
-                         f"{ACTION_DIM}; `liv bc eval` rolls out in MetaWorld, so it needs a policy trained on "
-                         f"MetaWorld demos (`liv demos metaworld`)")
+    suite = get_suite(policy_suite(meta))
+    if meta["action_dim"] != suite.action_dim:
+        raise ValueError(f"{run}: the policy acts in {meta['action_dim']} dimensions, {suite.title}'s arm in "
+                         f"{suite.action_dim}; `liv bc eval` rolls out in the suite of the policy's demos, so it "
+                         f"needs a policy trained on {suite.title} demos (`liv demos --suite {suite.name}`)")
     paths = checkpoint_paths(run)
     if checkpoints == "last":
         paths = paths[-1:]
@@ -285,15 +297,19 @@ def _evaluate_locked(run: Path, meta: dict, episodes_per_task: int, max_steps: i
         if missing:
             raise ValueError(f"{run}: no checkpoint at steps {sorted(missing)}; it has "
                              f"{[int(p.stem.split('_')[1]) for p in checkpoint_paths(run)]}")
-    names_by_text = {t.instruction: t.name for t in TASKS.values()}
+    table = suite_tasks(suite.name)
+    names_by_text = {t.instruction: t.name for t in table.values()}
     trained = [names_by_text.get(text) for text in meta["layout"]["tasks"]]
     if tasks is None:
         unknown = [text for text, name in zip(meta["layout"]["tasks"], trained) if name is None]
         if unknown:
-            raise SettingError(literal(f"{run}: instructions {unknown}") + " are no MetaWorld task's; give {} to "
-                               "roll out", "tasks")
+            raise SettingError(literal(f"{run}: instructions {unknown}") + f" are no {suite.name} task's; give "
+                               "{} to roll out", "tasks")
         tasks = trained
-    tasks = [get_task(t).name for t in tasks]
+    try:
+        tasks = [suite.task(t).name for t in tasks]
+    except ValueError as e:
+        raise SettingError("{}: " + literal(e), "tasks") from None
     workers = max(1, min(workers or os.cpu_count() or 1, len(tasks)))  # default: one process per core
     shares = [tasks[i::workers] for i in range(workers)]
     jobs = [RolloutShare(str(run), [str(p) for p in paths], share, episodes_per_task, max_steps, videos, progress, k,
@@ -334,7 +350,7 @@ def _evaluate_locked(run: Path, meta: dict, episodes_per_task: int, max_steps: i
         for task, episodes in videos_out.items():
             for i, frames, first in episodes:
                 flags = ["success" if first is not None and t > first else "" for t in range(len(frames))]
-                shown = captioned(frames, get_task(task).instruction, flags=flags)
+                shown = captioned(frames, suite.task(task).instruction, flags=flags)
                 stem = f"{task}_ep{i:02d}_{'failure' if first is None else 'success'}"
                 write_video(run / "videos" / f"{stem}.mp4", shown, fps=20)
                 write_gif(shown[::2], run / "videos" / f"{stem}.gif", fps=10)

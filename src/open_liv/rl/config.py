@@ -14,7 +14,6 @@ import numpy as np
 from .. import runs
 from ..jobs import SettingError, SettingFileMissing, literal
 from ..modelspec import ModelSpec, model_fingerprint
-from ..tasks import get_task
 from .vector import RewardMix
 
 FORMAT = "open_liv-rl"
@@ -26,10 +25,12 @@ RL_RESUMABLE = ("steps", "progress", "threads")
 
 @dataclass
 class RLConfig:
-    """`liv rl train`: SAC on a MetaWorld task's state, learning from `--reward`."""
+    """`liv rl train`: SAC on a suite's task state (MetaWorld, the kitchen), learning from `--reward`."""
 
     task: Optional[str] = None
-    """The MetaWorld task (see the task table). Required unless --resume."""
+    """The suite's task (see its task table). Required unless --resume."""
+    suite: str = "metaworld"
+    """The simulated suite: metaworld or kitchen."""
     out: Path = Path("runs/rl")
     """Run folder: rl.json, checkpoints/, metrics.jsonl, curves.png, videos/."""
     reward: Literal["model", "oracle-dense", "sparse", "model+sparse"] = "model"
@@ -76,9 +77,10 @@ class RLConfig:
     """Held-out evaluation episodes (the table's rl/eval range; the same for every run); 0: none."""
     size: Optional[int] = None
     """Render size in pixels (default: the model's input size; 112 without a model)."""
-    camera: str = "corner"
+    camera: Optional[str] = None
+    """The suite's camera (default: MetaWorld corner, the kitchen default)."""
     hide_goal_marker: bool = False
-    """Hide MetaWorld's goal sites in the frames (as `liv demos --hide-goal-marker` data)."""
+    """MetaWorld only: hide its goal sites in the frames (as `liv demos --hide-goal-marker` data)."""
     checkpoint_every: int = 5000
     """Env steps between checkpoints (at round ends; with the replay buffer)."""
     keep_checkpoints: int = 1
@@ -105,9 +107,11 @@ class RLConfig:
     def validate(self) -> None:
         """SettingErrors for settings that cannot run, before any work."""
         if self.task is None:
-            raise SettingError("{} is required: a MetaWorld task (or continue a run with {})", "task", "resume")
+            raise SettingError("{} is required: a task of the suite (or continue a run with {})", "task", "resume")
+        from ..envs.suite import suite_task
+
         try:
-            get_task(self.task)
+            suite_task(self.task, self.suite)
         except ValueError as e:
             raise SettingError("{}: " + literal(str(e)), "task") from e
         self.mix.validate()
@@ -118,9 +122,12 @@ class RLConfig:
         for name in ("learning_starts", "eval_episodes"):
             if getattr(self, name) < 0:
                 raise SettingError("{} must be >= 0; got " + str(getattr(self, name)), name)
-        if self.episode_steps > 500:
-            raise SettingError("{} must be <= 500 (MetaWorld's episode limit); got " + str(self.episode_steps),
-                               "episode_steps")
+        from ..envs.suite import get_suite
+
+        suite = get_suite(self.suite)
+        if self.episode_steps > suite.episode_steps:
+            raise SettingError("{} must be <= " + str(suite.episode_steps) + f" (the {suite.name} suite's episode "
+                               "limit); got " + str(self.episode_steps), "episode_steps")
         for name, low, high in (("lr", 0.0, math.inf), ("updates_per_step", 0.0, math.inf), ("gamma", 0.0, 1.0)):
             value = getattr(self, name)
             if not (math.isfinite(value) and low < value and (value < high if high < math.inf else True)):
@@ -130,11 +137,14 @@ class RLConfig:
                                "buffer_size", "batch_size")
         if any(h < 1 for h in self.hidden):
             raise SettingError("{} widths must be >= 1; got " + str(self.hidden), "hidden")
-        from ..envs.metaworld import CAMERAS
-
-        if self.camera not in CAMERAS:
-            raise SettingError("{}: unknown camera " + repr(self.camera) + "; MetaWorld cameras: " + ", ".join(CAMERAS),
-                               "camera")
+        try:
+            suite.check_camera(self.camera_name())
+        except ValueError as e:
+            raise SettingError("{}: " + literal(e), "camera") from None
+        try:
+            suite.check_options(hide_goal_marker=self.hide_goal_marker)
+        except ValueError as e:
+            raise SettingError("{}: " + literal(e), "suite") from None
         if self.size is not None and self.size < 8:
             raise SettingError("{} must be >= 8 pixels; got " + str(self.size), "size")
         if self.mix.uses_model:
@@ -153,10 +163,17 @@ class RLConfig:
                                    + " ".join("{}" for _ in given) + " (or use --reward model or model+sparse)",
                                    *given)
 
+    def camera_name(self) -> str:
+        from ..envs.suite import get_suite
+
+        return self.camera or get_suite(self.suite).default_camera
+
     def goal_text(self) -> str | None:
         if self.goal_image is not None:
             return None
-        return self.text if self.text is not None else get_task(self.task or "").instruction
+        from ..envs.suite import suite_task
+
+        return self.text if self.text is not None else suite_task(self.task or "", self.suite).instruction
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)

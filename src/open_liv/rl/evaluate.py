@@ -10,16 +10,16 @@ import numpy as np
 
 from .. import runs
 from ..envs.placements import rl_eval_seeds
-from ..tasks import get_task
 
 
 def make_eval_env(config, size: int):
     from gymnasium.wrappers import TimeLimit
 
-    from ..envs.metaworld import MetaWorldEnv
+    from ..envs.suite import get_suite
 
-    return TimeLimit(MetaWorldEnv(config.task, size=size, camera=config.camera,
-                                  goal_marker=not config.hide_goal_marker), max_episode_steps=config.episode_steps)
+    options = {"hide_goal_marker": True} if config.hide_goal_marker else {}
+    env = get_suite(config.suite).env(config.task, size=size, camera=config.camera_name(), **options)
+    return TimeLimit(env, max_episode_steps=config.episode_steps)
 
 
 def run_episode(policy, env, seed: int, *, render: bool) -> dict:
@@ -106,7 +106,9 @@ def film_episode(episode: dict, summary: dict, config, folder: Path, step: int) 
     else:
         curve, label = np.concatenate([[0.0], np.cumsum(episode["env_rewards"])]), "env return"
     flags = ["success" if t > 0 and episode["success"][t - 1] > 0 else "" for t in range(len(episode["frames"]))]
-    caption = config.goal_text() or f"image goal ({get_task(config.task).instruction})"
+    from ..envs.suite import suite_task
+
+    caption = config.goal_text() or f"image goal ({suite_task(config.task, config.suite).instruction})"
     shown = with_curve(captioned(episode["frames"], caption, flags=flags), curve, label)
     folder.mkdir(parents=True, exist_ok=True)
     stem = f"step{step:08d}_seed{summary['seed']}_{'success' if summary['success'] else 'failure'}"

@@ -88,26 +88,27 @@ class SeededResets(gym.Wrapper):
         return self.env.reset(seed=placement, options=options)
 
 
-def make_env(task: str, *, size: int, camera: str, hide_goal_marker: bool, episode_steps: int, frames: bool,
-             seed: int = 0, index: int = 0, stride: int = 1, episode: int = 0):
-    """One training sub-env: the task at the run's placements, cut at `episode_steps`, rendering into
+def make_env(task: str, *, size: int, camera: str | None, hide_goal_marker: bool, episode_steps: int, frames: bool,
+             seed: int = 0, index: int = 0, stride: int = 1, episode: int = 0, suite: str = "metaworld"):
+    """One training sub-env: the suite's task at the run's placements, cut at `episode_steps`, rendering into
     `info["frame"]` when `frames`."""
     from gymnasium.wrappers import TimeLimit
 
-    from ..envs.metaworld import MetaWorldEnv
+    from ..envs.suite import get_suite
     from .vector import FrameInfo
 
-    env = TimeLimit(MetaWorldEnv(task, size=size, camera=camera, goal_marker=not hide_goal_marker),
-                    max_episode_steps=episode_steps)
+    options = {"hide_goal_marker": True} if hide_goal_marker else {}
+    env = TimeLimit(get_suite(suite).env(task, size=size, camera=camera, **options), max_episode_steps=episode_steps)
     env = SeededResets(env, seed, index, stride, episode)
     return FrameInfo(env) if frames else env
 
 
 def _env_factory(config: RLConfig, size: int, index: int, episode: int):
     def make():
-        return make_env(config.task or "", size=size, camera=config.camera, hide_goal_marker=config.hide_goal_marker,
-                        episode_steps=config.episode_steps, frames=config.mix.uses_model, seed=config.seed,
-                        index=index, stride=config.envs, episode=episode)
+        return make_env(config.task or "", size=size, camera=config.camera_name(),
+                        hide_goal_marker=config.hide_goal_marker, episode_steps=config.episode_steps,
+                        frames=config.mix.uses_model, seed=config.seed, index=index, stride=config.envs,
+                        episode=episode, suite=config.suite)
     return make
 
 
