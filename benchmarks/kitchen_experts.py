@@ -8,6 +8,7 @@ Writes benchmarks/kitchen_experts.json (resumable: a task already there is kept)
 the verdict rule: every task's expert (with noise) >= 90 %.
 
     MUJOCO_GL=egl python benchmarks/kitchen_experts.py [--episodes 25] [--noise 0.1]
+    MUJOCO_GL=egl python benchmarks/kitchen_experts.py --figure docs/kitchen_tasks.png   # the tasks' picture
 """
 
 from __future__ import annotations
@@ -77,13 +78,49 @@ def task_row(suite, task: str, episodes: int, noise: float) -> dict:
     return rows
 
 
+def figure(path: Path, size: int = 160) -> None:
+    """Each task's first frame and the frame where its expert succeeds (the default view), in one picture."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    suite = get_suite("kitchen")
+    tasks = list(suite.tasks)
+    fig, axes = plt.subplots(2, len(tasks), figsize=(1.9 * len(tasks), 4.1))
+    for k, task in enumerate(tasks):
+        env = suite.env(task, size=size)
+        env.reset(seed=expert_check_seeds(task, 1)[0])
+        first = env.render()
+        policy = suite.expert(env)
+        for _ in range(env.max_path_length):
+            if env.step(policy.get_action(None))[4]["success"]:
+                break
+        for row, image in enumerate((first, env.render())):
+            axes[row, k].imshow(image)
+            axes[row, k].set_xticks([])
+            axes[row, k].set_yticks([])
+        info = suite.tasks[task]
+        axes[0, k].set_title(f"{task}\n\"{info.instruction}\"" + ("\n(paper)" if info.paper else ""), fontsize=8)
+        env.close()
+    axes[0, 0].set_ylabel("start")
+    axes[1, 0].set_ylabel("expert's success")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    print(f"wrote {path}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--figure", type=Path, default=None, help="draw the tasks' picture here instead")
     parser.add_argument("--episodes", type=int, default=25)
     parser.add_argument("--noise", type=float, default=0.1, help="the demos' action noise (std)")
     parser.add_argument("--tasks", nargs="*", default=None)
     parser.add_argument("--fresh", action="store_true", help="recompute every task")
     args = parser.parse_args()
+    if args.figure:
+        figure(args.figure)
+        return
     suite = get_suite("kitchen")
     record = json.loads(OUT.read_text()) if OUT.exists() and not args.fresh else {}
     if record.get("episodes") != args.episodes or record.get("noise") != args.noise:

@@ -150,3 +150,13 @@ def test_no_module_keeps_its_own_atomic_write_or_settings_record():
         text = path.read_text()
         assert "os.replace(" not in text and ".replace(path" not in text and "mkstemp(" not in text, name
         assert "other settings ({" not in text, name  # the refusal is worded in one place: jobs.mismatch_message
+
+
+def test_jobs_reach_a_simulator_only_through_the_suite_interface():
+    """No job imports a suite's own module (MetaWorld's or the kitchen's), not even inside a function: demos,
+    plan, bc eval, RL and the quickstart go through `envs.suite`, so a suite is one module and one registry line."""
+    modules = _modules()
+    suites = {"open_liv.envs.metaworld", "open_liv.envs.kitchen", "open_liv.envs.kitchen_expert"}
+    bad = [f"{name} imports {imported}" for name, path in modules.items() if _layer(name) in ("jobs", "top")
+           for imported in _imports(path, name, nested=True) if imported in suites]
+    assert not bad, "\n".join(bad)

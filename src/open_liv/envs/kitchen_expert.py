@@ -95,7 +95,7 @@ PHASES: dict[str, list[Phase]] = {
 # up or down; y: roll about the direction the hand reaches in; z: swing left or right).
 HAND_TURN: dict[str, tuple[float, float, float]] = {
     "bottom burner": (0.0, 0.0, -0.3), "top burner": (0.0, 0.0, -0.2), "kettle": (-0.6, 0.0, -0.3),
-    "microwave": (0.0, 0.0, 0.3), "hinge cabinet": (0.3, 0.0, 0.0)}
+    "microwave": (0.0, 0.0, 0.15), "hinge cabinet": (0.3, 0.0, 0.0)}
 
 
 def _solve(jac: np.ndarray, twist: np.ndarray, damping: float = 1e-3) -> np.ndarray:

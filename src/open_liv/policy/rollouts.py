@@ -264,11 +264,12 @@ def evaluate_run(run: str | Path, *, episodes_per_task: int = 10, max_steps: int
                            "placements; got " + literal(f"{placement_set} x {episodes_per_task}"),
                            "placement_set", "episodes_per_task")
     run = Path(run)
-    _, meta, _ = load_policy(run)
-    if suite is not None:
+    if suite is not None:  # before the checkpoints are read: a run of another suite is named at once
         from ..envs.suite import check_same_suite
+        from .cloning import read_policy_meta
 
-        check_same_suite(suite, policy_suite(meta), f"{run}: the policy (its demos)")
+        check_same_suite(suite, policy_suite(read_policy_meta(run)), f"{run}: the policy (its demos)")
+    _, meta, _ = load_policy(run)
     with lock_folder(run, "bc eval", "--run"):  # a training or another evaluation of the run is refused meanwhile
         return _evaluate_locked(run, meta, episodes_per_task, max_steps, checkpoints, wanted, tasks, workers,
                                 videos, placement_set, progress)

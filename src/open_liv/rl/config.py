@@ -23,6 +23,15 @@ RL_RESUMABLE = ("steps", "progress", "threads")
 """The settings a resumed run may change; every other one is the run's own (`jobs.resume_with`)."""
 
 
+def _suite_steps(suite: str) -> int:
+    from ..envs.suite import get_suite
+
+    try:
+        return get_suite(suite).episode_steps
+    except ValueError:  # an unknown suite: validate() names it
+        return 1
+
+
 @dataclass
 class RLConfig:
     """`liv rl train`: SAC on a suite's task state (MetaWorld, the kitchen), learning from `--reward`."""
@@ -56,8 +65,9 @@ class RLConfig:
     """Sub-envs stepped together; their frames are scored in one batched call per step."""
     vec_env: Literal["dummy", "subproc"] = "dummy"
     """dummy: sub-envs in this process; subproc: one process each (they render in parallel)."""
-    episode_steps: int = 200
-    """Steps per episode (MetaWorld allows up to 500; its experts need about 100-150)."""
+    episode_steps: int = 0
+    """Steps per episode (0: the suite's default, MetaWorld 200 of the 500 it allows, its experts needing about
+    100-150; the kitchen 80)."""
     seed: int = 0
     """Seeds SAC and the training placements (the table's rl/train range)."""
     learning_starts: int = 1000
@@ -104,28 +114,37 @@ class RLConfig:
     def rounds(self) -> int:
         return math.ceil(self.steps / self.round_steps)
 
+    def filled(self) -> "RLConfig":
+        """The config with --episode-steps 0 made the suite's default (recorded so: a resumed run keeps it)."""
+        if self.episode_steps:
+            return self
+        return dataclasses.replace(self, episode_steps=200 if self.suite == "metaworld" else _suite_steps(self.suite))
+
     def validate(self) -> None:
         """SettingErrors for settings that cannot run, before any work."""
         if self.task is None:
             raise SettingError("{} is required: a task of the suite (or continue a run with {})", "task", "resume")
-        from ..envs.suite import suite_task
+        from ..envs.suite import suite_task, suite_tasks
 
+        try:
+            suite_tasks(self.suite)
+        except ValueError as e:
+            raise SettingError("{} " + literal(e), "suite") from None
         try:
             suite_task(self.task, self.suite)
         except ValueError as e:
             raise SettingError("{}: " + literal(str(e)), "task") from e
         self.mix.validate()
-        for name in ("steps", "envs", "episode_steps", "batch_size", "eval_every", "checkpoint_every",
-                     "keep_checkpoints"):
+        for name in ("steps", "envs", "batch_size", "eval_every", "checkpoint_every", "keep_checkpoints"):
             if getattr(self, name) < 1:
                 raise SettingError("{} must be >= 1; got " + str(getattr(self, name)), name)
-        for name in ("learning_starts", "eval_episodes"):
+        for name in ("learning_starts", "eval_episodes", "episode_steps"):
             if getattr(self, name) < 0:
                 raise SettingError("{} must be >= 0; got " + str(getattr(self, name)), name)
         from ..envs.suite import get_suite
 
         suite = get_suite(self.suite)
-        if self.episode_steps > suite.episode_steps:
+        if self.filled().episode_steps > suite.episode_steps:
             raise SettingError("{} must be <= " + str(suite.episode_steps) + f" (the {suite.name} suite's episode "
                                "limit); got " + str(self.episode_steps), "episode_steps")
         for name, low, high in (("lr", 0.0, math.inf), ("updates_per_step", 0.0, math.inf), ("gamma", 0.0, 1.0)):

@@ -43,6 +43,7 @@ def train_rl(config: RLConfig, *, resume: bool = False) -> RLResult:
     """Train a SAC policy on `config.task` from `config.reward` into `config.out` (`resume`: continue the
     run there; see `resume_rl`)."""
     config.validate()
+    config = config.filled()
 
     def check_new(run: Path) -> None:
         if (run / SETTINGS).exists():
