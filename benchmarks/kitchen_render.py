@@ -15,23 +15,15 @@ from __future__ import annotations
 import argparse
 import json
 import platform
-import time
 import warnings
 from pathlib import Path
 
 import numpy as np
+from render import per_second  # benchmarks/render.py, MetaWorld's: the same timing
 
 from open_liv.envs.suite import get_suite
 
 OUT = Path(__file__).with_name("kitchen_render.json")
-
-
-def per_second(fn, n: int) -> float:
-    fn()
-    start = time.perf_counter()
-    for _ in range(n):
-        fn()
-    return n / (time.perf_counter() - start)
 
 
 def main() -> None:
@@ -68,7 +60,8 @@ def main() -> None:
             row[camera] = round(per_second(ours.render, args.frames), 1)
             if camera == "default":
                 mine = ours.render()
-                row["default_view_mean_abs_diff"] = round(float(np.abs(mine.astype(int) - theirs.astype(int)).mean()), 1)
+                difference = np.abs(mine.astype(int) - theirs.astype(int)).mean()
+                row["default_view_mean_abs_diff"] = round(float(difference), 1)
             ours.close()
         default.close()
         row["speedup_default_view"] = round(row["default"] / row["gymnasium_default"], 1)

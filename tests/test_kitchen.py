@@ -149,7 +149,8 @@ def test_liv_demos_suite_kitchen_writes_a_lerobot_dataset(tmp_path, capsys):
     (["--suite", "kitchen", "--hide-goal-marker"],
      "--suite: --hide-goal-marker does not apply to the kitchen suite (it is a metaworld option)"),
     (["--suite", "kitchen", "--placements", "mt1"], "--placements mt1 does not apply to the kitchen suite"),
-    (["--suite", "kitchen", "--camera", "corner"], "unknown camera 'corner'; FrankaKitchen cameras: default, left, right"),
+    (["--suite", "kitchen", "--camera", "corner"],
+     "unknown camera 'corner'; FrankaKitchen cameras: default, left, right"),
     (["--suite", "kitchen", "--tasks", "drawer-open"], "'drawer-open' is a task of the metaworld suite"),
     (["--suite", "nope"], "--suite unknown suite 'nope'; suites: metaworld, kitchen"),
 ])
