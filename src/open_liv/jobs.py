@@ -10,6 +10,7 @@ import json
 import logging
 import os
 import shutil
+import stat
 import tempfile
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator
@@ -35,6 +36,37 @@ def writable_dir(path: str | os.PathLike, flag: str = "--out") -> Path:
         raise OutputError(f"{flag} {path}: cannot write there ({e.strerror or e}); pick a folder you can "
                           f"write to") from e
     return path
+
+
+def found_at(path: str | os.PathLike) -> str:
+    """What is at `path`, links not followed, for a message: "a link to T", "a folder", "a file", "a fifo",
+    "a device", "nothing"."""
+    try:
+        mode = os.lstat(path).st_mode
+    except (FileNotFoundError, NotADirectoryError):  # (a file where a folder on the way should be)
+        return "nothing"
+    if stat.S_ISLNK(mode):
+        return f"a link to {os.readlink(os.fspath(path))}"
+    if stat.S_ISDIR(mode):
+        return "a folder"
+    if stat.S_ISREG(mode):
+        return "a file"
+    return "a fifo" if stat.S_ISFIFO(mode) else "a socket" if stat.S_ISSOCK(mode) else "a device"
+
+
+def own_path(path: str | os.PathLike, what: str, *, kind: str = "file") -> bool:
+    """Whether `path`, a name open-liv makes itself in or beside a user's path (`what`: "the lock file of
+    --out X"), holds its plain `kind` ("file" or "folder"): True, or False when nothing is there. Anything
+    else, a link above all, is an OutputError naming it and what to remove: no file the project writes
+    follows a link it did not make (writing through one writes wherever it points)."""
+    there = found_at(path)
+    if there == "nothing":
+        return False
+    if there == f"a {kind}":
+        return True
+    raise OutputError(f"{path} ({what}) is {there}; open-liv makes this {kind} itself and writes nothing through a "
+                      f"link or over what it did not make: remove it (rm {'-r ' if there == 'a folder' else ''}"
+                      f"{path}) and run the command again")
 
 
 MARKER = ".open_liv_job"
@@ -79,10 +111,34 @@ _held: dict[Path, FolderLock] = {}
 
 
 def _same_file(path: Path, fd: int) -> bool:
-    try:
-        return os.stat(path).st_ino == os.fstat(fd).st_ino
+    try:  # (lstat: a link put where the lock file was is not it)
+        return os.lstat(path).st_ino == os.fstat(fd).st_ino
     except FileNotFoundError:
         return False
+
+
+def _open_lock(lock: Path, flag: str, path: str | os.PathLike) -> int:
+    """The lock file's descriptor, opened (created when missing) without following a link: a link, a
+    folder, a fifo or a file that cannot be opened for writing there is an OutputError naming it and the fix."""
+    import errno
+
+    own_path(lock, f"the lock file of {flag} {path}")  # a link or a folder, named before the open would fail
+    try:  # O_NOFOLLOW: a link put there after that check is refused too, never written through
+        fd = os.open(lock, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC, 0o666 & ~_umask())
+    except OSError as e:
+        if e.errno in (errno.ELOOP, errno.EISDIR):
+            own_path(lock, f"the lock file of {flag} {path}")
+        why = ("it is immutable (chattr +i) or another user's" if e.errno in (errno.EPERM, errno.EACCES)
+               else "it cannot be opened")
+        raise OutputError(f"{flag} {path}: cannot open its lock file {lock} for writing ({e.strerror}: {why}); "
+                          f"remove it (`chattr -i {lock}` first if it is immutable) and run the command again, or "
+                          f"pick another {flag}") from None
+    if not stat.S_ISREG(os.fstat(fd).st_mode):  # a fifo (O_NONBLOCK: opened without waiting for a reader)
+        os.close(fd)
+        own_path(lock, f"the lock file of {flag} {path}")
+        raise OutputError(f"{lock} (the lock file of {flag} {path}) is not a plain file; remove it and run the "
+                          f"command again")
+    return fd
 
 
 def _holder(fd: int) -> dict:
@@ -120,7 +176,7 @@ def lock_folder(path: str | os.PathLike, command: str, flag: str = "--out", *, s
             return _held[folder]
         _held.pop(folder)  # the folder was removed and made anew: that old hold guards nothing
     while True:
-        fd = os.open(folder / LOCK, os.O_RDWR | os.O_CREAT, 0o666 & ~_umask())
+        fd = _open_lock(folder / LOCK, flag, path)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError as e:
@@ -134,11 +190,8 @@ def lock_folder(path: str | os.PathLike, command: str, flag: str = "--out", *, s
                    f"{holder.get('started', '?')})") if holder else "another process"
             raise FolderBusy(f"{shown or f'{flag} {path}'} is being written by {who}; wait for it to finish, or "
                              f"pick another {flag} (one writer per folder)") from None
-        try:  # a holder that released (and unlinked) the file while we opened it: lock the new file instead
-            if os.stat(folder / LOCK).st_ino == os.fstat(fd).st_ino:
-                break
-        except FileNotFoundError:
-            pass
+        if _same_file(folder / LOCK, fd):  # else a holder released (and unlinked) it meanwhile: lock the new file
+            break
         os.close(fd)
     try:
         return _take(fd, folder, path, command)
@@ -178,29 +231,255 @@ def is_inside(path: Path, folder: Path) -> bool:
     return path == folder or folder in path.parents
 
 
-def refuse_inputs(path: str | os.PathLike, inputs: Iterable, command: str, flag: str = "--out") -> None:
-    """Refuse an output `path` that is one of `inputs` (files the command reads) or lies inside one of
-    them (a dataset, a frame folder: no output goes into what is read), links resolved."""
+LEROBOT_INFO = "meta/info.json"
+"""A LeRobot dataset's index, by which its root is known (`data.detect_format`)."""
+
+MANIFEST_COLUMNS = ("directory", "text", "num_frames")
+"""The columns of a LIV manifest.csv (`data.folders.ManifestDataset`: a test keeps the two alike)."""
+
+EPIC_COLUMNS = ("narration", "start_frame", "stop_frame", "participant_id", "video_id")
+"""The columns of an EPIC-KITCHENS annotation CSV (`data.folders.EPIC_COLUMNS`: a test keeps the two alike)."""
+
+_INDEX_BYTES = 64 * 2**20
+"""How much of an index file `dataset_root` reads to find a file in it: an index that does not name it
+there owns its whole folder (one that large is a dataset's; the check stays bounded)."""
+
+_CUT = object()  # `_index_lines`'s last item when the budget ran out before the file did
+
+
+def _index_lines(path: Path) -> Iterator[Any]:
+    """The lines of an index file, at most _INDEX_BYTES of them (then _CUT); none when it is no regular
+    file (opening a fifo would wait for a writer). Undecodable bytes are replaced: garbage matches nothing."""
+    if not path.is_file():
+        return
+    budget = _INDEX_BYTES
+    with open(path, encoding="utf-8", errors="replace", newline="") as f:
+        while budget > 0:
+            line = f.readline(min(budget, 2**20))  # (a line is cut at 1 MiB: an index's lines are short)
+            if not line:
+                return
+            budget -= len(line)
+            yield line
+    yield _CUT
+
+
+def _names(folder: Path, rel: Path, named: str) -> bool:
+    """`rel` (the file's path under `folder`) is `named` (a path the index gives, relative to `folder` or
+    absolute) or lies under it."""
+    named_path = Path(os.path.normpath(named if os.path.isabs(named) else folder / named))
+    path = folder / rel
+    return path == named_path or named_path in path.parents
+
+
+def _csv_index(index: Path, rel: Path, columns: tuple[str, ...], member: Callable[[dict], bool]) -> bool | None:
+    """A CSV index at `index`: None when its header lacks `columns` (no dataset's), else whether a row
+    names the file (`member(row)`), or the index is too long to tell (True)."""
+    import csv
+
+    lines = _index_lines(index)
+    header = next(lines, None)
+    if not isinstance(header, str):
+        return None
+    names = next(csv.reader([header]), [])
+    if not set(columns) <= set(names):
+        return None
+    rows = []
+    for line in lines:
+        if line is _CUT:
+            return True
+        rows.append(line)
+        if len(rows) == 4096:
+            if any(member(r) for r in csv.DictReader(rows, fieldnames=names)):
+                return True
+            rows = []
+    return any(member(r) for r in csv.DictReader(rows, fieldnames=names))
+
+
+def _jsonl_index(index: Path, folder: Path, rel: Path) -> bool | None:
+    """A plain-videos annotations file at `index`: None when its first line is no JSON object with a
+    `video` (no dataset's), else whether a line's video is `rel`, or the index is too long to tell (True)."""
+    first = True
+    for line in _index_lines(index):
+        if line is _CUT:
+            return True
+        if not line.strip():
+            continue
+        try:
+            row = json.loads(line)
+        except ValueError:
+            row = None
+        if not (isinstance(row, dict) and isinstance(row.get("video"), str)):
+            if first:
+                return None
+            continue  # (a damaged line further on: the reader names it; the rest still names files)
+        first = False
+        if _names(folder, rel, row["video"]):
+            return True
+    return None if first else False
+
+
+def _dataset_at(folder: Path, path: Path) -> bool | None:
+    """Whether `path` (resolved, at or under `folder`) belongs to a dataset rooted at `folder`: True;
+    False when `folder` is a dataset's root whose index does not name it; None when `folder` is no
+    dataset's root. Recognised as the readers recognise their formats, from the index alone (no video
+    is opened): `meta/info.json` (LeRobot: everything under its root is its own, a damaged info.json
+    too), `manifest.csv` with the manifest's columns (its frame folders), `annotations.jsonl` or the
+    given .jsonl of plain videos (its videos), one EPIC annotation CSV (its participants' folders and
+    videos). The dataset itself and its index file are its own."""
+    if (folder / LEROBOT_INFO).is_file():
+        return True
+    rel = path.relative_to(folder)
+
+    def frames(row: dict) -> bool:  # a manifest row's frame folder
+        return _names(folder, rel, row["directory"] or "\0")
+
+    def epic(row: dict) -> bool:  # an EPIC row's participant folder (frames, videos) or <root>/<video id>.mp4
+        return bool(rel.parts) and (rel.parts[0] == row["participant_id"]
+                                    or (len(rel.parts) == 1 and path.stem == row["video_id"]))
+
+    given = [path] if path.parent == folder and path.suffix == ".jsonl" else []  # (--data DS/clips.jsonl)
+    indexes: list[tuple[Path, Callable[[Path], bool | None]]] = [
+        (folder / "manifest.csv", lambda index: _csv_index(index, rel, MANIFEST_COLUMNS, frames)),
+        *[(index, lambda index: _jsonl_index(index, folder, rel)) for index in [folder / "annotations.jsonl", *given]],
+        *[(index, lambda index: _csv_index(index, rel, EPIC_COLUMNS, epic))
+          for index in sorted(folder.glob("*.csv")) if index.name != "manifest.csv"]]
+    found = []
+    for index, names in indexes:
+        try:
+            named = names(index)
+        except Exception as e:  # a broken index (csv.Error, a bad line): no dataset's, never a crash here
+            log.debug("%s: not read as a dataset index (%s)", index, e)
+            continue
+        if named is not None:
+            found.append(named or rel == Path(".") or path == index)
+    return any(found) if found else None
+
+
+def dataset_root(path: str | os.PathLike) -> Path | None:
+    """The dataset `path` belongs to (the dataset itself, its index, a video or frame folder it names):
+    the nearest folder at or above it that the readers would open as a dataset (`_dataset_at`), links
+    resolved; None when that first dataset found does not name `path`, or when there is none. Cheap
+    (index files only, a bounded part of each) and never raising: what cannot be read is no dataset."""
+    try:
+        path = Path(path).resolve()
+        folders = ([path] if path.is_dir() else []) + list(path.parents)
+    except (OSError, RuntimeError):  # (a link loop)
+        return None
+    for folder in folders:
+        try:
+            found = _dataset_at(folder, path)
+        except OSError:  # a folder that cannot be listed: no dataset this command can read there
+            continue
+        if found is not None:
+            return folder if found else None
+    return None
+
+
+def refuse_inputs(path: str | os.PathLike, inputs: Iterable, command: str, flag: str = "--out", *,
+                  default: bool = False) -> None:
+    """Refuse an output `path` that is one of `inputs` (what the command reads: files, folders, a model
+    folder; `runs.input_paths` names a ModelSpec's), lies inside one of them, or lies inside the dataset
+    an input belongs to (`dataset_root`: a page beside a dataset's video, a folder under its videos/),
+    links resolved: no output goes into what is read. `default`: `path` is the command's own choice, which
+    the message says (the user names another place)."""
+    out = Path(path)
+    named = f"{flag} {path}" + (f" (the default {flag})" if default else "")
+    elsewhere = f"give {flag} elsewhere" if default else "write it elsewhere"
     for given in inputs:
         if given is None or not Path(given).exists():
             continue
         given = Path(given)
-        if given.is_dir() and is_inside(Path(path), given):
-            raise OutputError(f"{flag} {path} lies inside {given}, which `liv {command}` reads; write it "
-                              f"elsewhere (no command writes into its own input)")
-        if not given.is_dir() and Path(path).resolve() == given.resolve():
-            raise OutputError(f"{flag} {path} is {given}, which `liv {command}` reads; writing it would destroy "
-                              f"the input: pick another {flag}")
+        if given.is_dir() and is_inside(out, given):
+            raise OutputError(f"{named} lies inside {given}, which `liv {command}` reads; {elsewhere} (no command "
+                              f"writes into its own input)")
+        if not given.is_dir() and out.resolve() == given.resolve():
+            raise OutputError(f"{named} is {given}, which `liv {command}` reads; writing it would destroy the input: "
+                              f"pick another {flag}")
+        root = dataset_root(given)
+        if root is not None and is_inside(out, root):
+            raise OutputError(f"{named} lies inside the dataset {root}, which {given} belongs to and `liv {command}` "
+                              f"reads; give {flag} elsewhere (no command writes into a dataset it reads)")
+
+
+PARQUET_MARK = b"open_liv"
+"""The schema-metadata key of every parquet file open-liv writes at a user's path (`liv relabel --out`)."""
+
+HTML_MARK = "<meta name='generator' content='open-liv'>"
+"""The tag in the head of every page open-liv writes (`liv report`)."""
+
+OLD_PAGE = (b"<!doctype html><html lang='en'><head><meta charset='utf-8'><title>",
+            b"JSON.parse(document.getElementById('report-data').textContent)", b"</script></body></html>")
+"""How a page `liv report` wrote before HTML_MARK is known: its first bytes, and in its last _PAGE_TAIL
+bytes the player script that reads the page's data block (the script that closes every page)."""
+
+_PAGE_TAIL = 65536
+
+
+def written_here(path: str | os.PathLike) -> bool:
+    """`path` is a plain file that carries the mark open-liv leaves in what it writes at a user's path:
+    PARQUET_MARK in a parquet file's schema, HTML_MARK in a page's head (or, on a page written before the
+    mark, OLD_PAGE's beginning and end), the model format in a model's config.json or weights. Read
+    without following a link, a bounded part of each file; anything unreadable is not open-liv's."""
+    path = Path(path)
+    if found_at(path) != "a file":
+        return False
+    suffix = path.suffix.lower()
+    try:
+        if suffix == ".parquet":
+            import pyarrow.parquet as pq
+
+            return PARQUET_MARK in (pq.read_schema(path).metadata or {})
+        if suffix in (".html", ".htm"):
+            with open(path, "rb") as f:
+                head = f.read(4096)
+                if HTML_MARK.encode() in head:
+                    return True
+                if not head.startswith(OLD_PAGE[0]):
+                    return False
+                f.seek(max(0, os.fstat(f.fileno()).st_size - _PAGE_TAIL))  # (the data block, frames, sits before)
+                tail = f.read(_PAGE_TAIL)
+            return OLD_PAGE[1] in tail and tail.rstrip().endswith(OLD_PAGE[2])
+        if suffix == ".safetensors":
+            from safetensors import safe_open
+
+            with safe_open(str(path), "np") as f:
+                return "open_liv_arch" in (f.metadata() or {})
+        if path.name == "config.json" and path.stat().st_size < 2**20:
+            record = json.loads(path.read_text())
+            return isinstance(record, dict) and record.get("format") == "open_liv"
+    except Exception:  # not the format its name says (a foreign or a damaged file): not open-liv's
+        return False
+    return False
+
+
+def check_replaceable(path: str | os.PathLike, flag: str = "--out", *, overwrite: bool = False) -> None:
+    """Refuse to replace what is at `path`, an output file at a path the user gave, unless open-liv wrote
+    it (`written_here`) or `overwrite` is given: no command replaces a file it did not write. A folder
+    there is refused whatever `overwrite` says. The new file is renamed into place, so a link at `path`
+    is replaced, never written through."""
+    path = Path(path)
+    there = found_at(path)
+    if there == "nothing" or (there == "a file" and written_here(path)):
+        return
+    if there == "a folder":
+        raise OutputError(f"{flag} {path} is a folder; give the file to write")
+    if not overwrite:
+        raise OutputError(f"{flag} {path} exists ({there}) and open-liv did not write it; `liv` replaces only "
+                          f"files it wrote: pick another {flag}, or add --overwrite to replace it")
 
 
 @contextlib.contextmanager
 def claimed_folder(path: str | os.PathLike, command: str, flag: str = "--out", *, own_files: tuple[str, ...] = (),
                    inputs: tuple = (), check: Callable[[Path], None] | None = None,
-                   shown: str | None = None) -> Iterator[Path]:
+                   shown: str | None = None, derived: str | None = None) -> Iterator[Path]:
     """`claim_folder` for the block (a library call's life, not the process's), locked first: a second
     writer while this one lives is told its pid, whatever the folder holds. Then `check(path)`, the
     command's own refusal of what the folder holds (a finished run, another run's parts), then the
-    claim. `shown`: how a busy lock names the folder."""
+    claim. `shown`: how a busy lock names the folder. `derived`: what the folder is when the command
+    names it itself ("the parts folder of --out X"): a link there is refused (`own_path`), where the
+    user's own --out may be one."""
+    if derived is not None:
+        own_path(path, derived, kind="folder")
     refuse_inputs(path, inputs, command, flag)
     with lock_folder(path, command, flag, shown=shown):
         if check is not None:
@@ -226,7 +505,7 @@ def claim_folder(path: str | os.PathLike, command: str, flag: str = "--out", *,
     path = writable_dir(path, flag)
     marker = path / MARKER
     entries = sorted(p.name for p in path.iterdir() if not p.name.startswith("."))  # not .gitkeep, .DS_Store
-    if marker.is_file():
+    if own_path(marker, f"the marker of {flag} {path}"):
         made_by = marker.read_text().strip() or "?"
         if made_by != command and entries:  # (a claimed folder that holds nothing yet is anyone's)
             raise OutputError(f"{flag} {path} was made by `liv {made_by}`; `liv {command}` writes only into a new "
@@ -239,7 +518,7 @@ def claim_folder(path: str | os.PathLike, command: str, flag: str = "--out", *,
         raise OutputError(f"{flag} {path} is not empty ({shown}) and was not made by `liv {command}`; pick a new or "
                           f"empty folder (no command writes over files it did not make)")
     lock_folder(path, command, flag)  # held for the command's life (release_folders, or the process's end)
-    marker.write_text(command + "\n")
+    atomic_write_text(marker, command + "\n")  # renamed into place: a link put there is replaced, not followed
     return path
 
 
@@ -258,12 +537,17 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     new one, never a cut-short one."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp")  # one fixed name: a killed write's leftover is replaced, not piled up
+    if found_at(tmp) != "a folder":  # a leftover, or a link put there: removed, so the writer makes its own file
+        tmp.unlink(missing_ok=True)
+    own_path(tmp, f"the temporary file of {path}")
     try:
         yield tmp
+        own_path(tmp, f"the temporary file of {path}")  # (lchmod is not on Linux: the file must be its own)
         os.chmod(tmp, 0o666 & ~_umask())  # safetensors writes 0600; files follow the umask
         os.replace(tmp, path)
     finally:
-        Path(tmp).unlink(missing_ok=True)
+        if found_at(tmp) != "a folder":
+            Path(tmp).unlink(missing_ok=True)
 
 
 class DiskFullError(OSError, RuntimeError):
@@ -332,8 +616,11 @@ def atomic_folder(path: str | os.PathLike, *, replace: bool = False) -> Iterator
     replaced; a full one only with `replace` (a cache rebuilt whole)."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp")
-    if tmp.exists():  # left by a killed run
+    own_path(path, "the folder to write", kind="folder")  # the user's own path, but it is replaced whole: no link
+    if found_at(tmp) == "a folder":  # left by a killed run
         shutil.rmtree(tmp)
+    elif found_at(tmp) != "nothing":  # a link (or a file) put at the temporary name: removed, never followed
+        tmp.unlink()
     tmp.mkdir(parents=True)
     try:
         yield tmp

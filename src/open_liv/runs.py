@@ -11,6 +11,7 @@ ended).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import os
@@ -23,9 +24,11 @@ import torch
 
 from .jobs import (
     SettingError,
+    SettingFileMissing,
     atomic_path,
     atomic_write_text,
     claimed_folder,
+    is_disk_full,
     literal,
     naming_disk_full,
     resume_with,
@@ -50,8 +53,23 @@ def claimed_run(run: str | os.PathLike, command: str, *, own_files: tuple[str, .
     a folder that holds a run already), then claimed (never another command's folder nor inside an
     input). `own_files`: what marks a run folder this command wrote before folders carried a marker
     (adopted, so old runs resume). `flag`: the one that named `run` (`--resume` for a continued run), in
-    the refusals."""
-    return claimed_folder(run, command, flag, own_files=own_files, inputs=inputs, check=check_new)
+    the refusals. `inputs`: everything the learner reads (files, folders, ModelSpecs: their model folder
+    and weights file), so that no learner writes inside what it reads."""
+    return claimed_folder(run, command, flag, own_files=own_files, inputs=input_paths(inputs), check=check_new)
+
+
+def input_paths(inputs: Iterable) -> tuple[Path, ...]:
+    """The files and folders `inputs` name on disk: paths as given, a ModelSpec's model folder (or file)
+    and weights file where they exist (an architecture name or a weights tag is none); None skipped."""
+    from .modelspec import ModelSpec
+
+    paths: list[Path] = []
+    for given in inputs:
+        if isinstance(given, ModelSpec):
+            paths += [Path(p) for p in (given.model, given.pretrained) if p is not None and Path(p).exists()]
+        elif given is not None:
+            paths.append(Path(given))
+    return tuple(paths)
 
 
 def resume_settings(saved, given: dict[str, Any], resumable: Iterable[str], *, run: str | os.PathLike,
@@ -66,6 +84,117 @@ def resume_settings(saved, given: dict[str, Any], resumable: Iterable[str], *, r
         raise SettingError("{} " + f"{total}: " + literal(run) + f" has trained {done} steps already; give "
                            + "{} " + f">= {done} to continue it (a run is never cut back)", steps, steps)
     return config
+
+
+# --- the settings record ------------------------------------------------------------------------------
+
+class RecordError(ValueError):
+    """A run's settings record (rl.json, policy.json) that does not parse; the message names the file and the key."""
+
+
+def _fits(value: Any, hint: Any) -> str | None:
+    """Why `value` (read from JSON) is not of type `hint`, as `key: problem` text; None when it is."""
+    import types
+    import typing
+
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if hint is Any:
+        return None
+    if origin in (typing.Union, types.UnionType):
+        problems = [_fits(value, a) for a in args]
+        if any(p is None for p in problems):
+            return None
+        nested = [p for p, a in zip(problems, args) if dataclasses.is_dataclass(a) and isinstance(value, dict)]
+        return nested[0] if nested else f": {_shown_value(value)}, not {_described(hint)}"
+    if isinstance(hint, dict):  # a schema: an object with these keys
+        if not isinstance(value, dict):
+            return f": {_shown_value(value)}, not an object"
+        return _schema_problem(value, hint, ".")
+    if dataclasses.is_dataclass(hint):
+        if not isinstance(value, dict):
+            return f": {_shown_value(value)}, not an object of {hint.__name__}'s settings"
+        return config_problem(hint, value)
+    if origin is list:
+        if not isinstance(value, list):
+            return f": {_shown_value(value)}, not {_described(hint)}"
+        for i, item in enumerate(value):
+            problem = _fits(item, args[0]) if args else None
+            if problem is not None:
+                return f"[{i}]{problem}"
+        return None
+    ok = {type(None): value is None, bool: isinstance(value, bool), str: isinstance(value, str),
+          Path: isinstance(value, str), int: isinstance(value, int) and not isinstance(value, bool),
+          float: isinstance(value, (int, float)) and not isinstance(value, bool),
+          dict: isinstance(value, dict)}.get(origin or hint, True)  # a type not known here: the config's checks
+    if origin is typing.Literal:
+        ok = any(value == a and type(value) is type(a) for a in args)
+    return None if ok else f": {_shown_value(value)}, not {_described(hint)}"
+
+
+def _shown_value(value: Any) -> str:
+    text = json.dumps(value)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def _described(hint: Any) -> str:
+    import types
+    import typing
+
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        return " or ".join(_described(a) for a in args)
+    if origin is typing.Literal:
+        return "one of " + ", ".join(json.dumps(a) for a in args)
+    if origin is list:
+        return "a list" + (f" of {_described(args[0]).removeprefix('a ').removeprefix('an ')}s" if args else "")
+    return {type(None): "null", bool: "true or false", str: "a string", Path: "a path (a string)", int: "an integer",
+            float: "a number", dict: "an object"}.get(origin or hint, getattr(hint, "__name__", str(hint)))
+
+
+def config_problem(config_type, record: dict) -> str | None:
+    """Why `record` (a config's `to_dict`, read back) does not make a `config_type`, as `.key: problem`
+    text; None when each recorded setting has its field's type (a missing one takes its default). A key
+    that is no field is a problem where the type's `from_dict` refuses it (a ModelSpec's), and left out
+    where that leaves it out: a type that says so (`record_keeps_unknown = True`) reads records of other
+    versions."""
+    import typing
+
+    hints = typing.get_type_hints(config_type)
+    unknown = sorted(set(record) - {f.name for f in dataclasses.fields(config_type)})
+    if unknown and not getattr(config_type, "record_keeps_unknown", False):
+        return f".{unknown[0]}: not a setting of {config_type.__name__}"
+    for f in dataclasses.fields(config_type):
+        if f.name not in record:
+            if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+                return f".{f.name}: missing"
+            continue
+        problem = _fits(record[f.name], hints[f.name])
+        if problem is not None:
+            return f".{f.name}{problem}"
+    return None
+
+
+def _schema_problem(record: dict, schema: dict[str, Any], prefix: str = "") -> str | None:
+    for key, hint in schema.items():
+        problem = _fits(record[key], hint) if key in record else _fits(None, hint) and ": missing"
+        if problem is not None:
+            return f"{prefix}{key}{problem}"
+    return None
+
+
+def check_record(path: str | os.PathLike, record: Any, schema: dict[str, Any]) -> dict:
+    """`record`, read from the JSON file at `path`, checked against `schema` ({key: type}; a config
+    dataclass checks each of its settings, a dict each of its keys as a schema; a key whose type admits
+    None may be missing): a RecordError names the file and the first key that is missing or of another
+    type, so that a damaged record is one line, not a KeyError or a TypeError."""
+    if not isinstance(record, dict):
+        raise RecordError(f"{path}: {_shown_value(record)} is not a run's settings record (a JSON object): the "
+                          "run's settings record is damaged: restore it from a copy, or start a new run")
+    problem = _schema_problem(record, schema)
+    if problem is not None:
+        raise RecordError(f"{path}: {problem}; the run's settings record is damaged: restore it from a copy, or "
+                          "start a new run")
+    return record
 
 
 # --- checkpoints --------------------------------------------------------------------------------------
@@ -93,8 +222,36 @@ def save_atomically(state: dict, path: Path, *, resume: str, restart: str = "run
     then = (f"the previous checkpoint, {previous[-1]}, is intact: free some space and continue with `{resume}`"
             if previous else f"there is no earlier checkpoint: free some space and {restart}")
     with naming_disk_full(path, then), atomic_path(path) as tmp:
-        torch.save(state, tmp)
+        try:
+            torch.save(state, tmp)
+        except (RuntimeError, OSError) as e:
+            if not is_disk_full(e) and out_of_space(e, tmp):  # one with its errno (a quota) is named as it is
+                import errno
+
+                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC)) from e  # named by naming_disk_full
+            raise
     return path
+
+
+_SHORT_WRITE_TEXTS = ("unexpected pos", "file write failed")
+"""torch.save's zip writer's words for a write cut short: it gives no errno ("[enforce fail at
+inline_container.cc:672] . unexpected pos 44480 vs 44400"), and a short write means a full disk or quota."""
+
+_FREE_MARGIN = 1 << 20
+"""Bytes free below which a failed write is taken for a full disk, whatever the writer's words."""
+
+
+def out_of_space(error: BaseException, path: str | os.PathLike) -> bool:
+    """`error`, raised writing `path`, is a full disk or quota: by its errno or words (`jobs.is_disk_full`),
+    by torch's writer's words for a short write, or because `path`'s disk has (almost) no space left."""
+    import shutil
+
+    if is_disk_full(error) or any(t in str(error).lower() for t in _SHORT_WRITE_TEXTS):
+        return True
+    try:
+        return shutil.disk_usage(Path(path).parent).free < _FREE_MARGIN
+    except OSError:
+        return False
 
 
 def save_checkpoint(run: str | os.PathLike, step: int, state: dict, *, resume: str,
@@ -127,6 +284,45 @@ def read_checkpoint(path: str | os.PathLike, format: str, what: str) -> dict:
     if not isinstance(state, dict) or state.get("format") != format:
         raise CheckpointError(f"{path}: not {what} checkpoint")
     return state
+
+
+def new_run_id() -> str:
+    """A new run's identity, kept in its settings record and stamped on each of its checkpoints."""
+    import uuid
+
+    return uuid.uuid4().hex[:16]
+
+
+def check_own_checkpoint(run: str | os.PathLike, path: str | os.PathLike, state: dict, run_id: str | None, *,
+                         setting: str, checkpoint_setting: str | None = None) -> None:
+    """Refuse a checkpoint that is not `run`'s own (a SettingError naming both): one outside
+    RUN/checkpoints (the file there may link elsewhere), or one stamped (`state["run_id"]`) by another
+    run than `run_id`, the run's own (copied in). Checkpoints of runs from before the stamp are told by
+    their folder alone. `setting` named `run`; `checkpoint_setting`, where given, named `path`."""
+    path, folder = Path(path), Path(run) / CHECKPOINTS
+    named = ("{} " if checkpoint_setting else "") + literal(path)
+    settings = ((checkpoint_setting,) if checkpoint_setting else ()) + (setting,)
+    if path.absolute().parent.resolve() != folder.resolve():  # the folder, not the file: a link to a bigger disk
+        owner = path.parent.parent if path.parent.name == CHECKPOINTS else None
+        raise SettingError(named + " is not a checkpoint of {} " + literal(run) + " (its checkpoints are in "
+                           + literal(folder) + ("" if owner is None else f"; this one is {literal(owner)}'s") + "): "
+                           + "give one of its own" + ("" if owner is None else f", or the run {literal(owner)}"),
+                           *settings)
+    stamp = state.get("run_id")
+    if run_id is not None and stamp is not None and stamp != run_id:
+        raise SettingError(named + " was written by another run than {} " + literal(run) + f" (run id {stamp}; "
+                           f"this run's is {run_id}): a checkpoint copied in from elsewhere; move it out of "
+                           + literal(folder), *settings)
+
+
+def check_run_model(spec, run: str | os.PathLike, setting: str) -> None:
+    """A SettingFileMissing when the model folder or weights file a run recorded (a ModelSpec, its paths
+    absolute since the run started) is gone: where it was, and that restoring it continues the run."""
+    for what, recorded in (("model", spec.model), ("weights file", spec.pretrained)):
+        if recorded is not None and Path(recorded).is_absolute() and not Path(recorded).exists():
+            raise SettingFileMissing("{} " + literal(run) + f": the run's {what} is missing: it was "
+                                     f"{literal(recorded)} (moved or deleted?); restore it there to continue (a "
+                                     "run keeps the model it started with), or start a new run", setting)
 
 
 def last_good_checkpoint(run: str | os.PathLike, format: str, what: str, *,

@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any, Literal, Optional
 
 import numpy as np
+import tyro
 
 from .evaluation import episode_embeddings, evaluate_dataset
 from .flags import Model, Read, optional_flags
@@ -27,6 +28,7 @@ from .jobs import (
 from .modelspec import ModelSpec
 from .readoptions import ReadOptions
 from .reward import RewardModel, inference
+from .runs import input_paths
 
 log = logging.getLogger(__name__)
 
@@ -34,10 +36,11 @@ log = logging.getLogger(__name__)
 @optional_flags
 @dataclass
 class RewardArgs:
-    """Values and rewards of a video, or of one episode of a dataset, against a text and/or image goal:
-    values.csv, values.json, reward_curve.png (embedding distance -S over frames, as the paper's figures),
-    optionally a GIF. Row t's next.reward is S(t+1) - S(t), the reward of the step from frame t to t+1
-    (empty on the last frame), as in `liv relabel` and the gym wrappers."""
+    """Values and rewards of a video, or of one episode of a dataset, against text and/or image goals
+    (repeat --text or --goal-image to compare several with one model load): values.csv, values.json,
+    reward_curve.png (embedding distance -S over frames, as the paper's figures), optionally a GIF, and
+    each goal's VOC printed. Row t's next.reward is S(t+1) - S(t), the reward of the step from frame t
+    to t+1 (empty on the last frame), as in `liv relabel` and the gym wrappers."""
 
     out: Path
     """Output folder."""
@@ -49,10 +52,11 @@ class RewardArgs:
     """With --data: the episode to score (0-based)."""
     read: Read = field(default_factory=ReadOptions)
     weights: Model = field(default_factory=ModelSpec)
-    text: Optional[str] = None
-    """The text goal (with --data and no goal given: the episode's own instruction)."""
-    goal_image: Optional[Path] = None
-    """The image goal (a PNG/JPEG)."""
+    text: tyro.conf.UseAppendAction[list[str]] = field(default_factory=list)
+    """A text goal; repeat the flag for several (--text A --text B: columns value_text_1, value_text_2).
+    With --data and no goal given: the episode's own instruction."""
+    goal_image: tyro.conf.UseAppendAction[list[Path]] = field(default_factory=list)
+    """An image goal (a PNG/JPEG); repeat the flag for several (value_image_1, value_image_2)."""
     units: Literal["similarity", "value"] = "similarity"
     """similarity (S, the default) or value (S / (1 - gamma))."""
     animate: bool = False
@@ -61,30 +65,39 @@ class RewardArgs:
     """Frame rate for the time column of frame folders (videos and datasets use their own)."""
 
 
+def goal_list(value) -> list:
+    """A goal setting as a list: None is no goal, a list or tuple its items, anything else (a text, a
+    path, an image) one goal."""
+    if value is None:
+        return []
+    return list(value) if isinstance(value, (list, tuple)) else [value]
+
+
 def check_goal(args, command: str) -> None:
-    """A goal is given (or the dataset's episode has its own) and a text goal has words: checked before
-    any folder is claimed or model loaded."""
-    check_text_goal(args.text)
-    if args.text is None and args.goal_image is None and args.data is None:
+    """A goal is given (or the dataset's episode has its own) and every text goal has words: checked
+    before any folder is claimed or model loaded."""
+    for text in goal_list(args.text):
+        check_text_goal(text)
+    if not goal_list(args.text) and not goal_list(args.goal_image) and args.data is None:
         raise SettingError("liv " + command + ": give a goal: {} \"...\", {} IMG, or both", "text", "goal_image")
 
 
 def clip_and_goal(args, command: str):
-    """The frames `--video` or `--data/--episode` name, and the goal: (clip, text, goal image)."""
+    """The frames `--video` or `--data/--episode` name, and the goals: (clip, texts, goal images), lists
+    in the order given."""
     from .data import read_clip
     from .data.base import read_image
 
     check_goal(args, command)
     clip = read_clip(args.video, data=args.data, episode=args.episode, camera=args.read.camera,
                      frame_offset=args.read.frame_offset)
-    text = args.text
-    if text is None and args.goal_image is None:
+    texts, images = goal_list(args.text), goal_list(args.goal_image)
+    if not texts and not images:
         if not (clip.text or "").strip():
             raise SettingError(literal(clip.name) + " has no instruction; give {} or {}", "text", "goal_image")
-        text = clip.text
-        print(f"goal: the episode's own instruction \"{text}\"")
-    goal = None if args.goal_image is None else read_image(args.goal_image)
-    return clip, text, goal
+        texts = [clip.text]
+        print(f"goal: the episode's own instruction \"{clip.text}\"")
+    return clip, texts, [read_image(path) for path in images]
 
 
 @optional_flags
@@ -124,11 +137,13 @@ def reward(args: RewardArgs) -> dict:
         raise SettingError("{} must be > 0 (frames per second of a frame folder); got " + f"{args.fps:g}", "fps")
     check_goal(args, "reward")
     args.weights.check()
-    claim_folder(args.out, "reward", own_files=("values.csv",), inputs=(args.video, args.data))
-    clip, text, goal = clip_and_goal(args, "reward")
-    model = args.weights.load()
-    return score_video(model, clip, args.out, text=text, goal_image=goal, goal_image_path=args.goal_image,
-                       units=args.units, fps=args.fps, animate=args.animate, model_name=args.weights.describe())
+    claim_folder(args.out, "reward", own_files=("values.csv",),
+                 inputs=input_paths([args.video, args.data, *goal_list(args.goal_image), args.weights]))
+    clip, texts, goals = clip_and_goal(args, "reward")
+    model = args.weights.load()  # once, for every goal
+    return score_video(model, clip, args.out, text=texts, goal_image=goals,
+                       goal_image_path=goal_list(args.goal_image), units=args.units, fps=args.fps,
+                       animate=args.animate, model_name=args.weights.describe())
 
 
 def eval_reward(args: EvalRewardArgs) -> dict:
@@ -137,7 +152,7 @@ def eval_reward(args: EvalRewardArgs) -> dict:
     from .data import open_dataset
 
     args.weights.check()
-    claim_folder(args.out, "eval-reward", own_files=("metrics.json",), inputs=(args.data,))
+    claim_folder(args.out, "eval-reward", own_files=("metrics.json",), inputs=input_paths([args.data, args.weights]))
     dataset = open_dataset(args.data, camera=args.read.camera, frame_offset=args.read.frame_offset)
     model = args.weights.load()
     paraphrases = None
@@ -161,7 +176,7 @@ def embed(args: EmbedArgs) -> dict:
     if args.batch_size < 1:
         raise SettingError("{} must be >= 1; got " + str(args.batch_size), "batch_size")
     args.weights.check()
-    claim_folder(args.out, "embed", own_files=("frames.parquet",), inputs=(args.data,))
+    claim_folder(args.out, "embed", own_files=("frames.parquet",), inputs=input_paths([args.data, args.weights]))
     dataset = open_dataset(args.data, camera=args.read.camera, frame_offset=args.read.frame_offset)
     model = args.weights.load()
     return embed_dataset(model, dataset, args.out, batch_size=args.batch_size)
@@ -197,23 +212,31 @@ def save_evaluation(result: dict, dataset, out, *, source: dict | None = None) -
     return paths
 
 
-def score_video(model, clip, out: str | Path, *, text: str | None = None, goal_image: Any = None,
-                goal_image_path: str | Path | None = None, units: str = "similarity", fps: float = 30.0,
+def score_video(model, clip, out: str | Path, *, text: str | list[str] | None = None, goal_image: Any = None,
+                goal_image_path: str | Path | list | None = None, units: str = "similarity", fps: float = 30.0,
                 animate: bool = False, model_name: str = "") -> dict:
     """`liv reward`: values and rewards of one clip (a `data.Clip`, or a video file / frame folder path)
-    against a text and/or image goal, written to OUT as values.csv, values.json, reward_curve.png (and
-    reward_curve.gif with `animate`). Rewards follow `reward.REWARD_CONVENTION`: row t of values.csv
-    holds next.reward = S(t+1) − S(t), empty on the last frame. `fps` is used when the clip has none.
-    Returns the values.json content."""
+    against text and/or image goals (one each, or lists of several, all scored in one pass over the
+    frames), written to OUT as values.csv, values.json, reward_curve.png (and reward_curve.gif with
+    `animate`). Goals are named by `reward.goal_keys`: "text" and "image" for one of a kind, `text_1`,
+    `text_2`, ... for several. Rewards follow `reward.REWARD_CONVENTION`: row t of values.csv holds
+    next.reward = S(t+1) − S(t), empty on the last frame. `fps` is used when the clip has none.
+    Returns the values.json content, with each goal's VOC under "voc"."""
     from .data import Clip, read_clip
+    from .metrics import voc
     from .plots import reward_animation, reward_curve
-    from .reward import REWARD_CONVENTION, potential_rewards
+    from .reward import REWARD_CONVENTION, goal_keys, potential_rewards
 
     if not isinstance(clip, Clip):
         clip = read_clip(clip)
+    texts, images, paths = goal_list(text), goal_list(goal_image), goal_list(goal_image_path)
+    paths += [None] * (len(images) - len(paths))
     out, frames = Path(out), clip.frames
-    values = RewardModel(model, text=text, image=goal_image, units=units).values_all(frames)
+    values = RewardModel.of_goals(model, texts, images, units=units).values_all(frames)
     rewards = {n: potential_rewards(v) for n, v in values.items()}
+    goals: dict[str, dict] = {key: {"text": t} for key, t in zip(goal_keys("text", len(texts)), texts)}
+    for key, path in zip(goal_keys("image", len(images)), paths):
+        goals[key] = {"image": None if path is None else str(path)}
     fps = clip.fps or fps
     out.mkdir(parents=True, exist_ok=True)
     names = list(values)
@@ -224,19 +247,32 @@ def score_video(model, clip, out: str | Path, *, text: str | None = None, goal_i
             last = t == len(frames) - 1  # no transition starts at the last frame
             w.writerow([t, round(t / fps, 4)] + [f"{values[n][t]:.6f}" for n in names]
                        + ["" if last else f"{rewards[n][t]:.6f}" for n in names])
+
+    def one_or_list(items):  # a single-goal run's fields as they always were: a value, not a list
+        return None if not items else items[0] if len(items) == 1 else items
+
     summary = {**clip.source, "name": clip.name, "model": model_name, "units": units,
-               "gamma": float(model.gamma), "fps": fps, "text": text,
-               "goal_image": None if goal_image_path is None else str(goal_image_path),
-               "reward_convention": REWARD_CONVENTION,
+               "gamma": float(model.gamma), "fps": fps, "text": one_or_list(texts),
+               "goal_image": one_or_list([None if p is None else str(p) for p in paths]),
+               "goals": goals, "reward_convention": REWARD_CONVENTION,
+               "voc": {n: voc(v) for n, v in values.items()},
                "values": {n: v.tolist() for n, v in values.items()},
                "rewards": {n: r.tolist() for n, r in rewards.items()}}
     atomic_write_text(out / "values.json", json.dumps(summary, indent=1) + "\n")
     thumbs = [frames[i] for i in np.linspace(0, len(frames) - 1, min(6, len(frames))).astype(int)]
-    labels = {"text": f'text goal: "{text}"', "image": "image goal"}
+    labels = {n: goal_label(n, g) for n, g in goals.items()}
     reward_curve(values, thumbs, out / "reward_curve.png", labels=labels, title=clip.name)
     if animate:
         reward_animation(values, frames, out / "reward_curve.gif", fps=max(1, round(min(fps, 15))))
     return summary
+
+
+def goal_label(key: str, goal: dict) -> str:
+    """How a figure or a printout names a goal of `score_video`'s "goals": `text goal: "open the
+    drawer"`, `image_2 goal: goal.png`."""
+    if "text" in goal:
+        return f'{key} goal: "{goal["text"]}"'
+    return f"{key} goal" + (f": {Path(goal['image']).name}" if goal.get("image") else "")
 
 
 def embed_dataset(model, dataset, out: str | Path, *, batch_size: int = 64, progress: bool = True) -> dict:

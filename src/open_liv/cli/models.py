@@ -55,16 +55,22 @@ class ConvertArgs:
     pretrained: Annotated[str, tyro.conf.arg(aliases=["-p"])]
     """A weights file, or a tag: `liv` (released LIV RN50) or `openai`."""
     out: Annotated[Path, tyro.conf.arg(aliases=["-o"])]
-    """Output model directory."""
+    """Output model directory (its config.json and model.safetensors are replaced only when open-liv wrote
+    them: see --overwrite)."""
     arch: str = "RN50"
     """Architecture the weights belong to (see `liv models`)."""
     allow_torchscript: bool = False
     """Allow TorchScript archives (OpenAI's CLIP files); unpickling them runs code from the file."""
+    overwrite: bool = False
+    """Replace a config.json or model.safetensors in --out that open-liv did not write."""
 
 
 def convert(args: ConvertArgs) -> int:
-    from ..model import create_model
+    from ..jobs import check_replaceable
+    from ..model import CONFIG_NAME, WEIGHTS_NAME, create_model
 
+    for name in (CONFIG_NAME, WEIGHTS_NAME):  # before the weights load: no user's file replaced unasked
+        check_replaceable(args.out / name, "--out", overwrite=args.overwrite)
     model = create_model(args.arch, pretrained=args.pretrained, allow_torchscript=args.allow_torchscript,
                          precision="fp32")
     model.save_pretrained(args.out)

@@ -127,6 +127,9 @@ class PlanArgs:
             value = getattr(self, name)
             if value is not None and value < 1:
                 raise SettingError("{} must be >= 1; got " + str(value), name)
+        from ..envs.suite import MAX_EPISODES, MAX_RENDER_SIZE, check_at_most
+
+        check_at_most(self, {"episodes": (MAX_EPISODES, "per run"), "size": (MAX_RENDER_SIZE, "pixels")})
         if self.elite_fraction is not None and not 0 < self.elite_fraction <= 1:  # (nan too)
             raise SettingError("{} must lie in (0, 1]; got " + str(self.elite_fraction), "elite_fraction")
         if self.videos < 0:
@@ -141,9 +144,9 @@ class PlanArgs:
         from ..envs.suite import get_suite
 
         suite = get_suite(self.suite)
+        if self.camera is not None:
+            suite.check_camera(self.camera)  # a SettingError naming --camera
         try:
-            if self.camera is not None:
-                suite.check_camera(self.camera)
             suite.check_options(hide_goal_marker=self.hide_goal_marker)
         except ValueError as e:
             raise SettingError("{}: " + literal(e), "suite") from None

@@ -8,6 +8,7 @@ from typing import Any, Callable, Iterator
 import numpy as np
 
 from ..jobs import SettingError, atomic_write_json, check_settings, claimed_folder, map_in_processes
+from ..runs import input_paths
 from .config import PlanArgs, check_training_suite, goal_marker_warning
 from .protocol import WARM_STARTS, EpisodeRunner, PlanSettings, oracle_reference
 
@@ -188,7 +189,8 @@ def run_plan(config: PlanArgs, *, say: Callable[[str], None] = print, progress: 
     config.validate()
     check_training_suite(config)  # a model trained in another suite is refused, naming both
     goal_marker_warning(config)  # the model's training renders, where its run records them
-    with claimed_folder(config.out, "plan", own_files=("settings.json",)):  # locked while it is planned
+    with claimed_folder(config.out, "plan", own_files=("settings.json",),  # locked while it is planned
+                        inputs=input_paths([config.model, config.goal_image])):
         return _plan_claimed(config, say, progress)
 
 

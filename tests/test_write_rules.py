@@ -1,0 +1,442 @@
+"""The folder and file rules (issue 49): no file the project writes follows a link it did not make; no
+command replaces a file it did not write, or writes inside a dataset it reads. Each test failed on the
+code before it, but the ones that check that the project's own files are still replaced."""
+
+import errno
+import os
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from open_liv import jobs
+from open_liv.cli import main
+
+from .factories import video_frames, write_lerobot_v3, write_manifest
+
+OUTSIDE = '{"mine": "keep me"}\n'
+
+
+def _outside(tmp_path: Path) -> Path:
+    """A file of the user's outside the output folder, which no link may lead a write to."""
+    path = tmp_path / "elsewhere" / "precious.json"
+    path.parent.mkdir(exist_ok=True)
+    path.write_text(OUTSIDE)
+    return path
+
+
+def _no_traceback(err: str) -> None:
+    """One error line, last (after the library's notes, such as tiny-rn's random weights)."""
+    lines = err.splitlines()
+    assert "Traceback" not in err and lines[-1].startswith("liv: error: ") and sum(
+        line.startswith("liv: error") for line in lines) == 1, err
+
+
+# --- 1. files jobs.py makes in a folder follow no link --------------------------------------------------
+
+FOLDER_COMMANDS = {  # every folder-taking command goes through the same lock; these fail fast without a model load
+    "eval-reward": ["eval-reward", "--model", "tiny-rn", "--data", "nodata"],
+    "embed": ["embed", "--model", "tiny-rn", "--data", "nodata"],
+    "reward": ["reward", "--model", "tiny-rn", "--video", "novideo.mp4", "--text", "open"],
+}
+
+
+@pytest.mark.parametrize("command", list(FOLDER_COMMANDS))
+@pytest.mark.parametrize("dangling", [False, True])
+def test_a_lock_file_linked_outside_the_folder_is_refused_and_nothing_is_written_through_it(
+        tmp_path, capsys, command, dangling):
+    target = tmp_path / "elsewhere" / "made.json" if dangling else _outside(tmp_path)
+    target.parent.mkdir(exist_ok=True)
+    out = tmp_path / "out1"
+    out.mkdir()
+    (out / jobs.LOCK).symlink_to(target)
+    assert main(FOLDER_COMMANDS[command] + ["--out", str(out)]) == 1
+    err = capsys.readouterr().err
+    _no_traceback(err)
+    assert f"{out / jobs.LOCK} (the lock file of --out {out}) is a link to {target}" in err and "remove it" in err
+    assert (not target.exists()) if dangling else target.read_text() == OUTSIDE
+    assert (out / jobs.LOCK).is_symlink()  # the user's link is named, not removed
+
+
+def test_the_marker_and_the_temporary_names_follow_no_link(tmp_path):
+    outside = _outside(tmp_path)
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / jobs.MARKER).symlink_to(outside)
+    with pytest.raises(jobs.OutputError, match=r"\.open_liv_job \(the marker of --out .*\) is a link to"):
+        jobs.claim_folder(out, "embed")
+    assert outside.read_text() == OUTSIDE
+    jobs.release_folders()
+
+    target = tmp_path / "run" / "metrics.json"  # atomic_path's fixed temporary name: a link there is removed
+    target.parent.mkdir()
+    for planted in (outside, tmp_path / "elsewhere" / "dangling"):
+        (target.parent / ".metrics.json.tmp").symlink_to(planted)
+        jobs.atomic_write_json(target, {"step": 1})
+        assert target.read_text() == '{\n  "step": 1\n}\n' and not target.is_symlink()
+        assert outside.read_text() == OUTSIDE and not (tmp_path / "elsewhere" / "dangling").exists()
+        assert sorted(p.name for p in target.parent.iterdir()) == ["metrics.json"]
+
+    keep = tmp_path / "elsewhere" / "folder"  # atomic_folder's temporary folder: a link there is removed
+    keep.mkdir()
+    (keep / "mine.txt").write_text("mine")
+    (tmp_path / ".dataset.tmp").symlink_to(keep)
+    with jobs.atomic_folder(tmp_path / "dataset") as tmp:
+        (tmp / "info.json").write_text("{}")
+    assert (tmp_path / "dataset" / "info.json").is_file() and not (tmp_path / "dataset").is_symlink()
+    assert sorted(p.name for p in keep.iterdir()) == ["mine.txt"] and not (tmp_path / ".dataset.tmp").exists()
+    (tmp_path / "linked").symlink_to(keep)  # a folder replaced whole is never a link's target
+    with pytest.raises(jobs.OutputError, match="linked .the folder to write. is a link to"):
+        with jobs.atomic_folder(tmp_path / "linked", replace=True):
+            pass
+    assert sorted(p.name for p in keep.iterdir()) == ["mine.txt"]
+
+
+# --- 2. a lock file that cannot be used is one line naming it ---------------------------------------------
+
+def test_a_lock_file_that_is_a_folder_or_a_fifo_is_one_line_naming_it(tmp_path, capsys):
+    out = tmp_path / "out"
+    (out / jobs.LOCK).mkdir(parents=True)
+    assert main(FOLDER_COMMANDS["eval-reward"] + ["--out", str(out)]) == 1
+    err = capsys.readouterr().err
+    _no_traceback(err)
+    assert f"{out / jobs.LOCK} (the lock file of --out {out}) is a folder" in err and f"rm -r {out / jobs.LOCK}" in err
+    (out / jobs.LOCK).rmdir()
+    os.mkfifo(out / jobs.LOCK)  # opened without waiting for a reader: refused, not a hang
+    with pytest.raises(jobs.OutputError, match="is a fifo"):
+        jobs.lock_folder(out, "embed")
+
+
+def test_a_lock_file_that_cannot_be_opened_names_it_and_the_fix(tmp_path, capsys, monkeypatch):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / jobs.LOCK).write_text('{"pid": 1}\n')
+    real_open = os.open
+
+    def immutable(path, flags, *args, **kwargs):  # chattr +i, as a test that may run as root can have it
+        if Path(path).name == jobs.LOCK:
+            raise PermissionError(errno.EPERM, "Operation not permitted", str(path))
+        return real_open(path, flags, *args, **kwargs)
+
+    monkeypatch.setattr(os, "open", immutable)
+    assert main(FOLDER_COMMANDS["embed"] + ["--out", str(out)]) == 1
+    err = capsys.readouterr().err
+    _no_traceback(err)
+    assert (f"--out {out}: cannot open its lock file {out / jobs.LOCK} for writing (Operation not permitted: it is "
+            f"immutable (chattr +i) or another user's); remove it (`chattr -i {out / jobs.LOCK}` first") in err
+
+
+# --- 3. a single output file replaces only what open-liv wrote ---------------------------------------------
+
+@pytest.fixture
+def dataset(tmp_path):
+    write_lerobot_v3(tmp_path / "ds", [4, 5], ["open the drawer", "press the button"])
+    return tmp_path / "ds"
+
+
+def _foreign_parquet(path: Path) -> bytes:
+    pq.write_table(pa.table({"mine": [1, 2, 3]}), path)
+    return path.read_bytes()
+
+
+@pytest.mark.parametrize("merge", [False, True])
+def test_relabel_does_not_replace_a_parquet_it_did_not_write(dataset, tmp_path, capsys, merge):
+    out = tmp_path / "precious.parquet"
+    before = _foreign_parquet(out)
+    argv = ["relabel", "--data", str(dataset), "--model", "tiny-rn", "--precision", "fp32", "--text-from-task",
+            "--out", str(out)] + (["--merge"] if merge else [])
+    assert main(argv) == 1
+    err = capsys.readouterr().err
+    _no_traceback(err)
+    assert f"--out {out} exists (a file) and open-liv did not write it" in err and "--overwrite" in err
+    assert out.read_bytes() == before and not out.with_name(out.name + ".parts").exists()
+
+
+def test_relabel_replaces_its_own_output_and_a_foreign_one_with_overwrite(dataset, tmp_path, capsys):
+    out = tmp_path / "precious.parquet"
+    _foreign_parquet(out)
+    argv = ["relabel", "--data", str(dataset), "--model", "tiny-rn", "--precision", "fp32", "--text-from-task",
+            "--out", str(out)]
+    assert main(argv + ["--overwrite"]) == 0
+    assert pq.read_schema(out).names[:3] == ["index", "episode_index", "frame_index"]
+    assert main(argv) == 0  # its own earlier output: replaced without asking, as before
+    assert jobs.written_here(out) and jobs.PARQUET_MARK == __import__("open_liv.relabelling").relabelling.METADATA_KEY
+
+
+def test_report_and_convert_do_not_replace_a_file_they_did_not_write(tmp_path, capsys):
+    import numpy as np
+
+    from open_liv.report import EpisodeView, Series, write_report
+
+    mine = tmp_path / "mine.html"
+    mine.write_text("<html><body>my notes</body></html>")
+    (tmp_path / "ev").mkdir()
+    assert main(["report", "--eval", str(tmp_path / "ev"), "--out", str(mine)]) == 1
+    err = capsys.readouterr().err
+    _no_traceback(err)
+    assert f"--out {mine} exists (a file) and open-liv did not write it" in err
+    assert mine.read_text() == "<html><body>my notes</body></html>"
+
+    page = write_report(tmp_path / "page.html", [EpisodeView(
+        name="e", task="t", length=2, frames=[np.zeros((8, 8, 3), np.uint8)] * 2, kept=[0, 1],
+        series=[Series("text goal", [0.1, 0.2])])], title="t")
+    assert jobs.written_here(page) and not jobs.written_here(mine)
+    jobs.check_replaceable(page)  # a page open-liv wrote: replaced
+    jobs.check_replaceable(mine, overwrite=True)
+    (tmp_path / "link.html").symlink_to(page)  # a link is the user's: replaced only with --overwrite
+    with pytest.raises(jobs.OutputError, match=r"exists \(a link to .*page.html\) and open-liv did not write it"):
+        jobs.check_replaceable(tmp_path / "link.html")
+
+    model = tmp_path / "hf-model"  # another library's model folder: its config.json is not replaced
+    model.mkdir()
+    (model / "config.json").write_text('{"model_type": "clip"}')
+    assert main(["convert", "-p", str(tmp_path / "weights.pt"), "-o", str(model), "--arch", "tiny-rn"]) == 1
+    err = capsys.readouterr().err
+    _no_traceback(err)
+    assert f"--out {model / 'config.json'} exists (a file) and open-liv did not write it" in err
+    assert (model / "config.json").read_text() == '{"model_type": "clip"}'
+
+
+def test_convert_replaces_a_model_folder_it_wrote(tmp_path, tiny_rn):
+    import torch
+
+    tiny_rn.save_pretrained(tmp_path / "m")
+    assert jobs.written_here(tmp_path / "m" / "config.json") and jobs.written_here(tmp_path / "m" / "model.safetensors")
+    torch.save(tiny_rn.clip.state_dict(), tmp_path / "weights.pt")
+    assert main(["convert", "-p", str(tmp_path / "weights.pt"), "-o", str(tmp_path / "m"), "--arch", "tiny-rn"]) == 0
+
+
+# --- 4. a default output never lands inside a dataset it reads ---------------------------------------------
+
+def test_a_report_beside_a_datasets_video_is_refused_and_written_where_asked(dataset, tmp_path, capsys):
+    (video,) = sorted((dataset / "videos").rglob("*.mp4"))[:1]
+    before = sorted(p.relative_to(dataset) for p in dataset.rglob("*"))
+    assert main(["report", "--video", str(video), "--text", "open the drawer", "--model", "tiny-rn"]) == 1
+    err = capsys.readouterr().err
+    _no_traceback(err)
+    assert f"lies inside the dataset {dataset.resolve()}, which {video} belongs to" in err and "give --out" in err
+    assert sorted(p.relative_to(dataset) for p in dataset.rglob("*")) == before
+    mine = dataset / "videos" / "mine.html"  # an --out given inside the dataset: refused all the same
+    assert main(["report", "--video", str(video), "--text", "open", "--model", "tiny-rn", "--out", str(mine)]) == 1
+    err = capsys.readouterr().err
+    _no_traceback(err)
+    assert f"--out {mine} lies inside the dataset {dataset.resolve()}, which {video} belongs to" in err
+    assert sorted(p.relative_to(dataset) for p in dataset.rglob("*")) == before
+    elsewhere = tmp_path / "pages" / "mine.html"  # and written where the user names a place outside it
+    assert main(["report", "--video", str(video), "--text", "open", "--model", "tiny-rn", "--precision", "fp32",
+                 "--out", str(elsewhere)]) == 0
+    assert jobs.written_here(elsewhere) and sorted(p.relative_to(dataset) for p in dataset.rglob("*")) == before
+
+    write_manifest(tmp_path / "frames", [4], ["open the drawer"])  # a frame folder of a LIV manifest dataset
+    (folder,) = [p for p in (tmp_path / "frames").iterdir() if p.is_dir()]
+    assert main(["report", "--video", str(folder), "--text", "open", "--model", "tiny-rn"]) == 1
+    assert "lies inside the dataset" in capsys.readouterr().err and not list((tmp_path / "frames").glob("*.html"))
+
+    clip = tmp_path / "clips" / "clip.mp4"  # a video of no dataset: its page beside it, as before
+    clip.parent.mkdir()
+    from open_liv.data.video import write_video
+
+    write_video(clip, video_frames(4), 10)
+    assert main(["report", "--video", str(clip), "--text", "open", "--model", "tiny-rn", "--precision", "fp32"]) == 0
+    assert (tmp_path / "clips" / "clip_report.html").is_file()
+
+
+# --- 5. folders named after a user's path follow no link -----------------------------------------------------
+
+@pytest.mark.parametrize("shard", [None, "0/2"])
+def test_a_link_at_relabels_parts_folder_is_refused(dataset, tmp_path, capsys, shard):
+    out = tmp_path / "r.parquet"
+    parts = out.with_name("r.parquet.parts" if shard is None else "r.parquet.shard-0-of-2.parts")
+    keep = tmp_path / "elsewhere"
+    keep.mkdir()
+    parts.symlink_to(keep)
+    argv = ["relabel", "--data", str(dataset), "--model", "tiny-rn", "--precision", "fp32", "--text-from-task",
+            "--out", str(out)] + ([] if shard is None else ["--shard", shard])
+    assert main(argv) == 1
+    err = capsys.readouterr().err
+    _no_traceback(err)
+    assert f"{parts} (the parts folder of --out {out}) is a link to {keep}" in err
+    assert list(keep.iterdir()) == [] and not out.exists()
+    if shard is not None:  # the merge finds the linked shard folders and refuses them the same way
+        parts.with_name("r.parquet.shard-1-of-2.parts").symlink_to(keep)
+        assert main(argv[:-2] + ["--merge"]) == 1
+        assert f"{parts} (the folder of shard 0/2 of --out {out}) is a link" in capsys.readouterr().err
+
+
+def test_relabel_into_a_link_is_refused_before_any_work(dataset, tmp_path, capsys):
+    keep = tmp_path / "elsewhere"
+    keep.mkdir()
+    for target in (keep, tmp_path / "nowhere"):
+        into = tmp_path / "linked"
+        into.unlink(missing_ok=True)
+        into.symlink_to(target)
+        assert main(["relabel", "--data", str(dataset), "--model", "tiny-rn", "--text-from-task", "--into",
+                     str(into)]) == 1
+        err = capsys.readouterr().err
+        _no_traceback(err)
+        assert f"--into {into} already exists" in err
+        assert list(keep.iterdir()) == [] and not (tmp_path / "nowhere").exists()
+
+
+# --- 6. no output lies inside what a command reads: a dataset an input belongs to, a model folder ------------
+
+def _listing(folder: Path) -> list:
+    return sorted((p.relative_to(folder), p.stat().st_size) for p in folder.rglob("*"))
+
+
+def _clip(tmp_path: Path) -> Path:
+    """A video of no dataset."""
+    from open_liv.data.video import write_video
+
+    clip = tmp_path / "clips" / "clip.mp4"
+    clip.parent.mkdir(parents=True, exist_ok=True)
+    write_video(clip, video_frames(4), 10)
+    return clip
+
+
+def test_an_out_given_inside_the_dataset_of_a_video_or_a_goal_image_is_refused(dataset, tmp_path, capsys):
+    from PIL import Image
+
+    (video,) = sorted((dataset / "videos").rglob("*.mp4"))[:1]
+    goal = dataset / "goal.png"  # a goal image kept in a LeRobot dataset's folder is the dataset's
+    Image.fromarray(video_frames(1)[0]).save(goal)
+    before = _listing(dataset)
+    scores = dataset / "videos" / "scores"
+    for argv, given in ((["--video", str(video)], video), (["--video", str(_clip(tmp_path)), "--goal-image", str(goal)],
+                                                            goal)):
+        assert main(["reward", "--model", "tiny-rn", *argv, "--text", "x", "--out", str(scores)]) == 1
+        err = capsys.readouterr().err
+        _no_traceback(err)
+        assert f"--out {scores} lies inside the dataset {dataset.resolve()}, which {given} belongs to" in err
+        assert _listing(dataset) == before
+    assert main(["reward", "--model", "tiny-rn", "--precision", "fp32", "--video", str(video), "--text", "x",
+                 "--out", str(tmp_path / "scores")]) == 0  # elsewhere: written
+    assert (tmp_path / "scores" / "values.csv").is_file() and _listing(dataset) == before
+
+
+@pytest.fixture
+def model_folder(tmp_path, tiny_rn):
+    tiny_rn.save_pretrained(tmp_path / "M")
+    return tmp_path / "M"
+
+
+MODEL_READERS = {  # every folder- or file-writing command that reads a model: --out inside its folder
+    "eval-reward": (["--data", "{ds}"], "eval"),
+    "embed": (["--data", "{ds}"], "emb"),
+    "reward": (["--video", "{clip}", "--text", "open"], "scores"),
+    "plan": (["--task", "drawer-close"], "plan"),
+    "relabel": (["--data", "{ds}", "--text-from-task"], "r.parquet"),
+    "report": (["--video", "{clip}", "--text", "open"], "r.html"),
+}
+
+
+@pytest.mark.parametrize("command", list(MODEL_READERS))
+def test_no_command_writes_inside_the_model_folder_it_reads(dataset, model_folder, tmp_path, capsys, command):
+    flags, name = MODEL_READERS[command]
+    clip = _clip(tmp_path)
+    out = model_folder / name
+    before = _listing(model_folder)
+    argv = [command, "--model", str(model_folder), *[f.format(ds=dataset, clip=clip) for f in flags], "--out", str(out)]
+    assert main(argv) == 1
+    err = capsys.readouterr().err
+    _no_traceback(err)
+    assert f"--out {out} lies inside {model_folder}, which `liv {command}` reads" in err
+    assert _listing(model_folder) == before
+
+
+def test_overwrite_never_allows_writing_into_an_input(dataset, model_folder, tmp_path, capsys):
+    """The input refusals come before `check_replaceable`'s, so --overwrite (for a user's own file) never
+    lets a command replace what it reads."""
+    data_file = next((dataset / "data").rglob("*.parquet"))
+    before = data_file.read_bytes()
+    argv = ["relabel", "--data", str(dataset), "--model", "tiny-rn", "--text-from-task", "--overwrite"]
+    assert main([*argv, "--out", str(data_file)]) == 1
+    err = capsys.readouterr().err
+    _no_traceback(err)
+    assert "lies inside the dataset it relabels" in err and data_file.read_bytes() == before
+    foreign = model_folder / "notes.parquet"  # a file of the user's in the model folder it reads
+    kept = _foreign_parquet(foreign)
+    assert main(["relabel", "--data", str(dataset), "--model", str(model_folder), "--text-from-task", "--overwrite",
+                 "--out", str(foreign)]) == 1
+    assert f"lies inside {model_folder}, which `liv relabel` reads" in capsys.readouterr().err
+    assert foreign.read_bytes() == kept
+
+
+# --- 7. a dataset is what the readers would open, and names the file ------------------------------------------
+
+def test_a_dataset_root_is_what_the_readers_open_and_names_the_file(tmp_path):
+    from .factories import write_epic, write_plain_videos
+
+    write_lerobot_v3(tmp_path / "le", [3], ["open the drawer"])
+    write_manifest(tmp_path / "man", [3], ["open"])
+    write_plain_videos(tmp_path / "pv", [(4, "open", None, None)])
+    write_epic(tmp_path / "ep", [("P01", "P01_01", 3, "open")])
+    own = {"le": ["", "meta/info.json", next((tmp_path / "le" / "videos").rglob("*.mp4"))],
+           "man": ["", "manifest.csv", "video_0"], "pv": ["", "annotations.jsonl", "clip_0.mp4"],
+           "ep": ["", "EPIC_100_train.csv", "P01/rgb_frames/P01_01", "P01_01.mp4"]}
+    for name, paths in own.items():
+        for path in paths:
+            assert jobs.dataset_root(tmp_path / name / path) == (tmp_path / name).resolve(), (name, path)
+    (tmp_path / "pv" / "mine.mp4").write_bytes(b"")  # in the folder, named by no index line: no dataset's
+    (tmp_path / "man" / "mine").mkdir()
+    (tmp_path / "ep" / "P02").mkdir()
+    for path in ("pv/mine.mp4", "man/mine", "ep/P02"):
+        assert jobs.dataset_root(tmp_path / path) is None, path
+
+    proj = tmp_path / "proj"  # common index names of other tools, and garbage, are no dataset
+    (proj / "clips").mkdir(parents=True)
+    (proj / "annotations.jsonl").write_text('{"image": "a.png", "label": "cat"}\n')
+    (proj / "manifest.csv").write_text("file,sha256\nclips/a.mp4,00\n")
+    (proj / "notes.csv").write_bytes(b"\x00\xff" * 100)
+    (proj / "clips" / "a.mp4").write_bytes(b"")
+    (proj / "clips" / "meta").mkdir()
+    (proj / "clips" / "annotations.jsonl").mkdir()  # a folder by an index's name
+    os.mkfifo(proj / "clips" / "manifest.csv")  # read, it would wait for a writer: never opened
+    assert jobs.dataset_root(proj / "clips" / "a.mp4") is None
+    (tmp_path / "le" / "meta" / "info.json").write_text("{cut sh")  # a damaged LeRobot index: still its dataset
+    assert jobs.dataset_root(tmp_path / "le" / "meta") == (tmp_path / "le").resolve()
+
+
+def test_a_video_beside_another_tools_index_gets_its_page_beside_it(tmp_path, capsys):
+    proj = tmp_path / "proj"
+    clip = _clip(proj)
+    (proj / "annotations.jsonl").write_text('{"image": "a.png", "label": "cat"}\n')
+    (proj / "manifest.csv").write_text("file,sha256\nclips/clip.mp4,00\n")
+    assert main(["report", "--video", str(clip), "--text", "open", "--model", "tiny-rn", "--precision", "fp32"]) == 0
+    assert (proj / "clips" / "clip_report.html").is_file()
+
+
+def test_the_index_columns_are_the_readers(tmp_path):
+    from open_liv.data import DatasetError, ManifestDataset, folders
+
+    assert jobs.EPIC_COLUMNS == folders.EPIC_COLUMNS
+    (tmp_path / "manifest.csv").write_text("directory\nx\n")
+    with pytest.raises(DatasetError, match="needs columns " + ", ".join(jobs.MANIFEST_COLUMNS)):
+        ManifestDataset(tmp_path)
+
+
+# --- 8. a page written before the mark is still open-liv's ------------------------------------------------
+
+def _page(path: Path) -> Path:
+    import numpy as np
+
+    from open_liv.report import EpisodeView, Series, write_report
+
+    return write_report(path, [EpisodeView(name="e", task="t", length=2, frames=[np.zeros((8, 8, 3), np.uint8)] * 2,
+                                           kept=[0, 1], series=[Series("text goal", [0.1, 0.2])])], title="t")
+
+
+def test_a_page_written_before_the_mark_is_replaced_as_open_livs(tmp_path, capsys):
+    old = _page(tmp_path / "report.html")  # a page as `liv report` wrote it before HTML_MARK: the same, less the tag
+    old.write_text(old.read_text().replace(jobs.HTML_MARK, "", 1))
+    assert jobs.written_here(old)
+    jobs.check_replaceable(old)
+    page = old.read_bytes()
+    for name, text in (("head.html", page[:4096].decode(errors="ignore")),  # the beginning alone, or the end alone
+                       ("tail.html", "<!doctype html><html><head><title>mine</title>" + page[-8000:].decode())):
+        (tmp_path / name).write_text(text)
+        assert not jobs.written_here(tmp_path / name), name
+    big = tmp_path / "big.html"  # the end is found past a page's frames (read from there, not whole)
+    big.write_bytes(page.replace(b"<section id='player'>", b"<!--" + b"x" * 2**21 + b"-->" + b"<section id='player'>"))
+    assert jobs.written_here(big)
