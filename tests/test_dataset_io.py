@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -293,15 +294,45 @@ def test_relabel_edge_cases_have_clear_messages(tmp_path, tiny_rn, monkeypatch):
         relabel_dataset(tiny_rn, no_index, into=tmp_path / "x", text="x", progress=False)
 
 
-def test_a_run_stopped_after_writing_the_dataset_leaves_no_parts_behind(tmp_path, tiny_rn):
+def test_a_run_stopped_after_writing_the_dataset_leaves_no_parts_behind(tmp_path, tiny_rn, monkeypatch):
     ds = _dataset(tmp_path / "ds")
-    relabel_dataset(tiny_rn, ds, into=tmp_path / "new", text="x", progress=False)
-    parts = tmp_path / "new.rewards.parquet.parts"
-    parts.mkdir()  # what a kill between the dataset's rename and the clean-up leaves
-    (parts / "manifest.json").write_text("{}")
+    parts, saved = tmp_path / "new.rewards.parquet.parts", tmp_path / "saved"
+    rmtree = shutil.rmtree
+
+    def killed(path, *args, **kwargs):  # a kill between the dataset's rename and the clean-up
+        if Path(path) == parts:
+            raise KeyboardInterrupt
+        rmtree(path, *args, **kwargs)
+
+    monkeypatch.setattr(shutil, "rmtree", killed)
+    with pytest.raises(KeyboardInterrupt):
+        relabel_dataset(tiny_rn, ds, into=tmp_path / "new", text="x", progress=False)
+    monkeypatch.undo()
+    shutil.copytree(parts, saved)  # (copy2: the parts' times too)
     with pytest.raises(ValueError, match="its parts folder is now removed"):
         relabel_dataset(tiny_rn, ds, into=tmp_path / "new", text="x", progress=False)
     assert not parts.exists()
+    # what an earlier version left, which wrote no written.json: told by the dataset's reward metadata, a
+    # folder of those settings, whole and no newer than the dataset
+    shutil.copytree(saved, parts)
+    (parts / "written.json").unlink()
+    with pytest.raises(ValueError, match="its parts folder is now removed"):
+        relabel_dataset(tiny_rn, ds, into=tmp_path / "new", text="x", progress=False)
+    assert not parts.exists()
+    # a part newer than the dataset is another run's (--out new.rewards.parquet, run after it): kept
+    shutil.copytree(saved, parts)
+    (parts / "written.json").unlink()
+    later = time.time_ns() + 10**10
+    os.utime(next(parts.glob("part-*.parquet")), ns=(later, later))
+    with pytest.raises(ValueError, match="already exists; give a new folder") as refused:
+        relabel_dataset(tiny_rn, ds, into=tmp_path / "new", text="x", progress=False)
+    assert "removed" not in str(refused.value) and parts.is_dir()
+    (parts / "manifest.json").write_text("{}")  # nor a folder of other settings
+    for path in parts.iterdir():
+        os.utime(path, ns=(0, 0))
+    with pytest.raises(ValueError, match="already exists; give a new folder for the rewarded dataset$"):
+        relabel_dataset(tiny_rn, ds, into=tmp_path / "new", text="x", progress=False)
+    assert parts.is_dir()
 
 
 def test_transitions_count_no_transition_for_an_empty_episode(tmp_path, tiny_rn):

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import functools
 import json
 import logging
 import os
@@ -35,6 +36,30 @@ FORMAT_NAME = "open_liv"
 FORMAT_VERSION = 1
 
 log = logging.getLogger(__name__)
+
+
+@functools.lru_cache(maxsize=None)
+def clip_tokenizer(context_length: int = 77) -> SimpleTokenizer:
+    """open_clip's CLIP tokenizer for `context_length`, made once per length: building one reads its
+    vocabulary anew (~0.1 s), which a check per goal text would pay thousands of times."""
+    return SimpleTokenizer(context_length=context_length)
+
+
+def check_text_length(text: str, context_length: int = 77, *, strict: bool = False, tokenizer=None) -> None:
+    """Warn (`strict`: raise a ValueError) when `text` has more CLIP tokens than `context_length`, start
+    and end included: the model reads only that many and cuts the rest. The message names the text
+    (shortened) and the limit. The one check of every text a model encodes (`LIVModel.check_text`),
+    and of a goal text checked where no model is loaded (a Ray driver)."""
+    count = len((tokenizer or clip_tokenizer(context_length)).encode(text)) + 2
+    if count <= context_length:
+        return
+    shown = text if len(text) <= 80 else text[:77] + "..."
+    message = (f"text {shown!r} has {count} tokens; the model reads only the first {context_length} (start and end "
+               f"tokens included), so the rest is cut")
+    if strict:
+        raise ValueError(message + " (shorten it, or drop --strict-text / strict_text to allow cutting)")
+    log.warning("%s", message)
+
 
 _TINY_TEXT = {"context_length": 77, "vocab_size": 49408, "width": 256, "heads": 4, "layers": 2}
 
@@ -177,7 +202,7 @@ class LIVModel(nn.Module):
         super().__init__()
         self.config = config
         self.clip = CLIP(**config.open_clip)
-        self.tokenizer = SimpleTokenizer(context_length=config.context_length)
+        self.tokenizer = clip_tokenizer(config.context_length)
         self._precision = "fp32"
         self._engine: tuple[tuple, Any] | None = None
         self.precision = precision
@@ -283,24 +308,15 @@ class LIVModel(nn.Module):
                 raise TypeError(f"text {i} is {type(text).__name__}, not a string")
             if not text.strip():
                 raise ValueError(f"text {i} is empty; every goal needs words")
-            self._check_length(text)
+            self.check_text(text)
         return self.tokenizer(texts)
 
-    def _check_length(self, text: str) -> None:
-        """CLIP reads at most `context_length` tokens (start and end included); the rest is cut."""
-        if text in self._warned_texts:
-            return
-        count = len(self.tokenizer.encode(text)) + 2
-        limit = self.config.context_length
-        if count <= limit:
-            return
-        shown = text if len(text) <= 80 else text[:77] + "..."
-        message = (f"text {shown!r} has {count} tokens; the model reads only the first {limit} (start and end "
-                   f"tokens included), so the rest is cut")
-        if self.strict_text:
-            raise ValueError(message + " (shorten it, or drop --strict-text / strict_text to allow cutting)")
-        self._warned_texts.add(text)
-        log.warning("%s", message)
+    def check_text(self, text: str) -> None:
+        """CLIP reads at most `context_length` tokens (start and end included); the rest is cut: said once
+        per text (`check_text_length`), or refused with `strict_text`."""
+        if text not in self._warned_texts:
+            check_text_length(text, self.config.context_length, strict=self.strict_text, tokenizer=self.tokenizer)
+            self._warned_texts.add(text)
 
     def encode_image(self, frames: Any, *, preprocess: bool = True) -> torch.Tensor:
         """(B,D) float32 image embeddings, not normalised.

@@ -13,11 +13,14 @@ from __future__ import annotations
 
 import logging
 import os
+import warnings
 from typing import Iterator
 
 import numpy as np
 
 from .jobs import SettingError, literal
+
+log = logging.getLogger(__name__)
 
 
 class PartActor:
@@ -50,25 +53,69 @@ class RayEngine:
         if not options.actor_gpus >= 0:
             raise SettingError("{} must be >= 0; got " + literal(options.actor_gpus), "actor_gpus")
         try:
-            import ray  # noqa: F401
+            import ray
             import ray.data  # noqa: F401
         except ImportError:
             raise SettingError("{} ray needs Ray Data, which is not installed: pip install 'open-liv[ray]' (or "
                                "'ray[data]')", "engine") from None
         self.options, self.started = options, False
+        if options.ray_address is None and not ray.is_initialized():  # the Ray this engine starts: this machine's
+            import torch
+
+            self.check_fits(os.cpu_count() or 1, torch.cuda.device_count() if torch.cuda.is_available() else 0,
+                            "this machine", certain=True)
+
+    def check_fits(self, cpus: float, gpus: float, where: str, *, certain: bool) -> None:
+        """An actor's share that no node offers (`cpus`, `gpus`: the most one node has; `where` names that
+        node), for which Ray waits with no word. Refused where no node can ever offer it (`certain`: the Ray
+        this engine starts here, which no node joins); on a cluster, which may add one (an autoscaler starts
+        workers on demand), said at once as a warning naming the flag, and waited for."""
+        for share, has, flag, kind in ((self.options.actor_cpus, cpus, "actor_cpus", "CPU"),
+                                       (self.options.actor_gpus, gpus, "actor_gpus", "GPU")):
+            if share <= has:
+                continue
+            needs = f"each actor needs {share:g} {kind}{'s' * (share > 1)}, but {where} has {has:g}"
+            if not certain:
+                log.warning("--%s / %s %g: %s; waiting for the cluster to add a node that has it; Ctrl-C to stop",
+                            flag.replace("_", "-"), flag, share, needs)
+                continue
+            remedy = ("give {} 0 to score on CPUs, or join a cluster with GPUs ({})" if kind == "GPU" and not has
+                      else "give {} " + literal(f"{has:g}") + " or less, or join a cluster with larger nodes ({})")
+            raise SettingError("{} " + literal(f"{share:g}") + ": " + literal(needs) + " (Ray would wait for them "
+                               "forever); " + remedy, flag, flag, "ray_address")
 
     def _start(self) -> None:
         import ray
 
-        if ray.is_initialized():
-            return
-        local = self.options.ray_address is None
-        # Ray core's own log says at error level that actor arguments live in the object store (its issue
-        # 53727): not an error here; failures reach the driver as exceptions. RAY_BACKEND_LOG_LEVEL shows it.
-        os.environ.setdefault("RAY_BACKEND_LOG_LEVEL", "fatal")
-        ray.init(address=self.options.ray_address, num_cpus=os.cpu_count() if local else None, include_dashboard=False,
-                 log_to_driver=False, logging_level=logging.WARNING, configure_logging=True)
-        self.started = True
+        if not ray.is_initialized():
+            local = self.options.ray_address is None
+            # Ray core's own log says at error level that actor arguments live in the object store (its issue
+            # 53727): not an error here; failures reach the driver as exceptions. RAY_BACKEND_LOG_LEVEL shows it.
+            os.environ.setdefault("RAY_BACKEND_LOG_LEVEL", "fatal")
+            try:
+                with warnings.catch_warnings():  # (the client's "connection timed out" warning: said below, once)
+                    warnings.filterwarnings("ignore", category=UserWarning, module=r"ray\.")
+                    ray.init(address=self.options.ray_address, num_cpus=os.cpu_count() if local else None,
+                             include_dashboard=False, log_to_driver=False, logging_level=logging.WARNING,
+                             configure_logging=True)
+            except Exception as e:  # ConnectionError, Ray's AuthenticationError, a malformed address, ...
+                ray.shutdown()  # (a failed client connection leaves its half-made state behind)
+                cause = " ".join(f"{type(e).__name__}: {e}".split())
+                if local:
+                    raise RuntimeError(f"could not start Ray on this machine ({cause})") from None
+                raise SettingError("{} " + literal(self.options.ray_address) + ": could not join the Ray cluster "
+                                   "there (" + literal(cause) + "); check the address (ray://HOST:10001, or auto "
+                                   "on a node of the cluster) and that the cluster is up", "ray_address") from None
+            self.started = True
+        try:
+            nodes = [n.get("Resources", {}) for n in ray.nodes() if n.get("Alive")]
+        except Exception:  # (a client that cannot list the nodes: Ray Data's own wait is all there is)
+            nodes = []
+        if nodes:  # the Ray started here holds this machine only; any other may grow
+            self.check_fits(max(n.get("CPU", 0) for n in nodes), max(n.get("GPU", 0) for n in nodes),
+                            "this machine's Ray" if self.started and self.options.ray_address is None
+                            else "the largest live node of the Ray cluster",
+                            certain=self.started and self.options.ray_address is None)
         import ray.data
 
         context = ray.data.DataContext.get_current()

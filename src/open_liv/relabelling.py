@@ -45,20 +45,26 @@ from .jobs import (
     SettingError,
     atomic_folder,
     atomic_write_json,
+    atomic_write_text,
+    check_replaceable,
     check_settings,
     check_text_goal,
     claimed_folder,
+    dataset_root,
     is_inside,
     literal,
     lock_folder,
     naming_disk_full,
     output_file,
     read_settings,
+    refuse_inputs,
     writable_dir,
 )
+from .model import check_text_length
 from .modelspec import ModelSpec
 from .readoptions import ReadOptions
 from .reward import DEFAULT_BATCH, encode_frames, inference
+from .runs import input_paths
 
 CHUNK_FRAMES = 1024  # frames of one episode per chunk, and of consecutive chunks encoded together
 PART_FRAMES = 16384  # frames per parquet part (the unit of resumption)
@@ -77,7 +83,9 @@ def reward_metadata(path: str | os.PathLike) -> dict:
     units, gamma, goal, model, source."""
     import pyarrow.parquet as pq
 
-    meta = pq.read_schema(path).metadata or {}
+    from .data.base import regular_file
+
+    meta = pq.read_schema(regular_file(path)).metadata or {}
     if METADATA_KEY not in meta:
         raise ValueError(f"{path}: no open-liv reward metadata (not written by liv relabel)")
     return json.loads(meta[METADATA_KEY])
@@ -97,9 +105,11 @@ class ReplayBuffer:
     """A replay-buffer `.npz` (obs, episode, task) as episodes of contiguous rows."""
 
     def __init__(self, path: str | os.PathLike):
+        from .data.base import regular_file
+
         self.path = Path(path)
         try:
-            with zipfile.ZipFile(self.path) as archive:
+            with zipfile.ZipFile(regular_file(self.path)) as archive:
                 names = {Path(n).stem for n in archive.namelist()}
         except (zipfile.BadZipFile, OSError) as e:
             raise ValueError(f"{self.path}: not a readable .npz ({e})") from e
@@ -116,6 +126,7 @@ class ReplayBuffer:
         if ids.shape != (len(self.obs),):
             raise ValueError(f"{self.path}: episode must hold one id per row of obs ({len(self.obs)}); got shape "
                              f"{ids.shape}")
+        ids = _integer_ids(self.path, ids)
         try:
             self.tasks = np.asarray(_open_member(self.path, "task")).astype(str) if "task" in names else None
         except ValueError as e:  # an object array: refused unread (unpickling it could run code)
@@ -156,6 +167,20 @@ class ReplayBuffer:
     def frames(self, episode: int, start: int, stop: int) -> np.ndarray:
         first = self.starts[episode]
         return np.ascontiguousarray(self.obs[first + start:first + stop])
+
+
+def _integer_ids(path: Path, ids: np.ndarray) -> np.ndarray:
+    """A buffer's `episode` array as int64: integers, or floats that are whole numbers; anything else (a
+    NaN, a fraction, strings) is a ValueError naming the file, the array and the first row that is not."""
+    if np.issubdtype(ids.dtype, np.integer):
+        return ids
+    if np.issubdtype(ids.dtype, np.floating):
+        bad = np.flatnonzero(~np.isfinite(ids) | (ids != np.round(ids)))
+        if not len(bad):
+            return ids.astype(np.int64)
+        raise ValueError(f"{path}: array episode holds {ids[bad[0]]} at row {bad[0]} ({len(bad)} such rows); episode "
+                         f"ids must be whole numbers: save them as integers (np.int64)")
+    raise ValueError(f"{path}: array episode is of type {ids.dtype}; episode ids must be integers (np.int64)")
 
 
 def _open_member(path: Path, name: str) -> np.ndarray:
@@ -346,6 +371,13 @@ def goal_embeddings(model, keys: list[str], goal_image: np.ndarray | None) -> di
         return dict(zip(distinct, model.encode_text(distinct)))
 
 
+def _refuse_into_source(target, name: str, source_root: Path) -> None:
+    """No relabelling writes its --out or --into inside the dataset it relabels (`source_root`)."""
+    if is_inside(Path(target), source_root):
+        raise SettingError("{} " + literal(target) + " lies inside the dataset it relabels (" + literal(source_root)
+                           + "); write it elsewhere: no command writes into a dataset it reads", name)
+
+
 def open_source(source, camera: str | None = None, frame_offset: int = 0):
     """(reader, its path, is a replay buffer) for a dataset path or object, or a replay-buffer .npz."""
     if isinstance(source, (str, os.PathLike)) and Path(source).suffix == ".npz":
@@ -384,7 +416,7 @@ def _model_identity(model, threads: int | None = None) -> dict:
     identity = {**model_fingerprint(model), "threads": threads or torch.get_num_threads(),
                 "numerics": numerics_path(model.device, model.autocast_dtype())}  # the CPU's ISA, or the GPU
     return {"identity": identity, "gamma": float(model.gamma), "arch": model.config.arch,
-            "image_size": model.image_size}
+            "image_size": model.image_size, "context_length": model.config.context_length}
 
 
 def _actor_identity(spec: dict, gpus: float, cpus: float) -> dict:
@@ -469,7 +501,8 @@ def relabel_dataset(model, source: str | os.PathLike | Any, out: str | os.PathLi
                     units: str = "similarity", batch_size: int = DEFAULT_BATCH, progress: bool = True,
                     camera: str | None = None, frame_offset: int = 0, last_frame: str = "zero",
                     link_videos: bool = False, shard: tuple[int, int] | str | None = None, merge: bool = False,
-                    engine: str = "local", ray: RayOptions | None = None, part_frames: int | None = None) -> dict:
+                    engine: str = "local", ray: RayOptions | None = None, part_frames: int | None = None,
+                    overwrite: bool = False) -> dict:
     """Per-transition rewards of every episode of `source` (a dataset path or object, or a replay-buffer
     .npz), scored by `model` (a loaded model, or a `ModelSpec`, loaded once the settings are checked),
     toward its own instruction (`text_from_task`), one `text` or one `goal_image` (uint8 H,W,3),
@@ -481,6 +514,7 @@ def relabel_dataset(model, source: str | os.PathLike | Any, out: str | os.PathLi
     and of these settings, and writes `out`/`into` as one run would, byte for byte. `engine="ray"` scores
     the parts on Ray actors (`RayOptions`; `model` must be a `ModelSpec`, a dataset a path): the same parts,
     so resume and merge work across engines. `part_frames`: rows per part (default PART_FRAMES).
+    An `out` file is replaced only when open-liv wrote it (`jobs.check_replaceable`), or with `overwrite`.
 
     Resumes a killed run of the same settings; refuses to mix parts of other settings, and a second
     run on the same output while one is running (the parts folder is locked).
@@ -492,12 +526,12 @@ def relabel_dataset(model, source: str | os.PathLike | Any, out: str | os.PathLi
                         goal_image=goal_image, goal_image_path=goal_image_path, units=units, batch_size=batch_size,
                         progress=progress, camera=camera, frame_offset=frame_offset, last_frame=last_frame,
                         link_videos=link_videos, shard=shard, merge=merge, engine=engine, ray_options=ray,
-                        part_frames=part_frames)
+                        part_frames=part_frames, overwrite=overwrite)
 
 
 def _relabel(model, source, out, into, hold: contextlib.ExitStack, *, text, text_from_task, goal_image,
              goal_image_path, units, batch_size, progress, camera, frame_offset, last_frame, link_videos, shard,
-             merge, engine, ray_options, part_frames) -> dict:
+             merge, engine, ray_options, part_frames, overwrite) -> dict:
     import pyarrow as pa
     import pyarrow.parquet as pq
     from tqdm.auto import tqdm
@@ -557,6 +591,17 @@ def _relabel(model, source, out, into, hold: contextlib.ExitStack, *, text, text
         hold.callback(ray_engine.close)
         spec = model.resolved().to_dict()  # a model folder by its absolute path: actors start elsewhere
     reader, source_path, is_buffer = open_source(source, camera, frame_offset)
+    source_root = source_path if source_path.is_dir() else source_path.parent
+    model_and_goal = input_paths([model if isinstance(model, ModelSpec) else None, goal_image_path])
+    for name, target in (("out", out), ("into", into)):  # what it reads first: --overwrite never writes into it
+        if target is not None and not is_buffer:
+            _refuse_into_source(target, name, source_root)
+        if target is not None:
+            refuse_inputs(target, model_and_goal, "relabel", "--" + name)
+    if out is not None and out.exists() and out.resolve() == source_path.resolve():
+        raise SettingError("{} " + literal(out) + " is the replay buffer it relabels; pick another file", "out")
+    if out is not None:
+        check_replaceable(out, "--out", overwrite=overwrite)  # a user's file is never replaced unasked
     if ray_engine is not None:  # the actors' numeric path: here's, on CPUs here; else asked of a probe actor
         if ray_options.ray_address is None and ray_options.actor_gpus == 0:
             probed = _model_identity(model.load(), threads=max(1, int(ray_options.actor_cpus)))
@@ -570,14 +615,6 @@ def _relabel(model, source, out, into, hold: contextlib.ExitStack, *, text, text
         info = _model_identity(model)
         identity = info["identity"]
     native = not is_buffer and reader.lerobot
-    source_root = source_path if source_path.is_dir() else source_path.parent
-    for name, target in (("out", out), ("into", into)):
-        if target is not None and not is_buffer and is_inside(Path(target), source_root):
-            raise SettingError("{} " + literal(target) + " lies inside the dataset it relabels ("
-                               + literal(source_root) + "); write it elsewhere: no command writes into a dataset "
-                               "it reads", name)
-    if out is not None and out.exists() and out.resolve() == source_path.resolve():
-        raise SettingError("{} " + literal(out) + " is the replay buffer it relabels; pick another file", "out")
     if into is not None:
         into = Path(into)
         if not into.resolve().name or str(into) in ("", "."):
@@ -587,9 +624,9 @@ def _relabel(model, source, out, into, hold: contextlib.ExitStack, *, text, text
             kind = "a replay buffer" if is_buffer else "a " + reader.dataset.format + " dataset"
             raise SettingError("{} writes a LeRobot dataset with the reward as a feature; " + literal(source_path)
                                + " is " + literal(kind) + ": use {} FILE.parquet", "into", "out")
-        if into.exists() and (not into.is_dir() or any(into.iterdir())):
+        if os.path.lexists(into) and (into.is_symlink() or not into.is_dir() or any(into.iterdir())):
             shown = literal(into)
-            if out is None and _remove_leftover_parts(into, source_path):
+            if out is None and _remove_leftover_parts(into):
                 shown += " (written by an earlier run, stopped before its clean-up: its parts folder is now removed)"
             raise SettingError("{} " + shown + " already exists; give a new folder for the rewarded dataset",
                                "into")
@@ -605,6 +642,12 @@ def _relabel(model, source, out, into, hold: contextlib.ExitStack, *, text, text
         keys = ([text] * len(reader.lengths) if text is not None
                 else [reader.text(e) for e in range(len(reader.lengths))])
         goal_text = text
+        # said here, before the progress bar and any actor (whose log the driver does not show)
+        for goal in sorted(set(keys)):
+            if ray_engine is None:
+                model.check_text(goal)
+            else:
+                check_text_length(goal, info["context_length"], strict=model.strict_text)
     image_sha = None
     if goal_image is not None:
         goal_image = np.ascontiguousarray(np.asarray(goal_image, dtype=np.uint8))
@@ -616,8 +659,8 @@ def _relabel(model, source, out, into, hold: contextlib.ExitStack, *, text, text
                                units=units, camera=camera, frame_offset=frame_offset, batch_size=batch_size)
     start_time = time.perf_counter()
     if merge:  # the shards' parts, checked; their numeric path is the output's
-        shard_parts, fingerprint, parts_dirs = _finished_shards(
-            target, fingerprint, flag, hold, len(output_parts(chunk_episodes(reader.lengths), part_frames)))
+        parts = output_parts(chunk_episodes(reader.lengths), part_frames)
+        shard_parts, fingerprint, parts_dirs = _finished_shards(target, fingerprint, flag, hold, len(parts))
         part_files, total_run, done = shard_parts, 0, 0
     else:
         parts_dir = target.with_name(target.name + ".parts") if shard is None else shard_folder(target, *shard)
@@ -638,7 +681,8 @@ def _relabel(model, source, out, into, hold: contextlib.ExitStack, *, text, text
 
         hold.enter_context(claimed_folder(parts_dir, "relabel", "--" + flag, own_files=(_MANIFEST,),
                                           check=check_parts, shown=f"--{flag} {target if out is not None else into} "
-                                                                   f"(its parts folder {parts_dir})"))
+                                                                   f"(its parts folder {parts_dir})",
+                                          derived=f"the parts folder of --{flag} {out if out is not None else into}"))
         (parts_dir / _COMPLETE).unlink(missing_ok=True)
         parts = output_parts(chunk_episodes(reader.lengths), part_frames)  # the whole dataset's, numbered
         picked = (list(range(len(parts))) if shard is None
@@ -706,8 +750,11 @@ def _relabel(model, source, out, into, hold: contextlib.ExitStack, *, text, text
                     "episodes": len(selected), "frames_this_run": total_run - done,
                     "seconds": time.perf_counter() - start_time, "file": None, "dataset": None, "videos": None,
                     "shard": shard, "parts": parts_dir}
-    rewards_table = pa.concat_tables([pq.read_table(part_files[k], schema=schema) for k in sorted(part_files)])
+    shard_of = {folder: f"{i}/{len(parts_dirs)}" for i, folder in enumerate(parts_dirs)} if merge else {}
+    rewards_table = pa.concat_tables([_read_part(part_files[k], parts[k], reader, schema, shard_of.get(
+        part_files[k].parent)) for k in sorted(part_files)])
     if out is not None:
+        check_replaceable(out, "--out", overwrite=overwrite)  # (again: a file may have appeared meanwhile)
         with output_file(out) as tmp:
             pq.write_table(rewards_table, tmp)
     videos = None
@@ -715,6 +762,9 @@ def _relabel(model, source, out, into, hold: contextlib.ExitStack, *, text, text
         with naming_disk_full(into):
             videos = write_rewarded_dataset(reader.dataset, rewards_table, into, metadata, last_frame=last_frame,
                                             link_videos=link_videos)
+    for path in parts_dirs:  # the outputs are whole: only the clean-up is left, which a rerun may finish
+        atomic_write_json(path / _WRITTEN, {"out": None if out is None else str(out.resolve()),
+                                            "into": None if into is None else str(Path(into).resolve())})
     for path in parts_dirs:
         shutil.rmtree(path)
     total = sum(int(n) for n in reader.lengths)
@@ -725,6 +775,37 @@ def _relabel(model, source, out, into, hold: contextlib.ExitStack, *, text, text
 
 
 _COMPLETE = "complete.json"
+_WRITTEN = "written.json"  # in a parts folder whose outputs are written, so that only its removal is left
+
+
+def _read_part(path: Path, part: list[Chunk], reader, schema, shard: str | None):
+    """Part file `path` as a table of `schema`, checked to hold exactly the rows of `part` (its episodes'
+    frames, in order): a part cut short, or one copied over another (rows twice, rows missing), is a
+    SettingError naming the file and how to score it again (`shard`: "I/N", the shard it belongs to)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    again = ("remove it and run the command again: it scores that part again" if shard is None else
+             "remove it and score shard " + shard + " again: run this command with {} " + shard + " in place of {} "
+             "(it scores only the missing parts), then merge")
+    settings = () if shard is None else ("shard", "merge")
+    try:
+        table = pq.read_table(path, schema=schema)
+    except (pa.ArrowInvalid, OSError) as e:
+        raise SettingError(literal(path) + ": unreadable part file, cut short or not written by this relabelling ("
+                           + literal(e) + "); " + again, *settings) from None
+    keys = schema.names[1:3] if "index" in schema.names else schema.names[:2]  # the episode and frame columns
+    episodes = np.concatenate([np.full(_rows(c), reader.ids[c.episode], np.int64) for c in part])
+    frames = np.concatenate([np.arange(c.start, c.start + _rows(c)) for c in part])
+    got = [table.column(name).to_numpy() for name in keys]
+    if table.num_rows != len(episodes) or not (np.array_equal(got[0], episodes) and np.array_equal(got[1], frames)):
+        shown = sorted({int(e) for e in got[0]})
+        raise SettingError(literal(path) + ": holds " + literal(table.num_rows) + " rows of episodes "
+                           + literal(", ".join(map(str, shown[:6])) + (", ..." if len(shown) > 6 else ""))
+                           + " where its part holds the " + literal(len(episodes)) + " rows of episodes "
+                           + literal(", ".join(map(str, sorted({int(e) for e in episodes})))) + " (a part file "
+                           "copied or changed by hand?); " + again, *settings)
+    return table
 
 
 def _shard_folders(target: Path) -> tuple[dict[int, set[int]], list[Path]]:
@@ -794,9 +875,10 @@ def _finished_shards(target: Path, fingerprint: dict, flag: str, hold: contextli
                                    "then merge", "shard")
 
         hold.enter_context(claimed_folder(folder, "relabel", "--" + flag, check=check,
-                                          shown=f"{name} of {example} (its folder {folder}), being scored or merged"))
-        complete = json.loads((folder / _COMPLETE).read_text())
-        for k in complete["parts"]:
+                                          shown=f"{name} of {example} (its folder {folder}), being scored or merged",
+                                          derived=f"the folder of {name} of {example}"))
+        complete = read_settings(folder / _COMPLETE) or {}
+        for k in complete.get("parts", []):
             files[int(k)] = folder / f"part-{int(k):05d}.parquet"
             if not files[int(k)].is_file():
                 raise SettingError(literal(files[int(k)]) + " is missing from finished " + literal(name) + ": "
@@ -807,31 +889,75 @@ def _finished_shards(target: Path, fingerprint: dict, flag: str, hold: contextli
     assert numeric is not None
     return files, {**fingerprint, **numeric}, [shard_folder(target, i, count) for i in range(count)]
 
-def _remove_leftover_parts(into: Path, source_path: Path) -> bool:
+def _remove_leftover_parts(into: Path) -> bool:
     """Remove the parts folder (or a merge's shard folders) a run left when it was stopped after writing
-    `into` (the rewarded dataset of `source_path`) and before its clean-up; True when it did. A folder that
-    is in use, or that belongs to other work, is kept."""
-    from .data import open_dataset
-
+    `into` and before its clean-up; True when it did. Only a folder that is that run's (`_wrote_into`)
+    goes: another run's resumable parts (an `--out INTO.rewards.parquet` run, whose parts folder is the
+    same, stopped; a shard of one) and a folder in use are kept."""
     target = into.with_name(into.name + ".rewards.parquet")
-    leftovers = [p for p in [target.with_name(target.name + ".parts"), *_shard_folders(target)[1]]
-                 if (p / _MANIFEST).is_file()]
-    if not leftovers:
-        return False
-    try:
-        written = reward_metadata(data_files(open_dataset(into))[0])["source"]["path"]
-    except (ValueError, OSError, IndexError, KeyError):  # not ours, or unreadable: keep them
-        return False
+    written: list = []  # what `into` says of its relabelling, read once, for folders an earlier version left
     removed = False
-    for leftover in leftovers:
+    for leftover in [target.with_name(target.name + ".parts"), *_shard_folders(target)[1]]:
+        if not (leftover / _MANIFEST).is_file():
+            continue
         try:
             with lock_folder(leftover, "relabel", "--into"):
-                if written == str(source_path.resolve()):
+                if _wrote_into(leftover, into, written):
                     shutil.rmtree(leftover)
                     removed = True
-        except (ValueError, OSError):  # in use: keep it
+        except (ValueError, OSError, LookupError, TypeError):  # in use, or a record unreadable or not ours: keep it
             continue
     return removed
+
+
+def _wrote_into(folder: Path, into: Path, written: list) -> bool:
+    """Parts folder `folder` is the one whose run wrote dataset `into`. Its record says so (`written.json`,
+    written once the outputs are whole). A folder an earlier version left has none; it is that run's when
+    `into`'s reward metadata is of the folder's settings (source, weights, goal, units), the folder is
+    whole (every frame's part; a shard's complete.json) and no part of it is newer than `into`'s data: an
+    --out run of the same name shares the folder and its lock, so one stopped before `into` was written
+    was resumed by that run, and one run after it wrote newer parts. `written`: [metadata, frames, time]
+    of `into`, filled on first use."""
+    import pyarrow.parquet as pq
+
+    from .data import open_dataset
+
+    record = read_settings(folder / _WRITTEN)
+    if record is not None:
+        return record.get("into") == str(into.resolve())
+    settings = read_settings(folder / _MANIFEST) or {}
+    if not written:
+        files = data_files(open_dataset(into))
+        written += [reward_metadata(files[0]), sum(pq.read_metadata(f).num_rows for f in files),
+                    min(f.stat().st_mtime_ns for f in files)]
+    meta, frames, when = written
+    theirs = {"source": meta["source"]["path"], "weights": meta["model"]["weights_sha256"], "units": meta["units"],
+              "text": meta["goal"]["text"], "image": meta["goal"]["image_sha256"],
+              "frame_offset": meta["source"]["frame_offset"]}
+    if any(settings.get(k, ...) != v for k, v in theirs.items()):
+        return False
+    parts = sorted(folder.glob("part-*.parquet"))
+    whole = ((folder / _COMPLETE).is_file() if "shard" in settings
+             else sum(pq.read_metadata(p).num_rows for p in parts) == frames)
+    return whole and all(p.stat().st_mtime_ns <= when for p in [folder / _MANIFEST, *parts])
+
+
+def _metadata_files(root: Path) -> tuple[dict, dict, list | None]:
+    """The JSON metadata `write_rewarded_dataset` rewrites, read from dataset `root` with the readers'
+    rules (`data.base.read_json`: a file that is no JSON text, such as a video linked in, is named): info.json,
+    stats.json ({} where there is none) and v2.1's episodes_stats.jsonl rows (None where there is none)."""
+    from .data.base import DatasetError, read_json, read_jsonl
+
+    meta = root / "meta"
+    info = read_json(meta / "info.json")
+    stats = read_json(meta / "stats.json") if (meta / "stats.json").exists() else {}
+    for name, value in (("info.json", info), ("stats.json", stats)):
+        if not isinstance(value, dict) or (name == "info.json" and not isinstance(value.get("features"), dict)):
+            raise DatasetError(f"{meta / name}: expected a JSON object" + (" with features" if name == "info.json"
+                                                                          else " of feature -> statistics"))
+    episode_stats = meta / "episodes_stats.jsonl"
+    rows = read_jsonl(episode_stats, ("episode_index",)) if episode_stats.exists() else None
+    return info, stats, rows
 
 
 def _check_rewardable(reader: "DatasetSource", into: Path, link_videos: bool) -> None:
@@ -848,7 +974,9 @@ def _check_rewardable(reader: "DatasetSource", into: Path, link_videos: bool) ->
     if len(np.unique(scored)) != len(scored):
         raise SettingError(literal(dataset.root) + ": the `index` column repeats values across episodes, so "
                            "rewards cannot be joined back row by row; {} needs one index per frame", "into")
-    files, _ = dataset_tree(Path(dataset.root))
+    root = Path(dataset.root).resolve()
+    dataset_tree(root, set().union(*_own_files(dataset, root)))
+    _metadata_files(root)
     for path in data_files(dataset):
         names = pq.read_schema(path).names
         if "index" not in names:
@@ -875,11 +1003,26 @@ def data_files(dataset) -> list[Path]:
     return list(dict.fromkeys(Path(p).resolve() for p in dataset.data_paths))
 
 
-def dataset_tree(root: Path) -> tuple[list[Path], list[tuple[Path, str]]]:
+def _own_files(dataset, root: Path) -> tuple[set[Path], set[Path]]:
+    """The files of LeRobot `dataset` (at `root`, resolved) that its metadata names, relative to `root`,
+    links resolved: its data files (rewritten with the reward) and every camera's videos. A file is the
+    dataset's own by where it is named, never by its name's suffix (a meta/notes.mp4 is no video)."""
+    def inside(paths) -> set[Path]:
+        resolved = (Path(p).resolve() for p in paths)
+        return {p.relative_to(root) for p in resolved if root in p.parents}
+
+    return inside(data_files(dataset)), inside(dataset.video_paths())
+
+
+def dataset_tree(root: Path, own: set[Path] = frozenset()) -> tuple[list[Path], list[tuple[Path, str]]]:
     """A dataset's files and links, as `write_rewarded_dataset` copies them: every regular file (paths
     relative to `root`, links not followed; hidden trees such as .git left out) and every link with
     where it points, made relative. A link that leads out of the root, or nowhere, is refused, so no
-    file from outside a dataset ends up in its copy (an archiver's rule)."""
+    file from outside a dataset ends up in its copy (an archiver's rule). So is a hard link (a file with
+    more than one name) among the files copied byte for byte: it cannot be told from a file of the
+    dataset, and may be one from anywhere on the disk. Only the files the dataset's metadata names, `own`
+    (relative paths, `_own_files`: its data files, rewritten, and its videos, which --link-videos itself
+    hard-links), may be hard links."""
     root = root.resolve()
     files, links = [], []
     for folder, dirs, names in os.walk(root):  # os.walk does not follow links to folders
@@ -905,13 +1048,18 @@ def dataset_tree(root: Path) -> tuple[list[Path], list[tuple[Path, str]]]:
                                        "into the dataset, or remove the link", "into")
                 links.append((rel, os.path.relpath(target, path.parent)))
             elif path.is_file():
+                names = path.stat().st_nlink
+                if names > 1 and rel not in own:
+                    raise SettingError(literal(path) + " is a hard link (one of " + literal(names) + " names of one "
+                                       "file), which cannot be told from a file of the dataset and may be any file on "
+                                       "the disk; {} copies it byte for byte, so give it a name of its own first (cp "
+                                       "FILE FILE.own && mv FILE.own FILE), or remove it", "into")
                 files.append(rel)
     dirs_linked = {rel for rel, _ in links}
     files = [f for f in files if not any(parent in dirs_linked for parent in f.parents)]
     return files, links
 
 
-VIDEO_SUFFIXES = (".mp4", ".mkv", ".webm", ".mov", ".avi")
 FICLONE = 0x40049409  # Linux's ioctl that shares a file's blocks copy-on-write (btrfs, XFS with reflink, bcachefs)
 
 
@@ -971,9 +1119,9 @@ def write_rewarded_dataset(dataset, rewards, into: str | os.PathLike, metadata: 
     empty = vector_stats(np.zeros((0, 1)))
     metadata = {**metadata, "last_frame": last_frame, "last_frame_means": LAST_FRAME[last_frame],
                 "done_column": "next.done" if add_done else None}
-    files, links = dataset_tree(root)
-    rewritten = {p.relative_to(root) for p in data_files(dataset)}
-    videos = {rel for rel in files if rel.suffix.lower() in VIDEO_SUFFIXES}  # every camera's, not only the one read
+    rewritten, videos = _own_files(dataset, root)  # every camera's videos, not only the one read
+    files, links = dataset_tree(root, rewritten | videos)
+    videos &= set(files)
     placed = {"reflink": 0, "copy": 0, "hard link": 0}
     with atomic_folder(into) as tmp:
         for rel in files:
@@ -1007,27 +1155,23 @@ def write_rewarded_dataset(dataset, rewards, into: str | os.PathLike, metadata: 
         for rel, target in links:
             (tmp / rel).parent.mkdir(parents=True, exist_ok=True)
             os.symlink(target, tmp / rel)
-        info_path = tmp / "meta" / "info.json"
-        info = json.loads(info_path.read_text())
+        # read from the source (errors name its files), written by rename: a link copied in is replaced, not
+        # written through
+        info, stats, episode_rows = _metadata_files(root)
         info["features"]["next.reward"] = {"dtype": "float32", "shape": [1], "names": None}
         if add_done:
             info["features"]["next.done"] = {"dtype": "bool", "shape": [1], "names": None}
-        info_path.write_text(json.dumps(info, indent=4) + "\n")
+        atomic_write_text(tmp / "meta" / "info.json", json.dumps(info, indent=4) + "\n")
         totals = {name: to_json(aggregate(list(per.values()))) for name, per in per_episode.items()}
-        stats_path = tmp / "meta" / "stats.json"
-        stats = json.loads(stats_path.read_text()) if stats_path.is_file() else {}
-        stats_path.write_text(json.dumps({**stats, **totals}, indent=4) + "\n")
-        episode_stats = tmp / "meta" / "episodes_stats.jsonl"  # v2.1
-        if episode_stats.is_file():
+        atomic_write_text(tmp / "meta" / "stats.json", json.dumps({**stats, **totals}, indent=4) + "\n")
+        if episode_rows is not None:  # v2.1
             lines = []
-            for line in episode_stats.read_text().splitlines():
-                if line.strip():
-                    row = json.loads(line)
-                    e = int(row["episode_index"])
-                    row.setdefault("stats", {}).update({name: to_json(per.get(e, empty))
-                                                        for name, per in per_episode.items()})
-                    lines.append(json.dumps(row))
-            episode_stats.write_text("\n".join(lines) + "\n")
+            for _, row in episode_rows:
+                e = int(row["episode_index"])
+                row.setdefault("stats", {}).update({name: to_json(per.get(e, empty))
+                                                    for name, per in per_episode.items()})
+                lines.append(json.dumps(row))
+            atomic_write_text(tmp / "meta" / "episodes_stats.jsonl", "\n".join(lines) + "\n")
         for path in sorted((tmp / "meta" / "episodes").glob("*/*.parquet")):  # v3.0: per-episode stats columns
             table = pq.read_table(path)
             if not any(name.startswith("stats/") for name in table.column_names):
@@ -1058,13 +1202,17 @@ class RelabelArgs:
     data: Path
     """A dataset (any format `liv data check` reads) or a replay-buffer .npz."""
     out: Optional[Path] = None
-    """The .parquet file to write (unfinished work waits in OUT.parts/)."""
+    """The .parquet file to write (unfinished work waits in OUT.parts/). A file there is replaced only when
+    open-liv wrote it (an earlier relabelling's), else refused: see --overwrite."""
+    overwrite: bool = False
+    """Replace an --out file that open-liv did not write."""
     into: Optional[Path] = None
     """LeRobot datasets: a new dataset folder, a copy of --data (same version) with the reward as the
     feature next.reward and the feature next.done (True on each episode's last frame) where the source
     has none. The copy is independent of the source: videos are copied (a copy-on-write reflink where
-    the file system has one, e.g. btrfs or XFS), links inside the dataset stay links, links out of it are
-    refused."""
+    the file system has one, e.g. btrfs or XFS), links inside the dataset stay links, links out of it
+    and hard links among the files copied as they are (all but the videos and data files its
+    metadata names) are refused."""
     last_frame: Literal["zero", "nan"] = "zero"
     """With --into: next.reward on each episode's last frame, which starts no transition: zero (every row
     finite, as LeRobot's checker wants) or nan (open-liv's output before)."""
@@ -1103,8 +1251,12 @@ def relabel(args: RelabelArgs) -> dict:
 
     if args.data.suffix == ".npz" and args.read.given():
         raise SettingError("{} and {} apply to datasets, not to a replay-buffer .npz", "camera", "frame_offset")
+    root = None if args.data.suffix == ".npz" else dataset_root(args.data)
     for target, flag in ((args.out, "--out"), (args.into, "--into")):
-        if target is not None:
+        if target is not None:  # refused before a folder is made for it (in what it reads)
+            if root is not None:
+                _refuse_into_source(target, flag[2:], root)
+            refuse_inputs(target, input_paths([args.weights, args.goal_image]), "relabel", flag)
             writable_dir(target.parent, flag)
     goal = None if args.goal_image is None else read_image(args.goal_image)
     return relabel_dataset(args.weights, args.data, args.out, into=args.into, text=args.text,
@@ -1112,4 +1264,4 @@ def relabel(args: RelabelArgs) -> dict:
                            units=args.units, batch_size=args.batch_size, camera=args.read.camera,
                            frame_offset=args.read.frame_offset, last_frame=args.last_frame,
                            link_videos=args.link_videos, shard=args.shard, merge=args.merge, engine=args.engine,
-                           ray=args.ray, part_frames=args.part_frames)
+                           ray=args.ray, part_frames=args.part_frames, overwrite=args.overwrite)

@@ -35,11 +35,12 @@ def detect_format(path: str | Path) -> str:
             return "epic-kitchens"
         raise DatasetError(f"{p}: not a dataset file (expected manifest.csv, annotations.jsonl or an EPIC "
                            f"annotation CSV)")
-    if (p / "meta" / "info.json").is_file():
+    # exists(), not is_file(): a fifo or a device in a dataset's place is named by its reader, not taken for absence
+    if (p / "meta" / "info.json").exists():
         return "lerobot"
-    if (p / "manifest.csv").is_file():
+    if (p / "manifest.csv").exists():
         return "liv-manifest"
-    if (p / "annotations.jsonl").is_file():
+    if (p / "annotations.jsonl").exists():
         return "videos"
     epic = [c for c in sorted(p.glob("*.csv")) if is_epic_csv(c)]
     if len(epic) == 1:

@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import abc
+import json
+import os
 import re
+import stat
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
@@ -101,6 +104,10 @@ def resolve_inside(root: Path, path: Path, what: str = "") -> Path:
     too). The one rule for every file a dataset names: like tar and rsync, a reader never follows a
     template, a `..` or a link out of the tree it was given. `what` says where the path came from (e.g.
     "episode 3, data_path in meta/info.json")."""
+    if "\x00" in str(path):  # no file system takes one; os.stat's "embedded null byte" names nothing
+        where = f" ({what})" if what else ""
+        raise DatasetError(f"{str(path)!r}{where} holds a null byte, which no file name can; fix the path where "
+                           f"the dataset names it")
     real_root = Path(root).resolve()
     real = Path(path).resolve()
     if not real.is_relative_to(real_root):
@@ -108,6 +115,77 @@ def resolve_inside(root: Path, path: Path, what: str = "") -> Path:
         raise DatasetError(f"{path}{where} resolves to {real}, outside the dataset root {real_root}; datasets are "
                            f"read only inside their root: copy the files in")
     return real
+
+
+_NOT_REGULAR = ((stat.S_ISFIFO, "a fifo (named pipe)"), (stat.S_ISCHR, "a character device"),
+                (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"), (stat.S_ISDIR, "a folder"))
+
+
+def not_regular(path: str | os.PathLike) -> str | None:
+    """What `path` is when it is there but is no regular file (links followed): "a fifo (named pipe)", "a
+    character device", ...; None for a regular file or a missing one."""
+    try:
+        mode = os.stat(path).st_mode
+    except (FileNotFoundError, NotADirectoryError):
+        return None
+    except ValueError:  # a null byte in the name
+        return "a name with a null byte"
+    return next((kind for test, kind in _NOT_REGULAR if test(mode)), None if stat.S_ISREG(mode) else "no regular file")
+
+
+def regular_file(path: str | os.PathLike) -> Path:
+    """`path`, checked to be a regular file (links followed) before a reader opens it: the one rule for
+    every file the readers open. Opening a fifo blocks until someone writes to it and a device such as
+    /dev/zero never ends, so either is a DatasetError naming the file and what it is; a missing file is
+    left to the caller (its FileNotFoundError)."""
+    kind = not_regular(path)
+    if kind is not None:
+        raise DatasetError(f"{path}: {kind}, not a regular file; only regular files are read (a fifo waits for a "
+                           f"writer, a device may never end): put the file itself there")
+    return Path(path)
+
+
+def read_json(path: Path) -> object:
+    """A JSON metadata file's content; one that is missing, not a regular file, not UTF-8 text (a video
+    linked in its place) or not valid JSON is a DatasetError naming it."""
+    try:
+        return json.loads(regular_file(path).read_text(encoding="utf-8"))
+    except FileNotFoundError as e:
+        raise DatasetError(f"{path}: missing") from e
+    except UnicodeDecodeError as e:
+        raise DatasetError(f"{path}: not UTF-8 text, so not JSON (byte {e.start} is {e.object[e.start]:#04x}); "
+                           f"is another file (a video, an image) linked or copied in its place?") from None
+    except json.JSONDecodeError as e:
+        raise DatasetError(f"{path}: not valid JSON ({e})") from e
+
+
+def read_jsonl(path: Path, needed: tuple[str, ...] = ()) -> list[tuple[int, dict]]:
+    """(line number, object) of each non-blank line of a JSON-lines metadata file; each object must hold
+    the keys `needed`. Refused as `read_json` refuses, and per line."""
+    try:
+        text = regular_file(path).read_text(encoding="utf-8")
+    except FileNotFoundError as e:
+        raise DatasetError(f"{path}: missing") from e
+    except UnicodeDecodeError as e:
+        raise DatasetError(f"{path}: not UTF-8 text, so not JSON lines (byte {e.start} is "
+                           f"{e.object[e.start]:#04x}); is another file (a video, an image) linked or copied in "
+                           f"its place?") from None
+    rows = []
+    for n, line in enumerate(text.splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError as e:
+            raise DatasetError(f"{path}: line {n}: not valid JSON ({e.msg}); the file may be cut short") from None
+        if not isinstance(row, dict):
+            raise DatasetError(f"{path}: line {n}: expected a JSON object" + (f" with {', '.join(needed)}"
+                                                                            if needed else ""))
+        missing = [k for k in needed if row.get(k) is None]
+        if missing:
+            raise DatasetError(f"{path}: line {n}: missing {', '.join(missing)} (each line needs {', '.join(needed)})")
+        rows.append((n, row))
+    return rows
 
 
 # Pillow modes whose samples have no agreed range (32-bit int from TIFF, float): scaling them would be a guess.
@@ -159,7 +237,7 @@ def read_image(path: Path, episode: int | None = None) -> np.ndarray:
             # Pillow only warns between 1x and 2x its limit, and refuses above: read those, quietly, also
             # where warnings are errors
             warnings.simplefilter("ignore", Image.DecompressionBombWarning)
-            with Image.open(path) as image:
+            with Image.open(regular_file(path)) as image:
                 return _to_rgb(image, path, where)
     except FileNotFoundError as e:
         raise DatasetError(f"{path}: {'frame file' if episode is not None else 'image file'} missing{where}") from e

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from . import open_dataset
-from .base import DatasetError, Problem, VideoDataset
+from .base import DatasetError, Problem, VideoDataset, not_regular
 from .folders import EpicKitchensDataset, ManifestDataset
 from .lerobot import FIELD_COLUMNS, LeRobotDataset
 from .video import probe
@@ -106,6 +106,10 @@ def _frame_files_readable(dataset: VideoDataset, report: CheckReport, headers: s
     flagged = {p.episode for p in report.problems}
     for ep, files in zip(dataset.episodes, paths):
         if ep.index in flagged:
+            continue
+        odd = next(((p, kind) for p in files if (kind := not_regular(p)) is not None), None)
+        if odd is not None:  # a fifo would block the header read below, a device never end it
+            report.problems.append(Problem(f"{odd[1]}, not a regular frame file", str(odd[0]), ep.index))
             continue
         missing = [p for p in files if not p.is_file()]
         if missing:

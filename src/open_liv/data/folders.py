@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import csv
-import json
 import re
 from pathlib import Path
 from typing import Iterator
 
 import numpy as np
 
-from .base import DatasetError, Episode, Problem, VideoDataset, read_image, resolve_inside
+from .base import DatasetError, Episode, Problem, VideoDataset, read_image, read_jsonl, regular_file, resolve_inside
 from .video import VideoInfo, decode_indices, probe
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
@@ -28,7 +27,8 @@ class ManifestDataset(VideoDataset):
         self.manifest = manifest
         self._frame_paths: list[list[Path]] = []
         try:
-            rows = list(csv.DictReader(manifest.open(newline="")))
+            with regular_file(manifest).open(newline="") as f:
+                rows = list(csv.DictReader(f))
         except FileNotFoundError as e:
             raise DatasetError(f"{manifest}: missing") from e
         missing = {"directory", "text", "num_frames"} - set(rows[0] if rows else {})
@@ -45,7 +45,8 @@ class ManifestDataset(VideoDataset):
                                    f"is not an integer") from None
             paths = []
             for k in range(n):
-                found = next((folder / f"{k}{s}" for s in IMAGE_SUFFIXES if (folder / f"{k}{s}").is_file()), None)
+                # exists(), not is_file(): a fifo or a device there is named when read, not taken for a missing frame
+                found = next((folder / f"{k}{s}" for s in IMAGE_SUFFIXES if (folder / f"{k}{s}").exists()), None)
                 if found is None:
                     self.problems.append(Problem(f"frame {k} missing ({k}.png / {k}.jpg)", str(folder), i))
                     found = folder / f"{k}.png"
@@ -68,7 +69,7 @@ EPIC_COLUMNS = ("narration", "start_frame", "stop_frame", "participant_id", "vid
 
 def is_epic_csv(path: Path) -> bool:
     try:
-        with path.open(newline="") as f:
+        with regular_file(path).open(newline="") as f:
             header = next(csv.reader(f), [])
     except (OSError, UnicodeDecodeError):
         return False
@@ -93,7 +94,8 @@ class EpicKitchensDataset(VideoDataset):
         self._sources: list[tuple[str, Path, int]] = []  # (kind, path, first frame number)
         self._video_info: dict[Path, VideoInfo] = {}
         try:
-            rows = list(csv.DictReader(annotations.open(newline="")))
+            with regular_file(annotations).open(newline="") as f:
+                rows = list(csv.DictReader(f))
         except FileNotFoundError as e:
             raise DatasetError(f"{annotations}: missing") from e
         if not rows or not set(EPIC_COLUMNS) <= set(rows[0]):
@@ -153,20 +155,15 @@ class PlainVideoDataset(VideoDataset):
         super().__init__(annotations.parent)
         self.annotations = annotations
         self._clips: list[tuple[Path, int, VideoInfo | None]] = []
-        try:
-            lines = [line for line in annotations.read_text().splitlines() if line.strip()]
-        except FileNotFoundError as e:
-            raise DatasetError(f"{annotations}: missing") from e
-        for i, line in enumerate(lines):
+        for i, (n, row) in enumerate(read_jsonl(annotations)):
             try:
-                row = json.loads(line)
                 video = self.root / row["video"]
-            except (json.JSONDecodeError, KeyError, TypeError) as e:
-                raise DatasetError(f"{annotations}: line {i + 1}: expected JSON with a `video` key ({e})") from None
+            except (KeyError, TypeError) as e:
+                raise DatasetError(f"{annotations}: line {n}: expected JSON with a `video` key ({e})") from None
             try:
                 resolve_inside(self.root, video)
             except DatasetError as e:
-                raise DatasetError(f"{annotations}: line {i + 1}: {e}") from None
+                raise DatasetError(f"{annotations}: line {n}: {e}") from None
             info = None
             try:
                 info = probe(video)
@@ -241,7 +238,7 @@ def read_video(path: str | Path) -> Iterator[np.ndarray]:
         import av
 
         try:
-            with av.open(str(p)) as container:
+            with av.open(str(regular_file(p))) as container:
                 for frame in container.decode(video=0):
                     yield frame.to_ndarray(format="rgb24")
         except av.error.FFmpegError as e:

@@ -8,14 +8,23 @@ mp4 per episode, listed in `meta/episodes.jsonl`.
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from .base import DatasetError, Episode, Problem, VideoDataset, resolve_inside
+from .base import (
+    DatasetError,
+    Episode,
+    Problem,
+    VideoDataset,
+    not_regular,
+    read_json,
+    read_jsonl,
+    regular_file,
+    resolve_inside,
+)
 from .video import decode_at_times
 
 TOLERANCE_S = 1e-4
@@ -30,38 +39,6 @@ TEMPLATE_FIELDS = {"v3": {"data_path": ("chunk_index", "file_index"),
 # What each row of meta/episodes/*/*.parquet (v3.0) must hold, {key} being videos/<camera>.
 V3_EPISODE_COLUMNS = ("episode_index", "length", "data/chunk_index", "data/file_index", "{key}/chunk_index",
                       "{key}/file_index", "{key}/from_timestamp")
-
-
-def _read_json(path: Path) -> Any:
-    try:
-        return json.loads(path.read_text())
-    except FileNotFoundError as e:
-        raise DatasetError(f"{path}: missing") from e
-    except json.JSONDecodeError as e:
-        raise DatasetError(f"{path}: not valid JSON ({e})") from e
-
-
-def _read_jsonl(path: Path, needed: tuple[str, ...]) -> list[tuple[int, dict]]:
-    """(line number, object) of each non-blank line; each object must hold the keys `needed`."""
-    try:
-        text = path.read_text()
-    except FileNotFoundError as e:
-        raise DatasetError(f"{path}: missing") from e
-    rows = []
-    for n, line in enumerate(text.splitlines(), 1):
-        if not line.strip():
-            continue
-        try:
-            row = json.loads(line)
-        except json.JSONDecodeError as e:
-            raise DatasetError(f"{path}: line {n}: not valid JSON ({e.msg}); the file may be cut short") from None
-        if not isinstance(row, dict):
-            raise DatasetError(f"{path}: line {n}: expected a JSON object with {', '.join(needed)}")
-        missing = [k for k in needed if row.get(k) is None]
-        if missing:
-            raise DatasetError(f"{path}: line {n}: missing {', '.join(missing)} (each line needs {', '.join(needed)})")
-        rows.append((n, row))
-    return rows
 
 
 def _as_int(value: Any, where: str, name: str) -> int:
@@ -99,7 +76,7 @@ def _read_parquet(path: Path, columns: list[str] | None = None):
     import pyarrow.parquet as pq
 
     try:
-        return pq.read_table(path, columns=columns)
+        return pq.read_table(regular_file(path), columns=columns)
     except FileNotFoundError as e:
         raise DatasetError(f"{path}: missing") from e
     except (pa.ArrowInvalid, OSError) as e:
@@ -137,7 +114,7 @@ class LeRobotDataset(VideoDataset):
         super().__init__(root)
         self._inside: set[Path] = set()  # paths found inside the root already (v3 files hold many episodes)
         info_path = self._path("meta/info.json")
-        self.info = _read_json(info_path)
+        self.info = read_json(info_path)
         if not isinstance(self.info, dict):
             raise DatasetError(f"{info_path}: expected a JSON object (codebase_version, fps, features, "
                                f"data_path, video_path); got {type(self.info).__name__}")
@@ -179,6 +156,7 @@ class LeRobotDataset(VideoDataset):
                                f"e.g. \"fps\": 30")
         self._bad_timing: dict[int, str] = {}  # episode -> why its frames cannot be located in its mp4
         self._video_paths: list[Path] = []
+        self._video_values: list[dict[str, dict]] = []  # per episode: camera -> its video_path's template values
         self.data_paths: list[Path] = []
         """The data parquet of each episode (as its template names it; files repeat for episodes they share)."""
         self._video_offsets: list[float] = []
@@ -189,7 +167,10 @@ class LeRobotDataset(VideoDataset):
         else:
             self._open_v2()
         for ep, path in zip(self.episodes, self._video_paths):
-            if not path.is_file():
+            kind = not_regular(path)
+            if kind is not None:
+                self.problems.append(Problem(f"{kind}, not a regular video file", str(path), ep.index))
+            elif not path.is_file():
                 self.problems.append(Problem("video file missing", str(path), ep.index))
 
     @property
@@ -259,6 +240,9 @@ class LeRobotDataset(VideoDataset):
             from_ts = _as_float(row[f"{key}/from_timestamp"], where, f"{key}/from_timestamp")
             self._add_episode(ep, num["length"], columns, data_path, video_path, from_ts,
                               _listed_tasks(row.get("tasks"), where), row.get("open_liv/kind"))
+            self._video_values.append({camera: {"chunk_index": row.get(f"videos/{camera}/chunk_index"),
+                                                "file_index": row.get(f"videos/{camera}/file_index")}
+                                       for camera in self.cameras})
             to_ts = row.get(f"{key}/to_timestamp")
             if to_ts is not None and columns is not None and len(columns["timestamp"]) and ep not in self._bad_timing:
                 last = from_ts + float(columns["timestamp"][-1])
@@ -267,12 +251,15 @@ class LeRobotDataset(VideoDataset):
                                                  str(video_path), ep))
 
     def _data_by_episode(self, path: Path) -> dict[int, dict[str, np.ndarray]]:
+        import pyarrow as pa
         import pyarrow.parquet as pq
 
         try:
-            names = pq.read_schema(path).names
+            names = pq.read_schema(regular_file(path)).names
         except FileNotFoundError:
             return {}
+        except (pa.ArrowInvalid, OSError) as e:
+            raise DatasetError(f"{path}: unreadable parquet ({e})") from e
         wanted = ["episode_index", "timestamp", "task_index"] + [c for c in FIELD_COLUMNS if c in names]
         missing = [c for c in ("episode_index", "timestamp") if c not in names]
         if missing:
@@ -290,7 +277,7 @@ class LeRobotDataset(VideoDataset):
     def _open_v2(self) -> None:
         tasks_path, episodes_path = self._path("meta/tasks.jsonl"), self._path("meta/episodes.jsonl")
         tasks = []
-        for n, row in _read_jsonl(tasks_path, ("task_index", "task")):
+        for n, row in read_jsonl(tasks_path, ("task_index", "task")):
             if not isinstance(row["task"], str):
                 raise DatasetError(f"{tasks_path}: line {n}: task {row['task']!r} is not a string")
             tasks.append((_as_int(row["task_index"], f"{tasks_path}: line {n}", "task_index"), row["task"]))
@@ -299,7 +286,7 @@ class LeRobotDataset(VideoDataset):
         chunks_size = _as_int(self.info.get("chunks_size", 1000), str(info_path), "chunks_size")
         if chunks_size <= 0:
             raise DatasetError(f"{info_path}: chunks_size {chunks_size} must be positive (LeRobot writes 1000)")
-        for n, row in _read_jsonl(episodes_path, ("episode_index", "length")):
+        for n, row in read_jsonl(episodes_path, ("episode_index", "length")):
             where = f"{episodes_path}: line {n}"
             ep = _as_int(row["episode_index"], where, "episode_index")
             chunk = ep // chunks_size
@@ -309,6 +296,8 @@ class LeRobotDataset(VideoDataset):
             columns = self._data_by_episode(data_path).get(ep)
             self._add_episode(ep, _as_int(row["length"], where, "length"), columns, data_path, video_path, 0.0,
                               _listed_tasks(row.get("tasks"), where))
+            self._video_values.append({camera: {"episode_chunk": chunk, "episode_index": ep}
+                                       for camera in self.cameras})
 
     # --- shared ---------------------------------------------------------------------------------
     def _add_episode(self, ep: int, length: int, columns: dict | None, data_path: Path, video_path: Path,
@@ -374,6 +363,23 @@ class LeRobotDataset(VideoDataset):
 
     def video_path(self, episode: int) -> Path:
         return self._video_paths[episode]
+
+    def video_paths(self) -> list[Path]:
+        """Every camera's video of every episode, as meta/info.json's video_path names them (the reader
+        decodes only `camera`'s): the dataset's own videos, told by where they are named, not by their
+        suffix. A camera whose file cannot be named (no index for it, a path out of the root) adds none."""
+        paths = []
+        for ep, cameras in enumerate(self._video_values):
+            for camera, values in cameras.items():
+                try:
+                    if camera == self.camera:  # (named and checked when opened)
+                        paths.append(self._video_paths[ep])
+                        continue
+                    values = {k: _as_int(v, f"episode {ep}", k) for k, v in values.items()}
+                    paths.append(self._template_path("video_path", ep, video_key=camera, **values))
+                except DatasetError:
+                    continue
+        return list(dict.fromkeys(paths))
 
     def _read_unique(self, episode: int, indices: list[int]) -> list[np.ndarray]:
         if episode in self._bad_timing:

@@ -10,7 +10,7 @@ from typing import Sequence
 
 import numpy as np
 
-from .base import DatasetError
+from .base import DatasetError, regular_file
 
 # A seek restarts at the keyframe before the target, so it only pays for gaps longer than that
 # pre-roll: decode forward when the next wanted frame is closer than twice the pre-roll measured on
@@ -47,7 +47,7 @@ class _Containers:
     @staticmethod
     def _identity(path: str) -> tuple:
         try:
-            st = os.stat(path)
+            st = os.stat(regular_file(path))
         except FileNotFoundError as e:
             raise DatasetError(f"{path}: video file missing") from e
         return st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns
@@ -95,7 +95,7 @@ def probe(path: str | Path) -> VideoInfo:
 
     path = str(path)
     try:
-        with av.open(path) as container:
+        with av.open(str(regular_file(path))) as container:
             if not container.streams.video:
                 raise DatasetError(f"{path}: no video stream")
             stream = container.streams.video[0]
