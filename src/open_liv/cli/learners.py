@@ -170,6 +170,18 @@ class BCEvalArgs:
     """The suite to roll out in (default: the one the policy's demos were made in; another is refused)."""
 
 
+def best_line(summary: dict) -> str:
+    """`liv bc eval`'s line on the best and the last checkpoint; a tie names the steps it was picked from."""
+    tied = summary.get("best_tied_with") or []
+    return (f"best step {summary['best']} ({summary['best_mean_success']:.0%}; the best of "
+            f"{len(summary['checkpoints'])} evaluated checkpoints, an optimistic pick"
+            + (f"; tied with step{'s' if len(tied) > 1 else ''} {', '.join(map(str, tied))}, and of tied "
+               f"checkpoints the latest is picked" if tied else "")
+            + f"), last step {summary['last']} ({summary['last_mean_success']:.0%})"
+            + (f"; rendered vs h264 frame embeddings: mean cosine {summary['h264_cosine']:.4f}"
+               if summary["h264_cosine"] is not None else ""))
+
+
 def bc_eval(args: BCEvalArgs) -> int:
     from ..policy import evaluate_run
 
@@ -183,10 +195,7 @@ def bc_eval(args: BCEvalArgs) -> int:
         c = summary["checkpoints"][s]
         print(f"{s:>8} " + " ".join(f"{c['per_task'][t]['successes']:>7}/{c['per_task'][t]['episodes']:<6}"
                                      for t in tasks) + f" {c['mean_success']:>6.0%}")
-    print(f"best step {summary['best']} ({summary['best_mean_success']:.0%}; the best of {len(steps)} evaluated "
-          f"checkpoints, an optimistic pick), last step {summary['last']} ({summary['last_mean_success']:.0%})"
-          + (f"; rendered vs h264 frame embeddings: mean cosine {summary['h264_cosine']:.4f}"
-             if summary["h264_cosine"] is not None else ""))
+    print(best_line(summary))
     filmed = summary.get("videos", [])
     print(f"wrote {args.run}/eval.json, success.png" + (f", videos/ ({len(filmed)} episodes: "
                                                         f"{', '.join(filmed)})" if filmed else ""))

@@ -15,7 +15,7 @@ import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Literal, Optional
+from typing import Annotated, ClassVar, Literal, Optional, get_type_hints
 
 import numpy as np
 import torch
@@ -63,6 +63,8 @@ class BCConfig:
     """LeRobot camera key."""
     progress: bool = True
 
+    record_keeps_unknown: ClassVar[bool] = True  # from_dict leaves out a setting of another version (runs.check_record)
+
     def __post_init__(self) -> None:
         if isinstance(self.encoder, dict):  # a run's record, or create_model's arguments
             self.encoder = ModelSpec.from_dict(self.encoder)
@@ -86,7 +88,8 @@ class BCConfig:
     def from_dict(cls, d: dict) -> "BCConfig":
         d = dict(d)
         d["data"] = None if d.get("data") is None else Path(d["data"])
-        d["out"] = Path(d["out"])
+        if "out" in d:
+            d["out"] = Path(d["out"])
         return cls(**{k: v for k, v in d.items() if k in {f.name for f in dataclasses.fields(cls)}})
 
 
@@ -233,15 +236,26 @@ def _last_good_checkpoint(run: Path) -> tuple[Path, dict] | None:
         return None
 
 
-def read_policy_meta(run: Path) -> dict:
-    """A run's policy.json; a missing or cut-short one is an error naming it."""
+POLICY_RECORD = {"config": BCConfig, "layout": {**get_type_hints(InputLayout), "dim": int}, "action_dim": int,
+                 "image_size": int, "camera": str, "encoder_weights": Optional[str], "goal_marker": Optional[bool],
+                 "suite": Optional[str]}
+"""What policy.json holds that a run's evaluation and resume read (`runs.check_record`): the settings, the
+input layout, the frames' size and camera, the encoder's weights hash (null without an encoder), and
+what runs from before them lack: the goal marker shown and the suite."""
+
+
+def read_policy_meta(run: Path, *, checked: bool = True) -> dict:
+    """A run's policy.json; a missing, cut-short or damaged one is an error naming it (and the key).
+    `checked=False`: only a JSON object, unchecked against POLICY_RECORD (what a run says of itself, such
+    as its suite, read before a refusal that names it rather than the keys a record lacks)."""
     meta_file = Path(run) / "policy.json"
     if not meta_file.is_file():
         raise FileNotFoundError(f"{run}: no policy.json; is it a `liv bc train` run folder?")
     try:
-        return json.loads(meta_file.read_text())
+        meta = json.loads(meta_file.read_text())
     except ValueError as e:
         raise ValueError(f"{meta_file}: unreadable ({e}); the run's settings are lost: start a new run") from e
+    return runs.check_record(meta_file, meta, POLICY_RECORD if checked else {})
 
 
 def load_policy(run: Path, checkpoint: Path | None = None) -> tuple[BCPolicy, dict, int]:
@@ -290,7 +304,8 @@ def train_bc(config: BCConfig, *, resume: bool = False) -> dict:
     config.validate()
     if config.data is None:
         raise SettingError("{} is required: the demo dataset to imitate (or resume the run in {})", "data", "out")
-    if not config.no_image or config.task_encoding == "text":  # the encoder is used: named before the claim
+    uses_encoder = not config.no_image or config.task_encoding == "text"
+    if uses_encoder:  # the encoder is used: named before the claim
         config.encoder.check()
 
     def check_new(run: Path) -> None:
@@ -298,7 +313,8 @@ def train_bc(config: BCConfig, *, resume: bool = False) -> dict:
             raise SettingFileExists("{} " + literal(run) + " holds a policy run already; continue it with {} or "
                                     "pick another {}", "out", "resume", "out")
 
-    with runs.claimed_run(config.out, "bc train", own_files=("policy.json",), inputs=(config.data,),
+    with runs.claimed_run(config.out, "bc train", own_files=("policy.json",),
+                          inputs=(config.data, config.encoder if uses_encoder else None),
                           check_new=None if resume else check_new, flag="--resume" if resume else "--out"):
         return _train_bc(config, resume)
 

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import json
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, Callable
 
@@ -148,6 +148,20 @@ class RolloutShare:
     offset: int = 0  # of the placement seeds: placement_set x episodes
 
 
+def rollout_label(task: str, step: int, index: int, checkpoints: int) -> str:
+    """The bc eval bar's description while one task rolls out at one checkpoint: both named, so the
+    numbers beside it never read as another checkpoint's."""
+    return f"bc eval {task} at step {step} (checkpoint {index + 1}/{checkpoints})"
+
+
+def rollout_done(task: str, step: int, successes: int, episodes: int, done: dict[str, dict], tasks: int) -> str:
+    """The text beside the bc eval bar once a task's rollout at one checkpoint ends: that rollout, and
+    its checkpoint's mean success over the tasks done so far (`done`: task -> record), each with its step."""
+    mean = np.mean([r["success"] for r in done.values()])
+    return (f"done: {task} at step {step}, {successes}/{episodes}; "
+            f"step {step}: {mean:.0%} over {len(done)}/{tasks} tasks")
+
+
 def _evaluate_tasks(share: RolloutShare) -> dict:
     """One process's share: every checkpoint on its tasks (the encoder and envs built once)."""
     run, checkpoints, tasks, episodes = share.run, share.checkpoints, share.tasks, share.episodes
@@ -159,7 +173,7 @@ def _evaluate_tasks(share: RolloutShare) -> dict:
 
     _, meta, _ = load_policy(Path(run), Path(checkpoints[0]))
     suite = get_suite(policy_suite(meta))
-    layout = InputLayout(**{k: v for k, v in meta["layout"].items() if k != "dim"})
+    layout = InputLayout(**{f.name: meta["layout"][f.name] for f in fields(InputLayout)})
     needs_encoder = layout.image_dim > 0 or layout.task_encoding == "text"
     encoder = ModelSpec.from_dict(meta["config"]["encoder"]).load() if needs_encoder else None
     if encoder is not None and meta.get("encoder_weights"):
@@ -173,11 +187,12 @@ def _evaluate_tasks(share: RolloutShare) -> dict:
                position=position, disable=not progress)
     for task in tasks:
         text = suite.task(task).instruction
-        options = {"hide_goal_marker": True} if not meta.get("goal_marker", True) else {}
+        options = {"hide_goal_marker": True} if meta.get("goal_marker") is False else {}  # absent: shown
         envs = [suite.env(task, size=meta["image_size"], camera=meta["camera"], **options) for _ in range(episodes)]
         try:
             for k, checkpoint in enumerate(checkpoints):
                 policy, _, step = load_policy(Path(run), Path(checkpoint))
+                bar.set_description(rollout_label(task, step, k, len(checkpoints)))
                 actor = PolicyActor(policy, layout, encoder)
                 last = k == len(checkpoints) - 1
                 record = episodes if last and videos != 0 else 0  # chosen once their outcomes are known
@@ -192,16 +207,23 @@ def _evaluate_tasks(share: RolloutShare) -> dict:
                 if last and videos != 0:
                     out["videos"][task] = [(i, result.frames[i], result.first_success[i])
                                            for i in choose_videos(result.success, videos)]
+                bar.set_postfix_str(rollout_done(task, step, int(sum(result.success)), episodes,
+                                                 out["per_checkpoint"][str(step)], len(tasks)), refresh=False)
                 bar.update(episodes)
-                done = out["per_checkpoint"][str(step)]  # the checkpoint's mean over the tasks done so far
-                bar.set_postfix(step=step, success=f"{np.mean([r['success'] for r in done.values()]):.0%}",
-                                tasks=f"{len(done)}/{len(tasks)}")
         finally:
             for env in envs:
                 env.close()
     bar.close()
     return out
 
+
+
+def best_checkpoint(success: dict[int, float]) -> tuple[int, list[int]]:
+    """The best of evaluated checkpoints (step -> mean success) and the other steps tied with it: of tied
+    checkpoints the latest is picked (the policy trained longest at that success)."""
+    top = max(success.values())
+    tied = sorted(step for step, rate in success.items() if rate >= top - 1e-9)  # means of equal counts
+    return tied[-1], tied[:-1]
 
 
 def _log_success(path: Path, records: list[dict]) -> None:
@@ -268,7 +290,7 @@ def evaluate_run(run: str | Path, *, episodes_per_task: int = 10, max_steps: int
         from ..envs.suite import check_same_suite
         from .cloning import read_policy_meta
 
-        check_same_suite(suite, policy_suite(read_policy_meta(run)), f"{run}: the policy (its demos)")
+        check_same_suite(suite, policy_suite(read_policy_meta(run, checked=False)), f"{run}: the policy (its demos)")
     _, meta, _ = load_policy(run)
     with lock_folder(run, "bc eval", "--run"):  # a training or another evaluation of the run is refused meanwhile
         return _evaluate_locked(run, meta, episodes_per_task, max_steps, checkpoints, wanted, tasks, workers,
@@ -289,6 +311,10 @@ def _evaluate_locked(run: Path, meta: dict, episodes_per_task: int, max_steps: i
         raise ValueError(f"{run}: the policy acts in {meta['action_dim']} dimensions, {suite.title}'s arm in "
                          f"{suite.action_dim}; `liv bc eval` rolls out in the suite of the policy's demos, so it "
                          f"needs a policy trained on {suite.title} demos (`liv demos --suite {suite.name}`)")
+    if meta["camera"] not in suite.cameras:  # the run's, not a flag: named here, before any process starts
+        raise ValueError(f"{run}: the policy was trained on frames of the camera {meta['camera']!r}, which "
+                         f"{suite.title} does not have (its cameras: {', '.join(suite.cameras)}); `liv bc eval` "
+                         f"renders the training camera, so it needs a policy trained on `liv demos` data")
     paths = checkpoint_paths(run)
     if checkpoints == "last":
         paths = paths[-1:]
@@ -334,8 +360,9 @@ def _evaluate_locked(run: Path, meta: dict, episodes_per_task: int, max_steps: i
                         **{f"success/{t}": r["success"] for t, r in results.items()}})
     _log_success(run / "metrics.jsonl", records)
     steps = sorted(summary["checkpoints"], key=int)
-    best = max(steps, key=lambda s: (summary["checkpoints"][s]["mean_success"], int(s)))
-    summary.update(best=int(best), last=int(steps[-1]), best_mean_success=summary["checkpoints"][best]["mean_success"],
+    best, tied = best_checkpoint({int(s): summary["checkpoints"][s]["mean_success"] for s in steps})
+    summary.update(best=best, best_tied_with=tied, last=int(steps[-1]),
+                   best_mean_success=summary["checkpoints"][str(best)]["mean_success"],
                    last_mean_success=summary["checkpoints"][steps[-1]]["mean_success"],
                    h264_cosine=float(np.mean(list(cosines.values()))) if cosines else None,
                    h264_cosine_per_task=cosines)

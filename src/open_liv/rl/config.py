@@ -7,7 +7,7 @@ import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal, Optional
+from typing import ClassVar, Literal, Optional
 
 import numpy as np
 
@@ -98,6 +98,8 @@ class RLConfig:
     """Torch threads (default: torch's)."""
     progress: bool = True
 
+    record_keeps_unknown: ClassVar[bool] = True  # from_dict leaves out a setting of another version (runs.check_record)
+
     def __post_init__(self) -> None:
         if isinstance(self.reward_model, dict):
             self.reward_model = ModelSpec.from_dict(self.reward_model)
@@ -156,16 +158,16 @@ class RLConfig:
                                "buffer_size", "batch_size")
         if any(h < 1 for h in self.hidden):
             raise SettingError("{} widths must be >= 1; got " + str(self.hidden), "hidden")
-        try:
-            suite.check_camera(self.camera_name())
-        except ValueError as e:
-            raise SettingError("{}: " + literal(e), "camera") from None
+        suite.check_camera(self.camera_name())  # a SettingError naming --camera
         try:
             suite.check_options(hide_goal_marker=self.hide_goal_marker)
         except ValueError as e:
             raise SettingError("{}: " + literal(e), "suite") from None
         if self.size is not None and self.size < 8:
             raise SettingError("{} must be >= 8 pixels; got " + str(self.size), "size")
+        if self.threads is not None and self.threads < 1:
+            raise SettingError("{} must be >= 1; got " + str(self.threads), "threads")
+        check_train_placements(self)
         if self.mix.uses_model:
             self.reward_model.check()
             if self.text is not None and self.goal_image is not None:
@@ -174,6 +176,8 @@ class RLConfig:
                 raise SettingError("{} is empty; give the instruction (default: the task's own)", "text")
             if self.goal_image is not None and not Path(self.goal_image).is_file():
                 raise SettingError("{} " + literal(self.goal_image) + ": no such file", "goal_image")
+            if self.goal_image is not None:
+                goal_image(self.goal_image)  # read whole: a video or a text file named .png is refused here
         else:
             given = [name for name, value in (("model", self.reward_model.model), ("text", self.text),
                                               ("goal_image", self.goal_image)) if value is not None]
@@ -201,9 +205,71 @@ class RLConfig:
     @classmethod
     def from_dict(cls, d: dict) -> "RLConfig":
         d = {k: v for k, v in d.items() if k in {f.name for f in dataclasses.fields(cls)}}
-        d["out"] = Path(d["out"])
+        if "out" in d:
+            d["out"] = Path(d["out"])
         d["goal_image"] = None if d.get("goal_image") is None else Path(d["goal_image"])
         return cls(**d)
+
+
+TRAIN_ROOM, EVAL_ROOM = 1_000_000, 1_000
+"""The placement table's room (`envs.placements`): training episodes per run seed (rl/train), episodes per
+evaluation placement set (rl/eval)."""
+
+
+def _sets(use: str, room: int) -> int:
+    from ..envs.placements import PLACEMENT_RANGES
+
+    return len(PLACEMENT_RANGES[use]) // room
+
+
+def check_train_placements(config: RLConfig) -> None:
+    """SettingErrors, naming the flag, for a run the placement table has no room for: its seed, its
+    training episodes (every sub-env's rounds and the reset after the last) and its evaluations."""
+    from ..envs.placements import rl_train_seed
+
+    seeds = _sets("rl/train", TRAIN_ROOM)
+    if not 0 <= config.seed < seeds:
+        raise SettingError("{} must be in 0.." + f"{seeds - 1} (the placement table's rl/train range has room for "
+                           f"{seeds} run seeds); got {config.seed}", "seed")
+    filled = config.filled()
+    episodes = (filled.rounds + 1) * filled.envs
+    if episodes > TRAIN_ROOM:
+        raise SettingError("{} " + f"{filled.steps} takes {episodes} training episodes of " + "{} "
+                           + f"{filled.episode_steps} (with " + "{} " + f"{filled.envs}); the placement table has "
+                           f"room for {TRAIN_ROOM} per run seed: give fewer " + "{}", "steps", "episode_steps", "envs",
+                           "steps")
+    if config.eval_episodes:
+        check_eval_placements(config.eval_episodes, 0, "eval_episodes")
+    rl_train_seed(config.seed, episodes - 1)  # the table itself, the authority: a ValueError if it disagrees
+
+
+def check_eval_placements(episodes: int, placement_set: int, setting: str = "episodes",
+                          set_setting: str = "placement_set") -> None:
+    """SettingErrors, naming the flags, for an evaluation of `episodes` episodes on `placement_set` that the
+    placement table's rl/eval range has no room for."""
+    from ..envs.placements import rl_eval_seeds
+
+    sets = _sets("rl/eval", EVAL_ROOM)
+    if episodes < 1:
+        raise SettingError("{} must be >= 1; got " + str(episodes), setting)
+    if episodes > EVAL_ROOM:
+        raise SettingError("{} must be <= " + f"{EVAL_ROOM} (a placement set of the table's rl/eval range holds "
+                           f"{EVAL_ROOM}); got {episodes}", setting)
+    if not 0 <= placement_set < sets:
+        raise SettingError("{} must be in 0.." + f"{sets - 1} (the placement table's rl/eval range has {sets} sets "
+                           f"of {EVAL_ROOM}); got {placement_set}", set_setting)
+    rl_eval_seeds(episodes, placement_set)  # the table itself, the authority
+
+
+def goal_image(path: str | Path) -> np.ndarray:
+    """The goal image at `path` as uint8 (H,W,3) (`data.base.read_image`); a file that is no image (a
+    video, text) is a SettingError naming --goal-image."""
+    from ..data.base import DatasetError, read_image
+
+    try:
+        return read_image(Path(path))
+    except DatasetError as e:
+        raise SettingError("{} " + literal(e) + "; give a PNG or JPEG image", "goal_image") from None
 
 
 @dataclass
@@ -226,9 +292,15 @@ def read_settings(run: str | Path, setting: str = "resume") -> dict:
     if not path.is_file():
         raise SettingFileMissing("{} " + literal(run) + " holds no `liv rl train` run (no rl.json)", setting)
     try:
-        return json.loads(path.read_text())
+        record = json.loads(path.read_text())
     except ValueError as e:
         raise ValueError(f"{path}: unreadable ({e}); the run's settings are lost: start a new run") from e
+    return runs.check_record(path, record, RECORD)
+
+
+RECORD = {"config": RLConfig, "render_size": int, "model": Optional[dict], "run_id": Optional[str]}
+"""What rl.json holds (`runs.check_record`): the run's settings, its frames' size, the reward model's
+fingerprint (null without a model) and the run's identity (absent in runs from before it)."""
 
 
 def load_reward_model(config: RLConfig):
@@ -238,9 +310,5 @@ def load_reward_model(config: RLConfig):
     from ..reward import RewardModel
 
     model = config.reward_model.load()
-    image = None
-    if config.goal_image is not None:
-        from PIL import Image
-
-        image = np.asarray(Image.open(config.goal_image).convert("RGB"))
+    image = None if config.goal_image is None else goal_image(config.goal_image)
     return RewardModel(model, text=config.goal_text(), image=image, units=config.units), model_fingerprint(model)

@@ -133,16 +133,19 @@ def load_policy(run: str | Path, checkpoint: str | Path | None = None):
 
     from .config import FORMAT, WHAT, RLConfig, read_settings
 
-    run = Path(run)
-    settings = read_settings(run)
+    run, given = Path(run), checkpoint is not None
+    settings = read_settings(run, "run")
     config = RLConfig.from_dict(settings["config"])
     if checkpoint is not None:
+        runs.check_own_checkpoint(run, checkpoint, {}, None, setting="run", checkpoint_setting="checkpoint")
         state = runs.read_checkpoint(checkpoint, FORMAT, WHAT)
     else:
         found = runs.last_good_checkpoint(run, FORMAT, WHAT) if runs.checkpoint_paths(run) else None
         if found is None:
             raise FileNotFoundError(f"{run}/checkpoints: no checkpoint; train first (liv rl train)")
-        state = found[1]
+        checkpoint, state = found
+    runs.check_own_checkpoint(run, checkpoint, state, settings.get("run_id"), setting="run",
+                              checkpoint_setting="checkpoint" if given else None)
     env = make_eval_env(config, int(settings["render_size"]))
     try:
         policy = SACPolicy(env.observation_space, env.action_space, lambda _: config.lr,
@@ -158,17 +161,18 @@ def evaluate_run(run: str | Path, *, episodes: int = 20, placement_set: int = 0,
                  videos: bool = True) -> dict:
     """`liv rl eval`: a run's policy on `episodes` held-out placements of set `placement_set`, scored in
     the run's reward and the env's; writes RUN/eval.json (and videos/ of the first success and failure)."""
-    from ..jobs import SettingError, atomic_write_json, lock_folder
-    from .config import RLConfig, load_reward_model, read_settings
+    from ..jobs import atomic_write_json, lock_folder
+    from .config import RLConfig, check_eval_placements, load_reward_model, read_settings
 
     run = Path(run)
-    if episodes < 1:
-        raise SettingError("{} must be >= 1; got " + str(episodes), "episodes")
+    check_eval_placements(episodes, placement_set)
     read_settings(run, "run")  # a folder that holds no run is named by its flag
     policy, config, settings, step = load_policy(run, checkpoint)
     config = RLConfig.from_dict({**config.to_dict(), "out": str(run)})
+    if config.mix.uses_model:
+        runs.check_run_model(config.reward_model, run, "run")
     reward_model, fingerprint = load_reward_model(config)
-    if fingerprint is not None and settings.get("model") and fingerprint["weights"] != settings["model"]["weights"]:
+    if fingerprint is not None and settings.get("model") and fingerprint["weights"] != settings["model"].get("weights"):
         raise ValueError(f"{run}: the reward model {config.reward_model.name()} has other weights than the run was "
                          "trained with (moved or retrained?); its rewards would not be the run's")
     with lock_folder(run, "rl eval", "--run"):  # a training or another evaluation of the run is refused meanwhile

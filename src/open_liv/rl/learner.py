@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from .. import runs
-from ..jobs import SettingError, SettingFileExists, atomic_write_json, literal
+from ..jobs import SettingError, SettingFileExists, atomic_write_json, literal, refuse_inputs
 from .config import FORMAT, RL_RESUMABLE, SETTINGS, WHAT, RLConfig, RLResult, load_reward_model, read_settings
 
 __all__ = ["FORMAT", "RL_RESUMABLE", "SETTINGS", "WHAT", "RLConfig", "RLResult", "read_settings", "resume_rl",
@@ -32,11 +32,25 @@ def resume_rl(run: str | Path, **changes) -> RLResult:
     """Continue the run in `run` from its last good checkpoint, replay buffer included; only RL_RESUMABLE
     settings may change (`--steps N`: to N env steps in all)."""
     run = Path(run)
-    saved = RLConfig.from_dict(read_settings(run)["config"])
+    settings = read_settings(run)
+    saved = RLConfig.from_dict(settings["config"])
+    if saved.mix.uses_model:
+        runs.check_run_model(saved.reward_model, run, "resume")
     found = runs.last_good_checkpoint(run, FORMAT, WHAT) if runs.checkpoint_paths(run) else None
+    if found is not None:
+        runs.check_own_checkpoint(run, found[0], found[1], settings.get("run_id"), setting="resume")
     config = runs.resume_settings(saved, changes, RL_RESUMABLE, run=run,
                                   done=None if found is None else int(found[1]["step"]))
-    return train_rl(dataclasses.replace(config, out=run), resume=True)
+    config = dataclasses.replace(config, out=run)
+    try:
+        config.validate()
+    except SettingError as e:
+        named = {s for entry in e.settings for s in ([entry] if isinstance(entry, str) else entry)}
+        if named & set(changes):  # a setting given now: the plain refusal names its flag
+            raise
+        raise SettingError("{} " + literal(run) + ": its " + SETTINGS + " records settings that cannot run ("
+                           + e.template + "); start a new run", "resume", *e.settings) from None
+    return train_rl(config, resume=True)
 
 
 def train_rl(config: RLConfig, *, resume: bool = False) -> RLResult:
@@ -44,16 +58,23 @@ def train_rl(config: RLConfig, *, resume: bool = False) -> RLResult:
     run there; see `resume_rl`)."""
     config.validate()
     config = config.filled()
+    if config.threads is not None:
+        torch.set_num_threads(config.threads)
+    flag = "--resume" if resume else "--out"
+    inputs = runs.input_paths((config.goal_image, config.reward_model) if config.mix.uses_model else ())
+    refuse_inputs(config.out, inputs, "rl train", flag)  # (the claim's refusal, before the model is loaded)
+    # the model and the goal image are read before the claim: one that does not load leaves nothing behind
+    config = dataclasses.replace(config, reward_model=config.reward_model.resolved())
+    reward_model, fingerprint = load_reward_model(config)
 
     def check_new(run: Path) -> None:
         if (run / SETTINGS).exists():
             raise SettingFileExists("{} " + literal(run) + " holds an RL run already; continue it with {} or pick "
                                     "another {}", "out", "resume", "out")
 
-    inputs = () if config.goal_image is None else (config.goal_image,)
     with runs.claimed_run(config.out, "rl train", own_files=(SETTINGS,), inputs=inputs,
-                          check_new=None if resume else check_new, flag="--resume" if resume else "--out"):
-        return _train(config, resume)
+                          check_new=None if resume else check_new, flag=flag):
+        return _train(config, resume, reward_model, fingerprint)
 
 
 # --- the pieces ---------------------------------------------------------------------------------------
@@ -155,10 +176,10 @@ def _set_rng_state(sac, text: str) -> None:
     sac.action_space.np_random.bit_generator.state = state["action_space"]
 
 
-def checkpoint_state(sac, venv, round_: int, evaluated: bool) -> dict:
+def checkpoint_state(sac, venv, round_: int, evaluated: bool, run_id: str) -> dict:
     buffer = sac.replay_buffer
     filled = buffer.buffer_size if buffer.full else buffer.pos
-    return {"format": FORMAT, "step": int(sac.num_timesteps), "round": round_, "evaluated": evaluated,
+    return {"format": FORMAT, "run_id": run_id, "step": int(sac.num_timesteps), "round": round_, "evaluated": evaluated,
             "sac": sac.get_parameters(), "log_ent_coef": sac.log_ent_coef.detach().clone(),
             "n_updates": int(sac._n_updates), "episode_num": int(sac._episode_num),
             "buffer": {name: torch.from_numpy(np.ascontiguousarray(getattr(buffer, name)[:filled]))
@@ -212,23 +233,24 @@ def _round_stats(venv_infos: list[list[dict]], rewards: list[np.ndarray], uses_m
     return stats
 
 
-def _train(config: RLConfig, resume: bool) -> RLResult:
+def _train(config: RLConfig, resume: bool, reward_model, fingerprint: dict | None) -> RLResult:
     from stable_baselines3.common.callbacks import BaseCallback
 
     from .evaluate import evaluate_policy, make_eval_env, write_curves
 
     run = Path(config.out)
-    if config.threads is not None:
-        torch.set_num_threads(config.threads)
-    config = dataclasses.replace(config, reward_model=config.reward_model.resolved())
-    reward_model, fingerprint = load_reward_model(config)
     size = render_size(config, reward_model)
     found = runs.last_good_checkpoint(run, FORMAT, WHAT) if resume and runs.checkpoint_paths(run) else None
+    run_id = None
     if resume and (run / SETTINGS).is_file():
-        before = read_settings(run).get("model")
+        settings = read_settings(run)
+        before, run_id = settings.get("model"), settings.get("run_id")
         if before is not None and fingerprint is not None and before.get("weights") != fingerprint.get("weights"):
             raise SettingError("{} " + literal(run) + ": the reward model's weights differ from the ones this run "
                                "was trained with; start a new run", "resume")
+        if found is not None:  # (read again under the lock: the folder may have changed since resume_rl)
+            runs.check_own_checkpoint(run, found[0], found[1], run_id, setting="resume")
+    run_id = run_id or runs.new_run_id()  # a run from before the identity gets one from now on
     round_ = int(found[1]["round"]) if found else 0
     venv = make_vec_env(config, reward_model, size, episode=round_)
     sac = make_sac(config, venv)
@@ -240,7 +262,7 @@ def _train(config: RLConfig, resume: bool) -> RLResult:
     import stable_baselines3
 
     atomic_write_json(run / SETTINGS, {"config": config.to_dict(), "model": fingerprint, "render_size": size,
-                                       "mix": dataclasses.asdict(config.mix),
+                                       "mix": dataclasses.asdict(config.mix), "run_id": run_id,
                                        "stable_baselines3": stable_baselines3.__version__})
     if resume:
         runs.truncate_metrics(run / runs.METRICS, int(sac.num_timesteps))
@@ -289,7 +311,7 @@ def _train(config: RLConfig, resume: bool) -> RLResult:
                 evaluated = True
             done = round_ == config.rounds
             if (step // config.checkpoint_every > before // config.checkpoint_every or done or stop.requested):
-                runs.save_checkpoint(run, step, checkpoint_state(sac, venv, round_, evaluated),
+                runs.save_checkpoint(run, step, checkpoint_state(sac, venv, round_, evaluated, run_id),
                                      resume=f"liv rl train --resume {run}", keep=config.keep_checkpoints)
         if stop.requested:
             bar.write(f"stopped by {stop.requested}: checkpoint of step {sac.num_timesteps} written to "

@@ -233,6 +233,16 @@ RUN_FORMAT = "open_liv-run"
 _RUN_KEYS = {"objective", "steps", "batch_size", "data"}  # what config.json of runs before RUN_FORMAT holds
 
 
+def budgeted_total(steps: int, step: int, start_step: int, seconds: float, budget: float | None) -> int:
+    """The step a run will stop at, for its progress bar (whose ETA follows): `steps`, or fewer where its
+    time `budget` (seconds left at `start_step`) ends first at this run's rate so far (`seconds` for the
+    steps since `start_step`)."""
+    if budget is None or step <= start_step or seconds <= 0:
+        return steps
+    left = max(budget - seconds, 0.0) * (step - start_step) / seconds  # the steps the rest of the budget buys
+    return min(steps, step + math.ceil(left))
+
+
 def is_run_folder(folder: Path) -> bool:
     """True when `folder` was written by `train` (its config.json says so, or it holds checkpoints)."""
     if runs.checkpoint_paths(folder):
@@ -280,7 +290,9 @@ def _train(config: TrainConfig, hold: contextlib.ExitStack, evaluate: runs.Evalu
     run = config.out
     if d.main and not (run.exists() and not run.is_dir()):
         hold.enter_context(runs.claimed_run(run, "train", own_files=("config.json", runs.CHECKPOINTS),
-                                            check_new=check_new_run_folder if state is None else None))
+                                            check_new=check_new_run_folder if state is None else None,
+                                            inputs=(config.data, config.eval_data,
+                                                    None if config.init in ("none", "liv", "openai") else config.init)))
     elif state is None:
         check_new_run_folder(run)
     if d.main:
@@ -374,6 +386,8 @@ def _train(config: TrainConfig, hold: contextlib.ExitStack, evaluate: runs.Evalu
                 logger.log(step, last_metrics)
                 window_start, window_samples = time.perf_counter(), 0
             if d.main:
+                bar.total = budgeted_total(config.steps, step, start_step, counters["train_seconds"] - seconds_before,
+                                           None if budget is None else budget - seconds_before)
                 bar.update(1)
                 bar.set_postfix(loss=f"{terms.total.item():.3f}",
                                 sps=f"{last_metrics.get('perf/samples_per_s', 0):.1f}", refresh=False)
