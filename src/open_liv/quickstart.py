@@ -112,6 +112,16 @@ class QuickstartConfig:
                                             or self.image_size > MAX_IMAGE_SIZE):
             raise SettingError("{} must be a multiple of 16 from 32 to " + f"{MAX_IMAGE_SIZE}; got {self.image_size}",
                                "image_size")
+        # the demos' settings are checked as `liv demos` checks them (counts, size, seed), named by the
+        # quickstart's flags, before the folder is claimed: a refusal there would leave it holding them
+        for split in ("train", "heldout"):
+            names = {"episodes": "episodes" if split == "train" else "heldout_episodes",
+                     "failures": "heldout_failures"}
+            try:
+                demo_config(self, split).validate()
+            except SettingError as e:
+                raise SettingError(e.template, *(names.get(s, s) if isinstance(s, str) else [names.get(n, n) for n in s]
+                                                 for s in e.settings)) from None
 
 
 @dataclass
@@ -151,6 +161,17 @@ class QuickstartRecord:
     def save(self) -> None:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         atomic_write_json(self.path, {"config": self.identity, "done": self.done})
+
+
+def demo_config(config: QuickstartConfig, split: str):
+    """The `liv demos` settings of the quickstart's train or held-out split (written to OUT/data/SPLIT)."""
+    from .envs.demos import DemoConfig
+
+    heldout = split == "heldout"
+    return DemoConfig(out=config.out / "data" / split, suite=config.suite, tasks=config.task_names(),
+                      episodes=config.heldout_episodes if heldout else config.episodes,
+                      failures=config.heldout_failures if heldout else 0, failure_kind=config.failure_kind,
+                      size=config.size, split=split, seed=config.seed, workers=config.workers)
 
 
 def _suite_defaults(suite: str) -> tuple[str, ...]:
@@ -194,26 +215,23 @@ def _run_locked(config: QuickstartConfig, say: Callable[[str], None], hold: cont
         state.finish(name, time.perf_counter() - start)
         say(f"[{number}/4] {what}: {state.done[name]:.0f} s")
 
-    def demos(split: str, episodes: int, failures: int) -> Callable[[], None]:
+    def demos(split: str) -> Callable[[], None]:
         def make() -> None:
-            from .envs.demos import DemoConfig, generate
+            from .envs.demos import generate
 
             target = out / "data" / split
             if target.exists():  # an interrupted write of ours: start the split again
                 shutil.rmtree(target)
-            summary = generate(DemoConfig(out=target, suite=config.suite, tasks=tasks, episodes=episodes,
-                                          failures=failures,
-                                          failure_kind=config.failure_kind, size=config.size, split=split,
-                                          seed=config.seed, workers=config.workers), progress=config.progress)
+            summary = generate(demo_config(config, split), progress=config.progress)
             rates = ", ".join(f"{t} {sum(f)}/{len(f)}" for t, f in summary.expert.items())
             say(f"      {summary.episodes} episodes, {summary.frames} frames; expert success: {rates}")
         return make
 
     stage(1, "demos-train", f"training demos: {len(tasks)} tasks x {config.episodes} expert episodes, "
-          f"{config.size} px", demos("train", config.episodes, 0))
+          f"{config.size} px", demos("train"))
     stage(2, "demos-heldout", f"held-out demos: {len(tasks)} tasks x ({config.heldout_episodes} expert + "
           f"{config.heldout_failures} {config.failure_kind} failure) episodes, unseen placements",
-          demos("heldout", config.heldout_episodes, config.heldout_failures))
+          demos("heldout"))
     train_info: dict = {}
     from .training import PRESETS
 

@@ -12,7 +12,7 @@ import numpy as np
 from ..data.writer import LeRobotWriter
 from ..jobs import SettingError, literal, map_in_processes, report_progress
 from .placements import demo_seed
-from .suite import DEFAULT_SUITE, SUITE_INFO, get_suite, suite_tasks
+from .suite import DEFAULT_SUITE, MAX_EPISODES, MAX_RENDER_SIZE, SUITE_INFO, check_at_most, get_suite, suite_tasks
 
 GOAL_MARKER_INFO = "render.goal_marker"  # the camera feature's info key: were MetaWorld's goal sites drawn
 
@@ -77,8 +77,8 @@ class DemoConfig:
                 suite.task(name)  # an unknown name (or another suite's) lists the suite's table
             except ValueError as e:
                 raise SettingError("{}: " + literal(e), "tasks") from None
+        suite.check_camera(self.camera_name())  # a SettingError naming --camera
         try:
-            suite.check_camera(self.camera_name())
             suite.check_options(hide_goal_marker=self.hide_goal_marker, mt1_seed=self.placements == "mt1")
         except ValueError as e:
             message = str(e).replace("--mt1-seed", "--placements mt1")
@@ -95,6 +95,11 @@ class DemoConfig:
                 raise SettingError("{} must be >= 0; got " + str(getattr(self, name)), name)
         if self.episodes + self.failures == 0:
             raise SettingError("{} and {} are both 0: nothing to write", "episodes", "failures")
+        limit = f"the {suite.name} suite's episode limit"
+        check_at_most(self, {"episodes": (MAX_EPISODES, "per task in one run"),
+                             "failures": (MAX_EPISODES, "per task in one run"),
+                             "max_steps": (suite.episode_steps, limit), "failure_steps": (suite.episode_steps, limit),
+                             "size": (MAX_RENDER_SIZE, "pixels")})
         for name in names:  # a seed past its split's range would reuse another split's placements
             try:
                 demo_seed(self.split, self.seed, suite.task(name).name)

@@ -11,6 +11,7 @@ shifted with the kitchen).
 from __future__ import annotations
 
 import functools
+import importlib
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -39,11 +40,40 @@ CAMERAS = tuple(VIEWS)
 SUCCESS_THRESHOLD = 0.3  # gymnasium-robotics' BONUS_THRESH
 
 
+def _kitchen_module():
+    """gymnasium-robotics' kitchen module, imported without the notice about its Adroit hand envs' rewards
+    that the package prints to stderr when first imported (through `farama_notifications`, so no warnings
+    filter reaches it): it is about other envs than the kitchen. Only that notice is dropped; anything else
+    the import prints is passed on."""
+    import contextlib
+    import io
+    import sys
+
+    name = "gymnasium_robotics.envs.franka_kitchen.kitchen_env"
+    if name in sys.modules:
+        return sys.modules[name]
+    printed = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(printed):
+            module = importlib.import_module(name)
+    finally:
+        text = printed.getvalue()
+        try:
+            from farama_notifications import notifications
+
+            notices = list(notifications.get("gymnasium_robotics", {}).values())
+        except (ImportError, AttributeError):  # no notices to know: pass everything on
+            notices = []
+        for notice in notices:
+            text = text.replace(notice + "\n", "")
+        sys.stderr.write(text)
+    return module
+
+
 @functools.lru_cache(maxsize=1)
 def _kitchen_tables() -> tuple[dict, dict]:
-    from gymnasium_robotics.envs.franka_kitchen.kitchen_env import OBS_ELEMENT_GOALS, OBS_ELEMENT_INDICES
-
-    return OBS_ELEMENT_INDICES, OBS_ELEMENT_GOALS
+    module = _kitchen_module()
+    return module.OBS_ELEMENT_INDICES, module.OBS_ELEMENT_GOALS
 
 
 @dataclass
@@ -75,13 +105,9 @@ class KitchenEnv(gym.Env):
     def __init__(self, task: str | Task, *, size: int = 112, camera: str = "default", seed: int = 0,
                  robot_noise_ratio: float = 0.01, object_noise_ratio: float = 0.0005):
         select_gl_backend()
-        import warnings
-
         import mujoco
 
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # gymnasium-robotics warns about Adroit envs on import
-            from gymnasium_robotics.envs.franka_kitchen.kitchen_env import KitchenEnv as _Kitchen
+        _Kitchen = _kitchen_module().KitchenEnv
 
         self.task = _task(task)
         if camera not in CAMERAS:

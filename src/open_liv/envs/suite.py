@@ -15,6 +15,7 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
+from ..jobs import SettingError, literal
 from ..tasks import SUITE_TASKS, Task, find_task
 
 SUITES: dict[str, str] = {
@@ -68,8 +69,11 @@ class Suite:
         return find_task(name, dict(self.tasks), self.name)
 
     def check_camera(self, camera: str) -> None:
+        """Refuse a camera the suite lacks: a SettingError naming the camera setting (whatever command gives
+        it), the suite and its cameras."""
         if camera not in self.cameras:
-            raise ValueError(f"unknown camera {camera!r}; {self.title} cameras: {', '.join(self.cameras)}")
+            raise SettingError("{}: " + literal(f"unknown camera {camera!r}; {self.title} cameras: "
+                                                f"{', '.join(self.cameras)}"), "camera")
 
     def check_options(self, **options: Any) -> None:
         """Refuse a suite-only option set for a suite without it (`hide_goal_marker` outside MetaWorld)."""
@@ -90,6 +94,23 @@ class Suite:
         self.check_options(**options)
         return self.make_env(task, size=size, camera=camera, seed=seed,
                              **{k: v for k, v in options.items() if k in self.options})
+
+
+MAX_EPISODES = 1_000
+"""The most episodes per task (of each kind) one simulator job runs: a mistyped count is refused before
+anything is written, instead of simulating for days into a dataset left half-written."""
+
+MAX_RENDER_SIZE = 1024
+"""The largest render side in pixels (as `liv train`'s largest input size): frames beyond it only cost memory."""
+
+
+def check_at_most(config: Any, limits: Mapping[str, tuple[int, str]]) -> None:
+    """Refuse a count or size above its stated maximum: `limits` maps a setting of `config` to (the
+    maximum, why), and a value over it is a SettingError naming the setting (None: left out, the default)."""
+    for name, (high, why) in limits.items():
+        value = getattr(config, name)
+        if value is not None and value > high:
+            raise SettingError("{} must be <= " + literal(f"{high} ({why}); got {value}"), name)
 
 
 def _options_of(name: str) -> tuple[str, ...]:
