@@ -387,17 +387,20 @@ def test_a_re_evaluation_replaces_its_records_and_videos_0_removes_the_old_video
 def test_the_eval_progress_bar_ends_with_the_checkpoints_mean_success(bc_run, fake_rollouts, monkeypatch):
     import tqdm.auto
 
-    postfixes = []
+    postfixes, descriptions = [], []
 
-    class Bar:
+    class Bar:  # tqdm's methods the evaluation calls
         def __init__(self, *args, **kwargs):
             pass
 
         def update(self, n=1):
             pass
 
-        def set_postfix(self, **kwargs):
-            postfixes.append(kwargs)
+        def set_description(self, desc=None, refresh=True):
+            descriptions.append(desc)
+
+        def set_postfix_str(self, s="", refresh=True):
+            postfixes.append(s)
 
         def close(self):
             pass
@@ -407,8 +410,11 @@ def test_the_eval_progress_bar_ends_with_the_checkpoints_mean_success(bc_run, fa
 
     evaluate_run(bc_run, episodes_per_task=2, workers=1, checkpoints="last", videos=0,
                  tasks=["button-press", "drawer-open"])
-    assert postfixes[-1]["success"] == "75%"  # (1/2 + 2/2) / 2, not drawer-open's 100%
-    assert postfixes[0]["success"] == "50%"  # the running mean over the tasks done
+    # (1/2 + 2/2) / 2 at the end, not drawer-open's 100%; the running mean over the tasks done before it
+    assert postfixes == ["done: button-press at step 2, 1/2; step 2: 50% over 1/2 tasks",
+                         "done: drawer-open at step 2, 2/2; step 2: 75% over 2/2 tasks"], postfixes
+    assert descriptions == ["bc eval button-press at step 2 (checkpoint 1/1)",
+                            "bc eval drawer-open at step 2 (checkpoint 1/1)"], descriptions
 
 
 # --- 10. bc train --help: no --no-no-image ------------------------------------------------------------

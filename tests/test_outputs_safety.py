@@ -6,6 +6,7 @@ that check valid input comes out as before (a GIF is a GIF; no skip recorded whe
 
 import errno
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -207,7 +208,9 @@ def test_eval_reward_skips_an_episode_without_frames_counts_and_says_it(tiny_rn,
     assert metrics["skipped_episodes"] == 1 and metrics["episodes"] == 4 and metrics["episodes_without_frames"] == [1]
     assert main(["report", "--eval", str(out)]) == 0  # the report of it: the four scored episodes
     page = (out / "report.html").read_text()
-    assert page.count("<tr class='episode'") == 4 and "<td>skipped_episodes</td><td>1</td>" in page
+    assert page.count("<tr class='episode'") == 4
+    (row,) = re.findall(r"<tr data-key='skipped_episodes'>(.*?)</tr>", page)  # the metric's row, shown by its key
+    assert "<code class='key'>skipped_episodes</code>" in row and row.endswith("<td>1</td>"), row
 
 
 def test_a_dataset_whose_episodes_all_lack_frames_is_refused_by_number(tiny_rn, tmp_path):

@@ -166,8 +166,9 @@ def test_failed_episodes_image_goal_is_a_success_of_their_task(evaluation):
     labels = [s["label"] for s in data["episodes"][3]["series"]]
     assert labels == ["text goal", "image goal: last frame of episode 1 (a success of this task)"]
     metrics = json.loads((evaluation / "eval" / "metrics.json").read_text())
-    for task, value in metrics["voc_per_task"].items():  # the per-task rows of the HTML table
-        assert f"<td class='sub'>voc_text: {task}</td><td>{value:.3f}</td>" in page
+    for task, value in metrics["voc_per_task"].items():  # the per-task rows of the HTML table, named and keyed
+        row = page.split(f"<span class='label'>Text VOC: {task}</span>")[1].split("</tr>")[0]
+        assert f"voc_per_task[&quot;{task}&quot;]</code>" in row and row.endswith(f"</td><td>{value:.3f}</td>")
 
 
 def test_a_failure_without_a_successful_episode_of_its_task_has_no_image_curve(tmp_path):
@@ -180,7 +181,7 @@ def test_a_failure_without_a_successful_episode_of_its_task_has_no_image_curve(t
     page = (tmp_path / "e" / "report.html").read_text()
     data = json.loads(page.split("<script id='report-data' type='application/json'>")[1].split("</script>")[0])
     assert [s["label"] for s in data["episodes"][1]["series"]] == ["text goal"]
-    assert "success_auc vs random failures" in page
+    assert "Success AUC vs random failures" in page and "success_auc_by_failure_kind[&quot;random&quot;]" in page
 
 
 def test_report_of_a_dataset_episode_in_a_real_browser(browser, tmp_path, capsys):

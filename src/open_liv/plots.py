@@ -17,6 +17,15 @@ from .metrics import mean_progress_curve
 COLOURS = {"text": "tab:blue", "image": "tab:orange"}
 
 
+def goal_colours(names) -> dict[str, str]:
+    """A colour per goal: blue for the text goal, orange for the image goal, and matplotlib's cycle in
+    order when there are several of a kind (`text_1`, `text_2`, ...), so no two goals share one."""
+    names = list(names)
+    if all(n in COLOURS for n in names):
+        return {n: COLOURS[n] for n in names}
+    return {n: f"C{k % 10}" for k, n in enumerate(names)}
+
+
 def _savefig(fig, path: str | Path, **kwargs) -> Path:
     """`fig.savefig` through `output_file`, in the format `path`'s suffix names."""
     path = Path(path)
@@ -49,8 +58,9 @@ def reward_curve(values: dict[str, np.ndarray], thumbnails: Sequence[np.ndarray]
         ax.imshow(thumb)
         ax.axis("off")
     ax = fig.add_subplot(grid[1, :])
+    colours = goal_colours(values)
     for name, v in values.items():
-        ax.plot(-np.asarray(v), color=COLOURS.get(name), label=labels.get(name, f"{name} goal"), lw=2)
+        ax.plot(-np.asarray(v), color=colours[name], label=labels.get(name, f"{name} goal"), lw=2)
     ax.set_xlabel("frame")
     ax.set_ylabel("embedding distance  −S")
     ax.legend(loc="best", fontsize=8)
@@ -74,7 +84,8 @@ def reward_animation(values: dict[str, np.ndarray], frames: np.ndarray, path: st
     fig, (left, right) = plt.subplots(1, 2, figsize=(6.4, 2.6), dpi=72, gridspec_kw={"width_ratios": [1, 1.6]})
     image = left.imshow(frames[0])
     left.axis("off")
-    lines = {name: right.plot([], [], color=COLOURS.get(name), label=f"{name} goal", lw=2)[0] for name in values}
+    colours = goal_colours(values)
+    lines = {name: right.plot([], [], color=colours[name], label=f"{name} goal", lw=2)[0] for name in values}
     lo = min(float(np.min(-v)) for v in values.values())
     hi = max(float(np.max(-v)) for v in values.values())
     right.set_xlim(0, t_total - 1)

@@ -1,8 +1,10 @@
 """The reward report: one self-contained HTML page per evaluation, opened from disk, offline.
 
-A page holds the metrics table (one column per model), the goal-confusion heat map, the list of
-episodes (task, success, VOC) and a player: the episode's frames beside its value curves (text goal,
-image goal, one line per model) and the per-step reward of the first model, on one time axis. A
+A page holds the metrics table (one column per model; each metric named, its key beside it, and one
+line on what it measures), the goal-confusion heat map, the list of episodes (task, success, VOC, and
+a line on why a VOC and a success AUC can disagree) and a player: the episode's frames beside its
+value curves (text goal, image goal; one panel with its own value axis per model) and the per-step
+reward of the first model, on one time axis. A
 slider and play/pause scrub the video and move a marker on every curve; hovering a curve shows that
 frame; space plays, the arrow keys step. Frames are embedded as JPEG at the model's input size; an
 episode longer than `MAX_FRAMES` keeps `MAX_FRAMES` evenly spaced frames (first and last included):
@@ -24,6 +26,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 from .flags import Model, Read, optional_flags
+from .jobs import HTML_MARK
 from .metrics import voc
 from .modelspec import ModelSpec
 from .readoptions import ReadOptions
@@ -42,6 +45,9 @@ class Series:
     label: str
     values: Sequence[float]
     colour: str = COLOURS[0]
+    group: str = ""
+    """The panel it is drawn in: each group (a model) has its own panel and value axis, so a model whose
+    values span 1e-4 is not drawn flat beside one that spans 1."""
 
 
 @dataclass
@@ -94,6 +100,46 @@ def _cell(value) -> str:
     return html.escape(str(value))
 
 
+METRICS = {
+    "episodes": ("Episodes scored", "episodes with frames, each scored toward its own instruction"),
+    "skipped_episodes": ("Episodes skipped", "episodes without frames: nothing to score"),
+    "successful_episodes": ("Successful episodes", "episodes labelled a success; VOC and goal accuracy use these"),
+    "voc_text": ("Text VOC", "does the value toward the episode's instruction rise over the episode? (successes; "
+                             "+1: every frame, 0: no order)"),
+    "voc_other_text": ("Text VOC, other instructions", "the same toward the dataset's other instructions: near 0 "
+                                                       "if the reward follows the words"),
+    "voc_image": ("Image VOC", "the same toward the episode's last frame as the goal image"),
+    "goal_accuracy": ("Goal accuracy", "share of successes whose own instruction ends with the highest value"),
+    "correct_minus_random": ("Correct − random goal", "final value toward its own instruction minus the mean toward "
+                                                      "the others; > 0: the words matter"),
+    "success_auc": ("Success AUC, final value", "chance a success ends higher than a failure of its instruction "
+                                                "(1: always, 0.5: a coin toss)"),
+    "success_auc_summed_reward": ("Success AUC, summed reward", "the same on the summed reward (last value minus "
+                                                                "first)"),
+    "paraphrase_goal_accuracy": ("Goal accuracy, paraphrases", "goal accuracy toward held-out rewordings of each "
+                                                               "instruction"),
+    "paraphrase_voc_text": ("Text VOC, paraphrases", "Text VOC toward held-out rewordings of each instruction"),
+}
+"""What the report's metrics table says of each `evaluation.SCALARS` key: (label, one line on what it
+measures); the key itself stays on the page, small, so a script's name maps to the row."""
+GROUPS = {"voc_per_task": ("Text VOC: {}", "Text VOC on this task's successes"),
+          "success_auc_by_failure_kind": ("Success AUC vs {} failures", "success AUC against this kind of "
+                                                                        "failure only")}
+"""The same for the per-task and per-failure-kind sub-rows."""
+VOC_VS_AUC = ("VOC measures order: does the value rise over the episode? Success AUC measures the final value: "
+              "do successes end higher than failures? The two can disagree: a failure whose value climbs "
+              "steadily but ends below every success has a high VOC beside an AUC of 1.")
+"""The line above the episode table of a page with a success AUC, where failures show their VOC."""
+VOC_NOTE = ("VOC measures order: does the value rise over the episode? (Spearman correlation of value with frame "
+            "index: +1 rises every frame, 0 no order, −1 falls.)")
+"""The same line on a page without a success AUC (one video, an unlabelled dataset)."""
+
+
+def _metric_name(label: str, key: str, explanation: str) -> str:
+    return (f"<span class='label'>{html.escape(label)}</span> <code class='key'>{html.escape(key)}</code>"
+            f"<div class='explain'>{html.escape(explanation)}</div>")
+
+
 def _metrics_table(metrics: dict[str, dict]) -> str:
     from .evaluation import SCALARS
 
@@ -101,13 +147,19 @@ def _metrics_table(metrics: dict[str, dict]) -> str:
     rows = [f"<tr><th>metric</th>{''.join(f'<th>{html.escape(m)}</th>' for m in models)}</tr>"]
     for key in SCALARS:
         if any(key in metrics[m] for m in models):
-            rows.append(f"<tr><td>{key}</td>{''.join(f'<td>{_cell(metrics[m].get(key))}</td>' for m in models)}</tr>")
-    for group, label in (("voc_per_task", "voc_text: {}"),
-                         ("success_auc_by_failure_kind", "success_auc vs {} failures")):
+            label, explanation = METRICS.get(key, (key, ""))
+            rows.append(f"<tr data-key='{key}'><td class='name' title='{html.escape(explanation, quote=True)}'>"
+                        f"{_metric_name(label, key, explanation)}</td>"
+                        f"{''.join(f'<td>{_cell(metrics[m].get(key))}</td>' for m in models)}</tr>")
+    for group, (label, explanation) in GROUPS.items():
         keys = sorted({k for m in models for k in (metrics[m].get(group) or {})})
         for key in keys:
             cells = "".join(f"<td>{_cell((metrics[m].get(group) or {}).get(key))}</td>" for m in models)
-            rows.append(f"<tr class='{group}'><td class='sub'>{html.escape(label.format(key))}</td>{cells}</tr>")
+            raw = f"{group}[{json.dumps(key)}]"
+            said = "" if key != keys[0] else f"<div class='explain'>{html.escape(explanation)}</div>"
+            rows.append(f"<tr class='{group}'><td class='sub' title='{html.escape(explanation, quote=True)}'>"
+                        f"<span class='label'>{html.escape(label.format(key))}</span> "
+                        f"<code class='key'>{html.escape(raw)}</code>{said}</td>{cells}</tr>")
     notes = [f"<li><b>{html.escape(m)}</b>: {html.escape(n)}</li>" for m in models for n in metrics[m].get("notes", [])]
     return (f"<table class='metrics'>{''.join(rows)}</table>"
             + (f"<ul class='notes'>{''.join(notes)}</ul>" if notes else ""))
@@ -140,8 +192,8 @@ def _confusion_table(matrix: Sequence[Sequence[float]], goals: Sequence[str], ti
 def _episode_json(ep: EpisodeView, image_size: int | None) -> dict:
     return {"name": ep.name, "task": ep.task, "length": ep.length, "kept": ep.kept,
             "frames": [jpeg_data_uri(f, image_size) for f in ep.frames],
-            "series": [{"label": s.label, "colour": s.colour, "values": [round(float(v), 5) for v in s.values]}
-                       for s in ep.series],
+            "series": [{"label": s.label, "colour": s.colour, "group": s.group,
+                        "values": [round(float(v), 5) for v in s.values]} for s in ep.series],
             "reward": None if ep.reward is None else {"label": ep.reward.label, "colour": ep.reward.colour,
                                                        "values": [round(float(v), 5) for v in ep.reward.values]}}
 
@@ -174,13 +226,16 @@ def write_report(path: str | Path, episodes: Sequence[EpisodeView], *, title: st
         rows.append(f"<tr class='episode' data-index='{i}' tabindex='0'><td>{html.escape(ep.name)}</td>"
                     f"<td>{html.escape(ep.task)}</td><td class='flag'>{flag}</td>{vocs}</tr>")
     voc_head = "".join(f"<th>VOC text, {html.escape(m)}</th>" for m in voc_models)
+    # a failure's VOC beside the success AUC reads as a contradiction unless the page says what each measures
+    with_auc = any((metrics or {}).get(m, {}).get("success_auc") is not None for m in (metrics or {}))
+    voc_note = f"<p class='note' id='voc-note'>{html.escape(VOC_VS_AUC if with_auc else VOC_NOTE)}</p>"
     data = {"title": title, "episodes": [_episode_json(ep, image_size) for ep in episodes], "models": models,
             "model": model_name, "random_weights": bool(random_weights)}
     # no "<" at all inside the data block: "</script>", "<!--" and "<script" all change how a browser
     # parses a script element; "\u003c" is the same character to JSON
     payload = json.dumps(data).replace("<", "\\u003c")
     parts = [
-        "<!doctype html><html lang='en'><head><meta charset='utf-8'>",
+        f"<!doctype html><html lang='en'><head><meta charset='utf-8'>{HTML_MARK}",  # how `liv report` knows its pages
         f"<title>{html.escape(title)}</title><style>{_CSS}</style></head><body>",
         f"<h1>{html.escape(title)}</h1>" + _model_line(model_name, random_weights)
         + (f"<p class='subtitle'>{html.escape(subtitle)}</p>" if subtitle else ""),
@@ -190,13 +245,13 @@ def write_report(path: str | Path, episodes: Sequence[EpisodeView], *, title: st
         "</div>",
         "<section id='player'><h2 id='player-title'></h2><div class='player'>",
         "<div class='stage'><img id='frame' alt='frame'><div id='frame-label'></div></div>",
-        "<div class='charts'><svg id='chart' width='640' height='260'></svg>",
+        "<div class='charts'><div id='value-charts'><svg id='chart' width='640' height='260'></svg></div>",
         "<svg id='reward-chart' width='640' height='110'></svg></div></div>",
         "<div class='controls'><button id='play' type='button'>▶ play</button>",
         "<input id='slider' type='range' min='0' max='0' value='0' step='1'>",
         "<span class='hint'>space: play/pause · ←/→: step a frame · hover a curve: show that frame</span></div>",
         "</section>",
-        f"<section id='episodes'><h2>Episodes ({len(episodes)})</h2><table id='episode-list'>"
+        f"<section id='episodes'><h2>Episodes ({len(episodes)})</h2>{voc_note}<table id='episode-list'>"
         f"<tr><th>episode</th><th>task</th><th>success</th>{voc_head}</tr>{''.join(rows)}</table></section>",
         f"<script id='report-data' type='application/json'>{payload}</script>",
         f"<script>{_JS}</script></body></html>",
@@ -274,13 +329,13 @@ def report_from_evaluation(folder: str | Path, out: str | Path | None = None, *,
         series, vocs = [], {}
         for k, name in enumerate(names):
             mine = by_episode[name][index]
-            label = f"{name}: " if len(names) > 1 else ""
-            series.append(Series(f"{label}text goal", mine["value_text"], COLOURS[(2 * k) % len(COLOURS)]))
+            group = name if len(names) > 1 else ""  # its own panel, which names the model
+            series.append(Series("text goal", mine["value_text"], COLOURS[(2 * k) % len(COLOURS)], group))
             image_goal = mine.get("image_goal", None if mine["success"] else "own last frame")
             if mine.get("value_image") is not None and image_goal != "own last frame":
                 # a failure's own last frame is no goal: older evaluations scored it so, and are not shown
-                series.append(Series(f"{label}image goal" + (f": {image_goal}" if image_goal else ""),
-                                     mine["value_image"], COLOURS[(2 * k + 1) % len(COLOURS)]))
+                series.append(Series("image goal" + (f": {image_goal}" if image_goal else ""),
+                                     mine["value_image"], COLOURS[(2 * k + 1) % len(COLOURS)], group))
             vocs[name] = voc(mine["value_text"])
         reward = Series(f"{names[0] + ': ' if len(names) > 1 else ''}reward, text goal",
                         potential_rewards(c["value_text"]), "#444444")
@@ -353,8 +408,10 @@ th:first-child,td:first-child{text-align:left} .notes{font-size:12px;color:#a15c
 .confusion td{text-align:center;min-width:44px} .confusion th.goal{writing-mode:vertical-rl;transform:rotate(180deg)}
 tr.episode{cursor:pointer} tr.episode:hover{background:#f2f6fb} tr.episode.selected{background:#dbe8f7}
 .flag{text-align:center} td.sub{padding-left:20px;color:#444}
+td.name,td.sub{max-width:460px} code.key{font-size:10px;color:#999} .explain{font-size:11px;color:#777;margin-top:1px}
+.note{font-size:12px;color:#555;max-width:880px;margin:0 0 8px}
 .player{display:flex;gap:16px;align-items:flex-start;flex-wrap:wrap}
-.charts{display:flex;flex-direction:column;gap:4px}
+.charts,#value-charts{display:flex;flex-direction:column;gap:4px}
 .stage img{width:224px;height:224px;image-rendering:pixelated;border:1px solid #ccc;background:#000}
 #frame-label{font-size:12px;color:#555;margin-top:4px} .controls{display:flex;gap:12px;align-items:center;margin:8px 0}
 #slider{width:560px} .hint{font-size:11px;color:#888} svg text{font-size:11px;fill:#555}
@@ -367,7 +424,8 @@ _JS = r"""
   const SVG = 'http://www.w3.org/2000/svg';
   const img = document.getElementById('frame'), slider = document.getElementById('slider');
   const label = document.getElementById('frame-label'), playButton = document.getElementById('play');
-  const charts = [document.getElementById('chart'), document.getElementById('reward-chart')];
+  const valueCharts = document.getElementById('value-charts'), rewardChart = document.getElementById('reward-chart');
+  let charts = [document.getElementById('chart'), rewardChart];  // the value panels, then the reward's
   const M = {left: 56, right: 170, top: 20, bottom: 22}, MIN_LEFT = 56;  // M.left grows to fit the value labels
   let current = null, frame = 0, timer = null;
 
@@ -409,6 +467,26 @@ _JS = r"""
     charts[0].removeChild(probe);
     M.left = Math.max(MIN_LEFT, Math.ceil(widest) + 12);
   }
+  function groups(ep) {
+    // one panel per model, in the order its curves come: [[name, [series...]], ...]
+    const out = [];
+    for (const c of ep.series) {
+      const name = c.group || '', found = out.find(g => g[0] === name);
+      if (found) found[1].push(c); else out.push([name, [c]]);
+    }
+    return out;
+  }
+  function valuePanels(n) {
+    // #chart is the first; the others are made (or removed) to fit, each its own value axis
+    const first = document.getElementById('chart'), height = n > 1 ? 190 : 260;
+    while (valueCharts.children.length > n) valueCharts.removeChild(valueCharts.lastChild);
+    while (valueCharts.children.length < n) {
+      el('svg', {id: 'chart-' + valueCharts.children.length, width: first.getAttribute('width')}, valueCharts);
+    }
+    const svgs = Array.from(valueCharts.children);
+    for (const svg of svgs) svg.setAttribute('height', height);
+    return svgs;
+  }
   function drawPanel(svg, ep, series, yLabel, withXLabel) {
     while (svg.firstChild) svg.removeChild(svg.firstChild);
     const s = scales(svg, ep.length, series.map(c => c.values));
@@ -431,13 +509,19 @@ _JS = r"""
       el('polyline', {points: pts, fill: 'none', stroke: c.colour, 'stroke-width': 2}, svg);
       el('text', {x: s.w - M.right + 8, y: M.top + 12 + 14 * j, fill: c.colour,
                   style: 'fill:' + c.colour}, svg).textContent = c.label;
-      markers.push({c, dot: el('circle', {r: 4, fill: c.colour, stroke: '#fff', 'stroke-width': 1,
-                                          class: 'marker'}, svg)});
+      // marker-k is the k-th curve of the episode (the reward's after them), whichever panel holds it
+      const k = ep.series.indexOf(c);
+      markers.push({c, dot: el('circle', {r: 4, fill: c.colour, stroke: '#fff', 'stroke-width': 1, class: 'marker',
+                                          id: 'marker-' + (k < 0 ? ep.series.length : k)}, svg)});
     });
-    svg.addEventListener('mousemove', ev => {
-      const box = svg.getBoundingClientRect();
-      show(s.frameAt((ev.clientX - box.left) * s.w / box.width));
-    });
+    svg.frameAt = s.frameAt;
+    if (!svg.hasHoverListener) {  // once per element: a panel is redrawn for every episode opened
+      svg.hasHoverListener = true;
+      svg.addEventListener('mousemove', ev => {
+        const box = svg.getBoundingClientRect();
+        show(svg.frameAt((ev.clientX - box.left) * +svg.getAttribute('width') / box.width));
+      });
+    }
     return {s, cursor, markers};
   }
   function nearestKept(ep, t) {
@@ -455,7 +539,6 @@ _JS = r"""
     img.dataset.frame = shown;
     label.textContent = 'frame ' + frame + ' of 0–' + (ep.length - 1) + ' (' + ep.length + ' frames)'
       + (shown !== frame ? '; showing kept frame ' + shown : '');
-    let n = 0;
     for (const panel of current.panels) {
       panel.cursor.setAttribute('x1', panel.s.x(shown)); panel.cursor.setAttribute('x2', panel.s.x(shown));
       for (const m of panel.markers) {
@@ -465,7 +548,6 @@ _JS = r"""
         if (!has) continue;
         m.dot.setAttribute('cx', panel.s.x(i)); m.dot.setAttribute('cy', panel.s.y(v));
         m.dot.setAttribute('data-frame', i); m.dot.setAttribute('data-value', v);
-        m.dot.setAttribute('id', 'marker-' + (n++));
       }
     }
   }
@@ -474,10 +556,13 @@ _JS = r"""
     const ep = data.episodes[index];
     document.querySelectorAll('tr.episode').forEach(r => r.classList.toggle('selected', +r.dataset.index === index));
     document.getElementById('player-title').textContent = ep.name + ': ' + ep.task;
-    fitLeftMargin(ep, [[charts[0], ep.series]].concat(ep.reward ? [[charts[1], [ep.reward]]] : []));
-    const panels = [drawPanel(charts[0], ep, ep.series, 'value S', !ep.reward)];
-    if (ep.reward) panels.push(drawPanel(charts[1], ep, [ep.reward], 'reward', true));
-    charts[1].style.display = ep.reward ? '' : 'none';
+    const parts = groups(ep), svgs = valuePanels(parts.length);
+    charts = svgs.concat([rewardChart]);
+    fitLeftMargin(ep, parts.map((g, k) => [svgs[k], g[1]]).concat(ep.reward ? [[rewardChart, [ep.reward]]] : []));
+    const panels = parts.map((g, k) => drawPanel(svgs[k], ep, g[1],
+      parts.length > 1 ? 'value S of ' + g[0] + ' (its own scale)' : 'value S', !ep.reward && k === parts.length - 1));
+    if (ep.reward) panels.push(drawPanel(rewardChart, ep, [ep.reward], 'reward', true));
+    rewardChart.style.display = ep.reward ? '' : 'none';
     slider.max = ep.length - 1;
     current = {index, ep, panels};
     document.body.dataset.episode = index;
@@ -534,7 +619,11 @@ class ReportArgs:
     """With --video or --episode: the image goal (a PNG/JPEG)."""
     out: Optional[Path] = None
     """The .html file to write (default: DIR/report.html with --eval, V_report.html beside --video,
-    report_episode_N.html in the working folder with --episode)."""
+    report_episode_N.html in the working folder with --episode). A page inside what it reads (a dataset,
+    one a video belongs to, a model folder) is refused, given or default: give --out elsewhere. A page
+    there is replaced only when open-liv wrote it: see --overwrite."""
+    overwrite: bool = False
+    """Replace an --out file that open-liv did not write."""
 
 
 def _evaluated_datasets(folder: Path) -> list[Path]:
@@ -553,7 +642,8 @@ def _evaluated_datasets(folder: Path) -> list[Path]:
 def report(args: ReportArgs) -> Path:
     """`liv report`: the page of an evaluation folder, a video or an episode, after its flags and its output
     are checked (an .html file, never one of the inputs); returns the page's path."""
-    from .jobs import OutputError, SettingError, literal, refuse_inputs, writable_dir
+    from .jobs import SettingError, check_replaceable, literal, refuse_inputs, writable_dir
+    from .runs import input_paths
     from .scoring import clip_and_goal
 
     if args.out is not None and args.out.is_dir():
@@ -575,7 +665,8 @@ def report(args: ReportArgs) -> Path:
             raise SettingError("{} and {} go with {} {}; an evaluation records its own", "camera", "frame_offset",
                                "data", "episode")
         out = args.out if args.out is not None else args.eval / "report.html"
-        refuse_inputs(out, [args.data, *_evaluated_datasets(args.eval)], "report")
+        refuse_inputs(out, [args.data, *_evaluated_datasets(args.eval)], "report", default=args.out is None)
+        check_replaceable(out, "--out", overwrite=args.overwrite)
         writable_dir(out.parent)
         path = report_from_evaluation(args.eval, out, data=args.data)
     else:
@@ -587,13 +678,13 @@ def report(args: ReportArgs) -> Path:
             out = video.with_name(f"{video.stem}_report.html")
         else:
             out = Path(f"report_episode_{args.episode}.html")
-        try:
-            refuse_inputs(out, [args.video, args.data, args.goal_image], "report")
-        except OutputError as e:
-            raise OutputError(f"{e}" + ("" if args.out is not None else " (the default --out, in the working folder "
-                                        "or beside the video): give --out elsewhere")) from None
+        # (a default page, in the working folder or beside the video, is refused as a given one is)
+        refuse_inputs(out, [args.video, args.data, args.goal_image, *input_paths([args.weights])], "report",
+                      default=args.out is None)
+        check_replaceable(out, "--out", overwrite=args.overwrite)
         writable_dir(out.parent)
-        clip, text, goal = clip_and_goal(args, "report")
-        path = report_from_video(args.weights.load(), clip, out, text=text, goal_image=goal,
+        clip, texts, goals = clip_and_goal(args, "report")
+        path = report_from_video(args.weights.load(), clip, out, text=next(iter(texts), None),
+                                 goal_image=next(iter(goals), None),
                                  model_name=args.weights.name(), random_weights=args.weights.random_init())
     return path

@@ -96,17 +96,39 @@ def encode_frames(model: LIVModel, frames: Any, batch_size: int = DEFAULT_BATCH)
     return torch.cat(parts)
 
 
+def goal_keys(kind: str, count: int) -> list[str]:
+    """The names of `count` goals of one kind ("text" or "image"): the kind itself for one goal (the
+    names of a single-goal run: values.csv's `value_text`), numbered from 1 in the order given for
+    several (`text_1`, `text_2`, ...)."""
+    return [kind] if count == 1 else [f"{kind}_{k}" for k in range(1, count + 1)]
+
+
 class RewardModel:
     """Values S(frame, goal) and rewards S(t+1) − S(t) (`REWARD_CONVENTION`) of a LIV model for one text
     and/or image goal.
 
     The model runs in eval mode on its fast inference path; goal embeddings are computed once.
-    `units="value"` scales by 1/(1 − γ) (the paper's eq. 2).
+    `units="value"` scales by 1/(1 − γ) (the paper's eq. 2). `RewardModel.of_goals` scores several
+    texts and images in one pass over the frames.
     """
 
     def __init__(self, model: LIVModel, text: str | None = None, image: Any = None, *,
                  units: str = "similarity", batch_size: int = DEFAULT_BATCH):
-        if text is None and image is None:
+        self._set_goals(model, [] if text is None else [text], [] if image is None else [image], units, batch_size)
+        self.text = text
+
+    @classmethod
+    def of_goals(cls, model: LIVModel, texts: Sequence[str] = (), images: Sequence[Any] = (), *,
+                 units: str = "similarity", batch_size: int = DEFAULT_BATCH) -> "RewardModel":
+        """Several goals at once, each encoded once and all scored in one pass over the frames; named
+        by `goal_keys` ("text" and "image" for one of a kind, as `RewardModel(text=, image=)`)."""
+        self = cls.__new__(cls)
+        self._set_goals(model, list(texts), list(images), units, batch_size)
+        self.text = texts[0] if len(texts) == 1 else None
+        return self
+
+    def _set_goals(self, model: LIVModel, texts: list[str], images: list[Any], units: str, batch_size: int) -> None:
+        if not texts and not images:
             raise ValueError("a RewardModel needs a goal: text=..., image=... or both")
         if units not in ("similarity", "value"):
             raise ValueError(f"units must be 'similarity' or 'value'; got {units!r}")
@@ -114,21 +136,22 @@ class RewardModel:
         self.units, self.batch_size = units, batch_size
         self.goals: dict[str, torch.Tensor] = {}
         with inference(model):
-            if text is not None:
-                self.goals["text"] = model.encode_text([text])
-            if image is not None:
+            for key, text in zip(goal_keys("text", len(texts)), texts):
+                # one text at a time, as a single-goal run encodes it: the same values to the last bit
+                self.goals[key] = model.encode_text([text])
+            for key, image in zip(goal_keys("image", len(images)), images):
                 goal = frames_to_tensor(image)
                 if goal.shape[0] != 1:
                     raise ValueError(f"the goal image must be one frame (H,W,3) or (3,H,W); got {goal.shape[0]} frames")
-                self.goals["image"] = model.encode_image(goal)
-        self.text, self.primary = text, "text" if text is not None else "image"
+                self.goals[key] = model.encode_image(goal)
+        self.primary = next(iter(self.goals))
 
     @property
     def scale(self) -> float:
         return 1.0 / (1.0 - self.model.gamma) if self.units == "value" else 1.0
 
     def values_all(self, frames: Any) -> dict[str, np.ndarray]:
-        """Per-frame values against every goal: {"text": (T,), "image": (T,)}."""
+        """Per-frame values against every goal: {"text": (T,), "image": (T,)} (named by `goal_keys`)."""
         out: dict[str, list[np.ndarray]] = {name: [] for name in self.goals}
         for z in iter_embeddings(self.model, frames, self.batch_size):
             for name, goal in self.goals.items():

@@ -73,8 +73,20 @@ _SUITE_WORDS = {"demos": ("metaworld", "kitchen")}
 
 
 def _suite_word(argv: list[str]) -> list[str]:
+    """`liv demos WORD ...` as `liv demos --suite WORD ...`; a --suite of another suite beside the word is
+    refused naming both (neither is silently dropped)."""
     if len(argv) >= 2 and argv[1] in _SUITE_WORDS.get(argv[0], ()):
-        return [argv[0], "--suite", argv[1], *argv[2:]]
+        rest = argv[2:]
+        given = [rest[i + 1] for i, a in enumerate(rest[:-1]) if a == "--suite"]
+        given += [a.split("=", 1)[1] for a in rest if a.startswith("--suite=")]
+        other = [g for g in given if g != argv[1]]
+        if other:
+            from ..jobs import SettingError, literal
+
+            raise SettingError(literal(f"`liv {argv[0]} {argv[1]}` names the {argv[1]} suite and ") + "{} "
+                               + literal(f"{other[0]} another: give one of them (`liv {argv[0]} --suite "
+                                         f"{other[0]}` or `liv {argv[0]} {argv[1]}`)"), "suite")
+        return [argv[0], "--suite", argv[1], *rest]
     return argv
 
 

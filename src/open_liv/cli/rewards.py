@@ -8,9 +8,14 @@ def reward(args) -> int:
     from ..scoring import reward as reward_job
 
     summary = reward_job(args)
+    width = max(5, *(len(n) for n in summary["values"]))  # " text" and "image" align, as before
     for n, v in summary["values"].items():
-        print(f"{n:>5} goal: value {v[0]:+.4f} -> {v[-1]:+.4f} over {len(v)} frames, "
-              f"summed reward {sum(summary['rewards'][n]):+.4f}")
+        goal = summary["goals"][n]
+        # a single text or image is the one the user typed; numbered goals say which is which
+        which = ("" if n in ("text", "image") else f' ("{goal["text"]}")' if "text" in goal
+                 else f" ({goal.get('image') or 'an image'})")
+        print(f"{n:>{width}} goal: VOC {summary['voc'][n]:+.3f}, value {v[0]:+.4f} -> {v[-1]:+.4f} over {len(v)} "
+              f"frames, summed reward {sum(summary['rewards'][n]):+.4f}{which}")
     print(f"wrote {args.out}/values.csv, values.json, reward_curve.png"
           + (", reward_curve.gif" if args.animate else ""))
     return 0
