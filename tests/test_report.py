@@ -147,10 +147,12 @@ def test_the_page_in_a_real_browser(evaluation, browser, tmp_path):
     assert not [e for e in browser.get_log("browser") if e["level"] in ("SEVERE", "ERROR")]
     if os.environ.get("OPEN_LIV_SCREENSHOT"):  # how docs/report.png is made, of OPEN_LIV_REPORT_PAGE if given
         if os.environ.get("OPEN_LIV_REPORT_PAGE"):
+            browser.set_window_size(1280, 1760)  # the metrics, the first episode's panels and the table's start
             browser.get(Path(os.environ["OPEN_LIV_REPORT_PAGE"]).resolve().as_uri())
             browser.execute_script("window.report.open(0); window.report.show(Math.floor("
                                    "window.report.data.episodes[0].length * 0.6))")
             browser.save_screenshot(str(shot))
+            browser.set_window_size(1280, 1000)
         shutil.copyfile(shot, Path(os.environ["OPEN_LIV_SCREENSHOT"]))
 
 
