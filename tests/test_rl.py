@@ -235,6 +235,56 @@ def test_rl_train_resumed_equals_uninterrupted_and_rl_eval_scores_it(small_model
     assert summary["metrics"]["eval/env_return"] == pytest.approx(last["eval/env_return"])
 
 
+@pytest.mark.parametrize("envs, per_step, schedule", [("1", "0.5", (2, 1)), ("2", "0.5", (1, 1)), ("2", "1", (1, 2)),
+                                                      ("1", "0.3", (10, 3))])
+def test_rl_train_runs_the_updates_per_env_step_it_is_given(tmp_path, envs, per_step, schedule):
+    """SB3 counts its updates (`_n_updates`): after --learning-starts, --updates-per-step per env step,
+    summed over the sub-envs, whatever --envs is. Before the schedule, 0.5 with one sub-env ran 1."""
+    run = tmp_path / "run"
+    flags = _train_flags(run, "--reward", "oracle-dense", "--steps", "60", "--eval-episodes", "0",
+                         "--updates-per-step", per_step)
+    flags[flags.index("--envs") + 1] = envs
+    assert main(flags) == 0
+    assert _actor(run)["n_updates"] == round((60 - 20) * float(per_step))
+    recorded = json.loads((run / "rl.json").read_text())["updates"]
+    assert (recorded["train_freq"], recorded["gradient_steps"]) == schedule
+    assert recorded["per_env_step"] == pytest.approx(float(per_step))
+
+
+def test_a_ratio_a_round_cannot_hold_is_said_and_an_old_run_keeps_the_schedule_it_ran(tmp_path, caplog):
+    from open_liv.rl.config import legacy_schedule, update_schedule
+
+    assert update_schedule(0.1, 1, 7).per_env_step == pytest.approx(1 / 7)  # 7 steps a round: 1 of 7 is nearest
+    run = tmp_path / "run"
+    flags = _train_flags(run, "--reward", "oracle-dense", "--steps", "30", "--eval-episodes", "0",
+                         "--updates-per-step", "0.5", "--episode-steps", "5")
+    flags[flags.index("--envs") + 1] = "1"
+    with caplog.at_level("WARNING", logger="open_liv"):
+        assert main(flags) == 0
+    assert "--updates-per-step 0.5 cannot be met with --envs 1 in rounds of 5 steps: 2 update(s) every 5 VecEnv " \
+           "step(s) run 0.4 per env step" in caplog.text  # (a period of 2 steps would cross the round's end)
+    assert _actor(run)["n_updates"] == 4  # after the steps 25 and 30
+    record = json.loads((run / "rl.json").read_text())
+    (run / "rl.json").write_text(json.dumps({k: v for k, v in record.items() if k != "updates"}))  # as written before
+    caplog.clear()
+    assert legacy_schedule(0.5, 1).per_env_step == 1
+    with caplog.at_level("WARNING", logger="open_liv"):
+        assert main(["rl", "train", "--resume", str(run), "--steps", "40", "--no-progress"]) == 0
+    assert "has run 1 updates per env step, not the --updates-per-step 0.5 its settings say" in caplog.text
+    assert _actor(run)["n_updates"] == 4 + 10  # then one after each of the steps 31 to 40
+    assert json.loads((run / "rl.json").read_text())["updates"]["train_freq"] == 1
+
+
+def test_a_run_that_ends_before_learning_starts_says_no_update_ran(tmp_path, caplog):
+    with caplog.at_level("WARNING", logger="open_liv"):
+        assert main(_train_flags(tmp_path / "r", "--reward", "sparse", "--steps", "20", "--eval-episodes", "0")) == 0
+    assert f"{tmp_path / 'r'}: no update ran: the run's 20 env steps end before --learning-starts 20" in caplog.text
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="open_liv"):
+        assert main(["rl", "train", "--resume", str(tmp_path / "r"), "--steps", "40", "--no-progress"]) == 0
+    assert "no update ran" not in caplog.text and _actor(tmp_path / "r")["n_updates"] == 20
+
+
 def test_rl_train_oracle_and_sparse_need_no_model_and_refuse_one(tmp_path, capsys):
     assert main(_train_flags(tmp_path / "o", "--reward", "oracle-dense", "--steps", "40")) == 0
     record = [json.loads(line) for line in (tmp_path / "o" / "metrics.jsonl").read_text().splitlines()][-1]

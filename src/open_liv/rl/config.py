@@ -76,7 +76,7 @@ class RLConfig:
     buffer_size: Optional[int] = None
     """Replay buffer transitions (default: --steps, every transition kept)."""
     updates_per_step: float = 1.0
-    """Gradient steps per env step."""
+    """Gradient steps per env step (summed over the sub-envs; `update_schedule` says how SB3 runs them)."""
     gamma: float = 0.99
     lr: float = 3e-4
     hidden: list[int] = field(default_factory=lambda: [256, 256])
@@ -186,6 +186,10 @@ class RLConfig:
                                    + " ".join("{}" for _ in given) + " (or use --reward model or model+sparse)",
                                    *given)
 
+    def update_schedule(self) -> "UpdateSchedule":
+        """How SB3 meets --updates-per-step with --envs sub-envs (`update_schedule`)."""
+        return update_schedule(self.updates_per_step, self.envs, self.filled().episode_steps)
+
     def camera_name(self) -> str:
         from ..envs.suite import get_suite
 
@@ -286,6 +290,52 @@ class RLResult:
         return runs.EXIT_CODES.get(self.stopped_by or "", 0)
 
 
+@dataclass(frozen=True)
+class UpdateSchedule:
+    """SAC's updates as SB3 runs them: `gradient_steps` updates after every `train_freq` calls of the
+    VecEnv's step (each call is one env step of every sub-env)."""
+
+    train_freq: int
+    gradient_steps: int
+    envs: int
+    record_keeps_unknown: ClassVar[bool] = True  # rl.json's per_env_step, derived (runs.check_record)
+
+    @property
+    def per_env_step(self) -> float:
+        """The updates per env step (summed over the sub-envs) this schedule runs."""
+        return self.gradient_steps / (self.train_freq * self.envs)
+
+    def to_dict(self) -> dict:
+        return {"train_freq": self.train_freq, "gradient_steps": self.gradient_steps, "envs": self.envs,
+                "per_env_step": self.per_env_step}
+
+
+def update_schedule(updates_per_step: float, envs: int, episode_steps: int) -> UpdateSchedule:
+    """The schedule nearest `updates_per_step` updates per env step with `envs` sub-envs: `gradient_steps`
+    updates every `train_freq` VecEnv steps, `train_freq` a divisor of `episode_steps` (a run's rounds end
+    with their episodes, so a round holds whole update periods). 0.5 with one sub-env: one update every
+    second step; 1 with four: four updates after each step of the four. Where no divisor meets the ratio
+    exactly, the nearest one (the fewest steps among equals) is taken and `liv rl train` says what it is."""
+    ratio = updates_per_step * envs  # updates per VecEnv step
+    best = None
+    for freq in [f for f in range(1, episode_steps + 1) if episode_steps % f == 0]:
+        steps = max(1, round(ratio * freq))
+        error = abs(steps / freq - ratio)
+        if best is None or error < best[0] - 1e-12:
+            best = (error, freq, steps)
+    assert best is not None
+    return UpdateSchedule(best[1], best[2], envs)
+
+
+LEGACY_SCHEDULE = "the schedule of runs from before `update_schedule`: one update period per VecEnv step"
+
+
+def legacy_schedule(updates_per_step: float, envs: int) -> UpdateSchedule:
+    """What runs recorded without an update schedule ran: max(1, round(updates_per_step * envs)) updates
+    after every VecEnv step, so a ratio below one sub-env's 1 (0.5) ran 1 update per env step."""
+    return UpdateSchedule(1, max(1, round(updates_per_step * envs)), envs)
+
+
 def read_settings(run: str | Path, setting: str = "resume") -> dict:
     """A run's rl.json; a missing or unreadable one names the file (and `setting`, the one that gave `run`)."""
     path = Path(run) / SETTINGS
@@ -298,9 +348,11 @@ def read_settings(run: str | Path, setting: str = "resume") -> dict:
     return runs.check_record(path, record, RECORD)
 
 
-RECORD = {"config": RLConfig, "render_size": int, "model": Optional[dict], "run_id": Optional[str]}
+RECORD = {"config": RLConfig, "render_size": int, "model": Optional[dict], "run_id": Optional[str],
+          "updates": Optional[UpdateSchedule]}
 """What rl.json holds (`runs.check_record`): the run's settings, its frames' size, the reward model's
-fingerprint (null without a model) and the run's identity (absent in runs from before it)."""
+fingerprint (null without a model), the run's identity and the update schedule it runs (both absent in
+runs from before them)."""
 
 
 def load_reward_model(config: RLConfig):

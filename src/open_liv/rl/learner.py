@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import logging
 import random
 import time
 from pathlib import Path
@@ -22,7 +23,20 @@ import torch
 
 from .. import runs
 from ..jobs import SettingError, SettingFileExists, atomic_write_json, literal, refuse_inputs
-from .config import FORMAT, RL_RESUMABLE, SETTINGS, WHAT, RLConfig, RLResult, load_reward_model, read_settings
+from .config import (
+    FORMAT,
+    RL_RESUMABLE,
+    SETTINGS,
+    WHAT,
+    RLConfig,
+    RLResult,
+    UpdateSchedule,
+    legacy_schedule,
+    load_reward_model,
+    read_settings,
+)
+
+log = logging.getLogger("open_liv")
 
 __all__ = ["FORMAT", "RL_RESUMABLE", "SETTINGS", "WHAT", "RLConfig", "RLResult", "read_settings", "resume_rl",
            "train_rl"]
@@ -83,9 +97,7 @@ def render_size(config: RLConfig, reward_model) -> int:
     """--size, or the model's input size (frames of another size are resized by the model's preprocessing)."""
     if config.size is not None:
         if reward_model is not None and reward_model.model.image_size != config.size:
-            import logging
-
-            logging.getLogger("open_liv").warning(
+            log.warning(
                 "frames rendered at %d px are resized to the model's %d px input by its preprocessing; give --size "
                 "%d to render at the model's size", config.size, reward_model.model.image_size,
                 reward_model.model.image_size)
@@ -145,13 +157,39 @@ def make_vec_env(config: RLConfig, reward_model, size: int, episode: int = 0):
     return LIVVecEnvReward(venv, config.mix, reward_model)
 
 
-def make_sac(config: RLConfig, venv):
+def make_sac(config: RLConfig, venv, schedule: UpdateSchedule | None = None):
+    """SB3's SAC for the run, updating on `schedule` (default: the config's `update_schedule`)."""
     from stable_baselines3 import SAC
 
+    schedule = schedule or config.update_schedule()
     return SAC("MlpPolicy", venv, learning_rate=config.lr, buffer_size=config.buffer_size or config.steps,
-               learning_starts=config.learning_starts, batch_size=config.batch_size, gamma=config.gamma, train_freq=1,
-               gradient_steps=max(1, round(config.updates_per_step * config.envs)),
+               learning_starts=config.learning_starts, batch_size=config.batch_size, gamma=config.gamma,
+               train_freq=schedule.train_freq, gradient_steps=schedule.gradient_steps,
                policy_kwargs={"net_arch": list(config.hidden)}, seed=config.seed, device="cpu", verbose=0)
+
+
+def run_schedule(config: RLConfig, recorded: dict | None, resume: bool) -> UpdateSchedule:
+    """The update schedule a run trains on, said where it is not what --updates-per-step asks: a new run's
+    (`update_schedule`: the nearest a round's steps allow), or a resumed run's as its rl.json records
+    it; a run recorded before schedules were kept continues on the one it ran (`legacy_schedule`), so
+    its resume stays equal to an uninterrupted run."""
+    asked = config.updates_per_step
+    if recorded is not None:
+        schedule = UpdateSchedule(int(recorded["train_freq"]), int(recorded["gradient_steps"]), config.envs)
+    elif resume:
+        schedule = legacy_schedule(asked, config.envs)
+        if abs(schedule.per_env_step - asked) > 1e-9:
+            log.warning("%s: this run, started before update schedules were recorded, has run %g updates per env "
+                        "step, not the --updates-per-step %g its settings say; it continues so (start a new run "
+                        "for %g)", config.out, schedule.per_env_step, asked, asked)
+        return schedule
+    else:
+        schedule = config.update_schedule()
+    if abs(schedule.per_env_step - asked) > 1e-9:
+        log.warning("--updates-per-step %g cannot be met with --envs %d in rounds of %d steps: %d update(s) every %d "
+                    "VecEnv step(s) run %g per env step", asked, config.envs, config.episode_steps,
+                    schedule.gradient_steps, schedule.train_freq, schedule.per_env_step)
+    return schedule
 
 
 # --- checkpoints: SAC, its replay buffer and every random stream, tensors and JSON only -----------------
@@ -241,10 +279,10 @@ def _train(config: RLConfig, resume: bool, reward_model, fingerprint: dict | Non
     run = Path(config.out)
     size = render_size(config, reward_model)
     found = runs.last_good_checkpoint(run, FORMAT, WHAT) if resume and runs.checkpoint_paths(run) else None
-    run_id = None
+    run_id, recorded = None, None
     if resume and (run / SETTINGS).is_file():
         settings = read_settings(run)
-        before, run_id = settings.get("model"), settings.get("run_id")
+        before, run_id, recorded = settings.get("model"), settings.get("run_id"), settings.get("updates")
         if before is not None and fingerprint is not None and before.get("weights") != fingerprint.get("weights"):
             raise SettingError("{} " + literal(run) + ": the reward model's weights differ from the ones this run "
                                "was trained with; start a new run", "resume")
@@ -253,7 +291,8 @@ def _train(config: RLConfig, resume: bool, reward_model, fingerprint: dict | Non
     run_id = run_id or runs.new_run_id()  # a run from before the identity gets one from now on
     round_ = int(found[1]["round"]) if found else 0
     venv = make_vec_env(config, reward_model, size, episode=round_)
-    sac = make_sac(config, venv)
+    schedule = run_schedule(config, recorded, resume)
+    sac = make_sac(config, venv, schedule)
     evaluated = True
     if found is not None:
         restore(sac, venv, found[1])
@@ -263,6 +302,7 @@ def _train(config: RLConfig, resume: bool, reward_model, fingerprint: dict | Non
 
     atomic_write_json(run / SETTINGS, {"config": config.to_dict(), "model": fingerprint, "render_size": size,
                                        "mix": dataclasses.asdict(config.mix), "run_id": run_id,
+                                       "updates": schedule.to_dict(),
                                        "stable_baselines3": stable_baselines3.__version__})
     if resume:
         runs.truncate_metrics(run / runs.METRICS, int(sac.num_timesteps))
@@ -317,6 +357,10 @@ def _train(config: RLConfig, resume: bool, reward_model, fingerprint: dict | Non
             bar.write(f"stopped by {stop.requested}: checkpoint of step {sac.num_timesteps} written to "
                       f"{run / runs.CHECKPOINTS}")
     bar.close()
+    if not stop.requested and int(sac._n_updates) == 0:
+        log.warning("%s: no update ran: the run's %d env steps end before --learning-starts %d has passed, so its "
+                    "policy is SAC's initial one (resume with a larger --steps to train it)", run,
+                    int(sac.num_timesteps), config.learning_starts)
     venv.close()
     if eval_env is not None:
         eval_env.close()
