@@ -88,6 +88,23 @@ def test_kitchen_success_is_gymnasium_robotics_rule_and_the_reward_is_shaped():
     env.close()
 
 
+def test_random_actions_move_the_arm_but_the_reward_stays_until_the_task_joint_moves():
+    """Why a kitchen RL run's early episodes all return the same (issue 52): the shaped reward has no
+    reaching term, and random actions, which do move the arm, leave the slide cabinet's door in place."""
+    env = get_suite("kitchen").env("slide-cabinet", size=16)
+    returns = []
+    for seed in range(2):
+        env.reset(seed=seed)
+        arm = env.env.data.qpos[:7].copy()
+        rng = np.random.default_rng(seed)
+        rewards = [env.step(rng.uniform(-1, 1, 9))[1] for _ in range(40)]
+        assert np.abs(env.env.data.qpos[:7] - arm).max() > 0.2  # the actions are applied
+        assert max(rewards) - min(rewards) < 1e-3  # the door only settles (0.2 mm): about one reward per step
+        returns.append(sum(rewards))
+    assert returns[0] == pytest.approx(returns[1], abs=1e-9)
+    env.close()
+
+
 def test_kitchen_state_restore_repeats_steps_bit_for_bit():
     env = get_suite("kitchen").env("microwave", size=16)
     env.reset(seed=1)
