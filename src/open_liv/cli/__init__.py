@@ -55,7 +55,7 @@ _COMMANDS: dict[str, Command | dict[str, Command]] = {
                             _command("learners.bc_train_command"), given=True),
            "eval": Command("Roll out a bc run's checkpoints in its suite on held-out placements.",
                            _command("learners.bc_eval_command"))},
-    "rl": {"train": Command("SAC in MetaWorld from a LIV reward of the rendered frames (or the oracle, sparse, mix).",
+    "rl": {"train": Command("SAC on a suite's task from a LIV reward of rendered frames (or oracle, sparse, mix).",
                             _command("rl.rl_train_command"), given=True),
            "eval": Command("Roll out an rl run's policy on held-out placements, scored in its reward and the env's.",
                            _command("rl.rl_eval_command"))},

@@ -26,11 +26,12 @@ def _rl_train_args():
     args = dataclasses.make_dataclass("RLTrainArgs", [
         ("config", tyro.conf.OmitArgPrefixes[config], field(default_factory=config)),
         ("resume", Annotated[Optional[Path], resume_help], None)])
-    args.__doc__ = """SAC (Stable-Baselines3) on a MetaWorld task's state vector, learning from a reward of the
-    rendered frames through --model (a text or an image goal), MetaWorld's shaped reward (oracle-dense), the
-    sparse success or the mix. The policy never sees pixels: what is tested is the reward. Writes RUN/rl.json,
-    RUN/checkpoints/ (with the replay buffer), RUN/metrics.jsonl, RUN/curves.png and RUN/videos/ (the last
-    evaluation). Ctrl-C or SIGTERM checkpoints and prints the command that continues the run."""
+    args.__doc__ = """SAC (Stable-Baselines3) on a suite task's state vector (MetaWorld, the kitchen: --suite),
+    learning from a reward of the rendered frames through --model (a text or an image goal), the suite's
+    shaped reward (oracle-dense), the sparse success or the mix. The policy never sees pixels: what is
+    tested is the reward. Writes RUN/rl.json, RUN/checkpoints/ (with the replay buffer), RUN/metrics.jsonl,
+    RUN/curves.png and RUN/videos/ (the last evaluation). Ctrl-C or SIGTERM checkpoints and prints the
+    command that continues the run."""
     return args
 
 
@@ -63,7 +64,7 @@ def rl_train(args, argv: list[str]) -> int:
 @dataclass
 class RLEvalArgs:
     """Roll out a `liv rl train` run's policy (deterministic actions) on held-out placements (the table's
-    rl/eval range), scored in the run's reward and MetaWorld's. Writes RUN/eval.json and RUN/videos/ (the
+    rl/eval range), scored in the run's reward and the suite's own. Writes RUN/eval.json and RUN/videos/ (the
     first success and the first failure, with the instruction and the value curve drawn on)."""
 
     run: Path

@@ -1,6 +1,6 @@
 """Reinforcement learning from a LIV reward (an optional extra: pip install open-liv[rl]): a frame reward
 for vector envs (`vector`, `sb3`) and `liv rl train` / `liv rl eval` (`learner`, `evaluate`), SAC from
-Stable-Baselines3 on MetaWorld."""
+Stable-Baselines3 on a suite's tasks (MetaWorld, the kitchen)."""
 
 __all__ = ["FrameInfo", "LIVVectorReward", "LIVVecEnvReward", "RewardMix", "RLConfig", "train_rl", "resume_rl",
            "evaluate_run"]

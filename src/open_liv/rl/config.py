@@ -43,8 +43,9 @@ class RLConfig:
     out: Path = Path("runs/rl")
     """Run folder: rl.json, checkpoints/, metrics.jsonl, curves.png, videos/."""
     reward: Literal["model", "oracle-dense", "sparse", "model+sparse"] = "model"
-    """model: the model's reward of the rendered frames (--model-term); oracle-dense: MetaWorld's shaped reward
-    (the upper reference, no model); sparse: success - 1 per step; model+sparse: the sum (FuRL's mix)."""
+    """model: the model's reward of the rendered frames (--model-term); oracle-dense: the suite's shaped
+    reward (no model; MetaWorld's is the upper reference, the kitchen's has no reaching term); sparse:
+    success - 1 per step; model+sparse: the sum (FuRL's mix)."""
     reward_model: ModelSpec = field(default_factory=ModelSpec)
     """The reward's model (--model DIR: a LIV model, or any model directory)."""
     text: Optional[str] = None

@@ -1,4 +1,4 @@
-"""`liv rl train`: Soft Actor-Critic (Stable-Baselines3) on MetaWorld's state vector, learning from a
+"""`liv rl train`: Soft Actor-Critic (Stable-Baselines3) on a suite task's state vector, learning from a
 reward of rendered frames (a LIV model's, or the env's own as the reference), in a run folder like
 every learner's (`runs`: claim, resume, checkpoints, metrics.jsonl, Ctrl-C and SIGTERM).
 
