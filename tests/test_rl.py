@@ -216,8 +216,14 @@ def test_rl_train_resumed_equals_uninterrupted_and_rl_eval_scores_it(small_model
         return [{k: v for k, v in json.loads(line).items() if k != "seconds"}
                 for line in (run / "metrics.jsonl").read_text().splitlines()]
 
-    assert records(whole) == records(parts)
+    def unscored(run):  # the stopped run's last evaluation, at 40, scored the model's reward: its end then
+        return [{k: v for k, v in r.items() if k not in ("eval/reward_return", "eval/final_value")}
+                for r in records(run)]
+
+    assert unscored(whole) == unscored(parts) and records(whole)[-1] == records(parts)[-1]
     assert [r["step"] for r in records(whole) if "eval/success_rate" in r] == [40, 80]
+    evals = [r for r in records(whole) if "eval/success_rate" in r]  # the model's reward: at the last one only
+    assert "eval/reward_return" not in evals[0] and {"eval/reward_return", "eval/final_value"} <= set(evals[1])
     assert (whole / "curves.png").stat().st_size > 1000
     filmed = sorted(p.suffix for p in (whole / "videos").iterdir())
     assert filmed in (['.gif', '.mp4'], ['.gif', '.gif', '.mp4', '.mp4'])
@@ -283,6 +289,28 @@ def test_a_run_that_ends_before_learning_starts_says_no_update_ran(tmp_path, cap
     with caplog.at_level("WARNING", logger="open_liv"):
         assert main(["rl", "train", "--resume", str(tmp_path / "r"), "--steps", "40", "--no-progress"]) == 0
     assert "no update ran" not in caplog.text and _actor(tmp_path / "r")["n_updates"] == 20
+
+
+def test_intermediate_evaluations_render_nothing_unless_every_one_is_scored(small_model, tmp_path, monkeypatch):
+    from open_liv.rl import evaluate
+
+    _, folder = small_model
+    rendered = []
+    real = evaluate.run_episode
+
+    def watched(policy, env, seed, *, render):
+        rendered.append(render)
+        return real(policy, env, seed, render=render)
+
+    monkeypatch.setattr(evaluate, "run_episode", watched)
+    for scoring, renders in (("final", [False, False, True, True]), ("every", [True] * 4)):
+        rendered.clear()
+        run = tmp_path / scoring
+        assert main(_train_flags(run, *_model_flags(folder), "--steps", "40", "--eval-every", "20",
+                                 "--eval-reward", scoring)) == 0
+        assert rendered == renders  # 2 episodes at step 20, 2 at the last (filmed, scored)
+        evals = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines() if "eval/" in line]
+        assert [("eval/reward_return" in r) for r in evals] == [scoring == "every", True]
 
 
 def test_rl_train_oracle_and_sparse_need_no_model_and_refuse_one(tmp_path, capsys):

@@ -86,6 +86,9 @@ class RLConfig:
     """Env steps between evaluations (at the round that crosses each multiple)."""
     eval_episodes: int = 10
     """Held-out evaluation episodes (the table's rl/eval range; the same for every run); 0: none."""
+    eval_reward: Literal["final", "every"] = "final"
+    """Where evaluations score the model's reward (return, final value): at the run's last evaluation only
+    (the others record success and the env's return, rendering and encoding nothing), or at every one."""
     size: Optional[int] = None
     """Render size in pixels (default: the model's input size; 112 without a model)."""
     camera: Optional[str] = None

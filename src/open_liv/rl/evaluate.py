@@ -41,17 +41,21 @@ def run_episode(policy, env, seed: int, *, render: bool) -> dict:
 
 
 def score_episode(episode: dict, mix, reward_model) -> dict:
-    """An episode's summary: success (at any step), returns in the env's and the run's reward, values."""
+    """An episode's summary: success (at any step), returns in the env's and the run's reward, values. A
+    reward of the model's scored without it (`reward_model` None: an evaluation that neither renders nor
+    encodes) has no reward return."""
     values = None
     term = None
     if reward_model is not None:
         values = reward_model.values(episode["frames"]).astype(np.float64)
         term = np.diff(values) if mix.term == "potential" else values[1:]
-    reward = mix.combine(term, episode["success"], episode["env_rewards"])
+    unscored = mix.uses_model and reward_model is None
+    reward = None if unscored else mix.combine(term, episode["success"], episode["env_rewards"])
     success_steps = np.flatnonzero(episode["success"] > 0)
     out = {"seed": episode["seed"], "success": bool(len(success_steps)),
            "first_success": int(success_steps[0]) if len(success_steps) else None,
-           "env_return": float(episode["env_rewards"].sum()), "reward_return": float(reward.sum()),
+           "env_return": float(episode["env_rewards"].sum()),
+           "reward_return": None if reward is None else float(reward.sum()),
            "steps": int(len(episode["env_rewards"]))}
     if values is not None:
         out |= {"values": [round(float(v), 6) for v in values], "final_value": float(values[-1]),
@@ -62,7 +66,9 @@ def score_episode(episode: dict, mix, reward_model) -> dict:
 def evaluate_policy(policy, config, reward_model, size: int, *, final: bool = False, episodes: int | None = None,
                     placement_set: int = 0, videos: Path | None = None, step: int | None = None, env=None) -> dict:
     """Evaluate `policy` on `episodes` (default config.eval_episodes) held-out placements; `final` (or
-    `videos`) films the first success and the first failure into RUN/videos (or `videos`). `env`: an eval
+    `videos`) films the first success and the first failure into RUN/videos (or `videos`). Without
+    `reward_model` a model's reward is not scored (success and the env's return only: no frame is
+    rendered unless filmed, none encoded). `env`: an eval
     env to reuse (make_eval_env's; every episode resets it to its own placement), else one is made and
     closed. Returns {"metrics": {eval/...}, "episodes": [...], "videos": [...]}."""
     own_env = env is None
@@ -82,8 +88,9 @@ def evaluate_policy(policy, config, reward_model, size: int, *, final: bool = Fa
             env.close()
     metrics = {"eval/success_rate": float(np.mean([e["success"] for e in scored])),
                "eval/env_return": float(np.mean([e["env_return"] for e in scored])),
-               "eval/reward_return": float(np.mean([e["reward_return"] for e in scored])),
                "eval/episodes": len(scored)}
+    if all(e["reward_return"] is not None for e in scored):
+        metrics["eval/reward_return"] = float(np.mean([e["reward_return"] for e in scored]))
     if reward_model is not None:
         metrics["eval/final_value"] = float(np.mean([e["final_value"] for e in scored]))
     filmed = []

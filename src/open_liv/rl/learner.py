@@ -10,7 +10,6 @@ perception. A run is cut into rounds of one episode per sub-env (every sub-env's
 from __future__ import annotations
 
 import dataclasses
-import functools
 import json
 import logging
 import random
@@ -309,7 +308,10 @@ def _train(config: RLConfig, resume: bool, reward_model, fingerprint: dict | Non
     elif (run / runs.METRICS).exists():
         (run / runs.METRICS).unlink()
     eval_env = make_eval_env(config, size) if config.eval_episodes else None  # one for the run's evaluations
-    evaluate = functools.partial(evaluate_policy, env=eval_env) if config.eval_episodes else None
+    def evaluate(sac, config: RLConfig, reward_model, size: int, *, final: bool) -> dict:
+        scoring = reward_model if final or config.eval_reward == "every" else None  # (renders and encodes)
+        return evaluate_policy(sac, config, scoring, size, final=final, env=eval_env)
+
     bar = runs.progress_bar(config.rounds * config.round_steps, int(sac.num_timesteps), f"rl train {config.task}",
                             enabled=config.progress, unit="env step")
 
@@ -332,7 +334,7 @@ def _train(config: RLConfig, resume: bool, reward_model, fingerprint: dict | Non
         return step_after // config.eval_every > step_before // config.eval_every or round_ == config.rounds
 
     with runs.MetricsLog(run) as metrics, runs.Stop() as stop:
-        if not evaluated and evaluate is not None:  # the evaluation a stop put off
+        if not evaluated and config.eval_episodes:  # the evaluation a stop put off
             last_eval = evaluate(sac, config, reward_model, size, final=round_ == config.rounds)
             metrics.log(int(sac.num_timesteps), last_eval["metrics"])
         while round_ < config.rounds and not stop.requested:
@@ -344,7 +346,7 @@ def _train(config: RLConfig, resume: bool, reward_model, fingerprint: dict | Non
             stats = _round_stats(collect.infos, collect.rewards, config.mix.uses_model)
             metrics.log(step, {**stats, "seconds": round(time.perf_counter() - start, 2)})
             bar.set_postfix(success=f"{stats['train/success']:.0%}")
-            evaluated = not (evaluate is not None and eval_due(before, step))
+            evaluated = not (config.eval_episodes and eval_due(before, step))
             if not evaluated and not stop.requested:
                 last_eval = evaluate(sac, config, reward_model, size, final=round_ == config.rounds)
                 metrics.log(step, last_eval["metrics"])
