@@ -440,3 +440,137 @@ def test_a_page_written_before_the_mark_is_replaced_as_open_livs(tmp_path, capsy
     big = tmp_path / "big.html"  # the end is found past a page's frames (read from there, not whole)
     big.write_bytes(page.replace(b"<section id='player'>", b"<!--" + b"x" * 2**21 + b"-->" + b"<section id='player'>"))
     assert jobs.written_here(big)
+
+
+# --- 9. every file written into a held folder, not only the ones named after it, follows no link ---------------
+
+def test_a_video_a_log_and_a_folder_linked_out_of_a_held_folder_are_not_written_through(tmp_path):
+    from open_liv import runs
+    from open_liv.data.video import probe, write_video
+
+    outside = _outside(tmp_path)
+    keep = tmp_path / "elsewhere" / "videos"
+    keep.mkdir()
+    run = tmp_path / "run"
+    with jobs.claimed_folder(run, "plan"):
+        (run / "clip.mp4").symlink_to(outside)  # a link at the file: replaced by the new file, its target kept
+        write_video(run / "clip.mp4", video_frames(3), 10)
+        assert not (run / "clip.mp4").is_symlink() and probe(run / "clip.mp4").frames == 3
+        assert outside.read_text() == OUTSIDE
+        (run / "videos").symlink_to(keep)  # a folder of the run linked elsewhere: nothing goes into it
+        with pytest.raises(jobs.OutputError, match=r"run/videos is a link to .*elsewhere/videos; open-liv makes this "
+                                                   r"folder itself"):
+            write_video(run / "videos" / "ep.mp4", video_frames(3), 10)
+        with pytest.raises(jobs.OutputError, match="run/videos is a link"):
+            jobs.atomic_write_json(run / "videos" / "eval.json", {})
+        assert list(keep.iterdir()) == []
+        (run / runs.METRICS).symlink_to(outside)  # the appended log
+        with pytest.raises(jobs.OutputError, match=r"metrics.jsonl \(the metrics log of .*run\) is a link to"):
+            runs.MetricsLog(run)
+        assert outside.read_text() == OUTSIDE
+    jobs.release_folders()
+    mine = tmp_path / "mine"  # outside any held folder the user places files as they like: a link is theirs
+    (tmp_path / "linked").symlink_to(keep)
+    write_video(tmp_path / "linked" / "clip.mp4", video_frames(2), 10)
+    assert (keep / "clip.mp4").is_file() and not mine.exists()
+
+
+def test_a_resumed_rl_run_refuses_a_linked_metrics_log(tmp_path, capsys):
+    from open_liv import runs
+
+    run = tmp_path / "rl"
+    argv = ["rl", "train", "--task", "drawer-close", "--reward", "oracle-dense", "--out", str(run), "--steps", "10",
+            "--episode-steps", "5", "--learning-starts", "5", "--batch-size", "4", "--hidden", "8", "--eval-episodes",
+            "0", "--no-progress"]
+    assert main(argv) == 0
+    outside = _outside(tmp_path)
+    (run / runs.METRICS).unlink()
+    (run / runs.METRICS).symlink_to(outside)
+    assert main(["rl", "train", "--resume", str(run), "--steps", "20", "--no-progress"]) == 1
+    err = capsys.readouterr().err
+    _no_traceback(err)
+    assert f"{run / runs.METRICS} (the metrics log of {run}) is a link to {outside}" in err
+    assert outside.read_text() == OUTSIDE
+
+
+def test_demos_write_only_into_their_own_folder_and_replace_a_stopped_runs_files(tmp_path, capsys):
+    from open_liv.data import open_dataset
+    from open_liv.envs import suite
+    from open_liv.envs.demos import DemoConfig, generate
+
+    suite.register_suite("tiny", "tests.tiny_suite:SUITE")
+    try:
+        mine = tmp_path / "mine"  # a folder of the user's: refused, nothing in it replaced
+        (mine / "meta").mkdir(parents=True)
+        (mine / "meta" / "tasks.parquet").write_text("mine")
+        with pytest.raises(jobs.OutputError, match="is not empty .* and was not made by `liv demos`"):
+            generate(DemoConfig(out=mine, suite="tiny", episodes=1, failures=0, size=16), progress=False)
+        assert (mine / "meta" / "tasks.parquet").read_text() == "mine"
+        jobs.release_folders()
+
+        out = tmp_path / "d"  # a run stopped before its end: its files go, a link among them is not followed
+        outside = _outside(tmp_path)
+        jobs.claim_folder(out, "demos")
+        jobs.release_folders()
+        (out / "videos" / "chunk-000").mkdir(parents=True)
+        (out / "videos" / "chunk-000" / "file-000.mp4").symlink_to(outside)
+        (out / "data").mkdir()
+        (out / "data" / "stale.parquet").write_text("stale")
+        summary = generate(DemoConfig(out=out, suite="tiny", episodes=2, failures=0, size=16), progress=False)
+        assert summary.expert == {"push-right": [True, True]} and outside.read_text() == OUTSIDE
+        assert not (out / "data" / "stale.parquet").exists() and len(open_dataset(out).episodes) == 2
+        with pytest.raises(FileExistsError, match="a dataset is already there"):  # a finished one is kept
+            generate(DemoConfig(out=out, suite="tiny", episodes=1, failures=0, size=16), progress=False)
+    finally:
+        suite.SUITES.pop("tiny", None)
+        suite._LOADED.pop("tiny", None)
+        jobs.release_folders()
+
+
+def test_convert_never_replaces_its_input_and_takes_a_folder(tmp_path, tiny_rn, capsys):
+    from safetensors.torch import save_file
+
+    folder = tmp_path / "F"
+    folder.mkdir()
+    save_file({k: v.contiguous() for k, v in tiny_rn.clip.state_dict().items()}, str(folder / "model.safetensors"))
+    before = (folder / "model.safetensors").read_bytes()
+    argv = ["convert", "-p", str(folder / "model.safetensors"), "--arch", "tiny-rn"]
+    assert main([*argv, "-o", str(folder), "--overwrite"]) == 1  # --overwrite is for a user's file, not the input
+    err = capsys.readouterr().err
+    _no_traceback(err)
+    assert f"is {folder / 'model.safetensors'}, which `liv convert` reads" in err
+    assert (folder / "model.safetensors").read_bytes() == before
+    tiny_rn.save_pretrained(tmp_path / "M")  # an open-liv model folder: no output inside it
+    assert main(["convert", "-p", str(tmp_path / "M" / "model.safetensors"), "--arch", "tiny-rn", "-o",
+                 str(tmp_path / "M" / "sub")]) == 1
+    assert f"lies inside {tmp_path / 'M'}, which `liv convert` reads" in capsys.readouterr().err
+    (tmp_path / "v.txt").write_text("mine")
+    assert main([*argv, "-o", str(tmp_path / "v.txt")]) == 1
+    err = capsys.readouterr().err
+    _no_traceback(err)
+    assert f"--out {tmp_path / 'v.txt'} is a file; give the model folder to write" in err
+
+
+def test_no_output_inside_the_run_of_a_checkpoint_a_command_reads(dataset, tmp_path, capsys):
+    run = tmp_path / "T"
+    jobs.claim_folder(run, "train")
+    jobs.release_folders()
+    (run / "checkpoints").mkdir()
+    (run / "checkpoints" / "step_00000001.pt").write_bytes(b"weights")
+    out = run / "checkpoints" / "emb"
+    assert main(["embed", "--data", str(dataset), "--model", "tiny-rn", "--pretrained",
+                 str(run / "checkpoints" / "step_00000001.pt"), "--out", str(out)]) == 1
+    err = capsys.readouterr().err
+    _no_traceback(err)
+    assert f"--out {out} lies inside {run}, which `liv embed` reads" in err and not out.exists()
+
+
+def test_a_lock_refused_in_a_parts_folder_names_the_parts_folder(dataset, tmp_path, capsys):
+    out = tmp_path / "r.parquet"
+    parts = tmp_path / "r.parquet.parts"
+    parts.mkdir()
+    (parts / jobs.LOCK).symlink_to(_outside(tmp_path))
+    assert main(["relabel", "--data", str(dataset), "--model", "tiny-rn", "--text-from-task", "--out", str(out)]) == 1
+    err = capsys.readouterr().err
+    _no_traceback(err)
+    assert f"(the lock file of the parts folder of --out {out}, {parts}) is a link to" in err

@@ -117,26 +117,27 @@ def _same_file(path: Path, fd: int) -> bool:
         return False
 
 
-def _open_lock(lock: Path, flag: str, path: str | os.PathLike) -> int:
+def _open_lock(lock: Path, flag: str, named: str) -> int:
     """The lock file's descriptor, opened (created when missing) without following a link: a link, a
-    folder, a fifo or a file that cannot be opened for writing there is an OutputError naming it and the fix."""
+    folder, a fifo or a file that cannot be opened for writing there is an OutputError naming it and the fix.
+    `named`: the folder, as messages name it ("--out X", "the parts folder of --out X")."""
     import errno
 
-    own_path(lock, f"the lock file of {flag} {path}")  # a link or a folder, named before the open would fail
+    own_path(lock, f"the lock file of {named}")  # a link or a folder, named before the open would fail
     try:  # O_NOFOLLOW: a link put there after that check is refused too, never written through
         fd = os.open(lock, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC, 0o666 & ~_umask())
     except OSError as e:
         if e.errno in (errno.ELOOP, errno.EISDIR):
-            own_path(lock, f"the lock file of {flag} {path}")
+            own_path(lock, f"the lock file of {named}")
         why = ("it is immutable (chattr +i) or another user's" if e.errno in (errno.EPERM, errno.EACCES)
                else "it cannot be opened")
-        raise OutputError(f"{flag} {path}: cannot open its lock file {lock} for writing ({e.strerror}: {why}); "
+        raise OutputError(f"{named}: cannot open its lock file {lock} for writing ({e.strerror}: {why}); "
                           f"remove it (`chattr -i {lock}` first if it is immutable) and run the command again, or "
                           f"pick another {flag}") from None
     if not stat.S_ISREG(os.fstat(fd).st_mode):  # a fifo (O_NONBLOCK: opened without waiting for a reader)
         os.close(fd)
-        own_path(lock, f"the lock file of {flag} {path}")
-        raise OutputError(f"{lock} (the lock file of {flag} {path}) is not a plain file; remove it and run the "
+        own_path(lock, f"the lock file of {named}")
+        raise OutputError(f"{lock} (the lock file of {named}) is not a plain file; remove it and run the "
                           f"command again")
     return fd
 
@@ -160,12 +161,14 @@ def _alive(pid: Any) -> bool:
     return True
 
 
-def lock_folder(path: str | os.PathLike, command: str, flag: str = "--out", *, shown: str | None = None) -> FolderLock:
+def lock_folder(path: str | os.PathLike, command: str, flag: str = "--out", *, shown: str | None = None,
+                named: str | None = None) -> FolderLock:
     """Hold `path` (created when missing) as the one folder `liv <command>` writes, until `release()` or
     the process ends (a kill -9 included: the kernel drops the flock). A second writer, of any command,
     is refused at once with the holder's pid and command; a lock left by a dead process is taken over
     with a line that says so. Taking a folder this process holds already just counts up. `shown`: how
-    messages name the folder (default "FLAG PATH")."""
+    messages name the folder (default "FLAG PATH"); `named`: how a refusal of its lock file names it
+    (default "FLAG PATH": a folder the command names itself says what it is, "the parts folder of ...")."""
     import errno
     import fcntl
 
@@ -176,7 +179,7 @@ def lock_folder(path: str | os.PathLike, command: str, flag: str = "--out", *, s
             return _held[folder]
         _held.pop(folder)  # the folder was removed and made anew: that old hold guards nothing
     while True:
-        fd = _open_lock(folder / LOCK, flag, path)
+        fd = _open_lock(folder / LOCK, flag, named or f"{flag} {path}")
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError as e:
@@ -481,7 +484,7 @@ def claimed_folder(path: str | os.PathLike, command: str, flag: str = "--out", *
     if derived is not None:
         own_path(path, derived, kind="folder")
     refuse_inputs(path, inputs, command, flag)
-    with lock_folder(path, command, flag, shown=shown):
+    with lock_folder(path, command, flag, shown=shown, named=derived and f"{derived}, {path}"):
         if check is not None:
             check(Path(path))
         claimed = claim_folder(path, command, flag, own_files=own_files)
@@ -536,6 +539,7 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     renamed onto `path` when the block ends, removed when it raises. A reader sees the old file or the
     new one, never a cut-short one."""
     path = Path(path)
+    check_no_link_inside(path)
     tmp = path.with_name(f".{path.name}.tmp")  # one fixed name: a killed write's leftover is replaced, not piled up
     if found_at(tmp) != "a folder":  # a leftover, or a link put there: removed, so the writer makes its own file
         tmp.unlink(missing_ok=True)
@@ -548,6 +552,40 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     finally:
         if found_at(tmp) != "a folder":
             Path(tmp).unlink(missing_ok=True)
+
+
+def append_file(path: str | os.PathLike, what: str) -> Any:
+    """`path` opened for appending text (created when missing) without following a link: a log a run
+    adds to (metrics.jsonl). `what` names it in the refusal of a link or a folder there."""
+    path = Path(path)
+    check_no_link_inside(path)
+    own_path(path, what)
+    fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o666 & ~_umask())
+    return os.fdopen(fd, "a")
+
+
+def check_no_link_inside(path: str | os.PathLike) -> None:
+    """Refuse to write `path` where a folder between it and the folder a command holds (`lock_folder`:
+    its --out, which may itself be a link the user made) is a link: a `videos/` or `final/` linked
+    elsewhere would lead the write out of the folder. A path in no held folder is the user's to place."""
+    path = Path(path)
+    if not _held:
+        return
+    between = []
+    for folder in path.parents:
+        try:
+            if folder.resolve() in _held:
+                break
+        except (OSError, RuntimeError):
+            return
+        between.append(folder)
+    else:
+        return  # in no held folder
+    for folder in between:
+        if folder.is_symlink():
+            raise OutputError(f"{folder} is {found_at(folder)}; open-liv makes this folder itself in the folder it "
+                              f"writes and follows no link it did not make: remove it (rm {folder}) and run the "
+                              f"command again")
 
 
 class DiskFullError(OSError, RuntimeError):

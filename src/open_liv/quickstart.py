@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Literal, Optional
 
-from .jobs import SettingError, SettingFileExists, atomic_write_json, literal, mismatch_message
+from .jobs import SettingError, SettingFileExists, atomic_write_json, literal, mismatch_message, output_file
 from .tasks import DEFAULT_TASKS
 
 TABLE_METRICS = (("voc_text", "VOC (text goal)"), ("voc_other_text", "VOC, other tasks' text"),
@@ -320,7 +320,7 @@ def _evaluate(config: QuickstartConfig) -> dict:
     last = load_checkpoint(out / "train")
     summary = {"trained": results["trained"], "untrained": results["untrained"], "train_steps": int(last["step"]),
                "train_seconds": float(last["counters"].get("train_seconds", 0.0)), "config": config.identity()}
-    (out / "metrics.json").write_text(json.dumps(summary, indent=2) + "\n")
+    atomic_write_json(out / "metrics.json", summary)
     make_figures(out)
     return summary
 
@@ -339,7 +339,11 @@ def make_figures(out: Path) -> list[Path]:
                               "untrained": curves["untrained"]}, out / "progress_curves.png",
                              title=f"successful held-out episodes, {len(summary['config']['tasks'])} "
                                    f"{SUITE_TITLES.get(summary['config'].get('suite', 'metaworld'), '')} tasks")]
-    shutil.copyfile(out / "eval" / "trained" / "confusion.png", out / "confusion.png")
+    confusion = out / "eval" / "trained" / "confusion.png"
+    if not confusion.is_file():  # (one task: no other goal to confuse it with, so no matrix)
+        return paths
+    with output_file(out / "confusion.png") as tmp:
+        shutil.copyfile(confusion, tmp)
     return paths + [out / "confusion.png"]
 
 

@@ -25,6 +25,7 @@ import torch
 from .jobs import (
     SettingError,
     SettingFileMissing,
+    append_file,
     atomic_path,
     atomic_write_text,
     claimed_folder,
@@ -69,7 +70,22 @@ def input_paths(inputs: Iterable) -> tuple[Path, ...]:
             paths += [Path(p) for p in (given.model, given.pretrained) if p is not None and Path(p).exists()]
         elif given is not None:
             paths.append(Path(given))
-    return tuple(paths)
+    return tuple(paths) + tuple(owner for owner in map(weights_owner, paths) if owner is not None)
+
+
+def weights_owner(path: Path) -> Path | None:
+    """The folder a weights file belongs to, which a command reading the file reads too: the run of a
+    checkpoint in RUN/checkpoints (a folder open-liv made: its marker), or the model folder of a
+    model.safetensors beside an open-liv config.json. None for a file of neither."""
+    from .jobs import MARKER, written_here
+
+    if not path.is_file():
+        return None
+    if path.parent.name == CHECKPOINTS and (path.parent.parent / MARKER).is_file():
+        return path.parent.parent
+    if written_here(path.parent / "config.json"):
+        return path.parent
+    return None
 
 
 def resume_settings(saved, given: dict[str, Any], resumable: Iterable[str], *, run: str | os.PathLike,
@@ -401,7 +417,7 @@ class MetricsLog:
             return
         run = Path(run)
         run.mkdir(parents=True, exist_ok=True)
-        self.file = open(run / METRICS, "a")
+        self.file = append_file(run / METRICS, f"the metrics log of {run}")
         if tensorboard is not None:
             try:
                 from torch.utils.tensorboard import SummaryWriter

@@ -66,10 +66,16 @@ class ConvertArgs:
 
 
 def convert(args: ConvertArgs) -> int:
-    from ..jobs import check_replaceable
+    from ..jobs import OutputError, check_replaceable, found_at, refuse_inputs
     from ..model import CONFIG_NAME, WEIGHTS_NAME, create_model
+    from ..runs import input_paths
 
-    for name in (CONFIG_NAME, WEIGHTS_NAME):  # before the weights load: no user's file replaced unasked
+    there = found_at(args.out)
+    if there not in ("nothing", "a folder") and not args.out.is_dir():
+        raise OutputError(f"--out {args.out} is {there}; give the model folder to write (config.json and "
+                          f"model.safetensors go in it)")
+    for name in (CONFIG_NAME, WEIGHTS_NAME):  # before the weights load: no input, no user's file replaced unasked
+        refuse_inputs(args.out / name, input_paths([args.pretrained]), "convert", "--out")
         check_replaceable(args.out / name, "--out", overwrite=args.overwrite)
     model = create_model(args.arch, pretrained=args.pretrained, allow_torchscript=args.allow_torchscript,
                          precision="fp32")

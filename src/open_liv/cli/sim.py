@@ -79,9 +79,11 @@ def quickstart(args) -> int:
     start = time.perf_counter()
     result = run_quickstart(args)
     m = result.metrics
+    tasks = len(m['config']['tasks'])
     print(f"\nheld-out split: {m['trained']['episodes']} episodes "
           f"({m['trained']['successful_episodes']} successful) of "
-          f"{len(m['config']['tasks'])} tasks; trained {m['train_steps']} steps in {m['train_seconds'] / 60:.1f} min\n")
+          f"{tasks} task{'s' if tasks != 1 else ''}; trained {m['train_steps']} steps in "
+          f"{m['train_seconds'] / 60:.1f} min\n")
     print(format_table(m))
     print(f"\n{'continued' if result.resumed else 'finished'} in {(time.perf_counter() - start) / 60:.1f} min "
           f"(stages: " + ", ".join(f"{k} {v:.0f} s" for k, v in result.seconds.items()) + ")")

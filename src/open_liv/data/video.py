@@ -204,10 +204,14 @@ def write_video(path: str | Path, frames: np.ndarray, fps: int, *, codec: str = 
     frames = np.asarray(frames)
     if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
         raise ValueError(f"frames must be uint8 (N,H,W,3); got {frames.dtype} {frames.shape}")
+    from ..jobs import output_file
+
     options = {"g": str(gop), "crf": str(crf)}
     if codec == "libsvtav1":
         options["preset"] = "12"
-    with av.open(str(path), mode="w") as container:
+    container_format = _FORMATS.get(Path(path).suffix.lower(), "mp4")
+    # written under a temporary name and renamed into place: a link at `path` is replaced, never written through
+    with output_file(path) as tmp, av.open(str(tmp), mode="w", format=container_format) as container:
         stream = container.add_stream(codec, rate=fps, options=options)
         stream.width, stream.height = frames.shape[2], frames.shape[1]
         stream.pix_fmt = pix_fmt
@@ -217,3 +221,7 @@ def write_video(path: str | Path, frames: np.ndarray, fps: int, *, codec: str = 
         for packet in stream.encode():
             container.mux(packet)
     return probe(path).duration_s
+
+
+_FORMATS = {".mp4": "mp4", ".mkv": "matroska", ".webm": "webm", ".avi": "avi", ".mov": "mov"}
+"""FFmpeg's container format for each video suffix `write_video` writes (its temporary name has none)."""

@@ -236,11 +236,31 @@ def _parallel_episodes(config: DemoConfig, names: list[str], workers: int, bar) 
 def generate(config: DemoConfig, progress: bool = True) -> DemoSummary:
     """Write the dataset; returns per-task counts and expert success rates. The folder is locked while
     it is written: a second writer is refused at once."""
-    from ..jobs import lock_folder
+    from ..jobs import claimed_folder
 
     config.validate()
-    with lock_folder(config.out, "demos"):
+    with claimed_folder(config.out, "demos", check=_refuse_a_dataset) as out:
+        _remove_leftovers(out)
         return _generate(config, progress)
+
+
+def _refuse_a_dataset(out: Path) -> None:
+    if (out / "meta" / "info.json").exists():
+        raise FileExistsError(f"{out}: a dataset is already there; pick a new --out (or remove it)")
+
+
+def _remove_leftovers(out: Path) -> None:
+    """The files of a `liv demos` run into `out` (claimed: its own folder) stopped before its end (no
+    meta/info.json yet), removed, so that the new dataset holds only its own files and none is written
+    through a link put among them."""
+    import shutil
+
+    for name in ("data", "videos", "meta"):
+        leftover = out / name
+        if leftover.is_symlink() or leftover.is_file():
+            leftover.unlink()
+        elif leftover.is_dir():
+            shutil.rmtree(leftover)
 
 
 def _generate(config: DemoConfig, progress: bool) -> DemoSummary:

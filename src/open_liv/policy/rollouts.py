@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from ..envs.placements import bc_eval_seeds
-from ..jobs import SettingError, literal, lock_folder, map_in_processes
+from ..jobs import SettingError, atomic_write_json, literal, lock_folder, map_in_processes
 from ..modelspec import ModelSpec
 from .cloning import InputLayout, load_policy, policy_inputs, task_codes
 
@@ -229,7 +229,7 @@ def best_checkpoint(success: dict[int, float]) -> tuple[int, list[int]]:
 def _log_success(path: Path, records: list[dict]) -> None:
     """Add an evaluation's success records to a run's metrics.jsonl; a checkpoint evaluated before has its
     old record replaced, so each step has one."""
-    from ..jobs import atomic_write_text
+    from ..jobs import append_file, atomic_write_text
     from .cloning import read_metrics
 
     steps = {r["step"] for r in records}
@@ -237,7 +237,7 @@ def _log_success(path: Path, records: list[dict]) -> None:
     if path.is_file() and len(kept) < len(path.read_text().splitlines()):  # replaced: written anew, atomically
         atomic_write_text(path, "".join(json.dumps(r) + "\n" for r in kept + records))
         return
-    with open(path, "a") as log:
+    with append_file(path, f"the metrics log of {path.parent}") as log:
         log.write("".join(json.dumps(r) + "\n" for r in records))
 
 
@@ -366,7 +366,7 @@ def _evaluate_locked(run: Path, meta: dict, episodes_per_task: int, max_steps: i
                    last_mean_success=summary["checkpoints"][steps[-1]]["mean_success"],
                    h264_cosine=float(np.mean(list(cosines.values()))) if cosines else None,
                    h264_cosine_per_task=cosines)
-    (run / "eval.json").write_text(json.dumps(summary, indent=2) + "\n")
+    atomic_write_json(run / "eval.json", summary)
     removed = _remove_videos(run / "videos")  # they filmed the evaluation before: eval.json names this one's
     if removed and not any(videos_out.values()):
         logging.getLogger("open_liv").info(f"--videos 0: removed the {removed} video files of the previous "
@@ -383,7 +383,7 @@ def _evaluate_locked(run: Path, meta: dict, episodes_per_task: int, max_steps: i
                 write_video(run / "videos" / f"{stem}.mp4", shown, fps=20)
                 write_gif(shown[::2], run / "videos" / f"{stem}.gif", fps=10)
                 summary["videos"].append(f"{stem}.mp4")
-        (run / "eval.json").write_text(json.dumps(summary, indent=2) + "\n")
+        atomic_write_json(run / "eval.json", summary)
     from ..plots import success_curves
 
     success_curves({t: [(int(s), summary["checkpoints"][s]["per_task"][t]["success"]) for s in steps] for t in tasks},
