@@ -71,7 +71,7 @@ def parse_args(argv=None):
     parser.add_argument("--extra-seeds", type=int, default=2)
     parser.add_argument("--model-seed", type=int, default=1, help="which seed of the reward study's rows")
     parser.add_argument("--size", type=int, default=112)
-    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--model-weight", type=float, default=1.0, help="the model term's weight in liv rows")
     parser.add_argument("--mix-model-weight", type=float, default=1.0, help="the model term's weight in liv+sparse")
     parser.add_argument("--stages", nargs="+", default=["pilot", "main", "extra"],
