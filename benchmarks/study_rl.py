@@ -87,9 +87,15 @@ def parse_args(argv=None):
 
 
 def settings(args) -> dict:
+    """The settings a results folder is of. `updates_run_per_env_step` is what SAC runs (`update_schedule`):
+    results from before the schedule, which ran 1 update per env step under `updates_per_step` 0.5, lack
+    it, so their folder is refused rather than mixed with runs that do what the settings say."""
+    from open_liv.rl.config import update_schedule
+
     keys = ("budget", "episode_steps", "eval_every", "eval_episodes", "updates_per_step", "learning_starts", "envs",
             "model_seed", "size", "model_weight", "mix_model_weight", "smoke", "image_size")
-    return {k: getattr(args, k) for k in keys}
+    return {**{k: getattr(args, k) for k in keys}, "updates_run_per_env_step": update_schedule(
+        args.updates_per_step, args.envs, args.episode_steps).per_env_step}
 
 
 def reward_model_dir(args, row: str) -> Path:
@@ -383,8 +389,12 @@ def main(argv=None) -> int:
         return 0
     recorded = args.results / "settings.json"
     if recorded.is_file() and json.loads(recorded.read_text()) != settings(args):
-        raise SystemExit(f"{recorded} holds other settings: {json.loads(recorded.read_text())}; give another "
-                         "--results or the same settings")
+        before, now = json.loads(recorded.read_text()), settings(args)
+        differ = {k: (before.get(k, "(not recorded)"), now.get(k)) for k in sorted(set(before) | set(now))
+                  if before.get(k, "(not recorded)") != now.get(k)}
+        raise SystemExit(f"{recorded} holds other settings: " + ", ".join(f"{k} {a} there, {b} now" for k, (a, b)
+                                                                           in differ.items())
+                         + "; give another --results or the same settings")
     if not recorded.is_file():
         args.results.mkdir(parents=True, exist_ok=True)
         studylib.save_json(recorded, settings(args), indent=1)

@@ -47,6 +47,18 @@ def test_the_pilot_takes_the_first_two_at_the_bar_else_twice_the_budget_closest_
 
 @requires_sim
 @pytest.mark.slow
+def test_results_from_before_the_update_schedule_are_refused_naming_the_setting(tmp_path):
+    """Runs before issue 52's fix ran 1 update per env step under updates_per_step 0.5: their folder's
+    settings lack what SAC runs, so the study refuses to mix them with runs that do what it says."""
+    args = study.parse_args(["--results", str(tmp_path)])
+    old = {k: v for k, v in study.settings(args).items() if k != "updates_run_per_env_step"}
+    (tmp_path / "settings.json").write_text(json.dumps(old))
+    with pytest.raises(SystemExit, match=r"holds other settings: updates_run_per_env_step \(not recorded\) there, "
+                                         r"0.5 now; give another --results"):
+        study.main(["--results", str(tmp_path)])
+    assert study.settings(study.parse_args(["--envs", "2"]))["updates_run_per_env_step"] == 0.5
+
+
 def test_smoke_study_runs_the_main_rows_writes_the_table_from_its_files_and_resumes(tmp_path, reward_out, capsys):
     """--smoke --stages main: the pilot and the four main rows (one task, one seed, 40 env steps; the LIV reward
     model from the reward study's smoke row), study.md by the verdict rule; --table rewrites it from the saved
