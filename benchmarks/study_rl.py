@@ -38,7 +38,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import studylib  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
-CANDIDATES = ("drawer-close", "button-press", "faucet-close", "faucet-open", "door-open", "drawer-open")
+CANDIDATES = ("drawer-close", "door-close", "button-press-topdown", "window-close", "handle-press", "plate-slide",
+              "window-open", "reach", "faucet-open", "button-press", "faucet-close", "door-open", "drawer-open")
+"""The pilot's candidates in order (written 2026-12-25, before any run at the update schedule): drawer-close, the
+one that passed before, then tasks single-task SAC is known to learn early on MetaWorld (reach, whose goal is
+a point and not an object, last of them), then the quickstart's other five in the first pilot's order."""
 PILOT_BAR = 0.8
 MAIN_ROWS = ("liv", "liv+sparse", "sparse", "oracle-dense")
 EXTRA_ROWS = ("clip", "untrained", "liv-image", "liv-other-goal")
@@ -51,8 +55,12 @@ REWARD_ROWS = {"liv": "liv", "liv+sparse": "liv", "clip": "clip", "untrained": "
                "liv-other-goal": "liv"}
 OTHER_GOAL = {"drawer-close": "open the drawer", "button-press": "turn the faucet on",
               "faucet-close": "open the door", "faucet-open": "close the drawer", "door-open": "press the button",
-              "drawer-open": "turn the faucet off"}
-"""The random-goal control's instruction per task: another task of the suite, fixed here."""
+              "drawer-open": "turn the faucet off", "door-close": "open the drawer",
+              "button-press-topdown": "turn the faucet off", "window-close": "open the drawer",
+              "handle-press": "open the door", "plate-slide": "press the button", "window-open": "turn the faucet on",
+              "reach": "close the drawer"}
+"""The random-goal control's instruction per task: another task's, always one of the quickstart's six (which
+every reward model is trained on), fixed here."""
 
 
 def parse_args(argv=None):
@@ -80,6 +88,7 @@ def parse_args(argv=None):
     parser.add_argument("--smoke", action="store_true", help="one candidate, 2 seeds' worth of tiny runs")
     parser.add_argument("--image-size", type=int, default=None, help="the reward models' input size (smoke: 32)")
     args = parser.parse_args(argv)
+    args.study_tasks = []  # the pilot's, once fixed (`reward_tasks`)
     if args.smoke:
         args.budget, args.episode_steps, args.eval_every, args.eval_episodes = 40, 10, 20, 2
         args.learning_starts, args.seeds, args.extra_seeds, args.size = 10, 1, 1, 32
@@ -98,15 +107,31 @@ def settings(args) -> dict:
         args.updates_per_step, args.envs, args.episode_steps).per_env_step}
 
 
+def reward_tasks(study_tasks) -> list[str]:
+    """The tasks a reward model of the study is trained on: the quickstart's six, and the study's tasks
+    that are not among them (a model has to have seen a task to reward it)."""
+    from open_liv.tasks import DEFAULT_TASKS
+
+    return list(DEFAULT_TASKS) + [t for t in study_tasks if t not in DEFAULT_TASKS]
+
+
 def reward_model_dir(args, row: str) -> Path:
-    """The model directory of a row's reward (the reward study's row at --model-seed), trained when missing."""
+    """The model directory of a row's reward (the reward study's row at --model-seed, on `reward_tasks`),
+    trained when missing; a task set other than the six has its own reward study folder beside --reward-out."""
+    from open_liv.tasks import DEFAULT_TASKS
+
     name = REWARD_ROWS[row]
+    tasks = reward_tasks(args.study_tasks)
+    extra = [t for t in tasks if t not in DEFAULT_TASKS]
     target = args.out / "models" / (f"{name}__seed{args.model_seed}" + (f"-{args.image_size}px" if args.image_size
-                                                                         else ""))
+                                                                         else "") + "".join(f"+{t}" for t in extra))
     if not (target / "model.safetensors").is_file():
-        print(f"== reward model {name}: the reward study's row, seed {args.model_seed}", flush=True)
-        studylib.train_reward_row(name, args.model_seed, args.reward_out, args.smoke,
-                                  image_size=args.image_size).save_pretrained(target)
+        print(f"== reward model {name}: the reward study's row, seed {args.model_seed}, tasks {', '.join(tasks)}",
+              flush=True)
+        out = args.reward_out if not extra else args.reward_out.with_name(
+            args.reward_out.name + "".join(f"+{t}" for t in extra))
+        studylib.train_reward_row(name, args.model_seed, out, args.smoke, image_size=args.image_size,
+                                  tasks=None if not extra else tasks).save_pretrained(target)
     return target
 
 
@@ -399,6 +424,7 @@ def main(argv=None) -> int:
         args.results.mkdir(parents=True, exist_ok=True)
         studylib.save_json(recorded, settings(args), indent=1)
     fixed = pilot(args)
+    args.study_tasks = fixed["tasks"]
     for row, task, seed in plan(args, fixed["tasks"]):
         run_one(args, row, task, seed, fixed["budget"])
     write_table(args)

@@ -188,14 +188,16 @@ def train_row(row: Row, seed: int, train_data: Path, out: Path, args):
 
 
 def train_reward_row(row_name: str, seed: int, reward_out: Path, smoke: bool, hide_goal_marker: bool = False,
-                     image_size: int | None = None):
+                     image_size: int | None = None, tasks: list[str] | None = None):
     """The model of the reward study's row `row_name` for `seed`, as the reward study trains it: in its OUT
     `reward_out` (continued if killed, reused if finished), on its training split (generated there once),
     with its settings (its --smoke ones with `smoke`; without MetaWorld's goal marker with `hide_goal_marker`;
-    at model input size `image_size`, None: the arch's own, as the reward study's --image-size)."""
+    at model input size `image_size`, None: the arch's own, as the reward study's --image-size; on `tasks`,
+    None: the reward study's six, as its --tasks)."""
     args = parse_reward_args(["--out", str(reward_out)] + (["--smoke"] if smoke else [])
                              + (["--hide-goal-marker"] if hide_goal_marker else [])
-                             + (["--image-size", str(image_size)] if image_size is not None else []))
+                             + (["--image-size", str(image_size)] if image_size is not None else [])
+                             + (["--tasks", *tasks] if tasks else []))
     recorded = reward_out / "settings.json"
     if recorded.is_file() and json.loads(recorded.read_text()).get("hide_goal_marker", False) != hide_goal_marker:
         raise ValueError(f"{reward_out} holds the reward study {'with' if hide_goal_marker else 'without'} MetaWorld's "
@@ -208,7 +210,7 @@ def parse_reward_args(argv: list[str] | None = None, parser_out: list | None = N
     """The reward study's settings (its command line; `description`: the --help text)."""
     parser = argparse.ArgumentParser(description=description, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--suite", choices=("six", "ten"), default="six",
-                        help="six: the quickstart's tasks; ten: every task of the task table (its own --out and "
+                        help="six: the quickstart's tasks; ten: open_liv.tasks.TEN_TASKS (its own --out and "
                              "--results defaults: runs/study-ten, RESULTS/ten)")
     parser.add_argument("--out", type=Path, default=None, help="data and training runs (default runs/study)")
     parser.add_argument("--results", type=Path, default=None,
@@ -245,11 +247,11 @@ def parse_reward_args(argv: list[str] | None = None, parser_out: list | None = N
     args.out = args.out or Path("runs/study-ten" if ten else "runs/study")
     args.results = args.results or (RESULTS / "ten" if ten else RESULTS)
     if args.tasks is None:
-        from open_liv.tasks import TASKS
+        from open_liv.tasks import TEN_TASKS
 
-        args.tasks = list(TASKS) if ten else list(DEFAULT_TASKS)
+        args.tasks = list(TEN_TASKS) if ten else list(DEFAULT_TASKS)
     elif ten:
-        parser.error("--suite ten runs every task of the task table; give --tasks or --suite, not both")
+        parser.error("--suite ten runs the ten tasks of open_liv.tasks.TEN_TASKS; give --tasks or --suite, not both")
     if args.smoke:
         args.tasks = ["button-press", "drawer-close"]
         args.episodes, args.heldout_episodes, args.heldout_failures = 1, 1, 1

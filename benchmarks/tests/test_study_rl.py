@@ -20,7 +20,20 @@ def _fake_runs(monkeypatch, first: dict, second: dict) -> list:
     return calls
 
 
+def test_the_candidates_are_tasks_of_the_table_and_each_control_goal_is_one_every_model_knows():
+    from open_liv.tasks import DEFAULT_TASKS, get_task
+
+    assert len(set(study.CANDIDATES)) == len(study.CANDIDATES) == 13 and study.CANDIDATES[0] == "drawer-close"
+    known = {get_task(t).instruction for t in DEFAULT_TASKS}
+    for task in study.CANDIDATES:
+        assert get_task(task).name == task and study.OTHER_GOAL[task] in known
+        assert study.OTHER_GOAL[task] != get_task(task).instruction
+    assert study.reward_tasks(["drawer-close", "window-close"]) == [*DEFAULT_TASKS, "window-close"]
+
+
 def test_the_pilot_takes_the_first_two_at_the_bar_else_twice_the_budget_closest_first(tmp_path, monkeypatch):
+    monkeypatch.setattr(study, "CANDIDATES", ("drawer-close", "button-press", "faucet-close", "faucet-open",
+                                              "door-open", "drawer-open"))  # the rule, on the first pilot's list
     first = {"drawer-close": 0.8, "button-press": 0.3, "faucet-close": 0.0, "faucet-open": 0.6, "door-open": 0.9,
              "drawer-open": 0.5}
     calls = _fake_runs(monkeypatch, first, {})

@@ -41,10 +41,25 @@ TASKS: dict[str, Task] = {t.name: t for t in (
     Task("pick-place", "pick-place-v3", "pick up the puck and place it at the goal",
          ("grasp the puck and put it on the target", "lift the puck and move it to the goal",
           "pick the disc up and set it at the target")),
+    # tasks single-task SAC learns early on MetaWorld: the RL study's pilot candidates (issue 52)
+    Task("door-close", "door-close-v3", "close the door",
+         ("swing the door shut", "push the door closed", "shut the cabinet door")),
+    Task("button-press-topdown", "button-press-topdown-v3", "press the button from above",
+         ("push the button down from the top", "press down on the button from above", "hit the button downward")),
+    Task("plate-slide", "plate-slide-v3", "slide the plate into the goal",
+         ("push the plate to the target", "slide the plate into the net", "shove the plate to the goal")),
+    Task("handle-press", "handle-press-v3", "press the handle down",
+         ("push the handle downward", "press down on the lever", "push the lever down")),
+    Task("reach", "reach-v3", "reach the goal",
+         ("move the gripper to the target", "put the hand at the goal position", "move the arm to the goal point")),
 )}
 
 DEFAULT_TASKS = ["drawer-open", "drawer-close", "faucet-open", "faucet-close", "button-press", "door-open"]
 """The six-task suite the quickstart and the studies train and score on."""
+
+TEN_TASKS = [*DEFAULT_TASKS, "window-open", "window-close", "push", "pick-place"]
+"""The reward study's `--suite ten`: the task table as it stood when that suite was run (the tasks added
+since, for the RL study's pilot, are not in it)."""
 
 
 KITCHEN_TASKS: dict[str, Task] = {t.name: t for t in (
