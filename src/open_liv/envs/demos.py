@@ -130,10 +130,11 @@ class DemoSummary:
     failures: dict[str, int] = field(default_factory=dict)
 
     def lines(self) -> list[str]:
-        out = [f"{'task':<14} {'expert episodes':>15} {'expert success':>15} {'failure episodes':>17}"]
+        width = max([14, *map(len, self.expert)])  # (button-press-topdown)
+        out = [f"{'task':<{width}} {'expert episodes':>15} {'expert success':>15} {'failure episodes':>17}"]
         for task, flags in self.expert.items():
             rate = f"{np.mean(flags):.0%}" if flags else "-"
-            out.append(f"{task:<14} {len(flags):>15} {rate:>15} {self.failures.get(task, 0):>17}")
+            out.append(f"{task:<{width}} {len(flags):>15} {rate:>15} {self.failures.get(task, 0):>17}")
         out.append(f"{self.episodes} episodes, {self.frames} frames")
         return out
 
