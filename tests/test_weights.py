@@ -208,3 +208,13 @@ def test_tags_resolve_into_the_cache(tmp_path, monkeypatch):
         weights.resolve_pretrained("tiny-rn", "liv")
     url = weights._openai_url("RN50")
     assert url.endswith("/RN50.pt") and len(url.rsplit("/", 2)[-2]) == 64
+
+
+def test_weights_of_another_input_size_say_to_load_the_runs_model_folder(tmp_path):
+    torch.manual_seed(0)
+    small = open_liv.create_model("tiny-rn", precision="fp32", image_size=64)
+    torch.save(small.clip.state_dict(), tmp_path / "step.pt")
+    with pytest.raises(CheckpointError, match=r"positional_embedding \(file \(5, 1024\), model \(10, 1024\)\)\n  only "
+                                              r"the image tower's position embeddings differ: .* --model RUN/final"):
+        open_liv.create_model("tiny-rn", pretrained=tmp_path / "step.pt")
+    assert open_liv.create_model("tiny-rn", pretrained=tmp_path / "step.pt", image_size=64).image_size == 64

@@ -217,7 +217,12 @@ def load_strict(module: nn.Module, state: Mapping[str, torch.Tensor], *, target:
         if mismatched:
             lines.append(f"  shape mismatches ({len(mismatched)}): {_listing(mismatched)}")
         guess = guess_architecture(state) if guess_architecture is not None else None
-        if guess is not None:
+        if not (missing or unexpected) and all(k.endswith("positional_embedding") and k.startswith("visual.")
+                                               for k in own if k in state and state[k].shape != own[k].shape):
+            lines.append("  only the image tower's position embeddings differ: the weights are of another input "
+                         "size (a run trained with --image-size N); load the run's final/ model folder, which "
+                         "records its size, as --model RUN/final")
+        elif guess is not None:
             lines.append(f"  the file looks like architecture {guess!r}: pass --arch {guess} "
                          f"(Python: create_model({guess!r}, pretrained=...))")
         else:
