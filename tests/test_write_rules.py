@@ -574,3 +574,38 @@ def test_a_lock_refused_in_a_parts_folder_names_the_parts_folder(dataset, tmp_pa
     err = capsys.readouterr().err
     _no_traceback(err)
     assert f"(the lock file of the parts folder of --out {out}, {parts}) is a link to" in err
+
+
+def test_a_runs_tensorboard_folder_linked_elsewhere_is_refused_and_a_fresh_run_removes_its_old_links(tmp_path):
+    from open_liv import runs
+
+    keep = tmp_path / "elsewhere" / "tb"
+    keep.mkdir(parents=True)
+    run = tmp_path / "run"
+    with jobs.claimed_folder(run, "train"):
+        for target in (keep, tmp_path / "nowhere"):  # a folder elsewhere, or a dangling link
+            (run / "tensorboard").unlink(missing_ok=True)
+            (run / "tensorboard").symlink_to(target)
+            with pytest.raises(jobs.OutputError, match=r"run/tensorboard \(the TensorBoard folder of .*run\) is a "
+                                                       r"link to"):
+                runs.MetricsLog(run, tensorboard="tensorboard")
+        assert list(keep.iterdir()) == [] and not (tmp_path / "nowhere").exists()
+    jobs.release_folders()
+
+
+def test_a_fresh_train_run_removes_a_linked_record_folder_without_following_it(tmp_path, capsys):
+    write_lerobot_v3(tmp_path / "ds", [6, 7], ["open the drawer", "close the drawer"])
+    keep = tmp_path / "elsewhere"
+    keep.mkdir()
+    (keep / "mine.txt").write_text("mine")
+    run = tmp_path / "run"
+    argv = ["train", "--data", str(tmp_path / "ds"), "--out", str(run), "--steps", "1", "--batch-size", "2",
+            "--image-size", "32", "--no-progress", "--precision", "fp32"]
+    assert main(argv) == 0
+    import shutil
+
+    for name in ("checkpoints", "final", "curves"):
+        shutil.rmtree(run / name, ignore_errors=True)
+    (run / "curves").symlink_to(keep)  # a run of ours without checkpoints: its old records go, the link with them
+    assert main(argv) == 0
+    assert not (run / "curves").is_symlink() and (keep / "mine.txt").read_text() == "mine"

@@ -28,10 +28,12 @@ from .jobs import (
     append_file,
     atomic_path,
     atomic_write_text,
+    check_no_link_inside,
     claimed_folder,
     is_disk_full,
     literal,
     naming_disk_full,
+    own_path,
     resume_with,
 )
 from .weights import CheckpointError
@@ -418,7 +420,9 @@ class MetricsLog:
         run = Path(run)
         run.mkdir(parents=True, exist_ok=True)
         self.file = append_file(run / METRICS, f"the metrics log of {run}")
-        if tensorboard is not None:
+        if tensorboard is not None:  # its writer makes its own files in the folder: no link there
+            own_path(run / tensorboard, f"the TensorBoard folder of {run}", kind="folder")
+            check_no_link_inside(run / tensorboard / "events")
             try:
                 from torch.utils.tensorboard import SummaryWriter
 

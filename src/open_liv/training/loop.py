@@ -332,8 +332,9 @@ def _train(config: TrainConfig, hold: contextlib.ExitStack, evaluate: runs.Evalu
 
     if d.main:
         if state is None:  # a fresh run in a folder of ours without checkpoints: drop its old records
-            for name in ("metrics.jsonl", "tensorboard", "curves", "best"):
-                shutil.rmtree(run / name) if (run / name).is_dir() else (run / name).unlink(missing_ok=True)
+            for name in ("metrics.jsonl", "tensorboard", "curves", "best"):  # (a link: removed, not followed)
+                old = run / name
+                shutil.rmtree(old) if old.is_dir() and not old.is_symlink() else old.unlink(missing_ok=True)
         else:
             runs.truncate_metrics(run / runs.METRICS, start_step)
         atomic_write_json(run / "config.json", {"format": RUN_FORMAT, **config.to_dict()})
