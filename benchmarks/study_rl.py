@@ -18,7 +18,8 @@ file in --results, committed, so a new machine reruns only what is missing):
    reward's exploits) from the saved results only.
 
 The reward models are the reward study's rows (quickstart recipe: tiny-rn from random init, 600 steps,
-its six tasks' demos), model seed --model-seed, trained into --reward-out when missing.
+the demos of its six tasks and of the pilot's tasks outside them: `reward_tasks`), model seed --model-seed,
+trained into --reward-out (a task set beyond the six: a folder of its own beside it) when missing.
 
     nohup python benchmarks/study_rl.py > runs/study_rl.log 2>&1 &
     python benchmarks/study_rl.py --table
